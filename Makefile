@@ -1,0 +1,68 @@
+# bop_oneviewall: set-up, tests, evaluation, demo, benchmarks.
+# All targets use the project's virtual environment (.venv), made by `make setup`.
+SHELL := /bin/bash
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+PYTHON := $(BIN)/python
+CLI := $(BIN)/bop-oneviewall
+
+DATASET ?= lmo
+SPLIT ?= test
+BOP_PATH ?= $(if $(wildcard ../shared/data/bop/$(DATASET)),../shared/data/bop,$(HOME)/bop_datasets)
+DETECTIONS ?= $(if $(wildcard ../shared/data/bop/detections/sim-cnos_$(DATASET)-$(SPLIT).json),../shared/data/bop/detections/sim-cnos_$(DATASET)-$(SPLIT).json,$(BOP_PATH)/detections/cnos-fastsam_$(DATASET)-$(SPLIT).json)
+REFERENCES ?= auto
+MODE ?= standard
+METHOD ?= oneviewall
+OUT ?= results/$(DATASET)
+RESULTS ?=
+PYTEST_ARGS ?=
+
+.PHONY: setup test eval demo regress bench bench-eval mini clean help
+
+help:
+	@echo "make setup            virtual env + torch 2.13.0 (CPU wheel) + this package"
+	@echo "make test             the test suite (what CI runs)"
+	@echo "make eval DATASET=lmo run the method on a BOP dataset and score it (RESULTS=FILE.csv: score that CSV only)"
+	@echo "make demo             generate the mini-split, run + eval on it (no downloads)"
+	@echo "make regress          regression check of AR against results/regression_baseline.json"
+	@echo "make bench            per-detection latency of the three modes"
+	@echo "make bench-eval       BOP19 scoring speed on the LM-O dev split"
+
+$(PYTHON):
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --upgrade pip >/dev/null
+
+setup: $(PYTHON)
+	$(BIN)/pip install "torch==2.13.0"
+	$(BIN)/pip install -e ".[test]"
+	@echo "setup done: activate with 'source $(VENV)/bin/activate'"
+
+test:
+	$(PYTHON) -m pytest -q $(PYTEST_ARGS)
+
+eval:
+	@$(PYTHON) -m bop_toolkit_adapter.eval_driver --dataset $(DATASET) --split $(SPLIT) \
+	  --bop-path "$(BOP_PATH)" --detections "$(DETECTIONS)" --references "$(REFERENCES)" \
+	  --mode $(MODE) --method $(METHOD) --out "$(OUT)" $(if $(RESULTS),--results "$(RESULTS)",)
+
+mini:
+	$(CLI) make-mini --out work_dirs/mini --seed 0
+
+demo:
+	$(CLI) make-mini --out work_dirs/mini --seed 0
+	$(CLI) run --dataset mini --bop-path work_dirs/mini --detections work_dirs/mini/detections/sim-cnos_mini-test.json \
+	  --references auto --mode lightweight --out work_dirs/demo/oneviewall_mini-test.csv
+	$(CLI) eval --dataset mini --bop-path work_dirs/mini --results work_dirs/demo/oneviewall_mini-test.csv --out work_dirs/demo
+
+regress:
+	$(PYTHON) -m bop_toolkit_adapter.regress
+
+bench:
+	$(PYTHON) benchmarks/bench_pipeline.py
+
+bench-eval:
+	$(PYTHON) benchmarks/bench_eval.py
+
+clean:
+	rm -rf work_dirs .pytest_cache

@@ -1,0 +1,11 @@
+"""OneViewAll: model-free 6D object pose estimation from a single RGB-D reference view.
+
+This package holds the method only (geometry, hypotheses, projection, refinement, scoring,
+networks, training, the pipeline) and knows nothing of BOP file formats; those live in
+:mod:`bop_toolkit_adapter`.
+
+Units: millimetres for all lengths (points, translations, depth) unless a name says ``_m``;
+poses are object-to-camera (``R`` 3x3, ``t`` in mm), as in BOP.
+"""
+
+__version__ = "0.1.0"

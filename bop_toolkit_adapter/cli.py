@@ -1,0 +1,53 @@
+"""The ``bop-oneviewall`` command. Thin: each sub-command lives in the module that owns it and
+registers itself through ``add_parser(subparsers)`` and a ``main(args)`` function."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import BopInputError
+
+# sub-command name -> module implementing add_parser(subparsers) and main(args) -> int
+SUBCOMMANDS = {
+    "check": "bop_toolkit_adapter.submission",
+    "eval": "bop_toolkit_adapter.evaluate",
+    "make-mini": "bop_toolkit_adapter.mini",
+    "run": "bop_toolkit_adapter.run",
+    "train": "bop_oneviewall.train.cli",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bop-oneviewall",
+        description="OneViewAll (model-free 6D pose from one RGB-D reference view) on the BOP benchmark.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, module_name in SUBCOMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:  # a sub-command not built yet must not break the others
+            if exc.name and exc.name.startswith(module_name.split(".")[0]):
+                continue
+            raise
+        p = module.add_parser(sub)
+        p.set_defaults(_handler=module.main)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._handler(args) or 0)
+    except BopInputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: finished work is kept; run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,464 @@
+"""BOP dataset reader for the standard scene-wise layout.
+
+Layout (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md)::
+
+    <root>/<dataset>/
+        camera.json
+        models/ models_eval/         obj_{id:06d}.ply (mm) + models_info.json
+        test_targets_bop19.json
+        <split>/<scene:06d>/
+            scene_camera.json         {im_id: {cam_K (row-major 3x3), depth_scale, ...}}
+            scene_gt.json             {im_id: [{obj_id, cam_R_m2c (row-major), cam_t_m2c (mm)}, ...]}
+            scene_gt_info.json        {im_id: [{visib_fract, bbox_obj, bbox_visib, px_count_*}, ...]}
+            rgb/ | gray/              {im_id:06d}.png | .jpg | .tif
+            depth/                    {im_id:06d}.png (uint16; x depth_scale = mm)
+            mask/ mask_visib/         {im_id:06d}_{gt_id:06d}.png
+
+Units: millimetres and pixels, as BOP. Poses are model-to-camera (``cam_R_m2c``, ``cam_t_m2c``).
+Every read error names the file (and the field) that is wrong.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from functools import cached_property, lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from .errors import BopInputError
+
+# ---------------------------------------------------------------------------------------------
+# Per-dataset parameters (from the BOP toolkit's dataset_params, as data).
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DatasetParams:
+    """Fixed facts of one BOP dataset: object ids, test image size (width, height), VSD delta (mm),
+    the objects the toolkit treats as symmetric for the ADD(-S) ``ad`` error, and the split type
+    of the BOP19 test split (e.g. ``primesense`` for T-LESS)."""
+
+    name: str
+    obj_ids: tuple[int, ...]
+    im_size: tuple[int, int]  # (width, height) of the test images
+    vsd_delta_mm: float = 15.0
+    symmetric_obj_ids: tuple[int, ...] = ()
+    test_split_type: str | None = None
+    depth_range_mm: tuple[float, float] | None = None
+
+
+DATASET_PARAMS: dict[str, DatasetParams] = {
+    p.name: p
+    for p in [
+        DatasetParams("lm", tuple(range(1, 16)), (640, 480), 15.0, (3, 7, 10, 11)),
+        DatasetParams("lmo", (1, 5, 6, 8, 9, 10, 11, 12), (640, 480), 15.0, (10, 11)),
+        DatasetParams(
+            "tless", tuple(range(1, 31)), (720, 540), 15.0, tuple(range(1, 31)), "primesense"
+        ),
+        DatasetParams("tudl", (1, 2, 3), (640, 480), 15.0, ()),
+        DatasetParams("icbin", (1, 2), (640, 480), 15.0, (1,)),
+        DatasetParams("itodd", tuple(range(1, 29)), (1280, 960), 5.0,
+                      (2, 3, 4, 5, 7, 8, 9, 11, 12, 14, 17, 18, 19, 23, 24, 25, 27, 28)),
+        DatasetParams("hb", tuple(range(1, 34)), (640, 480), 15.0, (6, 10, 11, 12, 13, 14, 18, 24, 29),
+                      "primesense"),
+        DatasetParams("ycbv", tuple(range(1, 22)), (640, 480), 15.0, (1, 13, 14, 16, 18, 19, 20, 21)),
+        DatasetParams("hope", tuple(range(1, 29)), (1920, 1080), 15.0, ()),
+    ]
+}
+
+
+def dataset_params(name: str, root: Path | None = None) -> DatasetParams:
+    """Parameters of a named dataset. Unknown names (e.g. a generated mini-split) are read from
+    ``<root>/dataset_params.json`` when it exists: {obj_ids, im_size, vsd_delta_mm, symmetric_obj_ids}."""
+    if name in DATASET_PARAMS:
+        return DATASET_PARAMS[name]
+    if root is not None:
+        path = Path(root) / "dataset_params.json"
+        if path.is_file():
+            d = _read_json(path)
+            try:
+                return DatasetParams(
+                    name=name,
+                    obj_ids=tuple(int(i) for i in d["obj_ids"]),
+                    im_size=(int(d["im_size"][0]), int(d["im_size"][1])),
+                    vsd_delta_mm=float(d.get("vsd_delta_mm", 15.0)),
+                    symmetric_obj_ids=tuple(int(i) for i in d.get("symmetric_obj_ids", [])),
+                    test_split_type=d.get("test_split_type"),
+                )
+            except (KeyError, TypeError, ValueError, IndexError) as exc:
+                raise BopInputError(f"bad dataset parameters ({exc!r})", path) from None
+    known = ", ".join(sorted(DATASET_PARAMS))
+    raise BopInputError(
+        f"unknown dataset '{name}' (known: {known}; a custom dataset needs dataset_params.json in its root)"
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Small file helpers
+# ---------------------------------------------------------------------------------------------
+
+
+def _read_json(path: Path):
+    path = Path(path)
+    if not path.is_file():
+        raise BopInputError("file not found", path)
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as exc:
+        raise BopInputError(f"invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})", path,
+                            exc.lineno) from None
+
+
+def read_image(path: Path) -> np.ndarray:
+    """Read an image file (png, jpg, tif) as a numpy array, keeping its dtype (uint8 / uint16)."""
+    import imageio.v3 as iio
+
+    path = Path(path)
+    if not path.is_file():
+        raise BopInputError("image not found", path)
+    try:
+        return np.asarray(iio.imread(path))
+    except Exception as exc:  # imageio raises many types for corrupt files
+        raise BopInputError(f"cannot read image ({exc})", path) from None
+
+
+def _mat(values, shape, path, field_name):
+    try:
+        a = np.asarray(values, dtype=np.float64).reshape(shape)
+    except (TypeError, ValueError):
+        raise BopInputError(f"field '{field_name}' must hold {int(np.prod(shape))} numbers", path) from None
+    if not np.all(np.isfinite(a)):
+        raise BopInputError(f"field '{field_name}' has NaN or inf", path)
+    return a
+
+
+def resolve_bop_path(bop_path: str | os.PathLike | None) -> Path:
+    """Dataset root: the ``--bop-path`` argument, else the toolkit's ``BOP_PATH`` variable."""
+    if bop_path is None or str(bop_path) == "":
+        env = os.environ.get("BOP_PATH")
+        if not env:
+            raise BopInputError("no dataset root: pass --bop-path DIR or set BOP_PATH (the folder that holds <dataset>/)")
+        bop_path = env
+    p = Path(bop_path).expanduser()
+    if not p.is_dir():
+        raise BopInputError("dataset root is not a folder", p)
+    return p
+
+
+# ---------------------------------------------------------------------------------------------
+# Models
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ObjectModel:
+    """A mesh in the model frame, millimetres. ``colors`` are per-vertex RGB in [0, 1] (or None);
+    ``uv`` and ``texture`` (H x W x 3 uint8) when the PLY is textured."""
+
+    obj_id: int
+    vertices: np.ndarray  # (V, 3) float32, mm
+    faces: np.ndarray  # (F, 3) int64
+    normals: np.ndarray | None = None  # (V, 3)
+    colors: np.ndarray | None = None  # (V, 3) float32 in [0, 1]
+    uv: np.ndarray | None = None  # (V, 2)
+    texture: np.ndarray | None = None  # (H, W, 3) uint8
+
+
+def load_ply(path: Path, obj_id: int = 0) -> ObjectModel:
+    """Load a BOP PLY model (binary or ASCII) with trimesh, keeping the vertex order (no merging),
+    which the ADD error relies on."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise BopInputError("model not found", path)
+    try:
+        mesh = trimesh.load(path, process=False, maintain_order=True, force="mesh")
+    except Exception as exc:
+        raise BopInputError(f"cannot read PLY model ({exc})", path) from None
+    verts = np.asarray(mesh.vertices, dtype=np.float32)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if verts.ndim != 2 or verts.shape[1] != 3 or len(verts) == 0:
+        raise BopInputError("model has no vertices", path)
+    colors = uv = texture = None
+    visual = getattr(mesh, "visual", None)
+    if visual is not None:
+        kind = getattr(visual, "kind", None)
+        if kind == "vertex":
+            vc = np.asarray(visual.vertex_colors)
+            if vc.shape[0] == len(verts):
+                colors = vc[:, :3].astype(np.float32) / 255.0
+        elif kind == "texture":
+            if getattr(visual, "uv", None) is not None:
+                uv = np.asarray(visual.uv, dtype=np.float32)
+            img = getattr(getattr(visual, "material", None), "image", None)
+            if img is not None:
+                texture = np.asarray(img.convert("RGB"))
+    normals = None
+    if "vertex_normals" in mesh._cache or getattr(mesh, "_vertex_normals", None) is not None:
+        normals = np.asarray(mesh.vertex_normals, dtype=np.float32)
+    return ObjectModel(obj_id, verts, faces, normals, colors, uv, texture)
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """models_info.json entry: diameter (mm) and the raw symmetry annotations."""
+
+    obj_id: int
+    diameter: float
+    extent: tuple[float, float, float] | None
+    symmetries_discrete: tuple[np.ndarray, ...] = ()  # each 4x4, t in mm
+    symmetries_continuous: tuple[dict, ...] = ()  # {"axis": (3,), "offset": (3,) mm}
+
+    @property
+    def is_symmetric(self) -> bool:
+        return bool(self.symmetries_discrete or self.symmetries_continuous)
+
+
+def read_models_info(path: Path) -> dict[int, ModelInfo]:
+    data = _read_json(path)
+    if not isinstance(data, dict):
+        raise BopInputError("expected an object {obj_id: info}", path)
+    out = {}
+    for key, d in data.items():
+        try:
+            obj_id = int(key)
+            diameter = float(d["diameter"])
+        except (KeyError, TypeError, ValueError):
+            raise BopInputError(f"object '{key}': missing or bad 'diameter'", path) from None
+        extent = None
+        if all(k in d for k in ("size_x", "size_y", "size_z")):
+            extent = (float(d["size_x"]), float(d["size_y"]), float(d["size_z"]))
+        disc = tuple(_mat(s, (4, 4), path, f"{key}.symmetries_discrete") for s in d.get("symmetries_discrete", []))
+        cont = []
+        for s in d.get("symmetries_continuous", []):
+            try:
+                cont.append({"axis": np.asarray(s["axis"], float).reshape(3),
+                             "offset": np.asarray(s.get("offset", [0, 0, 0]), float).reshape(3)})
+            except (KeyError, TypeError, ValueError):
+                raise BopInputError(f"object '{key}': bad symmetries_continuous entry", path) from None
+        out[obj_id] = ModelInfo(obj_id, diameter, extent, disc, tuple(cont))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenes and images
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GtInstance:
+    gt_id: int  # index of the instance in scene_gt.json[im_id]
+    obj_id: int
+    R: np.ndarray  # (3, 3) model-to-camera
+    t: np.ndarray  # (3,) mm
+    visib_fract: float | None = None
+    bbox_visib: tuple[int, int, int, int] | None = None  # x, y, w, h
+    bbox_obj: tuple[int, int, int, int] | None = None
+    px_count_visib: int | None = None
+
+
+@dataclass(frozen=True)
+class Target:
+    """One BOP19 target: estimate ``inst_count`` instances of ``obj_id`` in image (scene_id, im_id)."""
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    inst_count: int
+
+
+class Scene:
+    """One ``<split>/<scene_id:06d>`` folder. JSON files are read lazily and cached."""
+
+    def __init__(self, split_dir: Path, scene_id: int):
+        self.scene_id = int(scene_id)
+        self.dir = Path(split_dir) / f"{self.scene_id:06d}"
+        if not self.dir.is_dir():
+            raise BopInputError("scene folder not found", self.dir)
+
+    @cached_property
+    def camera(self) -> dict[int, dict]:
+        path = self.dir / "scene_camera.json"
+        raw = _read_json(path)
+        out = {}
+        for key, d in raw.items():
+            if "cam_K" not in d:
+                raise BopInputError(f"image {key}: missing field 'cam_K'", path)
+            out[int(key)] = {
+                "K": _mat(d["cam_K"], (3, 3), path, f"{key}.cam_K"),
+                "depth_scale": float(d.get("depth_scale", 1.0)),
+            }
+        return out
+
+    @cached_property
+    def gt(self) -> dict[int, list[GtInstance]]:
+        path = self.dir / "scene_gt.json"
+        if not path.is_file():
+            return {}
+        raw = _read_json(path)
+        info_path = self.dir / "scene_gt_info.json"
+        info = _read_json(info_path) if info_path.is_file() else {}
+        out = {}
+        for key, insts in raw.items():
+            im_info = info.get(key, [])
+            lst = []
+            for gt_id, d in enumerate(insts):
+                try:
+                    obj_id = int(d["obj_id"])
+                except (KeyError, TypeError, ValueError):
+                    raise BopInputError(f"image {key}, instance {gt_id}: missing 'obj_id'", path) from None
+                R = _mat(d.get("cam_R_m2c"), (3, 3), path, f"{key}[{gt_id}].cam_R_m2c")
+                t = _mat(d.get("cam_t_m2c"), (3,), path, f"{key}[{gt_id}].cam_t_m2c")
+                gi = im_info[gt_id] if gt_id < len(im_info) else {}
+                lst.append(GtInstance(
+                    gt_id, obj_id, R, t,
+                    visib_fract=float(gi["visib_fract"]) if "visib_fract" in gi else None,
+                    bbox_visib=tuple(int(v) for v in gi["bbox_visib"]) if "bbox_visib" in gi else None,
+                    bbox_obj=tuple(int(v) for v in gi["bbox_obj"]) if "bbox_obj" in gi else None,
+                    px_count_visib=int(gi["px_count_visib"]) if "px_count_visib" in gi else None,
+                ))
+            out[int(key)] = lst
+        return out
+
+    @property
+    def im_ids(self) -> list[int]:
+        return sorted(self.camera)
+
+    def K(self, im_id: int) -> np.ndarray:
+        try:
+            return self.camera[int(im_id)]["K"]
+        except KeyError:
+            raise BopInputError(f"no camera for image {im_id}", self.dir / "scene_camera.json") from None
+
+    def _image_path(self, folder_names, im_id: int) -> Path | None:
+        for folder in folder_names:
+            for ext in (".png", ".jpg", ".jpeg", ".tif", ".tiff"):
+                p = self.dir / folder / f"{int(im_id):06d}{ext}"
+                if p.is_file():
+                    return p
+        return None
+
+    def rgb(self, im_id: int) -> np.ndarray:
+        """H x W x 3 uint8 RGB (gray images are repeated to 3 channels)."""
+        p = self._image_path(("rgb", "gray"), im_id)
+        if p is None:
+            raise BopInputError(f"no rgb/ or gray/ image for image {im_id}", self.dir)
+        img = read_image(p)
+        if img.ndim == 2:
+            img = np.repeat(img[..., None], 3, axis=2)
+        img = img[..., :3]
+        if img.dtype == np.uint16:  # 16-bit colour (e.g. some tif): scale to 8 bit
+            img = (img / 257.0).round().astype(np.uint8)
+        return np.ascontiguousarray(img.astype(np.uint8))
+
+    def depth_mm(self, im_id: int) -> np.ndarray:
+        """H x W float32 depth along the optical axis in mm (0 = no measurement)."""
+        p = self._image_path(("depth",), im_id)
+        if p is None:
+            raise BopInputError(f"no depth image for image {im_id}", self.dir / "depth")
+        d = read_image(p)
+        if d.ndim != 2:
+            raise BopInputError("depth image must have one channel", p)
+        scale = self.camera.get(int(im_id), {}).get("depth_scale", 1.0)
+        return d.astype(np.float32) * np.float32(scale)
+
+    def mask_visib(self, im_id: int, gt_id: int) -> np.ndarray:
+        p = self.dir / "mask_visib" / f"{int(im_id):06d}_{int(gt_id):06d}.png"
+        return read_image(p) > 0
+
+    def mask(self, im_id: int, gt_id: int) -> np.ndarray:
+        p = self.dir / "mask" / f"{int(im_id):06d}_{int(gt_id):06d}.png"
+        return read_image(p) > 0
+
+
+class BopDataset:
+    """A BOP dataset root ``<bop_path>/<name>``.
+
+    >>> ds = BopDataset("lmo", bop_path)            # doctest: +SKIP
+    >>> ds.targets()[0], ds.models_info[1].diameter  # doctest: +SKIP
+    """
+
+    def __init__(self, name: str, bop_path: str | os.PathLike | None = None, split: str = "test",
+                 split_type: str | None = None):
+        self.name = name
+        self.bop_path = resolve_bop_path(bop_path)
+        self.root = self.bop_path / name
+        if not self.root.is_dir():
+            raise BopInputError(
+                f"dataset '{name}' not found under the dataset root (expected {self.root}/ with models/ and "
+                f"{split}/; download it from https://bop.felk.cvut.cz/datasets/)", self.bop_path)
+        self.params = dataset_params(name, self.root)
+        self.split = split
+        if split_type is None and split == "test":
+            split_type = self.params.test_split_type
+        self.split_type = split_type
+        self.split_name = split if not split_type else f"{split}_{split_type}"
+        self.split_dir = self.root / self.split_name
+        if not self.split_dir.is_dir() and (self.root / split).is_dir():
+            self.split_dir, self.split_name = self.root / split, split
+
+    # --- models -------------------------------------------------------------------------------
+    def models_dir(self, eval_models: bool = False) -> Path:
+        d = self.root / ("models_eval" if eval_models else "models")
+        if eval_models and not d.is_dir():
+            d = self.root / "models"
+        return d
+
+    @cached_property
+    def models_info(self) -> dict[int, ModelInfo]:
+        return read_models_info(self.models_dir(True) / "models_info.json")
+
+    def model(self, obj_id: int, eval_models: bool = False) -> ObjectModel:
+        return _load_model_cached(str(self.models_dir(eval_models) / f"obj_{int(obj_id):06d}.ply"), int(obj_id))
+
+    # --- scenes -------------------------------------------------------------------------------
+    @cached_property
+    def scene_ids(self) -> list[int]:
+        if not self.split_dir.is_dir():
+            raise BopInputError(f"split folder '{self.split_name}' not found", self.split_dir)
+        return sorted(int(p.name) for p in self.split_dir.iterdir() if p.is_dir() and p.name.isdigit())
+
+    def scene(self, scene_id: int) -> Scene:
+        return self._scene_cached(int(scene_id))
+
+    @lru_cache(maxsize=None)
+    def _scene_cached(self, scene_id: int) -> Scene:
+        return Scene(self.split_dir, scene_id)
+
+    # --- targets ------------------------------------------------------------------------------
+    def targets(self, filename: str = "test_targets_bop19.json") -> list[Target]:
+        path = self.root / filename
+        raw = _read_json(path)
+        if not isinstance(raw, list):
+            raise BopInputError("expected a list of {scene_id, im_id, obj_id, inst_count}", path)
+        out = []
+        for i, d in enumerate(raw):
+            try:
+                out.append(Target(int(d["scene_id"]), int(d["im_id"]), int(d["obj_id"]), int(d["inst_count"])))
+            except (KeyError, TypeError, ValueError):
+                raise BopInputError(f"entry {i}: needs integer scene_id, im_id, obj_id, inst_count", path) from None
+        return out
+
+    def __repr__(self) -> str:
+        return f"BopDataset({self.name!r}, root={str(self.root)!r}, split={self.split_name!r})"
+
+
+@lru_cache(maxsize=64)
+def _load_model_cached(path: str, obj_id: int) -> ObjectModel:
+    return load_ply(Path(path), obj_id)
+
+
+@dataclass
+class ImageRecord:
+    """Everything of one test image, for the method's run and for VSD."""
+
+    scene_id: int
+    im_id: int
+    K: np.ndarray
+    rgb: np.ndarray | None = None
+    depth_mm: np.ndarray | None = None
+    gts: list[GtInstance] = field(default_factory=list)

@@ -1,0 +1,35 @@
+"""Shared fixtures. ``shared_dir`` points at ../shared (the project's read-only data); tests that
+need it skip with a message when it is absent (a fresh machine)."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("BOP_ONEVIEWALL_SHARED", REPO.parent / "shared")).resolve()
+
+
+def _need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"needs {path} (the project's ../shared data; absent on a fresh machine)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    return _need(SHARED)
+
+
+@pytest.fixture(scope="session")
+def lmo_bop_path(shared_dir) -> Path:
+    """Folder holding lmo/ (real LM-O scene 2, dev half)."""
+    return _need(shared_dir / "data" / "bop")
+
+
+@pytest.fixture(scope="session")
+def lmo_dataset(lmo_bop_path):
+    from bop_toolkit_adapter.dataset import BopDataset
+
+    return BopDataset("lmo", lmo_bop_path)
