@@ -1,0 +1,163 @@
+"""Finding and loading refiner / scorer weights (never downloads anything).
+
+Layout of a weights folder, as FoundationPose ships it (``weights/`` in its repository)::
+
+    WEIGHTS_DIR/2023-10-28-18-33-37/model_best.pth   refiner  (RefineNet, width 1)
+    WEIGHTS_DIR/2024-01-11-20-02-45/model_best.pth   scorer   (ScoreNet, width 1)
+
+Checkpoints written by ``bop-oneviewall train`` use the same file name in folders named by
+:func:`run_folder_name`; the small-width CPU variants use their own folder names
+(``oneviewall-refine-w0.125`` ...), and carry their width in the file (``"width"`` key), so that
+they are never confused with the full layout.
+
+A ``model_best.pth`` may hold the state dict itself, or a dict with it under ``"model"`` (or
+``"state_dict"``), and its keys may carry a ``module.`` prefix (DataParallel); all are accepted.
+Loading is ``strict=True``: a layout mismatch is an error naming the missing / unexpected keys.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from bop_toolkit_adapter.errors import BopInputError
+
+from .networks import RefineNet, ScoreNet
+
+#: FoundationPose's run folders for its public checkpoints
+FOUNDATIONPOSE_FOLDERS = {"refine": "2023-10-28-18-33-37", "score": "2024-01-11-20-02-45"}
+CHECKPOINT_NAME = "model_best.pth"
+#: environment variable consulted when no weights folder is given
+ENV_VAR = "BOP_ONEVIEWALL_WEIGHTS"
+
+OBTAIN_HINT = (
+    "The refiner/scorer weights are FoundationPose's public checkpoints (licensed separately, not shipped "
+    "here): download the 'weights' folder linked from https://github.com/NVlabs/FoundationPose (README, "
+    "'Data prepare'), which holds 2023-10-28-18-33-37/model_best.pth (refiner) and "
+    "2024-01-11-20-02-45/model_best.pth (scorer), and pass its path as --weights-dir / weights_dir "
+    f"(or set {ENV_VAR}); or train your own with 'bop-oneviewall train refine|score'."
+)
+
+_NETS = {"refine": RefineNet, "score": ScoreNet}
+
+
+def small_folder_name(kind: str, width: float) -> str:
+    """Folder name of a small-width (CPU) checkpoint, e.g. ``oneviewall-refine-w0.125``."""
+    return f"oneviewall-{kind}-w{width:g}"
+
+
+def run_folder_name(kind: str, width: float = 1.0) -> str:
+    """Folder a trained checkpoint of ``kind`` ('refine'|'score') and ``width`` is written to / looked up in."""
+    _check_kind(kind)
+    return FOUNDATIONPOSE_FOLDERS[kind] if width == 1.0 else small_folder_name(kind, width)
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in _NETS:
+        raise BopInputError(f"unknown network kind {kind!r}; expected 'refine' or 'score'")
+
+
+def resolve_checkpoint(kind: str, weights: str | os.PathLike | None = None, width: float | None = None) -> Path:
+    """Path of the ``model_best.pth`` for ``kind``.
+
+    ``weights`` may be the checkpoint file itself, its run folder, or a weights folder holding run
+    folders (FoundationPose's, or small-width ones). ``None`` uses ``$BOP_ONEVIEWALL_WEIGHTS``.
+    With ``width=None`` the full layout is preferred, then any small-width folder present.
+    Raises BopInputError naming what is missing, where it was looked for, and how to obtain it.
+    """
+    _check_kind(kind)
+    if weights is None:
+        weights = os.environ.get(ENV_VAR)
+        if not weights:
+            raise BopInputError(f"no weights folder given for the learned {kind} network. " + OBTAIN_HINT)
+    root = Path(weights).expanduser()
+    if root.is_file():
+        return root
+    if not root.exists():
+        raise BopInputError(f"weights folder does not exist. " + OBTAIN_HINT, path=root)
+    candidates: list[Path] = [root / CHECKPOINT_NAME]
+    if width is None or width == 1.0:
+        candidates.append(root / FOUNDATIONPOSE_FOLDERS[kind] / CHECKPOINT_NAME)
+    if width is not None and width != 1.0:
+        candidates.append(root / small_folder_name(kind, width) / CHECKPOINT_NAME)
+    if width is None:
+        candidates += sorted(root.glob(f"oneviewall-{kind}-w*/{CHECKPOINT_NAME}"))
+    for c in candidates:
+        if c.is_file():
+            # a bare model_best.pth directly in root is only accepted if it holds the right kind
+            if c.parent == root and _stored_kind(c) not in (None, kind):
+                continue
+            return c
+    want = f"{run_folder_name(kind, width or 1.0)}/{CHECKPOINT_NAME}"
+    raise BopInputError(f"missing the {kind} checkpoint {want} (looked for: "
+                        + ", ".join(str(c) for c in candidates) + "). " + OBTAIN_HINT, path=root)
+
+
+def _stored_kind(path: Path):
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:
+        return None
+    return obj.get("kind") if isinstance(obj, dict) and isinstance(obj.get("kind"), str) else None
+
+
+def extract_state_dict(obj) -> dict[str, torch.Tensor]:
+    """State dict from a loaded checkpoint object: the dict itself, or under 'model' / 'state_dict';
+    a leading 'module.' is stripped from every key."""
+    if isinstance(obj, nn.Module):
+        obj = obj.state_dict()
+    if not isinstance(obj, dict):
+        raise BopInputError(f"checkpoint holds a {type(obj).__name__}, not a state dict")
+    for key in ("model", "state_dict"):
+        if key in obj and isinstance(obj[key], (dict, nn.Module)):
+            return extract_state_dict(obj[key])
+    sd = {k: v for k, v in obj.items() if isinstance(v, torch.Tensor)}
+    if not sd:
+        raise BopInputError("checkpoint holds no tensors (expected a state dict, possibly under 'model')")
+    if all(k.startswith("module.") for k in sd):
+        sd = {k[len("module."):]: v for k, v in sd.items()}
+    return sd
+
+
+def load_network(kind: str, weights: str | os.PathLike | None = None, device="cpu",
+                 width: float | None = None) -> nn.Module:
+    """Build the ``kind`` network ('refine' -> RefineNet, 'score' -> ScoreNet), load its checkpoint with
+    ``strict=True`` and return it in eval mode on ``device``. The width comes from the checkpoint
+    (``"width"`` key, written by our trainer) or defaults to 1 (FoundationPose's layout)."""
+    path = resolve_checkpoint(kind, weights, width)
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # corrupted file, pickle of code objects, ...
+        raise BopInputError(f"cannot read checkpoint ({type(e).__name__}: {e})", path=path) from e
+    ck_width = float(obj["width"]) if isinstance(obj, dict) and "width" in obj else 1.0
+    if width is not None and float(width) != ck_width:
+        raise BopInputError(f"checkpoint has width {ck_width:g}, {width:g} was asked for", path=path)
+    stored_kind = obj.get("kind") if isinstance(obj, dict) else None
+    if isinstance(stored_kind, str) and stored_kind != kind:
+        raise BopInputError(f"checkpoint is a {stored_kind!r} network, not {kind!r}", path=path)
+    sd = extract_state_dict(obj)
+    net = _NETS[kind](width=ck_width)
+    # '*.pe' is a fixed buffer; fill it when a checkpoint leaves it out (stand-in weights do)
+    for k, v in net.state_dict().items():
+        if k.endswith(".pe") and k not in sd:
+            sd[k] = v
+    try:
+        net.load_state_dict(sd, strict=True)
+    except RuntimeError as e:
+        raise BopInputError(f"checkpoint does not match the {kind} network layout (width {ck_width:g}): {e}",
+                            path=path) from e
+    return net.to(device).eval()
+
+
+def save_checkpoint(path: str | os.PathLike, net: nn.Module, kind: str, **extra) -> Path:
+    """Write ``{"model": state_dict, "kind", "width", **extra}`` atomically (tmp + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    obj = {"model": {k: v.detach().cpu() for k, v in net.state_dict().items()}, "kind": kind,
+           "width": float(getattr(net, "width", 1.0)), **extra}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,236 @@
+"""networks.py + weights.py: FoundationPose layout, golden outputs (strict load), checkpoint variants."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+
+import pytest
+import torch
+
+from bop_oneviewall.networks import RefineNet, ScoreNet, layout, sinusoidal_table
+from bop_oneviewall.weights import (FOUNDATIONPOSE_FOLDERS, extract_state_dict, load_network,
+                                    resolve_checkpoint, save_checkpoint)
+from bop_toolkit_adapter.errors import BopInputError
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def fixture_dir(shared_dir):
+    d = shared_dir / "fixtures" / "foundationpose_format"
+    if not (d / "manifest.json").exists():
+        pytest.skip(f"needs {d} (FoundationPose-format fixture in ../shared)")
+    return d
+
+
+@pytest.fixture(scope="module")
+def manifest(fixture_dir):
+    return json.loads((fixture_dir / "manifest.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def make_weights(fixture_dir):
+    spec = importlib.util.spec_from_file_location("fp_make_weights", fixture_dir / "make_weights.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.make_weights
+
+
+def _standin(manifest, make_weights, kind):
+    sd = make_weights(manifest[kind]["manifest"], manifest[kind]["seed"])
+    return {k: v for k, v in sd.items() if v is not None}  # '.pe' left to the module
+
+
+# ---------------------------------------------------------------- fixture (needs ../shared)
+
+@pytest.mark.shared
+@pytest.mark.parametrize("kind,cls", [("refine", RefineNet), ("score", ScoreNet)])
+def test_layout_matches_manifest(manifest, kind, cls):
+    net = cls()
+    want = [(k, s, d) for k, s, d in manifest[kind]["manifest"]]
+    assert layout(net) == want
+    # n_params in the manifest counts every float entry but the positional table
+    n = sum(v.numel() for k, v in net.state_dict().items() if v.is_floating_point() and not k.endswith(".pe"))
+    assert n == manifest[kind]["n_params"]
+    assert float(net.pos_embed.pe.double().sum()) == pytest.approx(manifest[kind]["param_sums"]["pos_embed.pe"],
+                                                                   rel=1e-9)
+
+
+@pytest.mark.shared
+def test_standin_weights_sums(manifest, make_weights):
+    # our generation of the stand-in weights matches the manifest's checksums
+    for kind in ("refine", "score"):
+        sd = _standin(manifest, make_weights, kind)
+        for k, v in sd.items():
+            assert float(v.double().sum()) == pytest.approx(manifest[kind]["param_sums"][k], rel=1e-6, abs=1e-6), k
+
+
+@pytest.mark.shared
+def test_refine_golden_outputs(fixture_dir, manifest, make_weights):
+    net = RefineNet().eval()
+    sd = _standin(manifest, make_weights, "refine")
+    sd["pos_embed.pe"] = net.pos_embed.pe
+    net.load_state_dict(sd, strict=True)
+    io = torch.load(fixture_dir / "refine_golden_io.pt", weights_only=True)
+    with torch.no_grad():
+        out = net(io["A"], io["B"])
+    for k in ("trans", "rot"):
+        torch.testing.assert_close(out[k], io["outputs"][k], atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.shared
+def test_score_golden_outputs(fixture_dir, manifest, make_weights):
+    net = ScoreNet().eval()
+    sd = _standin(manifest, make_weights, "score")
+    sd["pos_embed.pe"] = net.pos_embed.pe
+    net.load_state_dict(sd, strict=True)
+    io = torch.load(fixture_dir / "score_golden_io.pt", weights_only=True)
+    with torch.no_grad():
+        out = net(io["A"], io["B"], io["L"])["score_logit"]
+    want = io["outputs"]["score_logit"]
+    assert out.shape == want.shape == (1, int(io["L"]))
+    torch.testing.assert_close(out, want, rtol=1e-4, atol=1e-4 * float(want.abs().max()))
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("wrap", ["plain", "model", "module", "model+module"])
+def test_real_checkpoint_variants_load(tmp_path, fixture_dir, manifest, make_weights, wrap):
+    """model_best.pth as FoundationPose writes it: maybe under 'model', maybe 'module.'-prefixed."""
+    sd = _standin(manifest, make_weights, "refine")
+    if "module" in wrap:
+        sd = {"module." + k: v for k, v in sd.items()}
+    obj = {"model": sd, "epoch": 7} if "model" in wrap else sd
+    run = tmp_path / FOUNDATIONPOSE_FOLDERS["refine"]
+    run.mkdir()
+    torch.save(obj, run / "model_best.pth")
+    net = load_network("refine", tmp_path)
+    assert not net.training
+    io = torch.load(fixture_dir / "refine_golden_io.pt", weights_only=True)
+    with torch.no_grad():
+        out = net(io["A"][:2], io["B"][:2])
+    torch.testing.assert_close(out["rot"], io["outputs"]["rot"][:2], atol=1e-4, rtol=1e-4)
+
+
+# ---------------------------------------------------------------- self-contained (fresh machine)
+
+def test_positional_table_formula():
+    pe = sinusoidal_table(400, 512)[0].double()
+    assert pe.shape == (400, 512)
+    p, i = 37, 10  # pe[p, 2i] = sin(p / 10000^(2i/d)), pe[p, 2i+1] = cos(...)
+    ang = p / 10000 ** (2 * i / 512)
+    assert float(pe[p, 2 * i]) == pytest.approx(math.sin(ang), abs=1e-5)
+    assert float(pe[p, 2 * i + 1]) == pytest.approx(math.cos(ang), abs=1e-5)
+    assert torch.all(pe[0, 0::2] == 0) and torch.all(pe[0, 1::2] == 1)
+
+
+def test_full_layout_shapes_and_strict_roundtrip(tmp_path):
+    """Without the fixture: the full-width layout has the structure the issue describes, and a
+    self-generated state dict loads strictly through every checkpoint wrapper."""
+    net = RefineNet()
+    sd = net.state_dict()
+    assert sd["encodeA.0.net.0.weight"].shape == (64, 6, 7, 7)
+    assert sd["encodeAB.0.conv1.weight"].shape == (256, 256, 3, 3)
+    assert sd["encodeAB.2.net.0.weight"].shape == (512, 256, 3, 3)
+    assert sd["trans_head.0.self_attn.in_proj_weight"].shape == (1536, 512)
+    assert sd["trans_head.0.linear1.weight"].shape == (512, 512)  # feed-forward 512
+    assert sd["rot_head.1.weight"].shape == (3, 512)
+    assert sd["pos_embed.pe"].shape == (1, 400, 512)
+    assert not any(k.startswith("encodeB") for k in sd)  # one encoder shared by A and B
+    s = ScoreNet().state_dict()
+    assert s["att_cross.in_proj_weight"].shape == (1536, 512) and s["linear.weight"].shape == (1, 512)
+    g = torch.Generator().manual_seed(0)
+    rnd = {k: (torch.randn(v.shape, generator=g) * 0.05 if v.is_floating_point() else v) for k, v in sd.items()}
+    for k in rnd:
+        if k.endswith("running_var"):
+            rnd[k] = rnd[k].abs() + 0.5
+    run = tmp_path / FOUNDATIONPOSE_FOLDERS["refine"]
+    run.mkdir()
+    torch.save({"model": {"module." + k: v for k, v in rnd.items()}}, run / "model_best.pth")
+    loaded = load_network("refine", tmp_path)
+    for k, v in loaded.state_dict().items():
+        assert torch.equal(v, rnd[k]), k
+
+
+def _small_inputs(n, seed=0, size=160):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(n, 6, size, size, generator=g), torch.rand(n, 6, size, size, generator=g)
+
+
+def test_refine_outputs_are_per_pair_and_head_order():
+    """A batch gives the same outputs as its items run one by one (no mixing across the batch in
+    eval mode), and the trans/rot heads differ (head order = layout order)."""
+    torch.manual_seed(0)
+    net = RefineNet(width=0.125).eval()
+    A, B = _small_inputs(3)
+    with torch.no_grad():
+        full = net(A, B)
+        one = net(A[1:2], B[1:2])
+    torch.testing.assert_close(full["trans"][1:2], one["trans"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(full["rot"][1:2], one["rot"], atol=1e-5, rtol=1e-5)
+    # trans = mean over tokens of Linear(encoder layer(tokens)) = Linear(mean of tokens)
+    with torch.no_grad():
+        feats = net.encodeA(torch.cat([A, B]))
+        ab = net.encodeAB(torch.cat([feats[:3], feats[3:]], 1))
+        tok = net.pos_embed(ab.flatten(2).transpose(1, 2))
+        t = net.trans_head[1](net.trans_head[0](tok).mean(1))
+    torch.testing.assert_close(t, full["trans"], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(full["trans"], full["rot"])
+
+
+def test_score_groups_are_independent_and_permutation_equivariant():
+    torch.manual_seed(1)
+    net = ScoreNet(width=0.125).eval()
+    A, B = _small_inputs(6, seed=3)
+    with torch.no_grad():
+        two_groups = net(A, B, 3)["score_logit"]
+        g0 = net(A[:3], B[:3], 3)["score_logit"]
+        perm = torch.tensor([2, 0, 1])
+        g0p = net(A[:3][perm], B[:3][perm], 3)["score_logit"]
+        grouped = net(A[:3], B[:3], 1)["score_logit"]
+    assert two_groups.shape == (2, 3)
+    torch.testing.assert_close(two_groups[0:1], g0, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(g0p[0], g0[0][perm], atol=1e-5, rtol=1e-5)  # equivariant, no position in the group
+    assert grouped.shape == (3, 1) and not torch.allclose(grouped[:, 0], g0[0])  # the cross attention matters
+
+
+def test_bad_inputs_raise():
+    net = RefineNet(width=0.125).eval()
+    with pytest.raises(ValueError):
+        net(torch.zeros(1, 4, 160, 160), torch.zeros(1, 4, 160, 160))
+    with pytest.raises(ValueError):
+        ScoreNet(width=0.125)(torch.zeros(5, 6, 32, 32), torch.zeros(5, 6, 32, 32), 2)
+
+
+def test_missing_weights_message(tmp_path, monkeypatch):
+    monkeypatch.delenv("BOP_ONEVIEWALL_WEIGHTS", raising=False)
+    with pytest.raises(BopInputError, match="FoundationPose"):
+        resolve_checkpoint("refine", None)
+    with pytest.raises(BopInputError, match=r"2024-01-11-20-02-45/model_best.pth"):
+        resolve_checkpoint("score", tmp_path)
+    with pytest.raises(BopInputError, match="does not exist"):
+        resolve_checkpoint("score", tmp_path / "nope")
+
+
+def test_layout_mismatch_is_a_clear_error(tmp_path):
+    run = tmp_path / FOUNDATIONPOSE_FOLDERS["score"]
+    run.mkdir()
+    sd = ScoreNet().state_dict()
+    sd.pop("linear.bias")
+    torch.save(sd, run / "model_best.pth")
+    with pytest.raises(BopInputError, match="linear.bias"):
+        load_network("score", tmp_path)
+
+
+def test_small_width_checkpoint_roundtrip(tmp_path):
+    torch.manual_seed(2)
+    net = ScoreNet(width=0.125)
+    save_checkpoint(tmp_path / "oneviewall-score-w0.125" / "model_best.pth", net, "score", step=3)
+    back = load_network("score", tmp_path)
+    assert back.width == 0.125
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, back.state_dict()[k])
+    assert extract_state_dict(torch.load(tmp_path / "oneviewall-score-w0.125" / "model_best.pth",
+                                         weights_only=True)).keys() == net.state_dict().keys()
+    with pytest.raises(BopInputError, match="missing the refine checkpoint"):
+        load_network("refine", tmp_path)
