@@ -1,0 +1,464 @@
+"""2-D detections in the BOP default detection format (what CNOS, SAM-6D and the BOP 2D
+detection challenge write), and run-length encoding of masks without pycocotools.
+
+File format: a JSON list, one entry per detection::
+
+    {"scene_id": 2, "image_id": 3, "category_id": 5, "score": 0.74,
+     "bbox": [x, y, w, h],                               # pixels
+     "segmentation": {"counts": [...] | "<string>", "size": [h, w]},   # optional
+     "time": 0.21}                                       # seconds, per image
+
+``image_id``/``im_id`` and ``category_id``/``obj_id`` are both accepted; ``segmentation`` may be
+absent (box-only detections) and ``time`` too (then -1, BOP's "unknown").
+
+RLE (the COCO convention): the mask is scanned column by column (column-major / Fortran
+order, i.e. down the first column, then the second, ...); ``counts`` alternates run lengths of
+0s and 1s and always starts with a run of 0s (possibly of length 0). ``counts`` is either the
+plain list of run lengths ("uncompressed") or the COCO compressed string: each count, from the
+fourth on replaced by its difference to the count two places before, is written as a
+little-endian sequence of 5-bit chunks, each as the character ``48 + chunk`` with bit 0x20 set
+on all but the last chunk and bit 0x10 of the last chunk being the sign.
+
+Masks are decoded lazily (``Detection.mask`` is computed on first access and cached), because a
+file holds thousands of detections; the counts are validated when the file is read, so a bad
+entry is reported with the file, its index and its line at load time.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .errors import BopInputError
+
+__all__ = [
+    "Detection",
+    "load_detections",
+    "parse_detections",
+    "detections_by_image",
+    "top_k_per_object",
+    "write_detections",
+    "rle_decode",
+    "rle_encode",
+    "rle_counts",
+    "rle_to_string",
+    "rle_from_string",
+    "mask_bbox",
+]
+
+# ---------------------------------------------------------------------------------------------
+# Run-length encoding
+# ---------------------------------------------------------------------------------------------
+
+
+def rle_from_string(s: str) -> np.ndarray:
+    """Decode a COCO compressed RLE string into run lengths, vectorised.
+
+    Returns (n,) int64 counts (first = zeros). Raises ValueError on a malformed string
+    (characters outside 48..111, a truncated last value, or negative counts).
+    """
+    if not isinstance(s, str):
+        raise ValueError("compressed counts must be a string")
+    if len(s) == 0:
+        return np.zeros(0, dtype=np.int64)
+    try:
+        c = np.frombuffer(s.encode("ascii"), dtype=np.uint8).astype(np.int64) - 48
+    except UnicodeEncodeError:
+        raise ValueError("compressed counts hold a non-ASCII character") from None
+    if c.min() < 0 or c.max() > 63:
+        raise ValueError("compressed counts hold a character outside '0'..'o'")
+    more = (c & 0x20) != 0
+    if more[-1]:
+        raise ValueError("compressed counts end in the middle of a value")
+    ends = np.flatnonzero(~more)  # index of the last chunk of every value
+    starts = np.concatenate(([0], ends[:-1] + 1))
+    value_of_char = np.repeat(np.arange(len(ends)), ends - starts + 1)
+    k = np.arange(len(c)) - starts[value_of_char]  # chunk position inside its value
+    if k.max() > 11:  # 12 chunks = 60 bits; more cannot be a run length
+        raise ValueError("compressed counts hold a value too large")
+    x = np.zeros(len(ends), dtype=np.int64)
+    np.add.at(x, value_of_char, (c & 0x1F) << (5 * k))
+    nbits = 5 * (ends - starts + 1)
+    neg = (c[ends] & 0x10) != 0
+    x[neg] -= np.left_shift(np.int64(1), nbits[neg])  # sign extension from the last chunk's bit 4
+    # undo the delta coding: counts[i] += counts[i - 2] for i > 2 (both parities, separately)
+    out = x.copy()
+    if len(out) > 3:
+        out[3::2] = np.cumsum(x[3::2]) + x[1]
+        if len(out) > 4:
+            out[4::2] = np.cumsum(x[4::2]) + x[2]
+    if np.any(out < 0):
+        raise ValueError("compressed counts decode to a negative run length")
+    return out
+
+
+def rle_to_string(counts: Sequence[int] | np.ndarray) -> str:
+    """Encode run lengths as a COCO compressed RLE string (the inverse of ``rle_from_string``),
+    vectorised over the counts."""
+    cnt = np.asarray(counts, dtype=np.int64).reshape(-1)
+    if len(cnt) == 0:
+        return ""
+    x = cnt.copy()
+    if len(x) > 3:
+        x[3:] = cnt[3:] - cnt[1:-2]
+    # number of 5-bit chunks: the smallest k >= 1 with x in [-2^(5k-1), 2^(5k-1) - 1]
+    nchunks = np.ones(len(x), dtype=np.int64)
+    for k in range(1, 12):
+        lim = np.int64(1) << np.int64(5 * k - 1)
+        nchunks += ((x < -lim) | (x >= lim)).astype(np.int64)
+    value_of_char = np.repeat(np.arange(len(x)), nchunks)
+    first = np.cumsum(nchunks) - nchunks
+    k = np.arange(len(value_of_char)) - first[value_of_char]
+    chunk = (x[value_of_char] >> (5 * k)) & 0x1F
+    chunk = chunk | np.where(k < nchunks[value_of_char] - 1, 0x20, 0)
+    return (chunk + 48).astype(np.uint8).tobytes().decode("ascii")
+
+
+def rle_counts(mask: np.ndarray) -> np.ndarray:
+    """Run lengths of a (H, W) mask in column-major order, starting with a run of zeros
+    (length 0 when the first pixel, (0, 0), is set). Returns (n,) int64; sum = H * W."""
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"mask must be 2-D (H, W), got shape {m.shape}")
+    flat = m.astype(bool).ravel(order="F")
+    if flat.size == 0:
+        return np.zeros(1, dtype=np.int64)
+    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    bounds = np.concatenate(([0], change, [flat.size]))
+    runs = np.diff(bounds).astype(np.int64)
+    if flat[0]:
+        runs = np.concatenate(([0], runs))
+    return runs
+
+
+def rle_encode(mask: np.ndarray, compressed: bool = False) -> dict:
+    """(H, W) bool mask -> {"counts": list[int] (uncompressed) | str (COCO compressed), "size": [H, W]}."""
+    m = np.asarray(mask)
+    counts = rle_counts(m)
+    h, w = int(m.shape[0]), int(m.shape[1])
+    return {"counts": rle_to_string(counts) if compressed else [int(v) for v in counts], "size": [h, w]}
+
+
+def _counts_array(counts) -> np.ndarray:
+    """Counts of either form as (n,) int64 (ValueError when malformed)."""
+    if isinstance(counts, str):
+        return rle_from_string(counts)
+    if isinstance(counts, (bytes, bytearray)):
+        return rle_from_string(counts.decode("ascii"))
+    if not isinstance(counts, (list, tuple, np.ndarray)):
+        raise ValueError("counts must be a list of run lengths or a compressed string")
+    try:
+        a = np.asarray(counts)
+    except (TypeError, ValueError):
+        raise ValueError("counts must hold numbers") from None
+    if a.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if a.ndim != 1 or a.dtype.kind not in "iuf" or a.dtype == bool:
+        raise ValueError("counts must be a flat list of integers")
+    if a.dtype.kind == "f":
+        if not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
+            raise ValueError("counts must be integers")
+    a = a.astype(np.int64)
+    if np.any(a < 0):
+        raise ValueError(f"counts hold a negative run length at position {int(np.flatnonzero(a < 0)[0])}")
+    return a
+
+
+def _size(seg) -> tuple[int, int]:
+    size = seg.get("size") if isinstance(seg, dict) else None
+    if (not isinstance(size, (list, tuple)) or len(size) != 2
+            or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in size)
+            or size[0] <= 0 or size[1] <= 0):
+        raise ValueError(f"'size' must be [height, width] (two positive integers), got {size!r}")
+    return int(size[0]), int(size[1])
+
+
+def _decode_counts(counts: np.ndarray, h: int, w: int) -> np.ndarray:
+    values = (np.arange(len(counts)) % 2).astype(bool)
+    flat = np.repeat(values, counts)
+    return flat.reshape((h, w), order="F")
+
+
+def rle_decode(segmentation: dict) -> np.ndarray:
+    """{"counts": list | str, "size": [H, W]} -> (H, W) bool mask. Raises ValueError when the
+    counts do not sum to H * W or are malformed."""
+    if not isinstance(segmentation, dict) or "counts" not in segmentation:
+        raise ValueError("segmentation must be {'counts': ..., 'size': [h, w]}")
+    h, w = _size(segmentation)
+    counts = _counts_array(segmentation["counts"])
+    total = int(counts.sum())
+    if total != h * w:
+        raise ValueError(f"counts sum to {total}, not height x width = {h} x {w} = {h * w}")
+    return _decode_counts(counts, h, w)
+
+
+def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """[x, y, w, h] of a mask with w = x_max - x_min + 1 (the convention of the detection files),
+    None for an empty mask."""
+    ys, xs = np.nonzero(np.asarray(mask))
+    if len(xs) == 0:
+        return None
+    x0, y0 = int(xs.min()), int(ys.min())
+    return (x0, y0, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Detections
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One 2-D detection of object ``obj_id`` in image (``scene_id``, ``im_id``).
+
+    ``bbox`` is (x, y, w, h) in pixels as written in the file (floats; CNOS writes integers with
+    w = x_max - x_min + 1). ``time`` is the detector's run time for the whole image in seconds
+    (-1 = unknown). ``mask`` is the (H, W) bool segmentation, decoded on first access and
+    cached, or None for a box-only detection. ``source`` says where the entry came from
+    (file and index) for messages.
+    """
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    score: float
+    bbox: tuple[float, float, float, float]
+    time: float = -1.0
+    segmentation: dict | None = field(default=None, repr=False, compare=False)
+    source: str | None = field(default=None, repr=False, compare=False)
+
+    @cached_property
+    def mask(self) -> np.ndarray | None:
+        """(H, W) bool mask, or None when the detection has no segmentation."""
+        if self.segmentation is None:
+            return None
+        try:
+            return rle_decode(self.segmentation)
+        except ValueError as exc:
+            raise BopInputError(f"{self.source or 'detection'}: field 'segmentation': {exc}") from None
+
+    @property
+    def has_mask(self) -> bool:
+        return self.segmentation is not None
+
+    @property
+    def image_size(self) -> tuple[int, int] | None:
+        """(height, width) of the segmentation, or None for a box-only detection."""
+        return None if self.segmentation is None else _size(self.segmentation)
+
+    @property
+    def bbox_xyxy(self) -> tuple[float, float, float, float]:
+        """(x_min, y_min, x_max, y_max) with x_max = x + w (exclusive end), pixels."""
+        x, y, w, h = self.bbox
+        return (x, y, x + w, y + h)
+
+    @classmethod
+    def from_mask(cls, scene_id: int, im_id: int, obj_id: int, score: float, mask: np.ndarray,
+                  time: float = -1.0, compressed: bool = False) -> "Detection":
+        """A detection whose bbox (w = x_max - x_min + 1) and RLE come from a (H, W) bool mask."""
+        bb = mask_bbox(mask)
+        if bb is None:
+            raise ValueError("cannot make a detection from an empty mask")
+        return cls(int(scene_id), int(im_id), int(obj_id), float(score), tuple(float(v) for v in bb),
+                   float(time), rle_encode(mask, compressed))
+
+    def to_json(self) -> dict:
+        """The entry as written in a BOP detection file (integral bbox values as ints)."""
+        d = {"scene_id": self.scene_id, "image_id": self.im_id, "category_id": self.obj_id,
+             "score": self.score, "bbox": [int(v) if float(v).is_integer() else v for v in self.bbox],
+             "time": self.time}
+        if self.segmentation is not None:
+            d["segmentation"] = self.segmentation
+        return d
+
+
+_ALIASES = {
+    "scene_id": ("scene_id",),
+    "im_id": ("image_id", "im_id"),
+    "obj_id": ("category_id", "obj_id"),
+    "score": ("score",),
+    "bbox": ("bbox",),
+}
+
+
+def _get(entry: dict, name: str, where: str):
+    for key in _ALIASES[name]:
+        if key in entry:
+            return key, entry[key]
+    spelled = "' or '".join(_ALIASES[name])
+    raise BopInputError(f"{where}: missing field '{spelled}'")
+
+
+def _int_field(entry: dict, name: str, where: str) -> int:
+    key, v = _get(entry, name, where)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not float(v).is_integer():
+        raise BopInputError(f"{where}: field '{key}' must be an integer, got {v!r}")
+    if v < 0:
+        raise BopInputError(f"{where}: field '{key}' must be >= 0, got {v!r}")
+    return int(v)
+
+
+def _parse_entry(entry, where: str) -> Detection:
+    if not isinstance(entry, dict):
+        raise BopInputError(f"{where}: expected an object {{scene_id, image_id, category_id, score, bbox, ...}}")
+    scene_id = _int_field(entry, "scene_id", where)
+    im_id = _int_field(entry, "im_id", where)
+    obj_id = _int_field(entry, "obj_id", where)
+    _, score = _get(entry, "score", where)
+    if isinstance(score, bool) or not isinstance(score, (int, float)) or not math.isfinite(score):
+        raise BopInputError(f"{where}: field 'score' must be a finite number, got {score!r}")
+    _, bbox = _get(entry, "bbox", where)
+    if (not isinstance(bbox, (list, tuple)) or len(bbox) != 4
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in bbox)):
+        raise BopInputError(f"{where}: field 'bbox' must be [x, y, w, h] (4 numbers), got {bbox!r}")
+    x, y, w, h = (float(v) for v in bbox)
+    if w < 0 or h < 0:
+        raise BopInputError(f"{where}: field 'bbox' has a negative width or height: {bbox!r}")
+    t = entry.get("time", -1.0)
+    if t is None:
+        t = -1.0
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+        raise BopInputError(f"{where}: field 'time' must be a number (seconds), got {t!r}")
+    seg = entry.get("segmentation")
+    if seg is not None:
+        if not isinstance(seg, dict) or "counts" not in seg:
+            raise BopInputError(f"{where}: field 'segmentation' must be {{'counts': ..., 'size': [h, w]}}")
+        try:
+            hh, ww = _size(seg)
+        except ValueError as exc:
+            raise BopInputError(f"{where}: field 'segmentation.size': {exc}") from None
+        try:
+            counts = _counts_array(seg["counts"])
+        except ValueError as exc:
+            raise BopInputError(f"{where}: field 'segmentation.counts': {exc}") from None
+        total = int(counts.sum())
+        if total != hh * ww:
+            raise BopInputError(f"{where}: field 'segmentation.counts': run lengths sum to {total}, "
+                                f"not height x width = {hh} x {ww} = {hh * ww}")
+        # the box must lie in the image (1 px of slack for float boxes / x_max + 1 conventions)
+        if x < -1 or y < -1 or x + w > ww + 1 or y + h > hh + 1:
+            raise BopInputError(f"{where}: field 'bbox' {list(bbox)!r} lies outside the {ww} x {hh} image")
+    return Detection(scene_id, im_id, obj_id, float(score), (x, y, w, h), float(t), seg, where)
+
+
+def _iter_list_entries(text: str, path) -> Iterable[tuple[int, int, object]]:
+    """Yield (index, line, value) for each element of a top-level JSON list, so that errors can
+    name the line of the entry. Raises BopInputError on invalid JSON."""
+    dec = json.JSONDecoder()
+    n = len(text)
+    ws = " \t\n\r"
+
+    def skip(i):
+        while i < n and text[i] in ws:
+            i += 1
+        return i
+
+    def err(msg, pos):
+        line = text.count("\n", 0, pos) + 1
+        col = pos - (text.rfind("\n", 0, pos) + 1) + 1
+        raise BopInputError(f"invalid JSON ({msg} at line {line} column {col})", path, line)
+
+    i = skip(0)
+    if i >= n or text[i] != "[":
+        # not a list: let json report the real problem, or say what is expected
+        try:
+            json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise BopInputError(f"invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})",
+                                path, exc.lineno) from None
+        raise BopInputError("expected a JSON list of detections [{scene_id, image_id, category_id, score, "
+                            "bbox, segmentation, time}, ...]", path)
+    i = skip(i + 1)
+    line, last = 1, 0
+    if i < n and text[i] == "]":
+        j = skip(i + 1)
+        if j != n:
+            err("extra data", j)
+        return
+    index = 0
+    while True:
+        line += text.count("\n", last, i)
+        last = i
+        try:
+            value, end = dec.raw_decode(text, i)
+        except json.JSONDecodeError as exc:
+            raise BopInputError(f"invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})",
+                                path, exc.lineno) from None
+        yield index, line, value
+        index += 1
+        i = skip(end)
+        if i < n and text[i] == ",":
+            i = skip(i + 1)
+            continue
+        if i < n and text[i] == "]":
+            j = skip(i + 1)
+            if j != n:
+                err("extra data", j)
+            return
+        err("expecting ',' or ']'", i)
+
+
+def parse_detections(text: str, path: str | os.PathLike | None = None) -> list[Detection]:
+    """Parse the text of a BOP detection file (see the module docstring). Errors name
+    ``path``, the entry index, its line and the field."""
+    out = []
+    entries = list(_iter_list_entries(text, path))  # syntax errors first, then the fields
+    for index, line, entry in entries:
+        where = f"{path}:{line}: entry {index}" if path is not None else f"line {line}: entry {index}"
+        out.append(_parse_entry(entry, where))
+    return out
+
+
+def load_detections(path: str | os.PathLike) -> list[Detection]:
+    """Read a BOP detection JSON file (CNOS / SAM-6D / BOP 2D challenge format) -> list of
+    Detection in file order. Masks are validated now and decoded lazily."""
+    path = Path(path)
+    if not path.is_file():
+        raise BopInputError("detection file not found", path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BopInputError(f"cannot read detection file ({exc})", path) from None
+    return parse_detections(text, path)
+
+
+def write_detections(path: str | os.PathLike, detections: Iterable[Detection]) -> None:
+    """Write detections as a BOP detection JSON list (atomic: a temp file renamed at the end)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump([d.to_json() for d in detections], f, separators=(",", ":"))
+    os.replace(tmp, path)
+
+
+def detections_by_image(detections: Iterable[Detection]) -> dict[tuple[int, int], list[Detection]]:
+    """Group by (scene_id, im_id); inside an image, sorted by decreasing score (ties keep file order)."""
+    out: dict[tuple[int, int], list[Detection]] = {}
+    for d in detections:
+        out.setdefault((d.scene_id, d.im_id), []).append(d)
+    for key in out:
+        out[key].sort(key=lambda d: -d.score)
+    return out
+
+
+def top_k_per_object(detections: Iterable[Detection], k: int = 1,
+                     min_score: float | None = None) -> dict[tuple[int, int, int], list[Detection]]:
+    """The ``k`` best-scored detections of each (scene_id, im_id, obj_id), decreasing score (ties
+    keep file order); ``k`` <= 0 keeps all. Detections below ``min_score`` are dropped first."""
+    out: dict[tuple[int, int, int], list[Detection]] = {}
+    for d in detections:
+        if min_score is not None and d.score < min_score:
+            continue
+        out.setdefault((d.scene_id, d.im_id, d.obj_id), []).append(d)
+    for key, lst in out.items():
+        lst.sort(key=lambda d: -d.score)
+        if k > 0:
+            del lst[k:]
+    return out

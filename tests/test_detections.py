@@ -1,0 +1,263 @@
+import json
+
+import numpy as np
+import pytest
+
+from bop_toolkit_adapter.detections import (
+    Detection,
+    detections_by_image,
+    load_detections,
+    mask_bbox,
+    parse_detections,
+    rle_counts,
+    rle_decode,
+    rle_encode,
+    rle_from_string,
+    rle_to_string,
+    top_k_per_object,
+    write_detections,
+)
+from bop_toolkit_adapter.errors import BopInputError
+
+
+def _random_masks(seed=0, n=60):
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        h, w = rng.integers(1, 40, 2)
+        kind = i % 4
+        if kind == 0:  # salt and pepper: many short runs
+            m = rng.random((h, w)) < rng.random()
+        elif kind == 1:  # one blob (long runs, large deltas)
+            yy, xx = np.mgrid[:h, :w]
+            m = (yy - rng.uniform(0, h)) ** 2 + (xx - rng.uniform(0, w)) ** 2 < rng.uniform(1, 400)
+        elif kind == 2:
+            m = np.ones((h, w), bool)
+        else:
+            m = np.zeros((h, w), bool)
+        out.append(m)
+    out.append(np.zeros((480, 640), bool))
+    big = np.zeros((480, 640), bool)
+    big[300:, 639] = True  # a run of > 2^15 zeros first, then short ones: multi-chunk values
+    big[0, 0] = True
+    out.append(big)
+    return out
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_round_trip_random_masks(compressed):
+    for m in _random_masks():
+        seg = rle_encode(m, compressed=compressed)
+        assert seg["size"] == [m.shape[0], m.shape[1]]
+        assert isinstance(seg["counts"], str if compressed else list)
+        back = rle_decode(seg)
+        assert back.dtype == bool and back.shape == m.shape
+        assert np.array_equal(back, m)
+        # both encodings hold the same run lengths
+        assert np.array_equal(rle_from_string(rle_encode(m, True)["counts"]), rle_counts(m))
+
+
+def test_hand_made_uncompressed_case():
+    # 3 x 2 image, column-major: column 0 = pixels (0,0),(1,0),(2,0), then column 1.
+    # counts [1, 3, 2] -> 1 background, 3 foreground, 2 background
+    m = rle_decode({"counts": [1, 3, 2], "size": [3, 2]})
+    assert m.tolist() == [[False, True], [True, False], [True, False]]
+    # first run is background: a mask whose first pixel is set starts with a 0 count
+    assert rle_counts(np.array([[True, False], [False, False]])).tolist() == [0, 1, 3]
+    assert rle_encode(np.array([[True, True]]))["counts"] == [0, 2]
+
+
+def test_hand_made_compressed_case():
+    # values < 16 are one character 48 + v; the 4th count on is coded as a difference to counts[i - 2]
+    assert rle_to_string([1, 3, 2]) == "132"
+    assert rle_to_string([5, 2, 5, 2, 5]) == "525" + chr(48 + 0) + chr(48 + 0)
+    assert rle_from_string("52500").tolist() == [5, 2, 5, 2, 5]
+    # 100 = 0b11_00100: chunks 4 (| 0x20 continuation) and 3 -> chars 48+36, 48+3
+    assert rle_to_string([100]) == chr(84) + chr(51)
+    # a negative difference: [0, 10, 0, 3] -> last value 3 - 10 = -7 -> 5-bit two's complement 25
+    assert rle_to_string([0, 10, 0, 3]) == "0:0" + chr(48 + 25)
+    assert rle_from_string("0:0" + chr(48 + 25)).tolist() == [0, 10, 0, 3]
+    m = rle_decode({"counts": "0:0" + chr(48 + 25), "size": [13, 1]})
+    assert m[:, 0].tolist() == [True] * 10 + [False] * 0 + [True] * 3
+
+
+def test_known_coco_string():
+    # produced by pycocotools.mask.encode for a 1000 x 2000 mask with pixel (3, 7) and column
+    # 1999 from row 500 on set (checked once against pycocotools 2.0.11, which is not a dependency)
+    m = np.zeros((1000, 2000), bool)
+    m[500:, 1999] = True
+    m[3, 7] = True
+    assert rle_encode(m, compressed=True)["counts"] == "kj61`iil1c?"
+    assert np.array_equal(rle_decode({"counts": "kj61`iil1c?", "size": [1000, 2000]}), m)
+
+
+def test_malformed_rle_raises():
+    with pytest.raises(ValueError, match="sum to 5"):
+        rle_decode({"counts": [1, 3, 1], "size": [3, 2]})
+    with pytest.raises(ValueError, match="middle of a value"):
+        rle_from_string("1" + chr(48 + 0x20))
+    with pytest.raises(ValueError, match="outside"):
+        rle_from_string("12~")
+    with pytest.raises(ValueError, match="size"):
+        rle_decode({"counts": [6], "size": [3]})
+
+
+def _write(tmp_path, entries, name="dets.json", indent=None):
+    p = tmp_path / name
+    p.write_text(json.dumps(entries, indent=indent))
+    return p
+
+
+def _entry(**kw):
+    m = np.zeros((6, 8), bool)
+    m[1:4, 2:5] = True
+    d = {"scene_id": 1, "image_id": 2, "category_id": 3, "score": 0.5, "bbox": [2, 1, 3, 3],
+         "segmentation": rle_encode(m), "time": 0.25}
+    d.update(kw)
+    return d
+
+
+def test_load_both_spellings_and_lazy_mask(tmp_path):
+    m = np.zeros((6, 8), bool)
+    m[1:4, 2:5] = True
+    e2 = _entry(segmentation=rle_encode(m, compressed=True))
+    e2.pop("image_id")
+    e2.pop("category_id")
+    e2.update(im_id=7, obj_id=9)
+    e3 = _entry()
+    e3.pop("segmentation")
+    e3.pop("time")
+    dets = load_detections(_write(tmp_path, [_entry(), e2, e3]))
+    assert [(d.scene_id, d.im_id, d.obj_id) for d in dets] == [(1, 2, 3), (1, 7, 9), (1, 2, 3)]
+    assert dets[0].bbox == (2.0, 1.0, 3.0, 3.0) and dets[0].time == 0.25
+    assert "mask" not in dets[0].__dict__  # not decoded yet
+    assert np.array_equal(dets[0].mask, m) and np.array_equal(dets[1].mask, m)
+    assert dets[0].mask is dets[0].mask  # cached
+    assert dets[2].mask is None and not dets[2].has_mask and dets[2].time == -1.0
+    assert dets[1].image_size == (6, 8)
+
+
+def test_write_and_from_mask_round_trip(tmp_path):
+    rng = np.random.default_rng(3)
+    dets = []
+    for i in range(5):
+        m = np.zeros((20, 30), bool)
+        y, x = rng.integers(0, 15), rng.integers(0, 25)
+        m[y:y + 4, x:x + 3] = True
+        dets.append(Detection.from_mask(1, i, 2, float(rng.random()), m, time=0.1, compressed=i % 2 == 1))
+    assert dets[0].bbox[2:] == (3.0, 4.0)  # w = x_max - x_min + 1
+    p = tmp_path / "out.json"
+    write_detections(p, dets)
+    back = load_detections(p)
+    assert back == dets  # dataclass equality: ids, score, bbox, time
+    for a, b in zip(dets, back):
+        assert np.array_equal(a.mask, b.mask)
+    assert mask_bbox(np.zeros((3, 3), bool)) is None
+
+
+def test_grouping_and_top_k():
+    def det(im, obj, score):
+        return Detection(1, im, obj, score, (0.0, 0.0, 1.0, 1.0))
+
+    dets = [det(1, 5, 0.2), det(1, 5, 0.9), det(1, 6, 0.4), det(2, 5, 0.3), det(1, 5, 0.9), det(1, 5, 0.5)]
+    by = detections_by_image(dets)
+    assert sorted(by) == [(1, 1), (1, 2)]
+    assert [d.score for d in by[(1, 1)]] == [0.9, 0.9, 0.5, 0.4, 0.2]
+    top = top_k_per_object(dets, k=2)
+    assert [d.score for d in top[(1, 1, 5)]] == [0.9, 0.9]
+    assert top[(1, 1, 5)][0] is dets[1] and top[(1, 1, 5)][1] is dets[4]  # ties keep file order
+    assert [d.score for d in top[(1, 1, 6)]] == [0.4]
+    assert len(top_k_per_object(dets, k=0)[(1, 1, 5)]) == 4
+    assert (1, 1, 6) not in top_k_per_object(dets, k=1, min_score=0.45)
+
+
+@pytest.mark.parametrize(
+    "entry, message",
+    [
+        (lambda: {k: v for k, v in _entry().items() if k != "category_id"}, "missing field 'category_id' or 'obj_id'"),
+        (lambda: {k: v for k, v in _entry().items() if k != "score"}, "missing field 'score'"),
+        (lambda: _entry(bbox=[1, 2, 3]), "field 'bbox' must be"),
+        (lambda: _entry(bbox=[1, 2, -3, 2]), "negative width"),
+        (lambda: _entry(bbox=[6, 4, 5, 5]), "outside the 8 x 6 image"),
+        (lambda: _entry(score="high"), "field 'score' must be a finite number"),
+        (lambda: _entry(image_id=2.5), "field 'image_id' must be an integer"),
+        (lambda: _entry(segmentation={"counts": [1, 2], "size": [6, 8]}), "sum to 3, not height x width"),
+        (lambda: _entry(segmentation={"counts": [48], "size": [6]}), "segmentation.size"),
+        (lambda: _entry(segmentation={"counts": [40, -2, 10], "size": [6, 8]}), "negative run length"),
+        (lambda: _entry(segmentation={"counts": "1~", "size": [6, 8]}), "segmentation.counts"),
+        (lambda: _entry(segmentation={"size": [6, 8]}), "field 'segmentation' must be"),
+        (lambda: [1, 2], "expected an object"),
+    ],
+)
+def test_broken_entries_name_file_line_and_field(tmp_path, entry, message):
+    p = _write(tmp_path, [_entry(), _entry(), entry()], indent=1)
+    with pytest.raises(BopInputError, match=message) as exc:
+        load_detections(p)
+    text = str(exc.value)
+    assert "entry 2" in text and str(p) in text
+    # the line is the one where the third entry starts in the pretty-printed file
+    lines = p.read_text().splitlines()
+    starts = [i + 1 for i, ln in enumerate(lines) if ln.startswith(" {") or ln.startswith(" [")]
+    assert f"{p}:{starts[2]}: entry 2" in text
+
+
+def test_broken_files(tmp_path):
+    with pytest.raises(BopInputError, match="not found"):
+        load_detections(tmp_path / "none.json")
+    p = tmp_path / "bad.json"
+    p.write_text('[\n{"scene_id": 1,\n "image_id": 2,,\n}]')
+    with pytest.raises(BopInputError, match=r"bad.json:3: invalid JSON"):
+        load_detections(p)
+    p.write_text('{"scene_id": 1}')
+    with pytest.raises(BopInputError, match="expected a JSON list"):
+        load_detections(p)
+    p.write_text('[{"scene_id": 1}] x')
+    with pytest.raises(BopInputError, match="extra data"):
+        load_detections(p)
+    p.write_text("[]")
+    assert load_detections(p) == []
+    assert parse_detections(" [ ] ") == []
+
+
+def test_bad_counts_type_found_when_decoding_directly():
+    d = Detection(1, 1, 1, 0.5, (0.0, 0.0, 1.0, 1.0), segmentation={"counts": [1, 2], "size": [2, 2]}, source="x.json: entry 0")
+    with pytest.raises(BopInputError, match="x.json: entry 0: field 'segmentation'"):
+        d.mask
+
+
+@pytest.mark.shared
+def test_real_sam6d_file(shared_dir, lmo_dataset):
+    dets = load_detections(shared_dir / "data" / "bop" / "detections" / "sam6d-ism_lmo-test_im3.json")
+    assert len(dets) == 11
+    assert all((d.scene_id, d.im_id, d.obj_id) == (2, 3, 5) for d in dets)
+    top = top_k_per_object(dets, 1)[(2, 3, 5)][0]
+    assert top.score == pytest.approx(0.7443360686302185)
+    scene = lmo_dataset.scene(2)
+    (gt_id,) = [g.gt_id for g in scene.gt[3] if g.obj_id == 5]
+    visib = scene.mask_visib(3, gt_id)
+    assert top.mask.shape == visib.shape == (480, 640)
+    iou = (top.mask & visib).sum() / (top.mask | visib).sum()
+    assert iou == pytest.approx(0.83, abs=0.01)
+    # the other proposals are on other things
+    others = [d for d in dets if d is not top]
+    assert max((d.mask & visib).sum() / (d.mask | visib).sum() for d in others) < 0.1
+    # the compressed encoding of a real mask round-trips
+    assert np.array_equal(rle_decode(rle_encode(top.mask, compressed=True)), top.mask)
+
+
+@pytest.mark.shared
+def test_simulated_cnos_file(shared_dir, lmo_dataset):
+    dets = load_detections(shared_dir / "data" / "bop" / "detections" / "sim-cnos_lmo-test.json")
+    assert len(dets) == 836
+    by = detections_by_image(dets)
+    assert len(by) == 100 and all(k[0] == 2 for k in by)
+    # one time per image
+    assert all(len({d.time for d in lst}) == 1 for lst in by.values())
+    scene = lmo_dataset.scene(2)
+    # the best detection of object 6 in image 3 is its (eroded/dilated) visible mask
+    top = top_k_per_object(by[(2, 3)], 1)[(2, 3, 6)][0]
+    (gt_id,) = [g.gt_id for g in scene.gt[3] if g.obj_id == 6]
+    visib = scene.mask_visib(3, gt_id)
+    assert (top.mask & visib).sum() / (top.mask | visib).sum() > 0.6
+    x, y, w, h = top.bbox
+    assert (x, y, w, h) == tuple(float(v) for v in mask_bbox(top.mask))
