@@ -1,0 +1,132 @@
+"""Typed configuration of the OneViewAll pipeline: the modes table (as data) and every constant
+of the method in one place.
+
+Units: millimetres for lengths, degrees for angles, pixels for image sizes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Optional
+
+from bop_toolkit_adapter.errors import BopInputError
+
+
+@dataclass(frozen=True)
+class ModeSpec:
+    """One row of the paper's pose-initialisation table.
+
+    n_sphere: Fibonacci view directions; dphi_deg: in-plane rotation step (degrees);
+    n_max = n_sphere * 360 / dphi_deg; n_pruned_paper: count after upright pruning as printed in
+    the paper (the lattice of this code gives the count in ``n_pruned_code``);
+    upright_pruning: whether the mode prunes by default.
+    """
+
+    name: str
+    n_sphere: int
+    dphi_deg: float
+    n_max: int
+    n_pruned_paper: Optional[int]
+    n_pruned_code: Optional[int]
+    upright_pruning: bool
+
+
+MODES: dict[str, ModeSpec] = {
+    m.name: m
+    for m in (
+        ModeSpec("lightweight", 20, 180.0, 40, 14, 14, True),
+        # The paper's standard mode "can be used with or without height pruning"; for datasets
+        # other than LINEMOD it is used without (paper Sec. 4), so pruning is off by default here.
+        ModeSpec("standard", 60, 90.0, 240, 80, 78, False),
+        ModeSpec("full", 60, 90.0, 240, None, None, False),
+    )
+}
+
+#: Upright pruning threshold on the camera's object-frame height (unit sphere).
+UPRIGHT_TAU = 0.35
+#: Splat kernel K(du, dv) in mm, indexed [dv + 1][du + 1] (paper: metres * 1000).
+SPLAT_KERNEL_MM = ((2.0, 1.0, 2.0), (1.0, 0.0, 1.0), (2.0, 1.0, 2.0))
+#: E = z + lambda * K.
+SPLAT_LAMBDA = 1.0
+#: Symmetry self-check: minimal distortion / size above which mirror fusion is off.
+SELF_CHECK_THRESHOLD = 0.3
+#: Candidate mirror planes (object frame): the coordinate that is negated.
+MIRROR_PLANES = ("x", "y", "z")
+
+REFINERS = ("icp", "learned")
+SCORERS = ("geometric", "learned")
+MIRROR_FUSION = ("auto", "on", "off")
+
+
+@dataclass
+class PipelineConfig:
+    """Everything the pipeline needs to know; defaults are the training-free method.
+
+    mode: lightweight | standard | full (see :data:`MODES`).
+    iterations: refinement iterations K (paper: 3 for the network; the ICP refiner uses its own
+        inner schedule, ``icp_iterations`` per outer iteration).
+    refiner: "icp" (training-free, default) or "learned" (networks, needs ``weights_dir``).
+    scorer: "geometric" (training-free, default) or "learned".
+    mirror_fusion: "auto" (symmetry self-check decides), "on" (use the best plane even if the
+        check fails), "off".
+    upright_pruning: None = the mode's default; True / False to force.
+    device: torch device string or None (= CUDA when available, else CPU).
+    seed: seeds every random choice (point subsampling).
+    weights_dir: folder with the learned networks' weights.
+    """
+
+    mode: str = "standard"
+    iterations: int = 3
+    refiner: str = "icp"
+    scorer: str = "geometric"
+    mirror_fusion: str = "auto"
+    upright_pruning: Optional[bool] = None
+    device: Optional[str] = None
+    seed: int = 0
+    weights_dir: Optional[str] = None
+
+    # --- training-free internals (mm, px) ---
+    #: number of reference points kept (random subsample, seeded) for projection.
+    max_reference_points: int = 2500
+    #: side (px) of the square working crop around the detection for ICP / scoring.
+    work_size: int = 96
+    #: crop half-size = crop_scale * max(bbox w, h) / 2.
+    crop_scale: float = 1.3
+    #: ICP Gauss-Newton steps per outer iteration.
+    icp_iterations: int = 4
+    #: association radius schedule, as fractions of the object size D, first -> last.
+    icp_radius_start: float = 0.25
+    icp_radius_end: float = 0.04
+    #: number of top hypotheses given a final fine polish (0 = none).
+    polish_top_k: int = 8
+    polish_iterations: int = 6
+    #: inlier threshold of the scorer's depth residual, as a fraction of D (and at least 5 mm).
+    score_inlier_frac: float = 0.05
+    #: move the initial translation from the visible surface toward the centre by this fraction
+    #: of the estimated radius (D/2) along the viewing ray.
+    depth_radius_correction: float = 0.5
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise BopInputError(f"mode: unknown {self.mode!r}; expected one of {sorted(MODES)}")
+        if self.refiner not in REFINERS:
+            raise BopInputError(f"refiner: unknown {self.refiner!r}; expected one of {REFINERS}")
+        if self.scorer not in SCORERS:
+            raise BopInputError(f"scorer: unknown {self.scorer!r}; expected one of {SCORERS}")
+        if self.mirror_fusion not in MIRROR_FUSION:
+            raise BopInputError(
+                f"mirror_fusion: unknown {self.mirror_fusion!r}; expected one of {MIRROR_FUSION}"
+            )
+        if self.iterations < 0:
+            raise BopInputError(f"iterations: must be >= 0, got {self.iterations}")
+
+    @property
+    def mode_spec(self) -> ModeSpec:
+        return MODES[self.mode]
+
+    @property
+    def prune(self) -> bool:
+        """Whether upright pruning is applied (explicit setting, else the mode's default)."""
+        return self.mode_spec.upright_pruning if self.upright_pruning is None else self.upright_pruning
+
+    def replace(self, **kw) -> "PipelineConfig":
+        return replace(self, **kw)

@@ -1,0 +1,187 @@
+"""Rotations, the Fibonacci view lattice, back-projection and projection.
+
+Units: millimetres for lengths, pixels for image coordinates, radians unless a name ends in
+``_deg``. Camera convention: OpenCV pinhole, pixel centres at integer coordinates
+(u = fx X / Z + cx). Everything accepts torch tensors (batched, on any device) and returns
+tensors on the input's device; numpy arrays are converted.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+
+def as_tensor(x, dtype=torch.float32, device=None) -> torch.Tensor:
+    """numpy / list / tensor -> tensor of ``dtype`` (keeps the device of a tensor unless given)."""
+    if isinstance(x, torch.Tensor):
+        return x.to(dtype=dtype, device=device if device is not None else x.device)
+    return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+
+def skew(w: torch.Tensor) -> torch.Tensor:
+    """(..., 3) -> (..., 3, 3) cross-product matrices [w]_x."""
+    z = torch.zeros_like(w[..., 0])
+    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
+    return torch.stack(
+        [torch.stack([z, -wz, wy], -1), torch.stack([wz, z, -wx], -1), torch.stack([-wy, wx, z], -1)],
+        -2,
+    )
+
+
+def so3_exp(w: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: axis-angle (..., 3) (radians) -> rotation matrices (..., 3, 3)."""
+    w = as_tensor(w) if not isinstance(w, torch.Tensor) else w
+    theta2 = (w * w).sum(-1, keepdim=True).unsqueeze(-1)  # (...,1,1)
+    theta = theta2.clamp_min(0).sqrt()
+    small = theta < 1e-4
+    # series for small angles, exact otherwise
+    th_safe = torch.where(small, torch.ones_like(theta), theta)
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(th_safe) / th_safe)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(th_safe)) / (th_safe * th_safe))
+    W = skew(w)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(W)
+    return eye + a * W + b * (W @ W)
+
+
+rodrigues = so3_exp
+
+
+def so3_log(R: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices (..., 3, 3) -> axis-angle (..., 3) in radians, angle in [0, pi]."""
+    R = as_tensor(R) if not isinstance(R, torch.Tensor) else R
+    tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
+    cos = ((tr - 1) / 2).clamp(-1.0, 1.0)
+    theta = torch.acos(cos)
+    v = torch.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
+    )
+    sin = torch.sin(theta)
+    small = theta < 1e-4
+    near_pi = theta > 2.5
+    scale = torch.where(small, 0.5 + theta**2 / 12, theta / (2 * torch.where(small, torch.ones_like(sin), sin).clamp_min(1e-12)))
+    w = v * scale.unsqueeze(-1)
+    if bool(near_pi.any()):
+        # large angles: axis from the symmetric part, sym(R) - cos I = (1 - cos) a a^T
+        eye = torch.eye(3, dtype=R.dtype, device=R.device)
+        B = ((R + R.transpose(-1, -2)) / 2 - cos[..., None, None] * eye) / (1 - cos)[..., None, None].clamp_min(1e-6)
+        diag = torch.diagonal(B, dim1=-2, dim2=-1).clamp_min(0)
+        k = diag.argmax(-1)
+        col = torch.gather(B, -1, k[..., None, None].expand(*B.shape[:-1], 1)).squeeze(-1)
+        axis = col / col.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        # fix the sign with the antisymmetric part (2 sin(theta) a)
+        sgn = torch.sign((axis * v).sum(-1, keepdim=True))
+        sgn = torch.where(sgn == 0, torch.ones_like(sgn), sgn)
+        w_pi = axis * sgn * theta.unsqueeze(-1)
+        w = torch.where(near_pi.unsqueeze(-1), w_pi, w)
+    return w
+
+
+def rotation_angle_deg(R_a: torch.Tensor, R_b: torch.Tensor | None = None) -> torch.Tensor:
+    """Geodesic angle (degrees) of R_a, or between R_a and R_b: angle(R_a R_b^T). (...,3,3) -> (...)."""
+    R_a = as_tensor(R_a) if not isinstance(R_a, torch.Tensor) else R_a
+    if R_b is not None:
+        R_b = as_tensor(R_b, dtype=R_a.dtype, device=R_a.device) if not isinstance(R_b, torch.Tensor) else R_b
+        R_a = R_a @ R_b.transpose(-1, -2)
+    tr = R_a[..., 0, 0] + R_a[..., 1, 1] + R_a[..., 2, 2]
+    return torch.rad2deg(torch.acos(((tr - 1) / 2).clamp(-1.0, 1.0)))
+
+
+def rot_z(angle: torch.Tensor) -> torch.Tensor:
+    """(...,) radians -> (..., 3, 3) rotation about z."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    o, z = torch.ones_like(c), torch.zeros_like(c)
+    return torch.stack([torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], -2)
+
+
+def orthonormalize(R: torch.Tensor) -> torch.Tensor:
+    """Nearest rotation (SVD, det +1) of (..., 3, 3)."""
+    U, _, Vh = torch.linalg.svd(R)
+    d = torch.det(U @ Vh)
+    D = torch.ones_like(R[..., 0])
+    D[..., 2] = d
+    return U @ torch.diag_embed(D) @ Vh
+
+
+def backproject(depth_mm: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Depth (H, W) mm (0 = invalid) and K (3, 3) -> camera-frame points (H, W, 3) mm
+    (x = (u - cx) z / fx, y = (v - cy) z / fy; invalid pixels give (0, 0, 0))."""
+    depth = as_tensor(depth_mm) if not isinstance(depth_mm, torch.Tensor) else depth_mm.float()
+    K = as_tensor(K, device=depth.device)
+    H, W = depth.shape[-2:]
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=depth.dtype, device=depth.device),
+        torch.arange(W, dtype=depth.dtype, device=depth.device),
+        indexing="ij",
+    )
+    x = (u - K[0, 2]) * depth / K[0, 0]
+    y = (v - K[1, 2]) * depth / K[1, 1]
+    return torch.stack([x, y, depth], -1)
+
+
+def project(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Camera-frame points (..., P, 3) mm and K (3, 3) or (..., 3, 3) -> pixel coords (..., P, 2)
+    (u, v). Points with z <= 0 give non-finite or meaningless coordinates; mask them yourself."""
+    points = as_tensor(points) if not isinstance(points, torch.Tensor) else points
+    K = as_tensor(K, dtype=points.dtype, device=points.device)
+    if K.dim() == 2:
+        K = K.expand(*points.shape[:-2], 3, 3)
+    z = points[..., 2].clamp_min(1e-6)
+    fx, fy = K[..., 0, 0, None], K[..., 1, 1, None]
+    cx, cy = K[..., 0, 2, None], K[..., 1, 2, None]
+    u = fx * points[..., 0] / z + cx
+    v = fy * points[..., 1] / z + cy
+    return torch.stack([u, v], -1)
+
+
+def fibonacci_sphere(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
+    """n unit vectors (n, 3) of the Fibonacci lattice: z_i = 1 - 2 i / (n - 1),
+    azimuth_i = i * pi * (3 - sqrt 5), i = 0..n-1."""
+    if n < 1:
+        raise ValueError(f"fibonacci_sphere: n must be >= 1, got {n}")
+    i = torch.arange(n, dtype=torch.float64, device=device)
+    z = 1 - 2 * i / max(n - 1, 1) if n > 1 else torch.zeros(1, dtype=torch.float64, device=device)
+    r = (1 - z * z).clamp_min(0).sqrt()
+    phi = i * math.pi * (3 - math.sqrt(5))
+    return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], -1).to(dtype)
+
+
+def look_at(eye: torch.Tensor, target: torch.Tensor | None = None, up: torch.Tensor | None = None) -> torch.Tensor:
+    """Camera-to-world rotations (N, 3, 3) of cameras at ``eye`` (N, 3) looking at ``target``
+    (default origin): columns = camera x (right), y (down), z (forward) axes in world
+    coordinates (OpenCV). ``up`` (3,) defaults to world z; where the view is parallel to up,
+    world y is used instead."""
+    eye = as_tensor(eye) if not isinstance(eye, torch.Tensor) else eye
+    if target is None:
+        target = torch.zeros_like(eye)
+    if up is None:
+        up = torch.tensor([0.0, 0.0, 1.0], dtype=eye.dtype, device=eye.device)
+    up = up.expand_as(eye)
+    z = target - eye
+    z = z / z.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    x = torch.cross(z, -up, dim=-1)  # right = forward x down, with down = -up
+    bad = x.norm(dim=-1) < 1e-6
+    if bool(bad.any()):
+        alt = torch.tensor([0.0, 1.0, 0.0], dtype=eye.dtype, device=eye.device).expand_as(eye)
+        x = torch.where(bad[:, None], torch.cross(z, -alt, dim=-1), x)
+    x = x / x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    y = torch.cross(z, x, dim=-1)
+    return torch.stack([x, y, z], -1)
+
+
+def invert_pose(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(R (...,3,3), t (...,3)) -> inverse pose (R^T, -R^T t)."""
+    Rt = R.transpose(-1, -2)
+    return Rt, -(Rt @ t.unsqueeze(-1)).squeeze(-1)
+
+
+def crop_intrinsics(K: torch.Tensor, x0: float, y0: float, scale_x: float, scale_y: float) -> torch.Tensor:
+    """Intrinsics of a crop starting at (x0, y0) (pixel centres, OpenCV) resized by
+    (scale_x, scale_y) so that crop pixel u' = (u - x0) * scale_x: (3,3) -> (3,3)."""
+    K = as_tensor(K)
+    S = torch.tensor(
+        [[scale_x, 0.0, -x0 * scale_x], [0.0, scale_y, -y0 * scale_y], [0.0, 0.0, 1.0]],
+        dtype=K.dtype, device=K.device,
+    )
+    return S @ K

@@ -1,0 +1,166 @@
+"""The OneViewAll pipeline: hypotheses -> projection -> refinement -> scoring -> best pose, and a
+tracking call that refines a single hypothesis from the previous pose.
+
+Usage on your own arrays (no BOP files needed)::
+
+    from bop_oneviewall.reference import Reference
+    from bop_oneviewall.pipeline import OneViewAll
+    from bop_oneviewall.config import PipelineConfig
+
+    ref = Reference.from_rgbd(rgb_r, depth_r_mm, mask_r, K_r, R_r, t_r_mm)
+    est = OneViewAll(PipelineConfig(mode="standard")).estimate(ref, rgb, depth_mm, K, mask)
+    est.R, est.t  # object-to-camera, mm
+    est2 = OneViewAll().track(ref, rgb2, depth2_mm, K, est.R, est.t)
+
+Units: mm everywhere; poses object(reference frame)-to-camera.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+import torch
+
+from bop_toolkit_adapter.errors import BopInputError
+
+from .config import PipelineConfig
+from .geometry import as_tensor
+from .hypotheses import guess_translation, mode_hypotheses
+from .refine import make_refiner
+from .refine.base import QueryContext, build_context
+from .score import make_scorer
+
+
+@dataclass
+class PoseEstimate:
+    """R (3, 3) and t (3,) mm (numpy float64, object-to-camera), score (higher = better),
+    timings {"projection", "refinement", "scoring"} in seconds ("projection" = hypothesis
+    generation and context building), n_hypotheses, and optionally all refined hypotheses
+    (R_all (N,3,3), t_all (N,3), scores_all (N,)) when ``keep_all``."""
+
+    R: np.ndarray
+    t: np.ndarray
+    score: float
+    timings: dict = field(default_factory=dict)
+    n_hypotheses: int = 0
+    R_all: Optional[np.ndarray] = None
+    t_all: Optional[np.ndarray] = None
+    scores_all: Optional[np.ndarray] = None
+
+    @property
+    def time(self) -> float:
+        return float(sum(self.timings.values()))
+
+
+def _sync(device):
+    if device is not None and torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class OneViewAll:
+    """The method. ``refiner`` / ``scorer`` override the ones named in the config (anything
+    following the Refiner / Scorer protocols)."""
+
+    def __init__(self, config: PipelineConfig | None = None, refiner=None, scorer=None):
+        self.config = config or PipelineConfig()
+        self.refiner = refiner if refiner is not None else make_refiner(self.config)
+        self.scorer = scorer if scorer is not None else make_scorer(self.config)
+        self._rot_cache = {}
+
+    @property
+    def device(self):
+        if self.config.device:
+            return torch.device(self.config.device)
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+    def hypotheses(self, device=None) -> torch.Tensor:
+        """The mode's rotation hypotheses (N, 3, 3), cached per device."""
+        key = (self.config.mode, self.config.prune, str(device))
+        if key not in self._rot_cache:
+            self._rot_cache[key] = mode_hypotheses(self.config.mode, self.config.prune).to(device)
+        return self._rot_cache[key]
+
+    def context(self, reference, rgb, depth_mm, K, mask, bbox=None) -> QueryContext:
+        return build_context(reference, rgb, depth_mm, K, mask, bbox=bbox, config=self.config, device=self.device)
+
+    def initial_poses(self, ctx: QueryContext) -> tuple[torch.Tensor, torch.Tensor]:
+        """(R (N,3,3), t (N,3) mm): the lattice rotations with the shared translation guess; t
+        places the reference points' box centre (object frame) at the guessed 3-D centre."""
+        R = self.hypotheses(ctx.device)
+        radius = self.config.depth_radius_correction * ctx.size_mm / 2
+        c = guess_translation(ctx.depth_mm, ctx.mask, ctx.K, radius_mm=radius)
+        t = c[None] - (R @ ctx.reference.center_obj.to(R.dtype))
+        return R, t
+
+    @torch.no_grad()
+    def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None, keep_all: bool = False) -> PoseEstimate:
+        """Pose of the reference's object in a query frame.
+
+        rgb (H, W, 3) uint8, depth_mm (H, W) mm (0 = invalid), K (3, 3), mask (H, W) bool (the
+        detection), bbox (x, y, w, h) optional (default: the mask's box). Raises BopInputError
+        when the mask is empty or has no valid depth (the BOP runner reports and skips).
+        """
+        dev = self.device
+        t0 = time.perf_counter()
+        ctx = self.context(reference, rgb, depth_mm, K, mask, bbox)
+        R, t = self.initial_poses(ctx)
+        _sync(dev)
+        t1 = time.perf_counter()
+        if self.config.iterations > 0:
+            R, t = self.refiner.refine(ctx, R, t)
+        _sync(dev)
+        t2 = time.perf_counter()
+        s = self.scorer.score(ctx, R, t)
+        best = int(torch.argmax(s))
+        _sync(dev)
+        t3 = time.perf_counter()
+        est = PoseEstimate(
+            R=R[best].double().cpu().numpy(), t=t[best].double().cpu().numpy(), score=float(s[best]),
+            timings={"projection": t1 - t0, "refinement": t2 - t1, "scoring": t3 - t2},
+            n_hypotheses=int(R.shape[0]),
+        )
+        if keep_all:
+            est.R_all, est.t_all, est.scores_all = R.cpu().numpy(), t.cpu().numpy(), s.cpu().numpy()
+        return est
+
+    @torch.no_grad()
+    def track(self, reference, rgb, depth_mm, K, R_prev, t_prev, mask=None) -> PoseEstimate:
+        """Refine a single hypothesis, the previous pose (R_prev (3,3), t_prev (3,) mm), on a new
+        frame (the paper's tracking use). Without ``mask`` the region is the projection of the
+        reference at the previous pose (dilated by the crop margin)."""
+        dev = self.device
+        t0 = time.perf_counter()
+        Rp = as_tensor(R_prev, device=dev).reshape(1, 3, 3)
+        tp = as_tensor(t_prev, device=dev).reshape(1, 3)
+        depth = as_tensor(depth_mm, device=dev)
+        K_t = as_tensor(K, device=dev).reshape(3, 3)
+        if mask is None:
+            mask = self._projected_mask(reference, Rp, tp, K_t, depth)
+        ctx = self.context(reference, rgb, depth, K_t, mask)
+        _sync(dev)
+        t1 = time.perf_counter()
+        R, t = self.refiner.refine(ctx, Rp, tp) if self.config.iterations > 0 else (Rp, tp)
+        _sync(dev)
+        t2 = time.perf_counter()
+        s = self.scorer.score(ctx, R, t)
+        _sync(dev)
+        t3 = time.perf_counter()
+        return PoseEstimate(
+            R=R[0].double().cpu().numpy(), t=t[0].double().cpu().numpy(), score=float(s[0]),
+            timings={"projection": t1 - t0, "refinement": t2 - t1, "scoring": t3 - t2}, n_hypotheses=1,
+        )
+
+    def _projected_mask(self, reference, R, t, K, depth) -> torch.Tensor:
+        """(H, W) bool: the silhouette of the reference points at pose (R, t) in the full image."""
+        from .projection import splat, transform_points
+
+        H, W = depth.shape
+        ref = reference.to(depth.device)
+        pts, _, _ = ref.fused(self.config.mirror_fusion)
+        out = splat(transform_points(pts, R, t), None, K, H, W)
+        m = out.valid[0]
+        if not bool(m.any()):
+            raise BopInputError("tracking: the previous pose projects outside the image")
+        return m

@@ -1,0 +1,205 @@
+"""The single RGB-D reference view: cleaned object points and colours, the pose that defines the
+object frame, the object size estimated from the points, and the self-checked mirror plane.
+
+Units: mm (points, depth, translations, size); colours float in [0, 1].
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from bop_toolkit_adapter.errors import BopInputError
+
+from .config import SELF_CHECK_THRESHOLD
+from .geometry import as_tensor, backproject
+from .projection import mirror_fuse, self_check_distortions
+
+
+def estimate_size_mm(points: torch.Tensor, n_sigma: float = 3.0) -> float:
+    """Object size D (mm) from points (P, 3): drop points farther than n_sigma standard
+    deviations from the mean (per axis), then the norm of the per-axis 5th-95th percentile spans."""
+    if points.shape[0] < 3:
+        raise BopInputError(f"too few reference points ({points.shape[0]}) to estimate the size")
+    mu, sd = points.mean(0), points.std(0).clamp_min(1e-6)
+    keep = ((points - mu).abs() <= n_sigma * sd).all(-1)
+    p = points[keep] if int(keep.sum()) >= 3 else points
+    q = torch.quantile(p, torch.tensor([0.05, 0.95], dtype=p.dtype, device=p.device), dim=0)
+    return float((q[1] - q[0]).norm())
+
+
+def clean_reference_mask(depth_mm: torch.Tensor, mask: torch.Tensor, K: torch.Tensor,
+                         jump_mm: float = 15.0, n_mad: float = 4.0, min_points: int = 30) -> torch.Tensor:
+    """Valid object pixels of a reference (H, W) bool: inside the mask, with depth, not on a depth
+    discontinuity (mixed pixels: a 4-neighbour inside the mask farther than ``jump_mm`` in z on
+    both sides is not needed; a pixel is dropped when it is more than jump_mm behind its nearest
+    4-neighbour), and not background bleed: points whose distance to the median point exceeds
+    median + n_mad * 1.4826 * MAD of those distances (iterated twice) are dropped, and so are
+    points more than half that radius behind the median depth plus the spread."""
+    valid = mask & (depth_mm > 0)
+    if int(valid.sum()) < min_points:
+        raise BopInputError(f"reference has only {int(valid.sum())} valid depth pixels inside the mask")
+    # mixed pixels at silhouette edges: much farther than the nearest valid neighbour
+    d = torch.where(valid, depth_mm, torch.full_like(depth_mm, float("inf")))
+    pad = torch.nn.functional.pad(d[None, None], (1, 1, 1, 1), value=float("inf"))[0, 0]
+    H, W = depth_mm.shape
+    nb = torch.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]], 0)
+    nearest = nb.min(0).values
+    valid = valid & ~((depth_mm - nearest) > jump_mm)
+    xyz = backproject(depth_mm, K)
+    for _ in range(2):
+        pts = xyz[valid]
+        med = pts.median(0).values
+        dist = (xyz - med).norm(dim=-1)
+        dv = dist[valid]
+        md = dv.median()
+        mad = (dv - md).abs().median()
+        thr = md + n_mad * 1.4826 * mad
+        valid = valid & (dist <= thr)
+    if int(valid.sum()) < min_points:
+        raise BopInputError(f"reference has only {int(valid.sum())} clean points after removing outliers")
+    return valid
+
+
+@dataclass
+class Reference:
+    """One RGB-D reference view of an object.
+
+    points_obj (P, 3) mm: cleaned reference points in the object frame (p_obj = R^T (p_cam - t));
+    colors (P, 3) float [0, 1]; R_m2c (3, 3), t_m2c (3,) mm: the reference pose; K (3, 3);
+    depth_mm (H, W), valid (H, W) bool: the cleaned reference depth and its valid pixels;
+    rgb (H, W, 3) uint8; size_mm: D estimated from the points; center_obj (3,) mm: the centre
+    of the points' bounding box in the object frame; symmetry_plane: "x" | "y" | "z" | None;
+    self_check: {plane: distortion / D} of the symmetry self-check.
+    """
+
+    points_obj: torch.Tensor
+    colors: torch.Tensor
+    R_m2c: torch.Tensor
+    t_m2c: torch.Tensor
+    K: torch.Tensor
+    depth_mm: torch.Tensor
+    valid: torch.Tensor
+    rgb: torch.Tensor
+    size_mm: float
+    center_obj: torch.Tensor
+    symmetry_plane: Optional[str]
+    self_check: dict = field(default_factory=dict)
+    obj_id: Optional[int] = None
+
+    @property
+    def best_plane(self) -> str:
+        """The plane of minimal self-check distortion among x, y, z (even if it failed the check)."""
+        c = {k: v for k, v in self.self_check.items() if k != "none"}
+        return min(c, key=c.get) if c else "x"
+
+    @classmethod
+    def from_rgbd(
+        cls,
+        rgb,
+        depth_mm,
+        mask,
+        K,
+        R_m2c,
+        t_m2c,
+        obj_id: int | None = None,
+        *,
+        symmetry_plane: str | None = "auto",
+        self_check_threshold: float = SELF_CHECK_THRESHOLD,
+        device=None,
+    ) -> "Reference":
+        """Build a reference from arrays (numpy or torch).
+
+        rgb (H, W, 3) uint8; depth_mm (H, W) float mm, 0 = invalid; mask (H, W) bool (may bleed
+        onto the background); K (3, 3); R_m2c (3, 3), t_m2c (3,) mm: the object's pose in this
+        frame (it defines the object frame). ``symmetry_plane``: "auto" = run the self-check,
+        or "x" / "y" / "z" / None to set it. Raises BopInputError on bad input.
+        """
+        depth = as_tensor(depth_mm, device=device)
+        dev = depth.device
+        if depth.dim() != 2:
+            raise BopInputError(f"reference depth must be (H, W), got {tuple(depth.shape)}")
+        H, W = depth.shape
+        m = as_tensor(mask, dtype=torch.bool, device=dev)
+        if m.dim() == 3:
+            m = m.any(-1)
+        if tuple(m.shape) != (H, W):
+            raise BopInputError(f"reference mask shape {tuple(m.shape)} != depth shape {(H, W)}")
+        rgb_t = as_tensor(rgb, dtype=torch.uint8, device=dev) if not isinstance(rgb, torch.Tensor) else rgb.to(dev)
+        if rgb_t.dim() == 2:
+            rgb_t = rgb_t[..., None].expand(H, W, 3)
+        if tuple(rgb_t.shape[:2]) != (H, W):
+            raise BopInputError(f"reference rgb shape {tuple(rgb_t.shape)} != depth shape {(H, W)}")
+        if rgb_t.dtype != torch.uint8:
+            rgb_t = (rgb_t.float().clamp(0, 1) * 255).round().to(torch.uint8) if rgb_t.is_floating_point() and rgb_t.max() <= 1.0 else rgb_t.clamp(0, 255).to(torch.uint8)
+        K_t = as_tensor(K, device=dev).reshape(3, 3)
+        R = as_tensor(R_m2c, device=dev).reshape(3, 3)
+        t = as_tensor(t_m2c, device=dev).reshape(3)
+        if not bool(m.any()):
+            raise BopInputError("reference mask is empty")
+        if not bool((m & (depth > 0)).any()):
+            raise BopInputError("reference has no valid depth inside the mask")
+        if abs(float(torch.det(R)) - 1) > 1e-3:
+            raise BopInputError(f"reference R_m2c is not a rotation (det {float(torch.det(R)):.4f})")
+        valid = clean_reference_mask(depth, m, K_t)
+        xyz = backproject(depth, K_t)
+        pts_cam = xyz[valid]
+        pts_obj = (pts_cam - t) @ R  # R^T (p - t)
+        colors = rgb_t[valid].float() / 255.0
+        size = estimate_size_mm(pts_obj)
+        lo, hi = pts_obj.min(0).values, pts_obj.max(0).values
+        ref = cls(
+            points_obj=pts_obj, colors=colors, R_m2c=R, t_m2c=t, K=K_t,
+            depth_mm=torch.where(valid, depth, torch.zeros_like(depth)), valid=valid, rgb=rgb_t,
+            size_mm=size, center_obj=(lo + hi) / 2, symmetry_plane=None, obj_id=obj_id,
+        )
+        ref.self_check = self_check_distortions(pts_obj, colors, R, t, K_t, ref.depth_mm, valid, size)
+        if symmetry_plane == "auto":
+            best = ref.best_plane
+            ref.symmetry_plane = best if ref.self_check[best] <= self_check_threshold else None
+        elif symmetry_plane in (None, "none"):
+            ref.symmetry_plane = None
+        elif symmetry_plane in ("x", "y", "z"):
+            ref.symmetry_plane = symmetry_plane
+        else:
+            raise BopInputError(f"symmetry_plane: expected auto, x, y, z or None, got {symmetry_plane!r}")
+        return ref
+
+    @classmethod
+    def from_files(cls, rgb_path, depth_path, mask_path, K, R_m2c, t_m2c, depth_scale: float = 1.0,
+                   obj_id: int | None = None, **kw) -> "Reference":
+        """Build a reference from image files: rgb (any format imageio reads), depth (16-bit PNG;
+        value * depth_scale = mm), mask (nonzero = object)."""
+        import imageio.v3 as iio
+
+        def read(p):
+            p = Path(p)
+            if not p.exists():
+                raise BopInputError("file not found", path=p)
+            try:
+                return np.asarray(iio.imread(p))
+            except Exception as e:  # noqa: BLE001 - report any decoder error as bad input
+                raise BopInputError(f"cannot read image: {e}", path=p) from e
+
+        rgb = read(rgb_path)
+        if rgb.ndim == 3 and rgb.shape[2] == 4:
+            rgb = rgb[..., :3]
+        depth = read(depth_path).astype(np.float32) * float(depth_scale)
+        mask = read(mask_path)
+        if mask.ndim == 3:
+            mask = mask[..., 0]
+        return cls.from_rgbd(rgb, depth, mask > 0, K, R_m2c, t_m2c, obj_id=obj_id, **kw)
+
+    def fused(self, mirror: str = "auto"):
+        """Points used by the projection: (points_obj (P', 3) mm, colors (P', 3), is_mirrored (P',)).
+        ``mirror``: "auto" = the self-checked plane, "on" = the best plane even if the check
+        failed, "off" = no fusion."""
+        plane = {"auto": self.symmetry_plane, "on": self.symmetry_plane or self.best_plane, "off": None}[mirror]
+        return mirror_fuse(self.points_obj, self.colors, plane)
+
+    def to(self, device) -> "Reference":
+        kw = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.__dict__.items()}
+        return Reference(**kw)

@@ -1,0 +1,160 @@
+"""The interface every refiner implements (training-free ICP and the learned network), and the
+QueryContext that refiners and scorers receive.
+
+Units: mm for points, depth and translations; pixels for images. Poses are object-to-camera.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional, Protocol, runtime_checkable
+
+import torch
+
+from bop_toolkit_adapter.errors import BopInputError
+
+from ..geometry import as_tensor, backproject, crop_intrinsics
+from ..projection import SplatOutput, splat, transform_points
+
+
+@dataclass
+class QueryContext:
+    """Everything about one (reference, query detection) pair, on one device.
+
+    Full query image:
+        rgb (H, W, 3) uint8, depth_mm (H, W) float32 (0 = invalid), xyz (H, W, 3) mm (the
+        back-projected depth, 0 where invalid), K (3, 3), mask (H, W) bool (the detection),
+        bbox (x, y, w, h) px of the detection.
+    Reference (fused with its mirror when enabled, subsampled):
+        reference (the Reference), points_obj (P, 3) mm object frame, colors (P, 3) float [0, 1],
+        is_mirrored (P,) bool, size_mm (D, estimated from the reference points).
+    Working crop for the training-free modules (square window around the detection, resampled
+    with nearest neighbour to crop_size x crop_size):
+        crop_box (x0, y0, side) in full-image px (crop pixel u' samples u = x0 + u' / scale),
+        crop_scale (crop px per image px), crop_K (3, 3), crop_depth_mm (h, w), crop_xyz
+        (h, w, 3) mm, crop_mask (h, w) bool, crop_rgb (h, w, 3) float [0, 1].
+    config: the PipelineConfig; generator: a seeded torch.Generator (CPU).
+    """
+
+    reference: Any
+    rgb: torch.Tensor
+    depth_mm: torch.Tensor
+    xyz: torch.Tensor
+    K: torch.Tensor
+    mask: torch.Tensor
+    bbox: tuple
+    points_obj: torch.Tensor
+    colors: torch.Tensor
+    is_mirrored: torch.Tensor
+    size_mm: float
+    crop_box: tuple
+    crop_scale: float
+    crop_K: torch.Tensor
+    crop_depth_mm: torch.Tensor
+    crop_xyz: torch.Tensor
+    crop_mask: torch.Tensor
+    crop_rgb: torch.Tensor
+    config: Any = None
+    generator: Optional[torch.Generator] = None
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def device(self) -> torch.device:
+        return self.depth_mm.device
+
+    @property
+    def crop_hw(self) -> tuple[int, int]:
+        return tuple(self.crop_depth_mm.shape)
+
+    def project(self, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor | None = None,
+                height: int | None = None, width: int | None = None) -> SplatOutput:
+        """Pi: splat the fused reference points at N poses (R (N,3,3), t (N,3) mm) with K
+        (3,3)|(N,3,3) (default: the working crop's) into height x width (default: the crop)."""
+        if K is None:
+            K, (height, width) = self.crop_K, self.crop_hw
+        return splat(transform_points(self.points_obj, R, t), self.colors, K, height, width)
+
+
+def crop_window(bbox, image_hw, crop_scale: float = 1.3) -> tuple[float, float, float]:
+    """Square window (x0, y0, side) px centred on the box (x, y, w, h), side = crop_scale *
+    max(w, h) (at least 8 px). The window may extend past the image (those pixels are empty)."""
+    x, y, w, h = bbox
+    side = max(8.0, crop_scale * max(w, h))
+    cx, cy = x + (w - 1) / 2.0, y + (h - 1) / 2.0
+    return cx - (side - 1) / 2.0, cy - (side - 1) / 2.0, side
+
+
+def sample_crop(img: torch.Tensor, x0: float, y0: float, scale: float, size: int) -> torch.Tensor:
+    """Nearest-neighbour crop of img (H, W, ...) : crop pixel (u', v') takes image pixel
+    (round(x0 + u'/scale), round(y0 + v'/scale)); outside the image -> 0. -> (size, size, ...)."""
+    H, W = img.shape[:2]
+    r = torch.arange(size, device=img.device, dtype=torch.float32) / scale
+    us = torch.round(x0 + r).long()
+    vs = torch.round(y0 + r).long()
+    okx = (us >= 0) & (us < W)
+    oky = (vs >= 0) & (vs < H)
+    out = img[vs.clamp(0, H - 1)][:, us.clamp(0, W - 1)]
+    ok = oky[:, None] & okx[None, :]
+    ok = ok.reshape(size, size, *([1] * (img.dim() - 2)))
+    return torch.where(ok, out, torch.zeros((), dtype=img.dtype, device=img.device))
+
+
+def build_context(reference, rgb, depth_mm, K, mask, bbox=None, config=None, device=None) -> QueryContext:
+    """Validate a query and build its QueryContext (fused, seeded-subsampled reference points,
+    back-projected query, working crop). Raises BopInputError on an empty mask, a mask without
+    valid depth, or mismatched shapes."""
+    from ..config import PipelineConfig
+    from ..hypotheses import mask_bbox
+
+    config = config or PipelineConfig()
+    if device is None:
+        device = config.device or (reference.points_obj.device if config.device is None else None)
+    depth = as_tensor(depth_mm, device=device)
+    if depth.dim() != 2:
+        raise BopInputError(f"query depth must be (H, W), got {tuple(depth.shape)}")
+    H, W = depth.shape
+    m = as_tensor(mask, dtype=torch.bool, device=depth.device)
+    if tuple(m.shape) != (H, W):
+        raise BopInputError(f"detection mask shape {tuple(m.shape)} != depth shape {(H, W)}")
+    if not bool(m.any()):
+        raise BopInputError("detection mask is empty")
+    if not bool((m & (depth > 0)).any()):
+        raise BopInputError("no valid depth inside the detection mask")
+    rgb_t = as_tensor(rgb, dtype=torch.uint8, device=depth.device) if not isinstance(rgb, torch.Tensor) else rgb.to(depth.device)
+    if rgb_t.dim() == 2:
+        rgb_t = rgb_t[..., None].expand(H, W, 3)
+    if tuple(rgb_t.shape[:2]) != (H, W):
+        raise BopInputError(f"query rgb shape {tuple(rgb_t.shape)} != depth shape {(H, W)}")
+    K_t = as_tensor(K, device=depth.device).reshape(3, 3)
+    if bbox is None:
+        bbox = mask_bbox(m)
+    bbox = tuple(float(b) for b in bbox)
+    ref = reference.to(depth.device) if reference.points_obj.device != depth.device else reference
+    pts, col, mir = ref.fused(config.mirror_fusion)
+    gen = torch.Generator().manual_seed(int(config.seed))
+    P = pts.shape[0]
+    if P > config.max_reference_points:
+        sel = torch.randperm(P, generator=gen)[: config.max_reference_points].sort().values.to(pts.device)
+        pts, col, mir = pts[sel], col[sel], mir[sel]
+    xyz = backproject(depth, K_t)
+    x0, y0, side = crop_window(bbox, (H, W), config.crop_scale)
+    size = int(config.work_size)
+    scale = size / side
+    crop_K = crop_intrinsics(K_t, x0, y0, scale, scale)
+    c_depth = sample_crop(depth, x0, y0, scale, size)
+    c_xyz = sample_crop(xyz, x0, y0, scale, size)
+    c_mask = sample_crop(m, x0, y0, scale, size)
+    c_rgb = sample_crop(rgb_t, x0, y0, scale, size).float() / 255.0
+    return QueryContext(
+        reference=ref, rgb=rgb_t, depth_mm=depth, xyz=xyz, K=K_t, mask=m, bbox=bbox,
+        points_obj=pts, colors=col, is_mirrored=mir, size_mm=float(ref.size_mm),
+        crop_box=(x0, y0, side), crop_scale=scale, crop_K=crop_K, crop_depth_mm=c_depth,
+        crop_xyz=c_xyz, crop_mask=c_mask, crop_rgb=c_rgb, config=config, generator=gen,
+    )
+
+
+@runtime_checkable
+class Refiner(Protocol):
+    """refine(ctx, R (N,3,3), t (N,3) mm) -> (R (N,3,3), t (N,3) mm), all N at once."""
+
+    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ...
