@@ -83,8 +83,16 @@ class ReferenceFrame:
         """The method's ``Reference`` (bop_oneviewall.reference.Reference.from_rgbd)."""
         from bop_oneviewall.reference import Reference
 
-        return Reference.from_rgbd(self.rgb, self.depth_mm, self.mask, self.K, self.R_m2c, self.t_m2c,
-                                   obj_id=self.obj_id, **kwargs)
+        return Reference.from_rgbd(self.rgb, self.depth_mm, self.mask, self.K, orthonormalize(self.R_m2c),
+                                   self.t_m2c, obj_id=self.obj_id, **kwargs)
+
+
+def orthonormalize(R: np.ndarray) -> np.ndarray:
+    """The rotation nearest to ``R`` (3,3) (SVD). BOP GT rotations (e.g. LM-O) deviate from
+    orthonormal by up to ~0.01; the reference pose must be a rotation."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, np.float64))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
 
 
 def _check_frame(frame: ReferenceFrame, where) -> ReferenceFrame:
