@@ -1,0 +1,237 @@
+"""The run over BOP targets: detection selection, skips, determinism, interruption + resume, CLI."""
+from __future__ import annotations
+
+import json
+import types
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+
+from bop_toolkit_adapter import run as runmod
+from bop_toolkit_adapter.dataset import BopDataset
+from bop_toolkit_adapter.detections import Detection, rle_encode, write_detections
+from bop_toolkit_adapter.errors import BopInputError
+from bop_toolkit_adapter.references import ReferenceProvider
+from bop_toolkit_adapter.submission import read_csv
+
+H, W = 48, 64
+K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+
+
+def _patch(gt_id):
+    m = np.zeros((H, W), bool)
+    m[4 + 14 * gt_id: 14 + 14 * gt_id, 6 + 8 * gt_id: 18 + 8 * gt_id] = True
+    return m
+
+
+def write_split(root: Path, split: str, images: dict[int, list[int]], seed=0):
+    """images {im_id: [obj_id per instance]}; instance k = a patch at 400 + 50 k mm, visib 0.9 - 0.2 k."""
+    rng = np.random.default_rng(seed)
+    d = root / split / "000001"
+    for sub in ("rgb", "depth", "mask_visib"):
+        (d / sub).mkdir(parents=True, exist_ok=True)
+    cam, gt, info = {}, {}, {}
+    for im_id, objs in images.items():
+        depth = np.zeros((H, W), np.uint16)
+        cam[str(im_id)] = {"cam_K": K.reshape(-1).tolist(), "depth_scale": 1.0}
+        gt[str(im_id)], info[str(im_id)] = [], []
+        for k, obj_id in enumerate(objs):
+            m = _patch(k)
+            depth[m] = 400 + 50 * k
+            iio.imwrite(d / "mask_visib" / f"{im_id:06d}_{k:06d}.png", (m * 255).astype(np.uint8))
+            gt[str(im_id)].append({"obj_id": obj_id, "cam_R_m2c": np.eye(3).reshape(-1).tolist(),
+                                   "cam_t_m2c": [0.0, 0.0, 400.0 + 50 * k]})
+            info[str(im_id)].append({"visib_fract": 0.9 - 0.2 * k, "px_count_visib": int(m.sum()),
+                                     "bbox_visib": [6 + 8 * k, 4 + 14 * k, 12, 10]})
+        iio.imwrite(d / "rgb" / f"{im_id:06d}.png", rng.integers(0, 255, (H, W, 3), dtype=np.uint8))
+        iio.imwrite(d / "depth" / f"{im_id:06d}.png", depth)
+    (d / "scene_camera.json").write_text(json.dumps(cam))
+    (d / "scene_gt.json").write_text(json.dumps(gt))
+    (d / "scene_gt_info.json").write_text(json.dumps(info))
+
+
+@pytest.fixture
+def syn(tmp_path):
+    """A 4-image synthetic dataset 'syn' (objects 1, 2, 3) with a train split holding objects 1 and 2
+    only, and a detection file with the bad cases the run must report."""
+    root = tmp_path / "bop" / "syn"
+    root.mkdir(parents=True)
+    (root / "dataset_params.json").write_text(json.dumps({"obj_ids": [1, 2, 3], "im_size": [W, H]}))
+    test_images = {0: [1, 2], 1: [2, 1], 2: [1, 3], 3: [1, 2]}
+    write_split(root, "test", test_images)
+    write_split(root, "train", {10: [1, 2]}, seed=1)
+    targets = [{"scene_id": 1, "im_id": i, "obj_id": o, "inst_count": 1} for i, objs in test_images.items() for o in objs]
+    (root / "test_targets_bop19.json").write_text(json.dumps(targets))
+    dets = []
+    for im_id, objs in test_images.items():
+        for k, obj_id in enumerate(objs):
+            if (im_id, obj_id) == (1, 1):
+                continue  # a target with no detection
+            dets.append(Detection.from_mask(1, im_id, obj_id, 0.9 - 0.1 * k, _patch(k), time=0.25))
+    dets.append(Detection.from_mask(1, 0, 1, 0.2, _patch(1), time=0.25))  # lower-scored duplicate: not used
+    # image 1, object 2: the top-scored detection has an empty mask -> skipped (the one below is not tried)
+    dets.append(Detection(1, 1, 2, 0.99, (0.0, 0.0, 1.0, 1.0), 0.25, rle_encode(np.zeros((H, W), bool))))
+    # image 3, object 1: a mask where the depth is 0
+    no_depth = np.zeros((H, W), bool)
+    no_depth[40:46, 50:60] = True
+    dets.append(Detection.from_mask(1, 3, 1, 0.95, no_depth, time=0.25))
+    det_path = tmp_path / "dets.json"
+    write_detections(det_path, dets)
+    return types.SimpleNamespace(bop=tmp_path / "bop", root=root, dets=det_path, tmp=tmp_path)
+
+
+class FakeEstimator:
+    """Deterministic given the torch seed: t = the mask's mean back-projected point; R = exp of a
+    random rotation vector (from torch.rand, so the run's per-detection reseeding is exercised)."""
+
+    def __init__(self, interrupt_after: int | None = None):
+        self.calls = 0
+        self.interrupt_after = interrupt_after
+
+    def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None):
+        if self.interrupt_after is not None and self.calls >= self.interrupt_after:
+            raise KeyboardInterrupt
+        self.calls += 1
+        v, u = np.nonzero(mask & (depth_mm > 0))
+        z = depth_mm[v, u]
+        t = np.array([((u - K[0, 2]) * z / K[0, 0]).mean(), ((v - K[1, 2]) * z / K[1, 1]).mean(), z.mean()])
+        w = (torch.rand(3, dtype=torch.float64) - 0.5).numpy()
+        import cv2
+
+        R = cv2.Rodrigues(w)[0]
+        return types.SimpleNamespace(R=R, t=t, score=float(w.sum()), n_hypotheses=1,
+                                     timings={"projection": 0.001, "refinement": 0.002, "scoring": 0.003})
+
+
+class FrameProvider(ReferenceProvider):
+    """The real provider, handing back the frame itself (the fake estimator needs no Reference)."""
+
+    def get(self, obj_id, **kw):
+        return self.get_frame(obj_id)
+
+
+def _run(syn, out, estimator=None, detections=None, **kw):
+    ds = BopDataset("syn", syn.bop)
+    dets = runmod.load_detections_arg(str(syn.dets) if detections is None else detections)
+    keys = sorted({(t.scene_id, t.im_id) for t in ds.targets()})
+    refs = FrameProvider("auto", ds, exclude_images=keys)
+    return runmod.run(ds, dets, refs, estimator or FakeEstimator(), out, progress=False, seed=3,
+                      fingerprint={"mode": "fake"}, log=lambda *a: None, **kw)
+
+
+def _rows(path):
+    return [(e.scene_id, e.im_id, e.obj_id, e.score, e.R.tolist(), e.t.tolist()) for e in read_csv(path)]
+
+
+def test_selection_and_reported_skips(syn):
+    (syn.root / "test" / "000001" / "rgb" / "000002.png").unlink()  # image 2 unusable
+    res = _run(syn, syn.tmp / "out" / "fake_syn-test.csv")
+    rows = _rows(res.out_csv)
+    # image 0: objects 1, 2 (the duplicate of obj 1 with score 0.2 is not taken); image 1: obj 2's top
+    # detection is empty -> skipped, obj 1 had none; image 2 unusable; image 3: obj 1 no depth, obj 2 ok
+    assert [(r[1], r[2]) for r in rows] == [(0, 1), (0, 2), (3, 2)]
+    assert [r[3] for r in rows] == pytest.approx([0.9, 0.8, 0.8])
+    t0 = np.array(rows[0][5])
+    np.testing.assert_allclose(t0, [(11.5 - 31.5) * 4.0, (8.5 - 23.5) * 4.0, 400.0])  # mask centre at 400 mm
+    reasons = {(s["im_id"], s["obj_id"]): s["reason"] for s in res.skips}
+    assert reasons[(1, 2)] == "empty mask"
+    assert reasons[(3, 1)] == "no valid depth in the mask"
+    assert reasons[(2, None)].startswith("image unusable") and "image 2" in reasons[(2, None)]
+    assert [(n["im_id"], n["obj_id"]) for n in res.no_detection] == [(1, 1)]
+    rep = json.loads((syn.tmp / "out" / "fake_syn-test_skips.json").read_text())
+    assert rep["counts"] == {"empty mask": 1, "no valid depth": 1, "image unusable": 1}
+    md = (syn.tmp / "out" / "fake_syn-test_skips.md").read_text()
+    assert "| 1 | 3 | 1 | no valid depth in the mask |" in md
+    # time = estimation wall time + the detector's 0.25 s, the same on every row of an image
+    ests = read_csv(res.out_csv)
+    assert ests[0].time == ests[1].time and 0.25 < ests[0].time < 1.0
+
+
+def test_object_without_reference_is_skipped(syn):
+    res = _run(syn, syn.tmp / "fake_syn-test.csv")
+    # object 3 (image 2) has no instance in the train split
+    s = [s for s in res.skips if s["obj_id"] == 3]
+    assert len(s) == 1 and s[0]["im_id"] == 2 and s[0]["reason"].startswith("no reference for object 3")
+    assert "train" in s[0]["reason"]
+
+
+def test_same_input_twice_gives_same_csv(syn):
+    a = _run(syn, syn.tmp / "a" / "fake_syn-test.csv")
+    b = _run(syn, syn.tmp / "b" / "fake_syn-test.csv")
+    assert _rows(a.out_csv) == _rows(b.out_csv) and len(_rows(a.out_csv)) == 4
+
+
+def test_interrupt_then_resume_gives_same_csv(syn):
+    full = _run(syn, syn.tmp / "full" / "fake_syn-test.csv")
+    out = syn.tmp / "part" / "fake_syn-test.csv"
+    with pytest.raises(KeyboardInterrupt):
+        _run(syn, out, estimator=FakeEstimator(interrupt_after=2))  # Ctrl-C on the first call of image 2
+    partial = _rows(out)
+    assert [(r[1], r[2]) for r in partial] == [(0, 1), (0, 2)]  # finished image kept, CSV valid
+    summary = json.loads((out.parent / "fake_syn-test_run.json").read_text())
+    assert summary["interrupted"] is True and summary["n_images"] == 2  # images 0 and 1
+    est = FakeEstimator()
+    _run(syn, out, estimator=est)
+    assert est.calls == 2  # images 2 and 3 only (image 1 has nothing estimable), image 0 not redone
+    assert _rows(out) == _rows(full.out_csv)
+
+
+def test_truncated_cache_line_is_ignored_and_other_settings_refused(syn):
+    out = syn.tmp / "c" / "fake_syn-test.csv"
+    _run(syn, out)
+    cache = runmod.cache_path(out)
+    lines = cache.read_text().splitlines()
+    cache.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][: len(lines[-1]) // 2])  # killed mid-write
+    est = FakeEstimator()
+    _run(syn, out, estimator=est)
+    assert est.calls == 1  # only the last image is redone
+    assert len(_rows(out)) == 4
+    ds = BopDataset("syn", syn.bop)
+    with pytest.raises(BopInputError, match="other settings.*mode: 'fake' -> 'other'"):
+        runmod.run(ds, "gt", FrameProvider("auto", ds), FakeEstimator(), out, progress=False,
+                   fingerprint={"mode": "other"}, log=lambda *a: None)
+
+
+def test_gt_detections_oracle(syn):
+    res = _run(syn, syn.tmp / "gt" / "fake_syn-test.csv", detections="gt")
+    rows = _rows(res.out_csv)
+    assert len(rows) == 7  # every target except object 3 (no reference)
+    assert rows[0][3] == pytest.approx(0.9)  # score = visib_fract
+
+
+def test_select_detections_and_images():
+    dets = [types.SimpleNamespace(obj_id=o, score=s) for o, s in [(1, 0.5), (1, 0.9), (2, 0.3), (1, 0.9), (4, 1.0)]]
+    sel, missing = runmod.select_detections(dets, {1: 2, 2: 1, 3: 1})
+    assert [(d.obj_id, d.score) for d in sel] == [(1, 0.9), (1, 0.9), (2, 0.3)] and sel[0] is dets[1]
+    assert missing == [3]
+    assert runmod.parse_images("3, 2/5") == [(None, 3), (2, 5)]
+    keys = {(2, 3): {}, (2, 5): {}, (2, 7): {}}
+    assert runmod.select_images(keys, [(None, 3), (2, 5)]) == [(2, 3), (2, 5)]
+    assert runmod.select_images(keys, None, 2) == [(2, 3), (2, 5)]
+    with pytest.raises(BopInputError, match="no BOP19 target in image"):
+        runmod.select_images(keys, [(None, 4)])
+    with pytest.raises(BopInputError, match="'x'"):
+        runmod.parse_images("x")
+
+
+def test_cli_end_to_end_with_the_method(syn):
+    """The real pipeline (lightweight mode) through the CLI on the synthetic split; run twice -> same CSV."""
+    pytest.importorskip("bop_oneviewall.pipeline")
+    from bop_toolkit_adapter.cli import main
+
+    torch.set_num_threads(1)
+    outs = []
+    for name in ("x", "y"):
+        out = syn.tmp / name / "oneviewall_syn-test.csv"
+        rc = main(["run", "--dataset", "syn", "--bop-path", str(syn.bop), "--detections", str(syn.dets),
+                   "--references", "auto", "--mode", "lightweight", "--out", str(out), "--quiet"])
+        assert rc == 0
+        outs.append(_rows(out))
+    assert outs[0] == outs[1] and [(r[1], r[2]) for r in outs[0]] == [(0, 1), (0, 2), (3, 2)]
+    for r in outs[0]:
+        R = np.array(r[4])
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
+        assert 300 < r[5][2] < 600  # depth of the patches (400-450 mm)
