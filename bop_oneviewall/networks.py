@@ -198,14 +198,21 @@ class ScoreNet(nn.Module):
         tok, _ = self.att(tok, tok, tok, need_weights=False)
         return tok.mean(dim=1)
 
-    def forward(self, A: torch.Tensor, B: torch.Tensor, L: int) -> dict[str, torch.Tensor]:
+    def group_logits(self, feat: torch.Tensor, L: int) -> torch.Tensor:
+        """Per-pair features (G*L, d) (groups contiguous) -> logits (G, L): attention across the
+        hypotheses of each group, then the linear head. Lets callers extract features in
+        memory-sized chunks and still score a whole group together."""
         L = int(L)
-        if L < 1 or A.shape[0] % L:
-            raise ValueError(f"batch of {A.shape[0]} pairs is not a whole number of groups of L={L}")
-        feat = self.extract_feat(A, B)
+        if L < 1 or feat.shape[0] % L:
+            raise ValueError(f"batch of {feat.shape[0]} pairs is not a whole number of groups of L={L}")
         x = feat.reshape(-1, L, feat.shape[-1])
         x, _ = self.att_cross(x, x, x, need_weights=False)
-        return {"score_logit": self.linear(x).reshape(-1, L)}
+        return self.linear(x).reshape(-1, L)
+
+    def forward(self, A: torch.Tensor, B: torch.Tensor, L: int) -> dict[str, torch.Tensor]:
+        if int(L) < 1 or A.shape[0] % int(L):
+            raise ValueError(f"batch of {A.shape[0]} pairs is not a whole number of groups of L={L}")
+        return {"score_logit": self.group_logits(self.extract_feat(A, B), L)}
 
 
 def layout(model: nn.Module) -> list[tuple[str, list[int], str]]:

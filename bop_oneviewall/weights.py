@@ -161,3 +161,33 @@ def save_checkpoint(path: str | os.PathLike, net: nn.Module, kind: str, **extra)
     torch.save(obj, tmp)
     os.replace(tmp, path)
     return path
+
+
+def write_fixture_weights(fixture_dir: str | os.PathLike, out_dir: str | os.PathLike) -> dict[str, Path]:
+    """Write the FoundationPose-format fixture's deterministic stand-in weights (make_weights.py,
+    manifest.json; refine seed 1, score seed 2) as a weights folder laid out like FoundationPose's:
+    ``out_dir/2023-10-28-18-33-37/model_best.pth`` and ``out_dir/2024-01-11-20-02-45/model_best.pth``
+    (state dict under 'model'). For end-to-end checks of the learned path only (random weights)."""
+    import importlib.util
+    import json
+
+    fixture_dir = Path(fixture_dir)
+    man_path, mw_path = fixture_dir / "manifest.json", fixture_dir / "make_weights.py"
+    for p in (man_path, mw_path):
+        if not p.is_file():
+            raise BopInputError("FoundationPose-format fixture file missing", path=p)
+    manifest = json.loads(man_path.read_text())
+    spec = importlib.util.spec_from_file_location("_fp_make_weights", mw_path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = {}
+    for kind in ("refine", "score"):
+        sd = mod.make_weights(manifest[kind]["manifest"], manifest[kind]["seed"])
+        net = _NETS[kind]()
+        sd = {k: (v if v is not None else net.state_dict()[k]) for k, v in sd.items()}
+        net.load_state_dict(sd, strict=True)
+        path = Path(out_dir) / FOUNDATIONPOSE_FOLDERS[kind] / CHECKPOINT_NAME
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"model": sd}, path)
+        out[kind] = path
+    return out
