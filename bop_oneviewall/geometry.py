@@ -185,3 +185,25 @@ def crop_intrinsics(K: torch.Tensor, x0: float, y0: float, scale_x: float, scale
         dtype=K.dtype, device=K.device,
     )
     return S @ K
+
+
+def normals_from_xyz(xyz: torch.Tensor, max_jump_mm: float = 20.0) -> torch.Tensor:
+    """Unit surface normals (H, W, 3) of an organised point map xyz (H, W, 3) mm (z = 0 invalid),
+    from central differences, oriented toward the camera (n . p < 0). Zero where a neighbour is
+    invalid or farther than ``max_jump_mm`` in z (depth discontinuity)."""
+    z = xyz[..., 2]
+    valid = z > 0
+    pad = torch.nn.functional.pad(xyz.permute(2, 0, 1)[None], (1, 1, 1, 1))[0].permute(1, 2, 0)
+    left, right = pad[1:-1, :-2], pad[1:-1, 2:]
+    up, down = pad[:-2, 1:-1], pad[2:, 1:-1]
+    dx = right - left
+    dy = down - up
+    n = torch.cross(dx, dy, dim=-1)
+    ok = valid & (left[..., 2] > 0) & (right[..., 2] > 0) & (up[..., 2] > 0) & (down[..., 2] > 0)
+    ok = ok & (dx[..., 2].abs() < 2 * max_jump_mm) & (dy[..., 2].abs() < 2 * max_jump_mm)
+    norm = n.norm(dim=-1, keepdim=True)
+    ok = ok & (norm[..., 0] > 1e-9)
+    n = n / norm.clamp_min(1e-9)
+    flip = (n * xyz).sum(-1, keepdim=True) > 0
+    n = torch.where(flip, -n, n)
+    return torch.where(ok[..., None], n, torch.zeros_like(n))

@@ -83,26 +83,9 @@ def _kernel(device, dtype):
     return du.reshape(-1), dv.reshape(-1), k.reshape(-1)
 
 
-def splat(
-    points_cam: torch.Tensor,
-    colors: torch.Tensor | None,
-    K: torch.Tensor,
-    height: int,
-    width: int,
-    *,
-    kernel_lambda: float = SPLAT_LAMBDA,
-    near_mm: float = 1.0,
-) -> SplatOutput:
-    """Weighted z-buffer 3x3 splatting of N point sets into N images, in one batched call.
-
-    points_cam (N, P, 3) mm; colors (P, 3) or (N, P, 3) (any float range) or None;
-    K (3, 3) or (N, 3, 3) (per-hypothesis crops); output size height x width.
-    Each point with z > near_mm projects to (u, v), rounded to the pixel (u0, v0) (pixel centres
-    at integers), and competes for the 9 pixels (u0+du, v0+dv) with energy
-    E = z + lambda * K[dv][du] (K in mm: 0 centre, 1 edge, 2 corner neighbours). Per pixel the
-    point of minimal E wins (ties: the lower point index); its camera XYZ and colour are written.
-    Implementation: two scatter_reduce(amin) passes over the flattened (N*H*W) buffer.
-    """
+def _candidates(points_cam, K, height, width, kernel_lambda=SPLAT_LAMBDA, near_mm=1.0):
+    """Splat candidates of (N, P, 3) points: flat pixel index in (N*H*W), energy E = z + lambda*K
+    and flat point index (n*P + i), for the in-image 3x3 neighbours of every point with z > near."""
     if points_cam.dim() != 3 or points_cam.shape[-1] != 3:
         raise ValueError(f"points_cam must be (N, P, 3), got {tuple(points_cam.shape)}")
     N, P, _ = points_cam.shape
@@ -123,9 +106,43 @@ def splat(
     energy = z[..., None] + kernel_lambda * kv  # (N,P,9)
     n_idx = torch.arange(N, device=device)[:, None, None]
     flat = (n_idx * height + vv) * width + uu  # (N,P,9)
-    flat = flat[inside]
-    energy = energy[inside]
-    cand = (torch.arange(N, device=device)[:, None, None] * P + torch.arange(P, device=device)[None, :, None]).expand(N, P, 9)[inside]
+    cand = (n_idx * P + torch.arange(P, device=device)[None, :, None]).expand(N, P, 9)
+    return flat[inside], energy[inside], cand[inside]
+
+
+def zbuffer(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int,
+            kernel_lambda: float = SPLAT_LAMBDA) -> torch.Tensor:
+    """Minimal splat energy per pixel (N, H, W) (mm; inf where empty): the z-buffer of
+    :func:`splat` without the winner retrieval."""
+    N = points_cam.shape[0]
+    flat, energy, _ = _candidates(points_cam, K, height, width, kernel_lambda)
+    emin = torch.full((N * height * width,), float("inf"), dtype=points_cam.dtype, device=points_cam.device)
+    return emin.scatter_reduce(0, flat, energy, reduce="amin", include_self=True).reshape(N, height, width)
+
+
+def splat(
+    points_cam: torch.Tensor,
+    colors: torch.Tensor | None,
+    K: torch.Tensor,
+    height: int,
+    width: int,
+    *,
+    kernel_lambda: float = SPLAT_LAMBDA,
+    near_mm: float = 1.0,
+) -> SplatOutput:
+    """Weighted z-buffer 3x3 splatting of N point sets into N images, in one batched call.
+
+    points_cam (N, P, 3) mm; colors (P, 3) or (N, P, 3) (any float range) or None;
+    K (3, 3) or (N, 3, 3) (per-hypothesis crops); output size height x width.
+    Each point with z > near_mm projects to (u, v), rounded to the pixel (u0, v0) (pixel centres
+    at integers), and competes for the 9 pixels (u0+du, v0+dv) with energy
+    E = z + lambda * K[dv][du] (K in mm: 0 centre, 1 edge, 2 corner neighbours). Per pixel the
+    point of minimal E wins (ties: the lower point index); its camera XYZ and colour are written.
+    Implementation: two scatter_reduce(amin) passes over the flattened (N*H*W) buffer.
+    """
+    N, P, _ = points_cam.shape
+    device, dtype = points_cam.device, points_cam.dtype
+    flat, energy, cand = _candidates(points_cam, K, height, width, kernel_lambda, near_mm)
     total = N * height * width
     emin = torch.full((total,), float("inf"), dtype=dtype, device=device)
     emin = emin.scatter_reduce(0, flat, energy, reduce="amin", include_self=True)

@@ -12,7 +12,7 @@ import torch
 
 from bop_toolkit_adapter.errors import BopInputError
 
-from ..geometry import as_tensor, backproject, crop_intrinsics
+from ..geometry import as_tensor, backproject, crop_intrinsics, normals_from_xyz
 from ..projection import SplatOutput, splat, transform_points
 
 
@@ -31,7 +31,8 @@ class QueryContext:
     with nearest neighbour to crop_size x crop_size):
         crop_box (x0, y0, side) in full-image px (crop pixel u' samples u = x0 + u' / scale),
         crop_scale (crop px per image px), crop_K (3, 3), crop_depth_mm (h, w), crop_xyz
-        (h, w, 3) mm, crop_mask (h, w) bool, crop_rgb (h, w, 3) float [0, 1].
+        (h, w, 3) mm, crop_mask (h, w) bool, crop_rgb (h, w, 3) float [0, 1], crop_normals
+        (h, w, 3) unit query normals (0 where unknown).
     config: the PipelineConfig; generator: a seeded torch.Generator (CPU).
     """
 
@@ -53,6 +54,7 @@ class QueryContext:
     crop_xyz: torch.Tensor
     crop_mask: torch.Tensor
     crop_rgb: torch.Tensor
+    crop_normals: Optional[torch.Tensor] = None
     config: Any = None
     generator: Optional[torch.Generator] = None
     extras: dict = field(default_factory=dict)
@@ -144,11 +146,18 @@ def build_context(reference, rgb, depth_mm, K, mask, bbox=None, config=None, dev
     c_xyz = sample_crop(xyz, x0, y0, scale, size)
     c_mask = sample_crop(m, x0, y0, scale, size)
     c_rgb = sample_crop(rgb_t, x0, y0, scale, size).float() / 255.0
+    # normals at full resolution inside the window (then sampled like the rest)
+    ix0, iy0 = max(0, int(x0) - 2), max(0, int(y0) - 2)
+    ix1, iy1 = min(W, int(x0 + side) + 3), min(H, int(y0 + side) + 3)
+    nrm = torch.zeros_like(xyz)
+    if ix1 > ix0 and iy1 > iy0:
+        nrm[iy0:iy1, ix0:ix1] = normals_from_xyz(xyz[iy0:iy1, ix0:ix1])
+    c_nrm = sample_crop(nrm, x0, y0, scale, size)
     return QueryContext(
         reference=ref, rgb=rgb_t, depth_mm=depth, xyz=xyz, K=K_t, mask=m, bbox=bbox,
         points_obj=pts, colors=col, is_mirrored=mir, size_mm=float(ref.size_mm),
         crop_box=(x0, y0, side), crop_scale=scale, crop_K=crop_K, crop_depth_mm=c_depth,
-        crop_xyz=c_xyz, crop_mask=c_mask, crop_rgb=c_rgb, config=config, generator=gen,
+        crop_xyz=c_xyz, crop_mask=c_mask, crop_rgb=c_rgb, crop_normals=c_nrm, config=config, generator=gen,
     )
 
 

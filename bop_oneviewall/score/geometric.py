@@ -1,10 +1,81 @@
-"""Training-free scoring (placeholder, being written)."""
+"""Training-free scoring: geometric and photometric consistency between the projection of the
+reference at each hypothesis and the query, in the working crop, all N hypotheses at once.
+
+Terms (pixels of the crop; tau = max(min_inlier_mm, score_inlier_frac * D)):
+  - inlier fraction: detection pixels with query depth whose projected depth is within tau,
+    over all detection pixels with query depth (how much of the observed object is explained);
+  - free-space violations: projected pixels that lie more than tau *in front of* the observed
+    surface (wherever the query has depth: that space is seen to be empty), over projected
+    pixels; occlusion never causes these, a partial (single-view) projection neither;
+  - outside: projected pixels outside the (dilated) detection mask where the query depth does
+    not hide them (the projection spills onto the background), over projected pixels;
+  - colour agreement: mean over inlier pixels of 1 - |c_proj - c_query| (grey vs grey for
+    mirrored points), L1 over channels / 3, after removing each image's mean colour.
+score = inlier - w_violation * violation - w_outside * outside + w_color * colour.
+"""
 from __future__ import annotations
+
+import torch
+
+from ..projection import splat, transform_points
+from ..refine.base import QueryContext
+from ..refine.icp import dilate
 
 
 class GeometricScorer:
-    def __init__(self, config):
+    def __init__(self, config, w_violation: float = 1.0, w_outside: float = 0.5, w_color: float = 0.3,
+                 min_inlier_mm: float = 5.0, mask_dilation_px: int = 2):
         self.config = config
+        self.w_violation = w_violation
+        self.w_outside = w_outside
+        self.w_color = w_color
+        self.min_inlier_mm = min_inlier_mm
+        self.mask_dilation_px = mask_dilation_px
 
-    def score(self, ctx, R, t):
-        raise NotImplementedError("GeometricScorer.score: being written")
+    def terms(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor) -> dict:
+        """Per-hypothesis terms {inlier, violation, outside, color, iou} (N,) each."""
+        h, w = ctx.crop_hw
+        cam = transform_points(ctx.points_obj, R, t)
+        cols = ctx.colors
+        out = splat(cam, cols, ctx.crop_K, h, w)
+        zp = out.xyz[..., 2]
+        V = out.valid
+        zq = ctx.crop_depth_mm
+        Q = zq > 0
+        M = ctx.crop_mask
+        Md = dilate(M, self.mask_dilation_px)
+        tau = max(self.min_inlier_mm, self.config.score_inlier_frac * ctx.size_mm)
+        res = zp - zq[None]
+        both = V & Q[None]
+        inl = both & (res.abs() < tau) & M[None]
+        n_obs = (M & Q).sum().clamp_min(1).to(zp.dtype)
+        n_proj = V.sum((1, 2)).clamp_min(1).to(zp.dtype)
+        inlier = inl.sum((1, 2)) / n_obs
+        violation = (both & (res < -tau)).sum((1, 2)) / n_proj
+        # outside the detection and not hidden behind observed stuff nearer than the projection
+        outside = (V & ~Md[None] & ~(Q[None] & (res > tau))).sum((1, 2)) / n_proj
+        # colour: mirrored points carry grey, compare with the query's grey there
+        qc = ctx.crop_rgb
+        qgrey = qc.mean(-1, keepdim=True).expand_as(qc)
+        mir = torch.where(out.index >= 0, ctx.is_mirrored[out.index.clamp_min(0)], torch.zeros_like(V))
+        qcol = torch.where(mir[..., None], qgrey[None], qc[None])
+        pc = out.rgb
+        m_in = inl.to(zp.dtype)
+        n_in = m_in.sum((1, 2)).clamp_min(1)
+        # remove mean colour over the inlier set of each (hypothesis, image) pair
+        pc_mean = (pc * m_in[..., None]).sum((1, 2)) / n_in[:, None]
+        qc_mean = (qcol * m_in[..., None]).sum((1, 2)) / n_in[:, None]
+        err = ((pc - pc_mean[:, None, None]) - (qcol - qc_mean[:, None, None])).abs().mean(-1)
+        color = 1 - (err * m_in).sum((1, 2)) / n_in
+        color = torch.where(inl.sum((1, 2)) > 0, color, torch.zeros_like(color))
+        union = (V | M[None]).sum((1, 2)).clamp_min(1).to(zp.dtype)
+        iou = (V & M[None]).sum((1, 2)) / union
+        return {"inlier": inlier, "violation": violation, "outside": outside, "color": color, "iou": iou}
+
+    def combine(self, terms: dict) -> torch.Tensor:
+        return (terms["inlier"] - self.w_violation * terms["violation"] - self.w_outside * terms["outside"]
+                + self.w_color * terms["color"] * terms["inlier"])
+
+    def score(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(N,) higher = better."""
+        return self.combine(self.terms(ctx, R, t))
