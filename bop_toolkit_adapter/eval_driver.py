@@ -1,0 +1,190 @@
+"""What ``make eval`` runs: check the inputs (and say how to get them), run OneViewAll over the BOP19
+targets, score the CSV with the bundled BOP scorers, and draw a few overlays, all into ``--out``.
+
+    python -m bop_toolkit_adapter.eval_driver --dataset lmo --split test --bop-path DIR \\
+        --detections FILE|gt --references SPEC --mode standard --method oneviewall --out results/lmo \\
+        [--results FILE.csv]   # score an existing CSV only
+
+Outputs in ``--out``: ``<method>_<dataset>-<split>.csv`` (+ its run cache, ``_skips.md``,
+``_run.json``), the scorer's files (scores_bop19.json, tables), ``overlays/``, and ``eval.md``
+(the scores and the command that made them).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+from .errors import BopInputError
+
+BOP_DATASETS_URL = "https://bop.felk.cvut.cz/datasets/"
+BOP23_DETECTIONS_URL = "https://bop.felk.cvut.cz/challenges/bop-challenge-2023/#task-4"
+
+
+def dataset_help(name: str, bop_path) -> str:
+    return (f"dataset '{name}' not found under {bop_path}.\n"
+            f"  Get it from {BOP_DATASETS_URL}: download {name}_base.zip, {name}_models.zip and "
+            f"{name}_test_bop19.zip (or _test_all.zip), unzip them into $BOP_PATH/{name}/ (models/, models_eval/, "
+            f"test/, test_targets_bop19.json), then run\n"
+            f"  make eval DATASET={name} BOP_PATH=/path/to/bop_datasets")
+
+
+def detections_help(name: str, split: str, path) -> str:
+    return (f"detections file not found: {path}\n"
+            f"  The default detections are the BOP 2023 CNOS (FastSAM) ones for unseen objects, from the "
+            f"'default detections' section of {BOP23_DETECTIONS_URL} (file name cnos-fastsam_{name}-{split}_<id>.json).\n"
+            f"  Pass it with: make eval DATASET={name} DETECTIONS=/path/to/cnos-fastsam_{name}-{split}_....json\n"
+            f"  (or DETECTIONS=gt to use the GT visible masks, an oracle for debugging).")
+
+
+def check_inputs(args) -> list[str]:
+    """Problems that stop the run, each with how to fix it (empty = all good)."""
+    from .dataset import resolve_bop_path
+
+    problems = []
+    try:
+        bop_path = resolve_bop_path(args.bop_path)
+    except BopInputError:
+        return [dataset_help(args.dataset, args.bop_path or "$BOP_PATH")]
+    root = bop_path / args.dataset
+    if not root.is_dir() or not (root / "test_targets_bop19.json").is_file():
+        problems.append(dataset_help(args.dataset, bop_path))
+    if not args.results and args.detections != "gt" and not Path(args.detections).is_file():
+        problems.append(detections_help(args.dataset, args.split, args.detections))
+    if args.results and not Path(args.results).is_file():
+        problems.append(f"results file not found: {args.results}")
+    return problems
+
+
+def resolve_references(spec: str, dataset, log=print) -> str:
+    """``auto`` needs a split other than the evaluated one (e.g. train_pbr); without one, fall back to
+    rendered references (CAD model, the paper's rendered setting) and say so."""
+    if spec != "auto":
+        return spec
+    from .references import AUTO_SPLITS
+
+    if any((dataset.root / s).is_dir() for s in AUTO_SPLITS):
+        return spec
+    log(f"note: --references auto found no reference split ({', '.join(AUTO_SPLITS)}) in {dataset.root}; "
+        f"using rendered references (CAD model). Pass REFERENCES=<folder of obj_XXXXXX/ frames> "
+        f"(e.g. ../shared/data/references/linemod_real) or a references file to choose.")
+    return "rendered"
+
+
+def evaluate_csv(dataset, csv_path, out_dir) -> dict:
+    """The scorer engineer's evaluate(dataset, csv, out_dir) -> dict with bop19_* keys."""
+    from .evaluate import evaluate
+
+    return evaluate(dataset, csv_path, out_dir)
+
+
+def score_line(scores: dict) -> str:
+    keys = [("AR", "bop19_average_recall"), ("VSD", "bop19_average_recall_vsd"), ("MSSD", "bop19_average_recall_mssd"),
+            ("MSPD", "bop19_average_recall_mspd"), ("ADD(-S)-0.1d", "add_s_0.1d"),
+            ("time/image s", "bop19_average_time_per_image")]
+    return ", ".join(f"{n} {float(scores[k]):.4f}" for n, k in keys if k in scores and _is_num(scores[k]))
+
+
+def _is_num(x) -> bool:
+    try:
+        float(x)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
+def write_eval_md(out_dir: Path, scores: dict, csv_path: Path, command: str, run_summary: dict | None = None):
+    lines = [f"# {csv_path.name}", "", "Command:", "", "```", command, "```", "",
+             "| AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S)-0.1d | time/image (s) |", "|---|---|---|---|---|---|",
+             "| " + " | ".join(_fmt(scores.get(k)) for k in (
+                 "bop19_average_recall", "bop19_average_recall_vsd", "bop19_average_recall_mssd",
+                 "bop19_average_recall_mspd", "add_s_0.1d", "bop19_average_time_per_image")) + " |", ""]
+    per = scores.get("per_object") or {}
+    if per:
+        cols = sorted({k for v in per.values() for k in v})
+        lines += ["| obj | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+        for obj in sorted(per, key=lambda o: int(o)):
+            lines.append(f"| {obj} | " + " | ".join(_fmt(per[obj].get(c)) for c in cols) + " |")
+        lines.append("")
+    if run_summary:
+        lines += [f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
+                  f"{run_summary.get('n_skipped')} skipped, {run_summary.get('n_targets_without_detection')} targets "
+                  f"without detection; references: {run_summary.get('references')}.", ""]
+    (out_dir / "eval.md").write_text("\n".join(lines))
+
+
+def _fmt(v) -> str:
+    return f"{float(v):.4f}" if _is_num(v) else ("-" if v is None else str(v))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .run import add_arguments
+
+    p = argparse.ArgumentParser(prog="python -m bop_toolkit_adapter.eval_driver", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    for a in p._actions:  # --out is a folder here; the CSV name is METHOD_DATASET-SPLIT.csv inside it
+        if a.dest == "out":
+            a.help = "output folder"
+    p.add_argument("--method", default="oneviewall", help="METHOD part of the CSV name (no '_')")
+    p.add_argument("--results", default=None, help="score this CSV instead of running the method")
+    p.add_argument("--overlays", type=int, default=4, help="number of overlay images (0 = none)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    command = "python -m bop_toolkit_adapter.eval_driver " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
+    problems = check_inputs(args)
+    if problems:
+        for msg in problems:
+            print(f"error: {msg}", file=sys.stderr)
+        return 2
+    try:
+        return _main(args, command)
+    except BopInputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: finished images are kept; run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+def _main(args, command: str) -> int:
+    from .dataset import BopDataset
+    from .submission import result_filename
+
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dataset = BopDataset(args.dataset, args.bop_path, split=args.split)
+    run_summary = None
+    if args.results:
+        csv_path = Path(args.results)
+    else:
+        from .run import run_from_args
+
+        csv_path = out_dir / result_filename(args.method, args.dataset, args.split)
+        run_args = argparse.Namespace(**vars(args))
+        run_args.out = str(csv_path)
+        run_args.references = resolve_references(args.references, dataset)
+        res = run_from_args(run_args)
+        print(f"run: {res.n_estimates} estimates on {res.n_images} images, {len(res.skips)} skipped, "
+              f"{len(res.no_detection)} targets without detection -> {csv_path}")
+        if res.summary_path:
+            run_summary = json.loads(Path(res.summary_path).read_text())
+    scores = evaluate_csv(dataset, csv_path, out_dir)
+    print(f"scores ({csv_path.name}): {score_line(scores)}")
+    if args.overlays > 0:
+        from .overlays import write_overlays
+
+        paths = write_overlays(dataset, csv_path, out_dir / "overlays", n_images=args.overlays)
+        print(f"overlays: {len(paths)} images in {out_dir / 'overlays'}")
+    write_eval_md(out_dir, scores, csv_path, command, run_summary)
+    print(f"summary: {out_dir / 'eval.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
