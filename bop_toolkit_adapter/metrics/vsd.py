@@ -1,0 +1,137 @@
+"""Visible Surface Discrepancy (VSD), the BOP toolkit's ``pose_error.vsd`` in bop19 mode, batched.
+
+Definitions (all lengths mm):
+
+- distance maps: ``dist = depth * sqrt(((x - cx)/fx)^2 + ((y - cy)/fy)^2 + 1)`` with the pixel at
+  u = x (the toolkit's ``depth_im_to_dist_im_fast``), for the test depth and the two renders;
+- renders sample pixel x at u = x + 0.5 (the toolkit's OpenGL renderer): ``render_mesh(...,
+  pixel_offset=0.5)``;
+- visibility (bop19): visible where d_model > 0 and (d_model - d_test <= delta or d_test == 0),
+  the difference taken in float32 as the toolkit does; the estimate's mask is OR-ed with
+  (GT-visible and d_est > 0);
+- error for tau: (#(intersection with |d_est - d_gt| / diameter >= tau) + #union - #intersection)
+  / #union, 1 when the union is empty.
+
+Only the union of the two poses' projected bounding boxes matters (outside it both renders are
+empty), so every pair is evaluated on that window, windows padded to a common size per batch.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+# pixels of one batch of windows (pairs x window height x window width x taus bounded by this)
+BATCH_PIXELS = 6_000_000
+
+
+def distance_factor(K, height: int, width: int, device=None) -> torch.Tensor:
+    """(H, W) float64 factor f with dist = depth * f; pixel x at u = x (toolkit convention)."""
+    K = torch.as_tensor(np.asarray(K), dtype=torch.float64, device=device)
+    xs = torch.arange(width, dtype=torch.float64, device=device)
+    ys = torch.arange(height, dtype=torch.float64, device=device)
+    px = (xs - K[0, 2]) / K[0, 0]
+    py = (ys - K[1, 2]) / K[1, 1]
+    return torch.sqrt(py[:, None] ** 2 + px[None, :] ** 2 + 1.0)
+
+
+def depth_to_dist(depth, factor: torch.Tensor) -> torch.Tensor:
+    """Depth (..., H, W) mm -> distance to the camera centre (float64), 0 stays 0."""
+    d = torch.as_tensor(depth).to(device=factor.device, dtype=torch.float64)
+    return d * factor
+
+
+def projected_bboxes(pts, R, t, K, height: int, width: int, margin: int = 2) -> torch.Tensor:
+    """(B, 4) int64 half-open pixel windows (x0, y0, x1, y1) that contain every pixel the model can
+    cover under each pose (bounding box of the projected vertices, widened by ``margin``, clipped to
+    the image). A pose with a vertex at z <= 0 gets the whole image."""
+    dev = R.device
+    P = pts.to(dev, torch.float64) @ R.to(torch.float64).transpose(1, 2) + t.to(torch.float64)[:, None]
+    K = torch.as_tensor(np.asarray(K) if not isinstance(K, torch.Tensor) else K, dtype=torch.float64, device=dev)
+    K = K.reshape(-1, 3, 3).expand(P.shape[0], 3, 3)
+    z = P[..., 2]
+    zs = torch.where(z > 0, z, torch.ones_like(z))
+    u = (K[:, 0, 0, None] * P[..., 0] + K[:, 0, 1, None] * P[..., 1]) / zs + K[:, 0, 2, None]
+    v = K[:, 1, 1, None] * P[..., 1] / zs + K[:, 1, 2, None]
+    lo_u, hi_u = u.amin(-1), u.amax(-1)
+    lo_v, hi_v = v.amin(-1), v.amax(-1)
+    box = torch.stack([torch.floor(lo_u) - margin, torch.floor(lo_v) - margin,
+                       torch.ceil(hi_u) + 1 + margin, torch.ceil(hi_v) + 1 + margin], -1)
+    box = box.clamp(-1e6, 1e6).to(torch.int64)
+    full = torch.tensor([0, 0, width, height], dtype=torch.int64, device=dev).expand_as(box)
+    box = torch.where((z <= 0).any(-1, keepdim=True), full, box)
+    box[:, 0].clamp_(0, width)
+    box[:, 2].clamp_(0, width)
+    box[:, 1].clamp_(0, height)
+    box[:, 3].clamp_(0, height)
+    box[:, 2] = torch.maximum(box[:, 2], box[:, 0])
+    box[:, 3] = torch.maximum(box[:, 3], box[:, 1])
+    return box
+
+
+def union_boxes(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Smallest half-open window containing both (B, 4) windows (an empty one is ignored)."""
+    ea = (a[:, 2] <= a[:, 0]) | (a[:, 3] <= a[:, 1])
+    eb = (b[:, 2] <= b[:, 0]) | (b[:, 3] <= b[:, 1])
+    u = torch.stack([torch.minimum(a[:, 0], b[:, 0]), torch.minimum(a[:, 1], b[:, 1]),
+                     torch.maximum(a[:, 2], b[:, 2]), torch.maximum(a[:, 3], b[:, 3])], -1)
+    u = torch.where(ea[:, None], b, u)
+    return torch.where((eb & ~ea)[:, None], a, u)
+
+
+def crop_windows(images: torch.Tensor, index: torch.Tensor, win: torch.Tensor, origin: torch.Tensor | None = None,
+                 shape: tuple[int, int] | None = None) -> torch.Tensor:
+    """Gather windows from a stack of images, padded with 0.
+
+    :param images: (N, h, w) source images; pixel (y, x) of the source is image pixel
+        (y + origin_y, x + origin_x) (origin (N, 2) = (x, y); default 0).
+    :param index: (B,) which source each window reads.
+    :param win: (B, 4) windows (x0, y0, x1, y1) in image pixels.
+    :param shape: (Hc, Wc) of the output (default: the largest window).
+    :return: (B, Hc, Wc); pixels outside the window or outside the source are 0.
+    """
+    dev = images.device
+    hw = (win[:, 3] - win[:, 1], win[:, 2] - win[:, 0])
+    Hc, Wc = shape if shape is not None else (int(hw[0].max()), int(hw[1].max()))
+    Hc, Wc = max(Hc, 1), max(Wc, 1)
+    yy = win[:, 1, None] + torch.arange(Hc, device=dev)[None]  # (B, Hc)
+    xx = win[:, 0, None] + torch.arange(Wc, device=dev)[None]
+    ok_y = yy < win[:, 3, None]
+    ok_x = xx < win[:, 2, None]
+    if origin is not None:
+        yy = yy - origin[index, 1, None]
+        xx = xx - origin[index, 0, None]
+    h, w = images.shape[1], images.shape[2]
+    ok_y = ok_y & (yy >= 0) & (yy < h)
+    ok_x = ok_x & (xx >= 0) & (xx < w)
+    vals = images[index[:, None, None], yy.clamp(0, h - 1)[:, :, None], xx.clamp(0, w - 1)[:, None, :]]
+    ok = ok_y[:, :, None] & ok_x[:, None, :]
+    return torch.where(ok, vals, torch.zeros((), dtype=vals.dtype, device=dev))
+
+
+def vsd_from_distances(dist_test: torch.Tensor, dist_est: torch.Tensor, dist_gt: torch.Tensor, delta: float,
+                       taus, diameters) -> torch.Tensor:
+    """VSD for B pairs from windows of the three distance maps.
+
+    :param dist_test, dist_est, dist_gt: (B, h, w) distances in mm (0 = no data / not rendered).
+    :param delta: visibility tolerance (mm). :param taus: (n_tau,) misalignment tolerances as a
+        fraction of the diameter. :param diameters: (B,) mm.
+    :return: (B, n_tau) float64 errors in [0, 1].
+    """
+    dev = dist_est.device
+    taus = torch.as_tensor(np.asarray(taus, dtype=np.float64), device=dev)
+    diam = torch.as_tensor(np.asarray(diameters, dtype=np.float64), device=dev).reshape(-1)
+    t32 = dist_test.to(torch.float32)
+    e32 = dist_est.to(torch.float32)
+    g32 = dist_gt.to(torch.float32)
+    no_test = dist_test == 0
+    visib_gt = ((g32 - t32 <= delta) | no_test) & (dist_gt > 0)
+    visib_est = (((e32 - t32 <= delta) | no_test) & (dist_est > 0)) | (visib_gt & (dist_est > 0))
+    inter = visib_gt & visib_est
+    union = visib_gt | visib_est
+    n_union = union.flatten(1).sum(-1).to(torch.float64)  # (B,)
+    n_inter = inter.flatten(1).sum(-1).to(torch.float64)
+    d = (dist_gt.to(torch.float64) - dist_est.to(torch.float64)).abs() / diam[:, None, None]
+    d = torch.where(inter, d, torch.full_like(d, -1.0)).flatten(1)  # -1: never >= tau
+    cost = (d[:, :, None] >= taus[None, None, :]).sum(1).to(torch.float64)  # (B, n_tau)
+    err = (cost + (n_union - n_inter)[:, None]) / n_union.clamp_min(1.0)[:, None]
+    return torch.where((n_union > 0)[:, None], err, torch.ones_like(err))
