@@ -20,8 +20,9 @@ Objects (model frame centred on the bounding-box centre, mm):
     4 capsule (r 25, length 130) with a 50 x 30 x 30 box on one side, off-centre: no symmetry.
 
 Scenes: the objects rest on a support plane (world z = 0, analytic: intersected per pixel) at
-random yaw and position; test cameras 500-800 mm away (elevation 30-60 deg), train cameras
-600-700 mm away looking almost straight down on objects set apart (no occlusion). Images 320 x 240. Rendering uses
+random yaw and position; test cameras 500-800 mm away (elevation 30-60 deg); train cameras
+550-700 mm away (elevation 35-55 deg, like the test views) on objects set apart, chosen so that
+no object hides another (projected convex hulls apart). Images 320 x 240. Rendering uses
 :func:`bop_oneviewall.render.render_mesh` with ``pixel_offset=0.5`` (the BOP toolkit's convention:
 pixel (x, y) samples the image point (x + 0.5, y + 0.5)); masks and depth follow it.
 Depth = noise-free z-buffer + a Kinect-like sensor model: axial noise sigma_z = 1.425e-3 z^2 (m),
@@ -348,8 +349,12 @@ def _place_objects(objects, rng, radius_mm, gap_mm, fixed_xy=None, down_first=Fa
     return out
 
 
-def _sample_cameras(placements, rng, n, elev_deg, dist_mm, margin_px, K, W, H):
-    """n world-to-camera poses around the objects, every object fully inside the image."""
+def _sample_cameras(placements, rng, n, elev_deg, dist_mm, margin_px, K, W, H, separate=False):
+    """n world-to-camera poses around the objects, every object fully inside the image; with
+    ``separate`` the objects' projected convex hulls are also 3 px apart (so no object hides another)."""
+    import cv2
+    from scipy.spatial import ConvexHull
+
     pts_w = [p.obj.vertices @ p.R_m2w.T + p.t_m2w for p in placements]
     centre = np.mean([p.t_m2w for p in placements], 0)
     az0 = float(rng.uniform(0, 360))
@@ -363,6 +368,7 @@ def _sample_cameras(placements, rng, n, elev_deg, dist_mm, margin_px, K, W, H):
             C = target + d * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
             R, t = _look_at(C, target, float(rng.uniform(-8, 8)))
             ok = True
+            taken = np.zeros((H, W), np.uint8)
             for P in pts_w:
                 Pc = P @ R.T + t
                 if (Pc[:, 2] < 100).any():
@@ -372,6 +378,15 @@ def _sample_cameras(placements, rng, n, elev_deg, dist_mm, margin_px, K, W, H):
                 if (uv.min(0) < margin_px).any() or uv[:, 0].max() > W - margin_px or uv[:, 1].max() > H - margin_px:
                     ok = False
                     break
+                if separate:
+                    hull = np.round(uv[ConvexHull(uv).vertices]).astype(np.int32)
+                    m = np.zeros((H, W), np.uint8)
+                    cv2.fillConvexPoly(m, hull, 1)
+                    m = cv2.dilate(m, np.ones((7, 7), np.uint8))
+                    if (m & taken).any():
+                        ok = False
+                        break
+                    taken |= m
             if ok:
                 cams.append((R, t))
                 break
@@ -717,9 +732,9 @@ def make_mini(out_dir, seed: int = 0, *, n_test: int = N_TEST_IMAGES, n_train: i
         test_cams = _sample_cameras(test_pl, rng, n_test, (30.0, 60.0), (500.0, 800.0), 4, K, W, H)
         test_imgs = _render_scene(test_pl, test_cams, K, W, H, [int(seed), 1])
         rng_t = np.random.default_rng([int(seed), 2])
-        ring = [(140.0 * math.cos(a), 140.0 * math.sin(a)) for a in np.arange(len(objects)) * 2 * math.pi / len(objects)]
+        ring = [(150.0 * math.cos(a), 150.0 * math.sin(a)) for a in np.arange(len(objects)) * 2 * math.pi / len(objects)]
         train_pl = _place_objects(objects, rng_t, 0.0, 4.0, fixed_xy=ring, down_first=True)
-        train_cams = _sample_cameras(train_pl, rng_t, n_train, (72.0, 86.0), (600.0, 700.0), 4, K, W, H)
+        train_cams = _sample_cameras(train_pl, rng_t, n_train, (35.0, 55.0), (550.0, 700.0), 4, K, W, H, separate=True)
         train_imgs = _render_scene(train_pl, train_cams, K, W, H, [int(seed), 3])
         dets = _simulate_detections(test_imgs, scene_id, obj_ids, np.random.default_rng([int(seed), 4]))
     finally:

@@ -152,13 +152,19 @@ def test_masks_match_gt_info(ds, generated):
             assert min(vf) < 0.9  # some mutual occlusion in the test images
 
 
-def test_depth_lies_on_the_posed_meshes_and_the_plane(ds):
-    sc = ds.scene(1)
+@pytest.fixture(scope="module")
+def surface_trees(ds):
+    return {o: _surface_tree(ds.model(o)) for o in ds.params.obj_ids}
+
+
+@pytest.mark.parametrize("split, im_ids", [("test", (0, 3, 6)), ("train", (1,))])
+def test_depth_lies_on_the_posed_meshes_and_the_plane(ds, surface_trees, split, im_ids):
+    sc = (ds if split == "test" else BopDataset("mini", ds.bop_path, split=split)).scene(1)
     K = sc.K(0)
-    trees = {o: _surface_tree(ds.model(o)) for o in ds.params.obj_ids}
+    trees = surface_trees
     cam = json.loads((sc.dir / "scene_camera.json").read_text())
     on_obj_res, hole_frac = [], []
-    for im_id in (0, 3, 6):
+    for im_id in im_ids:
         depth = sc.depth_mm(im_id)
         ys, xs = np.mgrid[:240, :320]
         # back-projection with the rendering convention: pixel (x, y) is the ray through (x + 0.5, y + 0.5)
