@@ -147,9 +147,11 @@ class RefineNet(nn.Module):
     dt = trans * D/2, w = tanh(rot) * 20 deg).
 
     ``width`` = 1 gives the checkpoint layout (16.8 M parameters); smaller widths are for CPU training.
+    ``dropout``: of the transformer layers in training mode (PyTorch's default 0.1, as the checkpoint was
+    trained; 0 speeds CPU training up, the attention dropout dominating its cost). No effect in eval mode.
     """
 
-    def __init__(self, width: float = 1.0):
+    def __init__(self, width: float = 1.0, dropout: float = 0.1):
         super().__init__()
         c = _channels(width)
         d = 8 * c
@@ -158,11 +160,13 @@ class RefineNet(nn.Module):
         self.encodeAB = _encoder_pair(c)
         self.pos_embed = PositionalEmbedding(d, MAX_TOKENS)
         self.trans_head = nn.Sequential(
-            nn.TransformerEncoderLayer(d_model=d, nhead=N_HEADS, dim_feedforward=d, batch_first=True),
+            nn.TransformerEncoderLayer(d_model=d, nhead=N_HEADS, dim_feedforward=d, dropout=dropout,
+                                       batch_first=True),
             nn.Linear(d, 3),
         )
         self.rot_head = nn.Sequential(
-            nn.TransformerEncoderLayer(d_model=d, nhead=N_HEADS, dim_feedforward=d, batch_first=True),
+            nn.TransformerEncoderLayer(d_model=d, nhead=N_HEADS, dim_feedforward=d, dropout=dropout,
+                                       batch_first=True),
             nn.Linear(d, 3),
         )
 
