@@ -82,8 +82,7 @@ def rle_from_string(s: str) -> np.ndarray:
     k = np.arange(len(c)) - starts[value_of_char]  # chunk position inside its value
     if k.max() > 11:  # 12 chunks = 60 bits; more cannot be a run length
         raise ValueError("compressed counts hold a value too large")
-    x = np.zeros(len(ends), dtype=np.int64)
-    np.add.at(x, value_of_char, (c & 0x1F) << (5 * k))
+    x = np.add.reduceat((c & 0x1F) << (5 * k), starts)  # chunks of a value are contiguous
     nbits = 5 * (ends - starts + 1)
     neg = (c[ends] & 0x10) != 0
     x[neg] -= np.left_shift(np.int64(1), nbits[neg])  # sign extension from the last chunk's bit 4

@@ -91,6 +91,19 @@ def test_known_coco_string():
     assert np.array_equal(rle_decode({"counts": "kj61`iil1c?", "size": [1000, 2000]}), m)
 
 
+@pytest.mark.parametrize("mask_fn, coco", [
+    (lambda: (np.arange(35).reshape(7, 5) * 7919 % 11) < 4, "0110000010O00030M00030M0002"),
+    (lambda: (lambda yy, xx: ((yy - 60) ** 2 + (xx - 90) ** 2 < 900) | ((xx > 150) & (yy < 30)))(*np.mgrid[:120, :200]),
+     "]V7?V36J6L2M4M2M4M2N2N2N2O0O2N2O0O2N2O000O2O000O2O0000000000000000000000000001N10001N10001N2N101N2N101N2N2N2N3"
+     "L3N3L3N4J6Jfb3?n\\L" + "0" * 96),
+])
+def test_matches_pycocotools_strings(mask_fn, coco):
+    # strings from pycocotools.mask.encode (2.0.11) for these masks; pycocotools is not a dependency
+    m = mask_fn()
+    assert rle_encode(m, compressed=True)["counts"] == coco
+    assert np.array_equal(rle_decode({"counts": coco, "size": list(m.shape)}), m)
+
+
 def test_malformed_rle_raises():
     with pytest.raises(ValueError, match="sum to 5"):
         rle_decode({"counts": [1, 3, 1], "size": [3, 2]})
