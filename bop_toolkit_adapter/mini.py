@@ -330,11 +330,11 @@ def _place_objects(objects, rng, radius_mm, gap_mm, fixed_xy=None, down_first=Fa
     kernel = np.ones((2 * int(math.ceil(gap_mm / cell)) + 1,) * 2, np.uint8)
     out = []
     for i, obj in enumerate(objects):
-        for _ in range(2000):
+        for attempt in range(2000):
             if fixed_xy is not None:
                 xy = np.asarray(fixed_xy[i], float)
-            else:
-                r = radius_mm * math.sqrt(float(rng.uniform()))
+            else:  # the disc grows when the objects already placed leave no room
+                r = radius_mm * (1 + attempt / 200) * math.sqrt(float(rng.uniform()))
                 a = float(rng.uniform(0, 2 * math.pi))
                 xy = np.array([r * math.cos(a), r * math.sin(a)])
             R, t = _rest_pose(obj, rng, xy, 0 if down_first else None)
@@ -716,7 +716,12 @@ def make_mini(out_dir, seed: int = 0, *, n_test: int = N_TEST_IMAGES, n_train: i
     out_dir = Path(out_dir)
     if n_test < 1 or n_train < 1:
         raise BopInputError("make-mini: n_test and n_train must be >= 1")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise BopInputError("make-mini: --out must be a folder (it is a file)", out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BopInputError(f"make-mini: cannot create the output folder ({exc.strerror})", out_dir) from None
     if not os.access(out_dir, os.W_OK):
         raise BopInputError("make-mini: output folder is not writable", out_dir)
     K, W, H = MINI_K, IM_WIDTH, IM_HEIGHT

@@ -277,6 +277,13 @@ def test_partial_output_never_looks_complete(tmp_path, monkeypatch):
     assert not (fresh / "mini").exists()
 
 
-def test_bad_arguments():
+def test_bad_arguments(tmp_path, capsys):
+    from bop_toolkit_adapter.cli import main
+
     with pytest.raises(BopInputError, match="n_test"):
-        mini.make_mini("/tmp/unused-mini", n_test=0)
+        mini.make_mini(tmp_path, n_test=0)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(BopInputError, match="must be a folder"):
+        mini.make_mini(tmp_path / "file")
+    assert main(["make-mini", "--out", str(tmp_path / "file")]) == 2
+    assert "must be a folder" in capsys.readouterr().err
