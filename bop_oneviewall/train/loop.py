@@ -69,6 +69,7 @@ class TrainConfig:
     trans_frac: float = 0.10
     height: int = 240
     width_px: int = 320
+    focal_px: float = 380.0
     num_threads: Optional[int] = None
     #: transformer dropout in training (None: 0.1 as the checkpoint for width 1, 0 for the small CPU variants)
     dropout: Optional[float] = None
@@ -81,7 +82,8 @@ class TrainConfig:
 
     @property
     def synth(self) -> SynthConfig:
-        return SynthConfig(height=self.height, width=self.width_px, rot_deg=self.rot_deg, trans_frac=self.trans_frac)
+        return SynthConfig(height=self.height, width=self.width_px, focal_px=self.focal_px, rot_deg=self.rot_deg,
+                           trans_frac=self.trans_frac)
 
     @property
     def run_dir(self) -> Path:
@@ -177,6 +179,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         torch.set_num_threads(int(cfg.num_threads))
     device = torch.device(cfg.device)
     train_meshes, val_meshes = split_meshes(cfg)
+    torch.manual_seed(cfg.seed)  # deterministic initial weights
     if cfg.kind == "refine":
         drop = cfg.dropout if cfg.dropout is not None else (0.1 if cfg.width == 1.0 else 0.0)
         net = RefineNet(width=cfg.width, dropout=drop).to(device)
