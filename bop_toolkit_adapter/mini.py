@@ -733,7 +733,7 @@ def make_mini(out_dir, seed: int = 0, *, n_test: int = N_TEST_IMAGES, n_train: i
     torch.set_num_threads(1)  # deterministic and polite on shared machines
     try:
         rng = np.random.default_rng([int(seed), 0])
-        test_pl = _place_objects(objects, rng, radius_mm=110.0, gap_mm=4.0)
+        test_pl = _place_objects(objects, rng, radius_mm=80.0, gap_mm=4.0)
         test_cams = _sample_cameras(test_pl, rng, n_test, (30.0, 60.0), (500.0, 800.0), 4, K, W, H)
         test_imgs = _render_scene(test_pl, test_cams, K, W, H, [int(seed), 1])
         rng_t = np.random.default_rng([int(seed), 2])
