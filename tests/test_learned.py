@@ -283,3 +283,26 @@ def test_cuda_matches_cpu_fp32():
     R2, t2 = LearnedRefiner(net.cuda(), iterations=1, amp=None).refine_arrays(R=s.R, t=s.t, **_arrays(s))
     assert t2.device.type == "cuda"
     torch.testing.assert_close(t2.cpu(), t1, atol=1e-2, rtol=1e-4)
+
+
+def test_bench_gpu_runs_on_cpu_with_tiny_settings(tmp_path):
+    """benchmarks/bench_gpu.py (prepared for a GPU session) runs end to end on CPU; a small memory
+    budget splits the N hypotheses into several network batches (batching by memory)."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_gpu.py"
+    spec = importlib.util.spec_from_file_location("bench_gpu", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "bench.json"
+    rc = mod.main(["--device", "cpu", "--width", "0.125", "--modes", "lightweight", "--amp", "off", "--repeats", "1",
+                   "--warmup", "0", "--iterations", "1", "--height", "120", "--width-px", "160",
+                   "--memory-budget-mb", "12", "--out", str(out)])
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    r = rep["results"][0]
+    assert r["n_hypotheses"] == 14 and r["latency_ms_median"] > 0
+    assert r["refine_batch"] == 4 and r["score_batch"] == 4  # 12 MB / (24 MB * 0.125) pairs per batch
+    assert set(r["parts_ms_median"]) == {"projection", "refinement", "scoring"}

@@ -183,6 +183,11 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     if cfg.kind == "refine":
         drop = cfg.dropout if cfg.dropout is not None else (0.1 if cfg.width == 1.0 else 0.0)
         net = RefineNet(width=cfg.width, dropout=drop).to(device)
+        # zero-initialised output layers: an untrained refiner leaves the poses unchanged (loss = the
+        # starting perturbation), so whatever it learns is an improvement over "do nothing"
+        for head in (net.trans_head, net.rot_head):
+            torch.nn.init.zeros_(head[1].weight)
+            torch.nn.init.zeros_(head[1].bias)
     else:
         net = ScoreNet(width=cfg.width).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
