@@ -55,9 +55,12 @@ import numpy as np
 from .errors import BopInputError
 
 __all__ = ["MiniObject", "MiniSplit", "make_objects", "make_mini", "add_parser", "main",
-           "IM_WIDTH", "IM_HEIGHT", "MINI_K", "DATASET_NAME", "DETECTIONS_NAME"]
+           "IM_WIDTH", "IM_HEIGHT", "MINI_K", "DATASET_NAME", "DETECTIONS_NAME", "GENERATOR_VERSION"]
 
 DATASET_NAME = "mini"
+# bumped whenever the generated files change for a given seed (dataset_params.json "generator_version");
+# a recorded accuracy baseline on the mini-split holds for one version
+GENERATOR_VERSION = 1
 DETECTIONS_NAME = "sim-cnos_mini-test.json"
 IM_WIDTH, IM_HEIGHT = 320, 240
 # LM-O's Kinect intrinsics at half resolution (a realistic 320 x 240 camera)
@@ -755,7 +758,7 @@ def make_mini(out_dir, seed: int = 0, *, n_test: int = N_TEST_IMAGES, n_train: i
         _write_json(root / "dataset_params.json", {
             "obj_ids": obj_ids, "im_size": [W, H], "vsd_delta_mm": 15.0,
             "symmetric_obj_ids": [o.obj_id for o in objects if o.symmetries_discrete or o.symmetries_continuous],
-            "seed": int(seed)})
+            "seed": int(seed), "generator_version": GENERATOR_VERSION})
         minfo = _models_info(objects)
         for folder in ("models", "models_eval"):
             for o in objects:

@@ -61,6 +61,8 @@ def test_loads_as_bop_dataset(ds):
     p = ds.params
     assert p.obj_ids == (1, 2, 3, 4) and p.im_size == (mini.IM_WIDTH, mini.IM_HEIGHT)
     assert p.symmetric_obj_ids == (1, 2) and p.vsd_delta_mm == 15.0
+    raw = json.loads((ds.root / "dataset_params.json").read_text())
+    assert raw["seed"] == 0 and raw["generator_version"] == mini.GENERATOR_VERSION
     assert ds.scene_ids == [1]
     sc = ds.scene(1)
     assert sc.im_ids == list(range(mini.N_TEST_IMAGES))
