@@ -73,6 +73,9 @@ class TrainConfig:
     num_threads: Optional[int] = None
     #: transformer dropout in training (None: 0.1 as the checkpoint for width 1, 0 for the small CPU variants)
     dropout: Optional[float] = None
+    #: cycle over this many distinct training batches (None = fresh synthetic data at every step);
+    #: a small pool is an overfitting check of the optimisation (used by the tests)
+    pool: Optional[int] = None
 
     def __post_init__(self):
         if self.kind not in ("refine", "score"):
@@ -208,6 +211,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     _write_config(cfg, run)
     val_batch = _batch(cfg, val_meshes, 0, device, val=True)
     t0 = time.perf_counter()
+    pool_cache: dict = {}
     if start == 0:  # the untrained network's validation loss, the curve's starting point
         history.append({"step": 0, "val_loss": validation_loss(net, cfg, val_batch), "seconds": 0.0})
         log(f"step 0: val {history[-1]['val_loss']:.4f}")
@@ -215,7 +219,13 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     for step in range(start + 1, cfg.steps + 1):
         torch.manual_seed(_sample_seed(cfg.seed, step, 99991))
         net.train()
-        b = _batch(cfg, train_meshes, step, device)
+        if cfg.pool:
+            key = (step - 1) % cfg.pool + 1
+            if key not in pool_cache:
+                pool_cache[key] = _batch(cfg, train_meshes, key, device)
+            b = pool_cache[key]
+        else:
+            b = _batch(cfg, train_meshes, step, device)
         loss = _loss(net, cfg, b)
         opt.zero_grad(set_to_none=True)
         loss.backward()

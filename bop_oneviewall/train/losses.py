@@ -11,11 +11,26 @@ from __future__ import annotations
 
 import torch
 
-from ..geometry import so3_exp, so3_log
+from ..geometry import so3_log
 from ..refine.learned import ROT_NORMALIZER_RAD
 
 #: temperature of the confidence targets (E units: radians / diameters)
 SIGMA = 0.1
+
+
+def rodrigues(w: torch.Tensor) -> torch.Tensor:
+    """Axis-angle (..., 3) -> rotation (..., 3, 3) with finite gradients everywhere, also at w = 0
+    (where a plain sqrt of |w|^2 has an infinite derivative): the series is used below 1e-3 rad."""
+    th2 = (w * w).sum(-1, keepdim=True)[..., None]  # (...,1,1)
+    small = th2 < 1e-6
+    th = torch.where(small, torch.ones_like(th2), th2).sqrt()
+    a = torch.where(small, 1 - th2 / 6, torch.sin(th) / th)
+    b = torch.where(small, 0.5 - th2 / 24, (1 - torch.cos(th)) / (th * th))
+    z = torch.zeros_like(w[..., 0])
+    W = torch.stack([torch.stack([z, -w[..., 2], w[..., 1]], -1), torch.stack([w[..., 2], z, -w[..., 0]], -1),
+                     torch.stack([-w[..., 1], w[..., 0], z], -1)], -2)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(W)
+    return eye + a * W + b * (W @ W)
 
 
 def refine_targets(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor):
@@ -28,7 +43,7 @@ def refine_loss(trans: torch.Tensor, rot: torch.Tensor, R: torch.Tensor, t: torc
     """L_refine (scalar) from raw network outputs trans/rot (N,3) at hypotheses (R, t) with GT (R_gt, t_gt)."""
     dR_star, dt_star = refine_targets(R, t, R_gt, t_gt)
     half = torch.as_tensor(diameter_mm, dtype=trans.dtype, device=trans.device).reshape(-1, 1) / 2
-    dR = so3_exp(torch.tanh(rot) * ROT_NORMALIZER_RAD).transpose(-1, -2)
+    dR = rodrigues(torch.tanh(rot) * ROT_NORMALIZER_RAD).transpose(-1, -2)
     lt = (trans - dt_star / half).norm(dim=-1)
     lr = (dR - dR_star).flatten(1).norm(dim=-1)
     return (lt + lr).mean()
