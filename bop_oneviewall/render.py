@@ -92,6 +92,9 @@ class PreparedMesh:
     uv: Optional[torch.Tensor] = None
     texture: Optional[torch.Tensor] = None
 
+    def __post_init__(self):
+        self.vertices_t = self.vertices.t().contiguous()  # (3,V)
+
     @property
     def faces(self) -> torch.Tensor:
         return self.faces_t.t()
@@ -116,6 +119,16 @@ def _to(x, dtype, device, name: str) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
     except (TypeError, ValueError, RuntimeError) as exc:
         raise BopInputError(f"render_mesh: field '{name}' cannot be converted to a tensor ({exc})") from None
+
+
+def _host(x, name: str) -> np.ndarray:
+    """A small array (pose, intrinsics) as float64 numpy, for checks on the host."""
+    try:
+        if isinstance(x, torch.Tensor):
+            return x.detach().to("cpu", torch.float64).numpy()
+        return np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise BopInputError(f"render_mesh: field '{name}' cannot be converted to an array ({exc})") from None
 
 
 def _check_shape(x: torch.Tensor, shape: Sequence[Optional[int]], name: str) -> None:
@@ -241,27 +254,33 @@ def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_col
     dev, dt = verts.device, verts.dtype
     nF = fcsT.shape[1]
 
-    Rt = _to(R, dt, dev, "R")
-    if Rt.dim() == 2:
-        Rt = Rt[None]
-    _check_shape(Rt, (None, 3, 3), "R")
-    B = Rt.shape[0]
-    tt = _to(t, dt, dev, "t")
-    if tt.numel() != 3 * B:
-        raise BopInputError(f"render_mesh: field 't' must have shape ({B}, 3), got {tuple(tt.shape)}")
-    tt = tt.reshape(B, 3)
-    Kt = _to(K, dt, dev, "K")
-    if Kt.dim() == 2:
-        _check_shape(Kt, (3, 3), "K")
-        Kt = Kt[None].expand(B, 3, 3)
-    _check_shape(Kt, (B, 3, 3), "K")
-    Kc = Kt.reshape(B, 9).to(torch.float64).cpu().numpy()
+    # pose and intrinsics: checked on the host (numpy), so a CUDA caller pays no extra syncs
+    Rn = _host(R, "R")
+    if Rn.ndim == 2:
+        Rn = Rn[None]
+    if Rn.ndim != 3 or Rn.shape[1:] != (3, 3):
+        raise BopInputError(f"render_mesh: field 'R' must have shape (B, 3, 3) or (3, 3), got {Rn.shape}")
+    B = Rn.shape[0]
+    tn = _host(t, "t")
+    if tn.size != 3 * B:
+        raise BopInputError(f"render_mesh: field 't' must have shape ({B}, 3), got {tn.shape}")
+    tn = tn.reshape(B, 3)
+    Kc = _host(K, "K")
+    if Kc.shape == (3, 3):
+        Kc = np.broadcast_to(Kc, (B, 3, 3))
+    if Kc.shape != (B, 3, 3):
+        raise BopInputError(f"render_mesh: field 'K' must have shape (3, 3) or ({B}, 3, 3), got {Kc.shape}")
+    Kc = np.array(Kc, dtype=np.float64).reshape(B, 9)  # writable copy
     if (not np.isfinite(Kc).all() or (Kc[:, 0] == 0).any() or (Kc[:, 4] == 0).any()
             or (Kc[:, [3, 6, 7]] != 0).any() or (Kc[:, 8] != 1).any()):
         raise BopInputError("render_mesh: field 'K' must be a finite pinhole matrix [[fx, s, cx], [0, fy, cy], "
                             "[0, 0, 1]] with non-zero fx, fy")
-    if not bool(torch.isfinite(Rt).all()) or not bool(torch.isfinite(tt).all()):
+    if not (np.isfinite(Rn).all() and np.isfinite(tn).all()):
         raise BopInputError("render_mesh: fields 'R' and 't' must be finite")
+    Rt = R.to(device=dev, dtype=dt).reshape(B, 3, 3) if isinstance(R, torch.Tensor) else \
+        torch.as_tensor(Rn, dtype=dt, device=dev)
+    tt = t.to(device=dev, dtype=dt).reshape(B, 3) if isinstance(t, torch.Tensor) else \
+        torch.as_tensor(tn, dtype=dt, device=dev)
 
     # window per pose (half-open), intersected with the image
     win = None
@@ -281,13 +300,14 @@ def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_col
     rgb = torch.zeros(B * H * W, 3, dtype=dt, device=dev) if want_rgb else None
 
     if nF > 0 and B > 0:
-        Kinv = torch.linalg.inv(Kt)
+        Kinv = np.linalg.inv(Kc.reshape(B, 3, 3)).reshape(B, 9)
+        winn = None if win is None else win.cpu().numpy()
         bc = max(1, min(B, int(max_faces_per_chunk) // nF))
         for b0 in range(0, B, bc):
             b1 = min(B, b0 + bc)
-            _render_chunk(verts, fcsT, Kt[b0:b1], Kinv[b0:b1], Rt[b0:b1], tt[b0:b1],
-                          None if win is None else win[b0:b1], b0, H, W, float(pixel_offset), float(near),
-                          mesh.colors, mesh.uv, mesh.texture, depth, rgb, face_out, int(max_pairs))
+            _render_chunk(mesh, Kc[b0:b1], Kinv[b0:b1], Rt[b0:b1], tt[b0:b1],
+                          None if winn is None else winn[b0:b1], b0, H, W, float(pixel_offset), float(near),
+                          depth, rgb, face_out, int(max_pairs))
 
     return RenderOutput(
         depth=depth.view(B, H, W),
@@ -355,155 +375,203 @@ def _clip_near(P0, P1, P2, n_in, near: float):
     return A, Bv, C, torch.cat([i_one, i_two, i_two])
 
 
-def _boxes(X, Y, b, win, H, W, ox, oy):
-    """Integer pixel ranges of the sample points that may fall inside each triangle.
+def _nz(mask: torch.Tensor) -> torch.Tensor:
+    """Indices of the True entries of a 1-D bool tensor (numpy's flatnonzero on CPU: much faster)."""
+    if mask.device.type == "cpu":
+        return torch.from_numpy(np.flatnonzero(mask.numpy()))
+    return mask.nonzero().squeeze(1)
 
-    X, Y: tuples of three (T,) sample-space vertex coordinates (pixel px samples X = px - ox);
-    b: (T,) pose index; win: (Bc,4) half-open pixel window per pose or None (= whole image).
-    Returns xlo, ylo, nx, ny (T,) int64 (nx or ny <= 0: no candidate) and twice the signed area (T,).
+
+def _cull(X3, Y3, win_lo, win_hi):
+    """Candidate sample range and twice the signed area of triangles in sample space.
+
+    X3, Y3: (3,T) vertex coordinates (sample space: pixel px samples X = px - ox);
+    win_lo, win_hi: (x_lo, y_lo), (x_hi, y_hi) inclusive sample-space window, floats or (T,) tensors.
+    Returns xlo, xhi, ylo, yhi (T,) float with integral values (empty when xhi < xlo), area2 (T,), keep (T,) bool.
     """
-    big = float(4 * (H + W) + 8)
-    xlo = torch.ceil(_min3(*X).clamp(-big, big)).to(torch.int64) + ox
-    xhi = torch.floor(_max3(*X).clamp(-big, big)).to(torch.int64) + ox
-    ylo = torch.ceil(_min3(*Y).clamp(-big, big)).to(torch.int64) + oy
-    yhi = torch.floor(_max3(*Y).clamp(-big, big)).to(torch.int64) + oy
-    if win is None:
-        xlo, ylo = xlo.clamp_min(0), ylo.clamp_min(0)
-        xhi, yhi = xhi.clamp_max(W - 1), yhi.clamp_max(H - 1)
+    xlo = torch.ceil(X3.amin(0))
+    xhi = torch.floor(X3.amax(0))
+    ylo = torch.ceil(Y3.amin(0))
+    yhi = torch.floor(Y3.amax(0))
+    if isinstance(win_lo[0], torch.Tensor):
+        xlo, ylo = torch.maximum(xlo, win_lo[0]), torch.maximum(ylo, win_lo[1])
+        xhi, yhi = torch.minimum(xhi, win_hi[0]), torch.minimum(yhi, win_hi[1])
     else:
-        wb = win.index_select(0, b)
-        xlo, ylo = torch.maximum(xlo, wb[:, 0]), torch.maximum(ylo, wb[:, 1])
-        xhi, yhi = torch.minimum(xhi, wb[:, 2] - 1), torch.minimum(yhi, wb[:, 3] - 1)
-    area2 = (X[1] - X[0]) * (Y[2] - Y[0]) - (X[2] - X[0]) * (Y[1] - Y[0])
-    return xlo, ylo, xhi - xlo + 1, yhi - ylo + 1, area2
+        xlo, ylo = xlo.clamp_min(win_lo[0]), ylo.clamp_min(win_lo[1])
+        xhi, yhi = xhi.clamp_max(win_hi[0]), yhi.clamp_max(win_hi[1])
+    area2 = (X3[1] - X3[0]) * (Y3[2] - Y3[0]) - (X3[2] - X3[0]) * (Y3[1] - Y3[0])
+    keep = (xhi >= xlo) & (yhi >= ylo) & (area2 != 0)
+    return xlo, xhi, ylo, yhi, area2, keep
 
 
-def _render_chunk(verts, fcsT, K, Kinv, R, t, win, b_base, H, W, offset, near, colors, uv, tex,
-                  depth_out, rgb_out, face_out, max_pairs):
-    """Render poses b_base .. b_base + Bc - 1 into the flat outputs (see render_mesh).
+_ROT = {}
 
-    verts (V,3) mm; fcsT (3,F) int64 (faces transposed, contiguous); K, Kinv (Bc,3,3); R (Bc,3,3);
-    t (Bc,3) mm; win (Bc,4) int64 or None; outputs are flat (B*H*W,) / (B*H*W,3).
+
+def _rot_index(dev):
+    """Index tensors [1, 2, 0] and [2, 0, 1] on ``dev`` (the edge opposite vertex i runs i+1 -> i+2)."""
+    if dev not in _ROT:
+        _ROT[dev] = (torch.tensor([1, 2, 0], device=dev), torch.tensor([2, 0, 1], device=dev))
+    return _ROT[dev]
+
+
+def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_out, rgb_out, face_out,
+                  max_pairs):
+    """Render poses b_base .. b_base + Bc - 1 of ``mesh`` into the flat outputs (see render_mesh).
+
+    Kl, Kinvl: (Bc,9) float64 numpy (row-major K and its inverse); R (Bc,3,3); t (Bc,3) mm;
+    win: (Bc,4) int numpy half-open pixel windows or None; outputs flat (B*H*W,) / (B*H*W,3).
+    Triangle data is kept as (3,T) tensors (row i = vertex i) so each step is one op on contiguous memory.
     """
-    dev, dt = verts.device, verts.dtype
+    vT, fcsT = mesh.vertices_t, mesh.faces_t
+    dev, dt = vT.device, vT.dtype
     Bc = R.shape[0]
-    nV, nF = verts.shape[0], fcsT.shape[1]
+    nV, nF = vT.shape[1], fcsT.shape[1]
+    N = Bc * nF
     ox, oy = W // 2, H // 2
-    Pc = (torch.matmul(verts[None], R.transpose(1, 2)) + t[:, None, :]).reshape(Bc * nV, 3)  # camera, mm
+    PcT = torch.matmul(R, vT) + t[:, :, None]  # (Bc,3,V) camera coordinates, mm
     # per-vertex projection to sample space: pixel (px, py) samples (px - ox, py - oy) exactly
-    kk = K.reshape(Bc, 9)
     if Bc == 1:
-        kv = [kk[0, i] for i in (0, 1, 2, 4, 5)]
+        xv, yv, zv = PcT[0, 0], PcT[0, 1], PcT[0, 2]
+        fx, sk, cx, _, fy, cy = (float(v) for v in Kl[0, :6])
+        izv = torch.reciprocal(zv)
+        u = (fx * xv + sk * yv) * izv + (cx - offset - ox)
+        v = (fy * yv) * izv + (cy - offset - oy)
+        fidx = fcsT  # (3,N) flat vertex rows
     else:
-        kv = [kk[:, i].repeat_interleave(nV) for i in (0, 1, 2, 4, 5)]
-    fx, sk, cx, fy, cy = kv
-    Xc, Yc, Zc = Pc[:, 0], Pc[:, 1], Pc[:, 2].contiguous()
-    izv = 1.0 / Zc
-    uv_x = (fx * Xc + sk * Yc) * izv + (cx - (offset + ox))
-    uv_y = (fy * Yc) * izv + (cy - (offset + oy))
-    if Bc == 1:
-        fi = [fcsT[k] for k in range(3)]
-    else:
-        base = (torch.arange(Bc, device=dev) * nV)[:, None]
-        fi = [(fcsT[k][None] + base).reshape(-1) for k in range(3)]
-    Z = [Zc.index_select(0, fi[k]) for k in range(3)]
-    X = [uv_x.index_select(0, fi[k]) for k in range(3)]
-    Y = [uv_y.index_select(0, fi[k]) for k in range(3)]
-    zmin, zmax = _min3(*Z), _max3(*Z)
-    full = zmin > near
-    gb = None if Bc == 1 else torch.div(torch.arange(Bc * nF, device=dev), nF, rounding_mode="floor")
-    xlo, ylo, nx, ny, area2 = _boxes(X, Y, gb, win, H, W, ox, oy)
-    keep = full & (nx > 0) & (ny > 0) & (area2 != 0)
-    kidx = keep.nonzero().squeeze(1)  # flat (b * F + f)
-    X = [x.index_select(0, kidx) for x in X]
-    Y = [y.index_select(0, kidx) for y in Y]
-    IZ = [1.0 / z.index_select(0, kidx) for z in Z]
-    xlo, ylo, nx, ny, area2 = (a.index_select(0, kidx) for a in (xlo, ylo, nx, ny, area2))
-    tb = torch.div(kidx, nF, rounding_mode="floor")
-    tf = kidx - tb * nF
+        kt = torch.as_tensor(Kl, dtype=dt, device=dev)[:, :, None]  # (Bc,9,1)
+        X2, Y2, Z2 = PcT[:, 0], PcT[:, 1], PcT[:, 2]
+        izv2 = torch.reciprocal(Z2)
+        u = ((kt[:, 0] * X2 + kt[:, 1] * Y2) * izv2 + (kt[:, 2] - (offset + ox))).reshape(-1)
+        v = ((kt[:, 4] * Y2) * izv2 + (kt[:, 5] - (offset + oy))).reshape(-1)
+        xv, yv, zv, izv = X2.reshape(-1), Y2.reshape(-1), Z2.reshape(-1), izv2.reshape(-1)
+        fidx = (fcsT[:, None, :] + (torch.arange(Bc, device=dev) * nV)[None, :, None]).reshape(3, N)
+    all_front = bool(zv.min() > near)
 
-    # triangles crossing the near plane: clip them (rare)
-    crossing = (~full) & (zmax > near)
-    cidx = crossing.nonzero().squeeze(1)
-    if cidx.numel():
-        n_in = sum((z.index_select(0, cidx) > near).to(torch.int64) for z in Z)
-        A, Bv, C, src = _clip_near(*(Pc.index_select(0, fi[k].index_select(0, cidx)) for k in range(3)), n_in, near)
-        cidx = cidx.index_select(0, src)
-        cb = torch.div(cidx, nF, rounding_mode="floor")
-        cf = cidx - cb * nF
-        kc = kk.index_select(0, cb)
-        cX, cY, cIZ = [], [], []
-        for Pk in (A, Bv, C):
-            iz = 1.0 / Pk[:, 2]
-            cX.append((kc[:, 0] * Pk[:, 0] + kc[:, 1] * Pk[:, 1]) * iz + kc[:, 2] - (offset + ox))
-            cY.append(kc[:, 4] * Pk[:, 1] * iz + kc[:, 5] - (offset + oy))
-            cIZ.append(iz)
-        c_xlo, c_ylo, c_nx, c_ny, c_area2 = _boxes(cX, cY, cb, win, H, W, ox, oy)
-        ck = ((c_nx > 0) & (c_ny > 0) & (c_area2 != 0) & torch.isfinite(c_area2)).nonzero().squeeze(1)
-        X = [torch.cat([a, b.index_select(0, ck)]) for a, b in zip(X, cX)]
-        Y = [torch.cat([a, b.index_select(0, ck)]) for a, b in zip(Y, cY)]
-        IZ = [torch.cat([a, b.index_select(0, ck)]) for a, b in zip(IZ, cIZ)]
-        xlo, ylo, nx, ny, area2 = (torch.cat([a, b.index_select(0, ck)]) for a, b in
-                                   zip((xlo, ylo, nx, ny, area2), (c_xlo, c_ylo, c_nx, c_ny, c_area2)))
-        tb = torch.cat([tb, cb.index_select(0, ck)])
-        tf = torch.cat([tf, cf.index_select(0, ck)])
-    T = tb.numel()
+    # sample-space window (inclusive), per face when there is a per-pose bbox
+    wsel = None
+    if win is None:
+        wlo, whi = (float(-ox), float(-oy)), (float(W - 1 - ox), float(H - 1 - oy))
+    else:
+        wt = torch.as_tensor(win, dtype=dt, device=dev)
+        wt = torch.stack([wt[:, 0] - ox, wt[:, 1] - oy, wt[:, 2] - 1 - ox, wt[:, 3] - 1 - oy], 0)  # (4,Bc)
+        if Bc == 1:
+            wlo, whi = (float(wt[0, 0]), float(wt[1, 0])), (float(wt[2, 0]), float(wt[3, 0]))
+        else:
+            def wsel(b):  # window of pose index tensor b
+                w = wt.index_select(1, b)
+                return (w[0], w[1]), (w[2], w[3])
+
+            wlo, whi = wsel(torch.arange(Bc, device=dev).repeat_interleave(nF))
+
+    fflat = fidx.reshape(-1)
+    X3 = u.index_select(0, fflat).view(3, N)
+    Y3 = v.index_select(0, fflat).view(3, N)
+    xlo, xhi, ylo, yhi, area2, keep = _cull(X3, Y3, wlo, whi)
+    if not all_front:
+        Z3 = zv.index_select(0, fflat).view(3, N)
+        zmin, zmax = Z3.amin(0), Z3.amax(0)
+        full = zmin > near
+        keep = keep & full
+    kidx = _nz(keep)  # flat b * F + f
+    vk = fidx.index_select(1, kidx)  # (3,T) vertex rows of the kept triangles
+    X3 = X3.index_select(1, kidx)
+    Y3 = Y3.index_select(1, kidx)
+    IZ3 = izv.index_select(0, vk.reshape(-1)).view(vk.shape)
+    xlo, xhi, ylo, yhi, area2 = (a.index_select(0, kidx) for a in (xlo, xhi, ylo, yhi, area2))
+    if Bc == 1:
+        tb, tf = None, kidx
+    else:
+        tb = torch.div(kidx, nF, rounding_mode="floor")
+        tf = kidx - tb * nF
+
+    if not all_front:  # triangles crossing the near plane: clip them
+        cidx = _nz((~full) & (zmax > near))
+        if cidx.numel():
+            cv = fidx.index_select(1, cidx)  # (3,M)
+            n_in = (zv.index_select(0, cv.reshape(-1)).view(cv.shape) > near).sum(0)
+            Pk = [torch.stack([xv.index_select(0, r), yv.index_select(0, r), zv.index_select(0, r)], 1) for r in cv]
+            A, Bv, C, src = _clip_near(*Pk, n_in, near)
+            cidx = cidx.index_select(0, src)
+            cb = torch.div(cidx, nF, rounding_mode="floor")
+            cf = cidx - cb * nF
+            kc = torch.as_tensor(Kl, dtype=dt, device=dev).index_select(0, cb)
+            cX, cY, cIZ = [], [], []
+            for Q in (A, Bv, C):
+                iz = 1.0 / Q[:, 2]
+                cX.append((kc[:, 0] * Q[:, 0] + kc[:, 1] * Q[:, 1]) * iz + kc[:, 2] - (offset + ox))
+                cY.append(kc[:, 4] * Q[:, 1] * iz + kc[:, 5] - (offset + oy))
+                cIZ.append(iz)
+            cX, cY, cIZ = torch.stack(cX), torch.stack(cY), torch.stack(cIZ)
+            clo, chi = (wlo, whi) if wsel is None else wsel(cb)
+            c_xlo, c_xhi, c_ylo, c_yhi, c_area2, ckeep = _cull(cX, cY, clo, chi)
+            ck = _nz(ckeep & torch.isfinite(c_area2))
+            X3 = torch.cat([X3, cX.index_select(1, ck)], 1)
+            Y3 = torch.cat([Y3, cY.index_select(1, ck)], 1)
+            IZ3 = torch.cat([IZ3, cIZ.index_select(1, ck)], 1)
+            xlo, xhi, ylo, yhi, area2 = (torch.cat([a, b.index_select(0, ck)]) for a, b in
+                                         zip((xlo, xhi, ylo, yhi, area2), (c_xlo, c_xhi, c_ylo, c_yhi, c_area2)))
+            tb = torch.cat([tb if tb is not None else torch.zeros_like(tf), cb.index_select(0, ck)])
+            tf = torch.cat([tf, cf.index_select(0, ck)])
+    T = tf.numel()
     if T == 0:
         return
 
-    # zbuffer window = union of the triangle boxes (shared by the poses of this chunk)
-    ext = torch.stack([xlo.min(), ylo.min(), (xlo + nx).max(), (ylo + ny).max()]).tolist()
-    wx0, wy0, wx1, wy1 = (int(e) for e in ext)
-    ww, wh = wx1 - wx0, wy1 - wy0
+    # integer pixel ranges; zbuffer window = union of the triangle ranges (shared by this chunk's poses)
+    ext = torch.stack([xlo.min(), ylo.min(), xhi.max(), yhi.max()]).tolist()
+    wx0, wy0 = int(ext[0]) + ox, int(ext[1]) + oy
+    ww, wh = int(ext[2]) + ox + 1 - wx0, int(ext[3]) + oy + 1 - wy0
+    nx = (xhi - xlo).to(torch.int64) + 1
+    ny = (yhi - ylo).to(torch.int64) + 1
+    pxlo = xlo.to(torch.int64) + ox
+    pylo = ylo.to(torch.int64) + oy
 
-    # per-triangle columns. Edge functions E_i = a_i x + b_i y + c_i for the edge opposite vertex i
-    # (from vertex i+1 to vertex i+2), sign-normalised so that the interior is E > 0. The coefficients
-    # of an edge shared by two triangles are exact negatives of each other (IEEE), so with the tie rule
-    # every sample on it goes to exactly one side.
-    x0, x1, x2 = X
-    y0, y1, y2 = Y
-    ea = [y1 - y2, y2 - y0, y0 - y1]
-    eb = [x2 - x1, x0 - x2, x1 - x0]
-    ec = [x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0]
-    inv_a2 = 1.0 / area2
-    # 1/z is affine in screen space: iz(x, y) = sum_i E_i(x, y) iz_i / area2 (signed coefficients)
-    pa = (ea[0] * IZ[0] + ea[1] * IZ[1] + ea[2] * IZ[2]) * inv_a2
-    pb = (eb[0] * IZ[0] + eb[1] * IZ[1] + eb[2] * IZ[2]) * inv_a2
-    pc = (ec[0] * IZ[0] + ec[1] * IZ[1] + ec[2] * IZ[2]) * inv_a2
-    sgn = torch.sign(area2)
-    ea = [a * sgn for a in ea]
-    eb = [b * sgn for b in eb]
-    ec = [c * sgn for c in ec]
-    # tie rule for E == 0: take the sample iff moving it by (eps, eps^2) puts it inside: a > 0 or (a == 0 and b > 0)
-    tie = [(a > 0) | ((a == 0) & (b > 0)) for a, b in zip(ea, eb)]
-    cols = ea + eb + ec + tie + [pa, pb, pc, _min3(*IZ), _max3(*IZ), tf]
-    pix_base = tb * (wh * ww) - wy0 * ww - wx0  # flat zbuf index = base + py * ww + px
+    # per-triangle table Tf (17,T): rows 0-8 edge functions E_i = a_i x + b_i y + c_i of the edge
+    # opposite vertex i (from vertex i+1 to i+2), sign-normalised so that the interior is E > 0;
+    # rows 9-13 the 1/z plane (1/z is affine in screen space) and its clamp range; rows 14-16 the tie
+    # flags. The coefficients of an edge shared by two triangles are exact negatives of each other
+    # (IEEE), so with the tie rule every sample on it goes to exactly one side.
+    i1, i2 = _rot_index(dev)
+    Xa, Xb = X3.index_select(0, i1), X3.index_select(0, i2)
+    Ya, Yb = Y3.index_select(0, i1), Y3.index_select(0, i2)
+    Tf = torch.empty(17, T, dtype=dt, device=dev)
+    ea, eb, ec = Tf[0:3], Tf[3:6], Tf[6:9]
+    torch.sub(Ya, Yb, out=ea)
+    torch.sub(Xb, Xa, out=eb)
+    torch.sub(Xa * Yb, Xb * Ya, out=ec)
+    inv_a2 = torch.reciprocal(area2)
+    # iz(x, y) = sum_i E_i(x, y) iz_i / area2 (signed coefficients, before the normalisation)
+    torch.mul((ea * IZ3).sum(0), inv_a2, out=Tf[9])
+    torch.mul((eb * IZ3).sum(0), inv_a2, out=Tf[10])
+    torch.mul((ec * IZ3).sum(0), inv_a2, out=Tf[11])
+    torch.amin(IZ3, 0, out=Tf[12])
+    torch.amax(IZ3, 0, out=Tf[13])
+    Tf[0:9].mul_(torch.sign(area2))
+    # tie rule for E == 0: take the sample iff moving it by (eps, eps^2) puts it inside, i.e. iff
+    # a > 0 or (a == 0 and b > 0)  <=>  2 sign(a) + sign(b) > 0. The sample is inside iff for every
+    # edge sign(E) + tie >= 1.
+    torch.gt(2 * torch.sign(ea) + torch.sign(eb), 0, out=Tf[14:17])
+    pix_base = (-(wy0 * ww) - wx0) if tb is None else tb * (wh * ww) - (wy0 * ww + wx0)
     zbuf = torch.full((Bc * wh * ww,), _INT64_MAX, dtype=torch.int64, device=dev)
 
-    def splat(c, px, py, base):
-        """z-test the samples (px, py) (int64 pixels) against triangle columns c (gathered per sample)."""
-        xs = (px - ox).to(dt)
-        ys = (py - oy).to(dt)
-        ins = None
-        for i in range(3):
-            E = c[i] * xs + c[3 + i] * ys + c[6 + i]
-            ok = (E > 0) | ((E == 0) & c[9 + i])
-            ins = ok if ins is None else ins & ok
-        iz = c[12] * xs + c[13] * ys + c[14]
-        iz = torch.minimum(torch.maximum(iz, c[15]), c[16])
-        z32 = (1.0 / iz).to(torch.float32)
-        key = (z32.view(torch.int32).to(torch.int64) << 32) | c[17]
-        key = torch.where(ins, key, torch.full_like(key, _INT64_MAX))
-        zbuf.scatter_reduce_(0, base + py * ww + px, key, reduce="amin", include_self=True)
+    def splat(c, fid, xs, ys, flat):
+        """z-test samples at sample-space (xs, ys) (P,), zbuf index flat (P,), against table columns c (17,P)."""
+        E = c[0:3] * xs + c[3:6] * ys + c[6:9]
+        m = (torch.sign(E) + c[14:17]).amin(0)
+        iz = torch.clamp(c[9] * xs + c[10] * ys + c[11], c[12], c[13])
+        z32 = torch.reciprocal(iz).to(torch.float32)
+        key = (z32.view(torch.int32).to(torch.int64) << 32) | fid
+        key = torch.maximum(key, (m < 0.5).to(torch.int64) * _INT64_MAX)
+        zbuf.scatter_reduce_(0, flat, key, reduce="amin", include_self=True)
 
     # pass 1: the first candidate (xlo, ylo) of every triangle, elementwise (most faces have only one)
-    splat(cols, xlo, ylo, pix_base)
+    splat(Tf, tf, xlo, ylo, pylo * ww + pxlo + pix_base)
     # pass 2: the other candidates of the triangles that have more, enumerated with repeat_interleave
     rest = nx * ny - 1
-    multi = (rest > 0).nonzero().squeeze(1)
+    multi = _nz(rest > 0)
     if multi.numel():
         rest = rest.index_select(0, multi)
-        mx, my, mnx, mbase = (a.index_select(0, multi) for a in (xlo, ylo, nx, pix_base))
+        mx, my, mnx = (a.index_select(0, multi) for a in (pxlo, pylo, nx))
+        mbase = None if tb is None else pix_base.index_select(0, multi)
         cum = rest.cumsum(0)
         total = int(cum[-1])
         Tm = multi.numel()
@@ -512,75 +580,84 @@ def _render_chunk(verts, fcsT, K, Kinv, R, t, win, b_base, H, W, offset, near, c
         else:  # chunks of about max_pairs pairs (a single bigger face alone)
             marks = torch.arange(max_pairs, total, max_pairs, device=dev, dtype=cum.dtype)
             bounds = sorted(set([0, Tm] + torch.searchsorted(cum, marks, right=True).tolist()))
+        excl = cum - rest
         for s, e in zip(bounds[:-1], bounds[1:]):
             before = int(cum[s - 1]) if s > 0 else 0
             P = int(cum[e - 1]) - before
             if P == 0:
                 continue
-            cnt = rest[s:e]
-            ti = torch.repeat_interleave(cnt, output_size=P) + s  # (P,) index into multi
-            k = torch.arange(1, P + 1, device=dev) - (cum - rest - before).index_select(0, ti)  # 1..count-1
+            ti = torch.repeat_interleave(rest[s:e], output_size=P) + s  # (P,) index into multi
+            k = torch.arange(before + 1, before + P + 1, device=dev) - excl.index_select(0, ti)  # 1..count-1
             nxi = mnx.index_select(0, ti)
             dy = torch.div(k, nxi, rounding_mode="floor")
             py = my.index_select(0, ti) + dy
             px = mx.index_select(0, ti) + (k - dy * nxi)
             gti = multi.index_select(0, ti)
-            splat([c.index_select(0, gti) for c in cols], px, py, mbase.index_select(0, ti))
+            flat = py * ww + px + (pix_base if mbase is None else mbase.index_select(0, ti))
+            splat(Tf.index_select(1, gti), tf.index_select(0, gti), (px - ox).to(dt), (py - oy).to(dt), flat)
 
     # winners: exact depth (pixel ray / face plane in camera space) and barycentric colour
-    won = (zbuf != _INT64_MAX).nonzero().squeeze(1)
+    won = _nz(zbuf != _INT64_MAX)
     if won.numel() == 0:
         return
     key = zbuf.index_select(0, won)
     f = key & _LOW32
     zk = (key >> 32).to(torch.int32).view(torch.float32).to(dt)
-    bl = torch.div(won, wh * ww, rounding_mode="floor")
-    rem = won - bl * (wh * ww)
+    if Bc == 1:
+        bl = None
+        rem = won
+    else:
+        bl = torch.div(won, wh * ww, rounding_mode="floor")
+        rem = won - bl * (wh * ww)
     ry = torch.div(rem, ww, rounding_mode="floor")
     px = rem - ry * ww + wx0
     py = ry + wy0
     vid = [fcsT[i].index_select(0, f) for i in range(3)]  # (N,) vertex ids
-    rows = vid if Bc == 1 else [v + bl * nV for v in vid]
-    A0, A1, A2 = (Pc.index_select(0, r) for r in rows)  # (N,3) camera, mm
-    ki = Kinv.reshape(Bc, 9)
-    ki = ki.index_select(0, bl) if Bc > 1 else ki.expand(bl.numel(), 9)
+    rows = vid if bl is None else [r + bl * nV for r in vid]
+    ax, ay, az = ([a.index_select(0, r) for r in rows] for a in (xv, yv, zv))  # camera, mm
     qx = px.to(dt) + offset
     qy = py.to(dt) + offset
-    rx = ki[:, 0] * qx + ki[:, 1] * qy + ki[:, 2]
-    ry_ = ki[:, 4] * qy + ki[:, 5]
-    e1 = A1 - A0
-    e2 = A2 - A0
-    n = torch.linalg.cross(e1, e2)
-    num = (n * A0).sum(1)
-    den = n[:, 0] * rx + n[:, 1] * ry_ + n[:, 2]
-    good = den != 0
-    z = torch.where(good, num / torch.where(good, den, torch.ones_like(den)), zk)
-    zmin = _min3(A0[:, 2], A1[:, 2], A2[:, 2]).clamp_min(near)
-    zmax = _max3(A0[:, 2], A1[:, 2], A2[:, 2])
-    z = torch.minimum(torch.maximum(z, zmin), zmax)
-    out_idx = (bl + b_base) * (H * W) + py * W + px
+    if bl is None:
+        i0, i1, i2, _, i4, i5 = (float(c) for c in Kinvl[0, :6])
+        rx = i0 * qx + i1 * qy + i2
+        rY = i4 * qy + i5
+    else:
+        ki = torch.as_tensor(Kinvl, dtype=dt, device=dev).index_select(0, bl)
+        rx = ki[:, 0] * qx + ki[:, 1] * qy + ki[:, 2]
+        rY = ki[:, 4] * qy + ki[:, 5]
+    e1 = [ax[1] - ax[0], ay[1] - ay[0], az[1] - az[0]]
+    e2 = [ax[2] - ax[0], ay[2] - ay[0], az[2] - az[0]]
+    n0 = e1[1] * e2[2] - e1[2] * e2[1]
+    n1 = e1[2] * e2[0] - e1[0] * e2[2]
+    n2 = e1[0] * e2[1] - e1[1] * e2[0]
+    num = n0 * ax[0] + n1 * ay[0] + n2 * az[0]
+    den = n0 * rx + n1 * rY + n2
+    # den == 0 (a ray parallel to a face that covers the sample) can only come from rounding on a
+    # degenerate face: nan/inf there is replaced by the z-buffer's value
+    z = num / den
+    z = torch.clamp(torch.where(torch.isfinite(z), z, zk), _min3(*az).clamp_min(near), _max3(*az))
+    out_idx = py * W + px + (b_base * (H * W) if bl is None else (bl + b_base) * (H * W))
     depth_out.index_copy_(0, out_idx, z)
     if face_out is not None:
         face_out.index_copy_(0, out_idx, f)
     if rgb_out is not None:
-        Pp = torch.stack([rx * z, ry_ * z, z], 1)
-        d00 = (e1 * e1).sum(1)
-        d01 = (e1 * e2).sum(1)
-        d11 = (e2 * e2).sum(1)
-        v2 = Pp - A0
-        d20 = (v2 * e1).sum(1)
-        d21 = (v2 * e2).sum(1)
+        v2 = [rx * z - ax[0], rY * z - ay[0], z - az[0]]
+        d00 = e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]
+        d01 = e1[0] * e2[0] + e1[1] * e2[1] + e1[2] * e2[2]
+        d11 = e2[0] * e2[0] + e2[1] * e2[1] + e2[2] * e2[2]
+        d20 = v2[0] * e1[0] + v2[1] * e1[1] + v2[2] * e1[2]
+        d21 = v2[0] * e2[0] + v2[1] * e2[1] + v2[2] * e2[2]
         den2 = d00 * d11 - d01 * d01
-        den2 = torch.where(den2 != 0, den2, torch.ones_like(den2))
+        den2 = torch.where(den2 != 0, den2, 1.0)
         w1 = (d11 * d20 - d01 * d21) / den2
         w2 = (d00 * d21 - d01 * d20) / den2
         w = torch.stack([1 - w1 - w2, w1, w2], 1).clamp(0, 1)
         w = w / w.sum(1, keepdim=True).clamp_min(1e-12)
-        if colors is not None:
-            col = sum(colors.index_select(0, vid[i]) * w[:, i:i + 1] for i in range(3))
+        if mesh.colors is not None:
+            col = sum(mesh.colors.index_select(0, vid[i]) * w[:, i:i + 1] for i in range(3))
         else:
-            tc = sum(uv.index_select(0, vid[i]) * w[:, i:i + 1] for i in range(3))  # (N,2)
-            col = _sample_texture(tex, tc)
+            tc = sum(mesh.uv.index_select(0, vid[i]) * w[:, i:i + 1] for i in range(3))  # (N,2)
+            col = _sample_texture(mesh.texture, tc)
         rgb_out.index_copy_(0, out_idx, col.clamp(0, 1))
 
 
