@@ -33,3 +33,11 @@ def lmo_dataset(lmo_bop_path):
     from bop_toolkit_adapter.dataset import BopDataset
 
     return BopDataset("lmo", lmo_bop_path)
+
+
+@pytest.fixture(scope="session")
+def mini_split(tmp_path_factory):
+    """The generated mini-split (seed 0), made once per test session: the test data on a fresh machine."""
+    from bop_toolkit_adapter.mini import make_mini
+
+    return make_mini(tmp_path_factory.mktemp("mini"), seed=0)
