@@ -73,11 +73,82 @@ def resolve_references(spec: str, dataset, log=print) -> str:
     return "rendered"
 
 
-def evaluate_csv(dataset, csv_path, out_dir) -> dict:
-    """The scorer engineer's evaluate(dataset, csv, out_dir) -> dict with bop19_* keys."""
+def evaluate_csv(dataset, csv_path, out_dir, targets_file: Path | None = None) -> dict:
+    """The scorer engineer's evaluate(dataset, csv, out_dir) -> dict with bop19_* keys. With
+    ``targets_file`` (a subset of test_targets_bop19.json: the images that were run) only those
+    targets count."""
     from .evaluate import evaluate
 
-    return evaluate(dataset, csv_path, out_dir)
+    kw = {"targets_filename": str(Path(targets_file).resolve())} if targets_file else {}
+    return evaluate(dataset, csv_path, out_dir, progress=False, **kw)
+
+
+def write_targets_subset(dataset, images=None, max_images=None, path: Path | None = None) -> Path | None:
+    """When the run was restricted (--images / --max-images): write the BOP19 targets of those images
+    to ``path`` (JSON, same format) and return it; else None."""
+    if images is None and max_images is None:
+        return None
+    from collections import defaultdict
+
+    from .run import parse_images, select_images
+
+    tb = defaultdict(dict)
+    for t in dataset.targets():
+        tb[(t.scene_id, t.im_id)][t.obj_id] = t.inst_count
+    keys = set(select_images(tb, parse_images(images) if isinstance(images, str) else images, max_images))
+    sub = [{"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id, "inst_count": t.inst_count}
+           for t in dataset.targets() if (t.scene_id, t.im_id) in keys]
+    path = Path(path)
+    path.write_text(json.dumps(sub))
+    return path
+
+
+def per_estimate_errors(dataset, csv_path) -> list[dict]:
+    """For each estimate of the CSV: the GT instance of its object in the image with the smallest ADD
+    (ADI for the dataset's symmetric objects) and the errors re (deg), te (mm), ADD, ADI (mm), and
+    ad / diameter; correct = ad < 0.1 diameter. Estimates of objects absent from the image: gt_id None."""
+    import numpy as np
+
+    from .metrics import errors as E
+    from .submission import read_csv
+
+    sym = set(dataset.params.symmetric_obj_ids)
+    rows = []
+    for e in read_csv(csv_path):
+        gts = [g for g in dataset.scene(e.scene_id).gt.get(e.im_id, []) if g.obj_id == e.obj_id]
+        row = {"scene_id": e.scene_id, "im_id": e.im_id, "obj_id": e.obj_id, "score": e.score, "gt_id": None}
+        if gts:
+            pts = dataset.model(e.obj_id, eval_models=True).vertices
+            if len(pts) > 3000:
+                pts = pts[np.linspace(0, len(pts) - 1, 3000).astype(int)]
+            Rg = np.stack([g.R for g in gts])
+            tg = np.stack([g.t for g in gts])
+            Re, te_ = np.repeat(e.R[None], len(gts), 0), np.repeat(e.t[None], len(gts), 0)
+            add = E.add(Re, te_, Rg, tg, pts).numpy()
+            adi = E.adi(Re, te_, Rg, tg, pts).numpy()
+            ad = adi if e.obj_id in sym else add
+            i = int(np.argmin(ad))
+            diam = dataset.models_info[e.obj_id].diameter
+            row.update({"gt_id": gts[i].gt_id, "visib_fract": gts[i].visib_fract,
+                        "re_deg": float(E.re(e.R[None], Rg[i:i + 1])[0]),
+                        "te_mm": float(np.linalg.norm(e.t - tg[i])), "add_mm": float(add[i]), "adi_mm": float(adi[i]),
+                        "ad_over_diameter": float(ad[i] / diam), "correct_0.1d": bool(ad[i] < 0.1 * diam)})
+        rows.append(row)
+    return rows
+
+
+def errors_markdown(rows: list[dict], title: str) -> str:
+    lines = [f"# {title}", "", "ad = ADD (ADI for symmetric objects) to the nearest GT instance of the object.", "",
+             "| scene | image | obj | score | gt | visib | re (deg) | te (mm) | ADD (mm) | ADI (mm) | ad/diam | <0.1d |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["gt_id"] is None:
+            lines.append(f"| {r['scene_id']} | {r['im_id']} | {r['obj_id']} | {r['score']:.3f} | - | - | - | - | - | - | - | no GT |")
+        else:
+            lines.append(f"| {r['scene_id']} | {r['im_id']} | {r['obj_id']} | {r['score']:.3f} | {r['gt_id']} | "
+                         f"{r['visib_fract']:.2f} | {r['re_deg']:.1f} | {r['te_mm']:.1f} | {r['add_mm']:.1f} | "
+                         f"{r['adi_mm']:.1f} | {r['ad_over_diameter']:.3f} | {'yes' if r['correct_0.1d'] else 'no'} |")
+    return "\n".join(lines) + "\n"
 
 
 def score_line(scores: dict) -> str:
@@ -103,10 +174,12 @@ def write_eval_md(out_dir: Path, scores: dict, csv_path: Path, command: str, run
                  "bop19_average_recall_mspd", "add_s_0.1d", "bop19_average_time_per_image")) + " |", ""]
     per = scores.get("per_object") or {}
     if per:
-        cols = sorted({k for v in per.values() for k in v})
-        lines += ["| obj | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+        cols = ["AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "add_s_0.1d"]
+        lines += ["| obj | name | GT instances | " + " | ".join(cols) + " |", "|---" * (len(cols) + 3) + "|"]
         for obj in sorted(per, key=lambda o: int(o)):
-            lines.append(f"| {obj} | " + " | ".join(_fmt(per[obj].get(c)) for c in cols) + " |")
+            d = per[obj]
+            lines.append(f"| {obj} | {d.get('name') or '-'} | {d.get('n_targets', '-')} | "
+                         + " | ".join(_fmt(d.get(c)) for c in cols) + " |")
         lines.append("")
     if run_summary:
         lines += [f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
@@ -131,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="oneviewall", help="METHOD part of the CSV name (no '_')")
     p.add_argument("--results", default=None, help="score this CSV instead of running the method")
     p.add_argument("--overlays", type=int, default=4, help="number of overlay images (0 = none)")
+    p.add_argument("--errors-table", action="store_true",
+                   help="also write errors_per_estimate.md/.json (re, te, ADD, ADI of each estimate vs its nearest GT)")
     return p
 
 
@@ -174,7 +249,14 @@ def _main(args, command: str) -> int:
               f"{len(res.no_detection)} targets without detection -> {csv_path}")
         if res.summary_path:
             run_summary = json.loads(Path(res.summary_path).read_text())
-    scores = evaluate_csv(dataset, csv_path, out_dir)
+    targets_file = write_targets_subset(dataset, args.images, args.max_images, out_dir / "targets_evaluated.json")
+    if targets_file:
+        print(f"scoring the targets of the images that were run only ({targets_file})")
+    scores = evaluate_csv(dataset, csv_path, out_dir, targets_file)
+    if args.errors_table:
+        rows = per_estimate_errors(dataset, csv_path)
+        (out_dir / "errors_per_estimate.json").write_text(json.dumps(rows, indent=1))
+        (out_dir / "errors_per_estimate.md").write_text(errors_markdown(rows, f"Per-estimate errors of {csv_path.name}"))
     print(f"scores ({csv_path.name}): {score_line(scores)}")
     if args.overlays > 0:
         from .overlays import write_overlays
