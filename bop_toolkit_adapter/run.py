@@ -506,8 +506,10 @@ def run_from_args(args, log=print) -> RunResult:
         targets_by_image[(tg.scene_id, tg.im_id)][tg.obj_id] = tg.inst_count
     images = parse_images(args.images)
     keys = select_images(targets_by_image, images, args.max_images)
+    pruning = getattr(args, "upright_pruning", "auto")
     config = make_config(mode=args.mode, refiner=args.refiner, scorer=args.scorer, mirror_fusion=args.mirror_fusion,
-                         device=args.device, seed=args.seed, weights_dir=args.weights)
+                         device=args.device, seed=args.seed, weights_dir=args.weights,
+                         **({} if pruning == "auto" else {"upright_pruning": pruning == "on"}))
     references = ReferenceProvider(args.references, dataset, exclude_images=keys, ref_split=args.ref_split,
                                    bbox_sizes_px=bbox_sizes_by_object(detections, dataset, keys),
                                    render_distance_mm=args.ref_distance_mm, device=args.device)
@@ -518,6 +520,7 @@ def run_from_args(args, log=print) -> RunResult:
         "references": args.references if not Path(args.references).exists() else str(Path(args.references).resolve()),
         "ref_split": args.ref_split, "ref_distance_mm": args.ref_distance_mm,
         "mode": args.mode, "refiner": args.refiner, "scorer": args.scorer, "mirror_fusion": args.mirror_fusion,
+        "upright_pruning": pruning,
         "weights": str(args.weights) if args.weights else None, "seed": args.seed,
     }
     log(f"references: {references.describe()}; {len(keys)} images; mode {args.mode}")
@@ -543,6 +546,9 @@ def add_arguments(p: argparse.ArgumentParser):
     p.add_argument("--scorer", default="geometric", choices=["geometric", "learned"])
     p.add_argument("--weights", default=None, help="folder with learned refiner/scorer weights")
     p.add_argument("--mirror-fusion", default="auto", choices=["auto", "on", "off"])
+    p.add_argument("--upright-pruning", default="auto", choices=["auto", "on", "off"],
+                   help="keep only views from above (object-frame height >= 0.35); auto = the mode's default "
+                        "(lightweight: on; standard, full: off)")
     p.add_argument("--device", default=None, help="torch device (default: the method's default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-images", type=int, default=None, help="only the first N target images (sorted)")
