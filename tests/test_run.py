@@ -230,7 +230,7 @@ def test_cli_end_to_end_with_the_method(syn):
                    "--references", "auto", "--mode", "lightweight", "--out", str(out), "--quiet"])
         assert rc == 0
         outs.append(_rows(out))
-    assert outs[0] == outs[1] and [(r[1], r[2]) for r in outs[0]] == [(0, 1), (0, 2), (3, 2)]
+    assert outs[0] == outs[1] and [(r[1], r[2]) for r in outs[0]] == [(0, 1), (0, 2), (2, 1), (3, 2)]
     for r in outs[0]:
         R = np.array(r[4])
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
