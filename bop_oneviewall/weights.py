@@ -36,8 +36,9 @@ OBTAIN_HINT = (
     "The refiner/scorer weights are FoundationPose's public checkpoints (licensed separately, not shipped "
     "here): download the 'weights' folder linked from https://github.com/NVlabs/FoundationPose (README, "
     "'Data prepare'), which holds 2023-10-28-18-33-37/model_best.pth (refiner) and "
-    "2024-01-11-20-02-45/model_best.pth (scorer), and pass its path as --weights-dir / weights_dir "
-    f"(or set {ENV_VAR}); or train your own with 'bop-oneviewall train refine|score'."
+    "2024-01-11-20-02-45/model_best.pth (scorer), and pass its path with 'bop-oneviewall run --weights DIR' "
+    f"or PipelineConfig(weights_dir=DIR) (or set {ENV_VAR}); or train your own with "
+    "'bop-oneviewall train refine|score' (nothing is ever downloaded at run time)."
 )
 
 _NETS = {"refine": RefineNet, "score": ScoreNet}
