@@ -205,7 +205,7 @@ def prepare_mesh(vertices, faces, *, vertex_colors=None, uv=None, texture=None, 
 def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_colors=None, uv=None,
                 texture=None, pixel_offset: float = 0.5, bbox=None, near: float = DEFAULT_NEAR_MM,
                 device=None, dtype: Optional[torch.dtype] = None, return_face_id: bool = False,
-                max_pairs: int = 1 << 21, max_faces_per_chunk: int = 1 << 17) -> RenderOutput:
+                max_pairs: int = 1 << 21, max_faces_per_chunk: int = 1 << 16) -> RenderOutput:
     """Rasterise a triangle mesh under B poses (see the module docstring for all conventions).
 
     Args:
@@ -428,22 +428,34 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
     nV, nF = vT.shape[1], fcsT.shape[1]
     N = Bc * nF
     ox, oy = W // 2, H // 2
-    PcT = torch.matmul(R, vT) + t[:, :, None]  # (Bc,3,V) camera coordinates, mm
-    # per-vertex projection to sample space: pixel (px, py) samples (px - ox, py - oy) exactly
+    # camera coordinates (mm) and projection to sample space (pixel (px, py) samples (px - ox, py - oy)
+    # exactly), with the same elementwise operations for any number of poses, so that a pose renders
+    # bit-identically alone or in a batch
+    kc = np.stack([Kl[:, 0], Kl[:, 1], Kl[:, 2] - (offset + ox), Kl[:, 4], Kl[:, 5] - (offset + oy)], 1)  # float64
     if Bc == 1:
-        xv, yv, zv = PcT[0, 0], PcT[0, 1], PcT[0, 2]
-        fx, sk, cx, _, fy, cy = (float(v) for v in Kl[0, :6])
+        r = [float(c) for c in R.reshape(9).tolist()] if R.device.type == "cpu" else R.reshape(9)
+        tv = [float(c) for c in t.reshape(3).tolist()] if t.device.type == "cpu" else t.reshape(3)
+        vx, vy, vz = vT[0], vT[1], vT[2]
+        xv = r[0] * vx + r[1] * vy + r[2] * vz + tv[0]
+        yv = r[3] * vx + r[4] * vy + r[5] * vz + tv[1]
+        zv = r[6] * vx + r[7] * vy + r[8] * vz + tv[2]
+        fx, sk, cx, fy, cy = (float(c) for c in kc[0])
         izv = torch.reciprocal(zv)
-        u = (fx * xv + sk * yv) * izv + (cx - offset - ox)
-        v = (fy * yv) * izv + (cy - offset - oy)
+        u = (fx * xv + sk * yv) * izv + cx
+        v = (fy * yv) * izv + cy
         fidx = fcsT  # (3,N) flat vertex rows
     else:
-        kt = torch.as_tensor(Kl, dtype=dt, device=dev)[:, :, None]  # (Bc,9,1)
-        X2, Y2, Z2 = PcT[:, 0], PcT[:, 1], PcT[:, 2]
-        izv2 = torch.reciprocal(Z2)
-        u = ((kt[:, 0] * X2 + kt[:, 1] * Y2) * izv2 + (kt[:, 2] - (offset + ox))).reshape(-1)
-        v = ((kt[:, 4] * Y2) * izv2 + (kt[:, 5] - (offset + oy))).reshape(-1)
-        xv, yv, zv, izv = X2.reshape(-1), Y2.reshape(-1), Z2.reshape(-1), izv2.reshape(-1)
+        r = R.reshape(Bc, 9, 1)
+        tv = t.reshape(Bc, 3, 1)
+        vx, vy, vz = vT[0], vT[1], vT[2]
+        xv = r[:, 0] * vx + r[:, 1] * vy + r[:, 2] * vz + tv[:, 0]  # (Bc,V)
+        yv = r[:, 3] * vx + r[:, 4] * vy + r[:, 5] * vz + tv[:, 1]
+        zv = r[:, 6] * vx + r[:, 7] * vy + r[:, 8] * vz + tv[:, 2]
+        kt = torch.as_tensor(kc, dtype=dt, device=dev)[:, :, None]  # (Bc,5,1)
+        izv = torch.reciprocal(zv)
+        u = ((kt[:, 0] * xv + kt[:, 1] * yv) * izv + kt[:, 2]).reshape(-1)
+        v = ((kt[:, 3] * yv) * izv + kt[:, 4]).reshape(-1)
+        xv, yv, zv, izv = xv.reshape(-1), yv.reshape(-1), zv.reshape(-1), izv.reshape(-1)
         fidx = (fcsT[:, None, :] + (torch.arange(Bc, device=dev) * nV)[None, :, None]).reshape(3, N)
     all_front = bool(zv.min() > near)
 
@@ -494,12 +506,12 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
             cidx = cidx.index_select(0, src)
             cb = torch.div(cidx, nF, rounding_mode="floor")
             cf = cidx - cb * nF
-            kc = torch.as_tensor(Kl, dtype=dt, device=dev).index_select(0, cb)
+            kq = torch.as_tensor(kc, dtype=dt, device=dev).index_select(0, cb)
             cX, cY, cIZ = [], [], []
-            for Q in (A, Bv, C):
-                iz = 1.0 / Q[:, 2]
-                cX.append((kc[:, 0] * Q[:, 0] + kc[:, 1] * Q[:, 1]) * iz + kc[:, 2] - (offset + ox))
-                cY.append(kc[:, 4] * Q[:, 1] * iz + kc[:, 5] - (offset + oy))
+            for Q in (A, Bv, C):  # the same formula as for the vertices (shared edges stay exact)
+                iz = torch.reciprocal(Q[:, 2])
+                cX.append((kq[:, 0] * Q[:, 0] + kq[:, 1] * Q[:, 1]) * iz + kq[:, 2])
+                cY.append((kq[:, 3] * Q[:, 1]) * iz + kq[:, 4])
                 cIZ.append(iz)
             cX, cY, cIZ = torch.stack(cX), torch.stack(cY), torch.stack(cIZ)
             clo, chi = (wlo, whi) if wsel is None else wsel(cb)
@@ -516,14 +528,31 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
     if T == 0:
         return
 
-    # integer pixel ranges; zbuffer window = union of the triangle ranges (shared by this chunk's poses)
-    ext = torch.stack([xlo.min(), ylo.min(), xhi.max(), yhi.max()]).tolist()
-    wx0, wy0 = int(ext[0]) + ox, int(ext[1]) + oy
-    ww, wh = int(ext[2]) + ox + 1 - wx0, int(ext[3]) + oy + 1 - wy0
+    # integer pixel ranges; the z-buffer holds one window per pose, the union of its triangle ranges,
+    # stored one after the other: flat index = base + py * stride + px (base, stride per pose)
     nx = (xhi - xlo).to(torch.int64) + 1
     ny = (yhi - ylo).to(torch.int64) + 1
     pxlo = xlo.to(torch.int64) + ox
     pylo = ylo.to(torch.int64) + oy
+    if tb is None:
+        ext = torch.stack([xlo.min(), ylo.min(), xhi.max(), yhi.max()]).tolist()
+        wx0, wy0 = int(ext[0]) + ox, int(ext[1]) + oy
+        ww, wh = int(ext[2]) + ox + 1 - wx0, int(ext[3]) + oy + 1 - wy0
+        zsize = wh * ww
+        stride, pix_base = ww, -(wy0 * ww) - wx0
+    else:
+        big = torch.full((Bc,), 1 << 40, dtype=torch.int64, device=dev)
+        bx0 = big.scatter_reduce(0, tb, pxlo, reduce="amin")
+        by0 = big.scatter_reduce(0, tb, pylo, reduce="amin")
+        bx1 = (-big).scatter_reduce(0, tb, pxlo + nx, reduce="amax")
+        by1 = (-big).scatter_reduce(0, tb, pylo + ny, reduce="amax")
+        bww = (bx1 - bx0).clamp_min(0)
+        bsize = bww * (by1 - by0).clamp_min(0)
+        bend = bsize.cumsum(0)
+        bstart = bend - bsize
+        zsize = int(bend[-1])
+        stride = bww.index_select(0, tb)
+        pix_base = (bstart - by0 * bww - bx0).index_select(0, tb)
 
     # per-triangle table Tf (17,T): rows 0-8 edge functions E_i = a_i x + b_i y + c_i of the edge
     # opposite vertex i (from vertex i+1 to i+2), sign-normalised so that the interior is E > 0;
@@ -550,8 +579,7 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
     # a > 0 or (a == 0 and b > 0)  <=>  2 sign(a) + sign(b) > 0. The sample is inside iff for every
     # edge sign(E) + tie >= 1.
     torch.gt(2 * torch.sign(ea) + torch.sign(eb), 0, out=Tf[14:17])
-    pix_base = (-(wy0 * ww) - wx0) if tb is None else tb * (wh * ww) - (wy0 * ww + wx0)
-    zbuf = torch.full((Bc * wh * ww,), _INT64_MAX, dtype=torch.int64, device=dev)
+    zbuf = torch.full((zsize,), _INT64_MAX, dtype=torch.int64, device=dev)
 
     def splat(c, fid, xs, ys, flat):
         """z-test samples at sample-space (xs, ys) (P,), zbuf index flat (P,), against table columns c (17,P)."""
@@ -564,7 +592,7 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
         zbuf.scatter_reduce_(0, flat, key, reduce="amin", include_self=True)
 
     # pass 1: the first candidate (xlo, ylo) of every triangle, elementwise (most faces have only one)
-    splat(Tf, tf, xlo, ylo, pylo * ww + pxlo + pix_base)
+    splat(Tf, tf, xlo, ylo, pylo * stride + pxlo + pix_base)
     # pass 2: the other candidates of the triangles that have more, enumerated with repeat_interleave
     rest = nx * ny - 1
     multi = _nz(rest > 0)
@@ -572,6 +600,7 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
         rest = rest.index_select(0, multi)
         mx, my, mnx = (a.index_select(0, multi) for a in (pxlo, pylo, nx))
         mbase = None if tb is None else pix_base.index_select(0, multi)
+        mstride = None if tb is None else stride.index_select(0, multi)
         cum = rest.cumsum(0)
         total = int(cum[-1])
         Tm = multi.numel()
@@ -593,7 +622,10 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
             py = my.index_select(0, ti) + dy
             px = mx.index_select(0, ti) + (k - dy * nxi)
             gti = multi.index_select(0, ti)
-            flat = py * ww + px + (pix_base if mbase is None else mbase.index_select(0, ti))
+            if mbase is None:
+                flat = py * stride + px + pix_base
+            else:
+                flat = py * mstride.index_select(0, ti) + px + mbase.index_select(0, ti)
             splat(Tf.index_select(1, gti), tf.index_select(0, gti), (px - ox).to(dt), (py - oy).to(dt), flat)
 
     # winners: exact depth (pixel ray / face plane in camera space) and barycentric colour
@@ -603,15 +635,18 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
     key = zbuf.index_select(0, won)
     f = key & _LOW32
     zk = (key >> 32).to(torch.int32).view(torch.float32).to(dt)
-    if Bc == 1:
+    if tb is None:
         bl = None
-        rem = won
+        ry = torch.div(won, ww, rounding_mode="floor")
+        px = won - ry * ww + wx0
+        py = ry + wy0
     else:
-        bl = torch.div(won, wh * ww, rounding_mode="floor")
-        rem = won - bl * (wh * ww)
-    ry = torch.div(rem, ww, rounding_mode="floor")
-    px = rem - ry * ww + wx0
-    py = ry + wy0
+        bl = torch.searchsorted(bend, won, right=True)
+        sw = bww.index_select(0, bl)
+        rem = won - bstart.index_select(0, bl)
+        ry = torch.div(rem, sw, rounding_mode="floor")
+        px = rem - ry * sw + bx0.index_select(0, bl)
+        py = ry + by0.index_select(0, bl)
     vid = [fcsT[i].index_select(0, f) for i in range(3)]  # (N,) vertex ids
     rows = vid if bl is None else [r + bl * nV for r in vid]
     ax, ay, az = ([a.index_select(0, r) for r in rows] for a in (xv, yv, zv))  # camera, mm

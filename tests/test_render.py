@@ -141,8 +141,10 @@ def test_depth_and_mask_match_raycast(dtype):
             assert err.max() < 1e-6
 
 
-def test_batch_equals_single_calls_and_is_deterministic():
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_batch_equals_single_calls_and_is_deterministic(dtype):
     V, F = make_mesh()
+    V = V.astype(np.float32) if dtype == torch.float32 else V
     R, t = poses(4, seed=1)
     Kb = np.stack([K_SMALL.copy() for _ in range(4)])
     Kb[2, 0, 0] *= 1.3  # per-pose intrinsics
