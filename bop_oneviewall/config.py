@@ -87,18 +87,22 @@ class PipelineConfig:
     # --- training-free internals (mm, px) ---
     #: number of reference points kept (random subsample, seeded) for projection.
     max_reference_points: int = 2500
-    #: side (px) of the square working crop around the detection for ICP / scoring.
+    #: side (px) of the square working crop around the detection (fine ICP, scoring).
     work_size: int = 96
-    #: crop half-size = crop_scale * max(bbox w, h) / 2.
+    #: crop side = crop_scale * max(bbox w, h).
     crop_scale: float = 1.3
-    #: ICP Gauss-Newton steps per outer iteration.
-    icp_iterations: int = 4
-    #: association radius schedule, as fractions of the object size D, first -> last.
-    icp_radius_start: float = 0.25
-    icp_radius_end: float = 0.04
-    #: number of top hypotheses given a final fine polish (0 = none).
-    polish_top_k: int = 8
-    polish_iterations: int = 6
+    #: coarse stage (all hypotheses): crop side px, reference points, Gauss-Newton steps, and the
+    #: trimming radius schedule (fractions of the object size D, first -> last step).
+    coarse_size: int = 48
+    coarse_points: int = 700
+    coarse_steps: int = 5
+    coarse_radius: tuple = (0.4, 0.1)
+    #: hypotheses kept after the coarse stage: max(keep_min, ceil(N * keep_frac)).
+    keep_frac: float = 0.125
+    keep_min: int = 6
+    #: fine stage (kept hypotheses): steps and radius schedule (at work_size, max_reference_points).
+    fine_steps: int = 6
+    fine_radius: tuple = (0.12, 0.03)
     #: inlier threshold of the scorer's depth residual, as a fraction of D (and at least 5 mm).
     score_inlier_frac: float = 0.05
     #: move the initial translation from the visible surface toward the centre by this fraction

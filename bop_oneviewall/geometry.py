@@ -20,6 +20,18 @@ def as_tensor(x, dtype=torch.float32, device=None) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
 
 
+def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a x b over the last axis (..., 3) (componentwise; faster than torch.cross on CPU)."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
+def norm3(x: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm over the last axis of (..., 3) (faster than torch.linalg.norm on CPU)."""
+    return (x * x).sum(-1).sqrt()
+
+
 def skew(w: torch.Tensor) -> torch.Tensor:
     """(..., 3) -> (..., 3, 3) cross-product matrices [w]_x."""
     z = torch.zeros_like(w[..., 0])
@@ -160,11 +172,11 @@ def look_at(eye: torch.Tensor, target: torch.Tensor | None = None, up: torch.Ten
     up = up.expand_as(eye)
     z = target - eye
     z = z / z.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    x = torch.cross(z, -up, dim=-1)  # right = forward x down, with down = -up
+    x = torch.cross(z, up, dim=-1)  # right = forward x up
     bad = x.norm(dim=-1) < 1e-6
     if bool(bad.any()):
         alt = torch.tensor([0.0, 1.0, 0.0], dtype=eye.dtype, device=eye.device).expand_as(eye)
-        x = torch.where(bad[:, None], torch.cross(z, -alt, dim=-1), x)
+        x = torch.where(bad[:, None], torch.cross(z, alt, dim=-1), x)
     x = x / x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     y = torch.cross(z, x, dim=-1)
     return torch.stack([x, y, z], -1)

@@ -94,6 +94,24 @@ class OneViewAll:
         t = c[None] - (R @ ctx.reference.center_obj.to(R.dtype))
         return R, t
 
+    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor):
+        """Refine all hypotheses. A staged refiner (``refiner.staged``, the ICP) runs its coarse
+        stage on all N, the scorer keeps max(keep_min, ceil(keep_frac N)), and the fine stage
+        refines those; any other refiner refines all N in one call."""
+        cfg = self.config
+        if not getattr(self.refiner, "staged", False):
+            return self.refiner.refine(ctx, R, t)
+        R, t = self.refiner.refine(ctx, R, t, stage="coarse")
+        n_keep = max(cfg.keep_min, int(np.ceil(cfg.keep_frac * R.shape[0])))
+        if n_keep < R.shape[0]:
+            try:
+                s = self.scorer.score(ctx, R, t, size=cfg.coarse_size, n_points=cfg.coarse_points)
+            except TypeError:  # a scorer without resolution options
+                s = self.scorer.score(ctx, R, t)
+            keep = torch.topk(s, n_keep).indices.sort().values
+            R, t = R[keep], t[keep]
+        return self.refiner.refine(ctx, R, t, stage="fine")
+
     @torch.no_grad()
     def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None, keep_all: bool = False) -> PoseEstimate:
         """Pose of the reference's object in a query frame.
@@ -106,10 +124,11 @@ class OneViewAll:
         t0 = time.perf_counter()
         ctx = self.context(reference, rgb, depth_mm, K, mask, bbox)
         R, t = self.initial_poses(ctx)
+        n_hyp = int(R.shape[0])
         _sync(dev)
         t1 = time.perf_counter()
         if self.config.iterations > 0:
-            R, t = self.refiner.refine(ctx, R, t)
+            R, t = self.refine(ctx, R, t)
         _sync(dev)
         t2 = time.perf_counter()
         s = self.scorer.score(ctx, R, t)
@@ -119,7 +138,7 @@ class OneViewAll:
         est = PoseEstimate(
             R=R[best].double().cpu().numpy(), t=t[best].double().cpu().numpy(), score=float(s[best]),
             timings={"projection": t1 - t0, "refinement": t2 - t1, "scoring": t3 - t2},
-            n_hypotheses=int(R.shape[0]),
+            n_hypotheses=n_hyp,
         )
         if keep_all:
             est.R_all, est.t_all, est.scores_all = R.cpu().numpy(), t.cpu().numpy(), s.cpu().numpy()
@@ -141,7 +160,12 @@ class OneViewAll:
         ctx = self.context(reference, rgb, depth, K_t, mask)
         _sync(dev)
         t1 = time.perf_counter()
-        R, t = self.refiner.refine(ctx, Rp, tp) if self.config.iterations > 0 else (Rp, tp)
+        if self.config.iterations <= 0:
+            R, t = Rp, tp
+        elif getattr(self.refiner, "staged", False):
+            R, t = self.refiner.refine(ctx, Rp, tp, stage="fine")
+        else:
+            R, t = self.refiner.refine(ctx, Rp, tp)
         _sync(dev)
         t2 = time.perf_counter()
         s = self.scorer.score(ctx, R, t)

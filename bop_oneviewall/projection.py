@@ -77,47 +77,66 @@ class SplatOutput:
         return iter((self.xyz, self.rgb, self.valid))
 
 
-def _kernel(device, dtype):
-    k = torch.tensor(SPLAT_KERNEL_MM, dtype=dtype, device=device)  # [dv+1, du+1]
-    dv, du = torch.meshgrid(torch.arange(-1, 2, device=device), torch.arange(-1, 2, device=device), indexing="ij")
-    return du.reshape(-1), dv.reshape(-1), k.reshape(-1)
+#: packed splat key: quantised energy (1/256 mm) in the high bits, point index in the low 24 bits
+_Q = 256.0
+_IDX_BITS = 24
+_IDX_MASK = (1 << _IDX_BITS) - 1
+_EMPTY = 1 << 62
+_VALID_BELOW = 1 << 61
 
 
-def _candidates(points_cam, K, height, width, kernel_lambda=SPLAT_LAMBDA, near_mm=1.0):
-    """Splat candidates of (N, P, 3) points: flat pixel index in (N*H*W), energy E = z + lambda*K
-    and flat point index (n*P + i), for the in-image 3x3 neighbours of every point with z > near."""
+def _kernel_taps():
+    """The 9 (du, dv, K mm) taps of the splat kernel."""
+    return [(du, dv, SPLAT_KERNEL_MM[dv + 1][du + 1]) for dv in (-1, 0, 1) for du in (-1, 0, 1)]
+
+
+def _packed_zbuffer(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int,
+                    kernel_lambda: float = SPLAT_LAMBDA, near_mm: float = 1.0) -> torch.Tensor:
+    """Per-pixel minimal packed key (N, H, W) int64 (``_EMPTY`` where no point): key =
+    round(E * 256) << 24 | point index, E = z + lambda * K(du, dv).
+
+    A point landing (rounded) on pixel c competes for the pixels c + (du, dv) with energy
+    z + lambda K(du, dv); so pixel p's minimum is min over the 9 taps of (zbuf1[p - (du, dv)] +
+    lambda K(du, dv)), where zbuf1 is the ordinary 1-pixel z-buffer of packed keys (one
+    scatter_reduce amin over all N*P points, flattened to N*H*W) -- identical winners, 9x less
+    scattering."""
     if points_cam.dim() != 3 or points_cam.shape[-1] != 3:
         raise ValueError(f"points_cam must be (N, P, 3), got {tuple(points_cam.shape)}")
     N, P, _ = points_cam.shape
+    if P > _IDX_MASK:
+        raise ValueError(f"splat: at most {_IDX_MASK} points per hypothesis, got {P}")
     device, dtype = points_cam.device, points_cam.dtype
     K = as_tensor(K, dtype=dtype, device=device)
     uv = project(points_cam, K)  # (N,P,2)
     z = points_cam[..., 2]
-    u0 = torch.round(uv[..., 0])
-    v0 = torch.round(uv[..., 1])
-    ok = (z > near_mm) & torch.isfinite(u0) & torch.isfinite(v0)
-    # clamp far-away coordinates so that integer conversion is safe; they fail the bounds test
-    u0 = torch.where(ok, u0, torch.full_like(u0, -10)).clamp(-10, width + 10).long()
-    v0 = torch.where(ok, v0, torch.full_like(v0, -10)).clamp(-10, height + 10).long()
-    du, dv, kv = _kernel(device, dtype)  # (9,)
-    uu = u0[..., None] + du  # (N,P,9)
-    vv = v0[..., None] + dv
-    inside = ok[..., None] & (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
-    energy = z[..., None] + kernel_lambda * kv  # (N,P,9)
-    n_idx = torch.arange(N, device=device)[:, None, None]
-    flat = (n_idx * height + vv) * width + uu  # (N,P,9)
-    cand = (n_idx * P + torch.arange(P, device=device)[None, :, None]).expand(N, P, 9)
-    return flat[inside], energy[inside], cand[inside]
+    u0 = torch.round(uv[..., 0]).nan_to_num(-10).clamp(-10, width + 10).long()
+    v0 = torch.round(uv[..., 1]).nan_to_num(-10).clamp(-10, height + 10).long()
+    # a point may still reach the image if its centre pixel is one outside: keep a 1-px margin
+    Hp, Wp = height + 2, width + 2
+    ok = (z > near_mm) & (u0 >= -1) & (u0 <= width) & (v0 >= -1) & (v0 <= height)
+    total = N * Hp * Wp
+    pix = (torch.arange(N, device=device)[:, None] * Hp + (v0 + 1)) * Wp + (u0 + 1)
+    pix = torch.where(ok, pix, torch.full_like(pix, total))
+    zq = torch.round(z.double() * _Q).clamp(0, (1 << 36)).long()
+    key = (zq << _IDX_BITS) | torch.arange(P, device=device)[None, :]
+    buf = torch.full((total + 1,), _EMPTY, dtype=torch.long, device=device)
+    buf = buf.scatter_reduce(0, pix.reshape(-1), key.reshape(-1), reduce="amin", include_self=True)
+    buf = buf[:-1].reshape(N, Hp, Wp)  # padded 1-px z-buffer: buf[:, c_v + 1, c_u + 1]
+    best = torch.full((N, height, width), _EMPTY, dtype=torch.long, device=device)
+    for du, dv, k in _kernel_taps():  # 9 fixed taps (not a loop over points or hypotheses)
+        src = buf[:, 1 - dv: 1 - dv + height, 1 - du: 1 - du + width]
+        add = int(round(kernel_lambda * k * _Q)) << _IDX_BITS
+        best = torch.minimum(best, src + add)  # _EMPTY + add stays above every real key
+    return best
 
 
 def zbuffer(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int,
             kernel_lambda: float = SPLAT_LAMBDA) -> torch.Tensor:
-    """Minimal splat energy per pixel (N, H, W) (mm; inf where empty): the z-buffer of
-    :func:`splat` without the winner retrieval."""
-    N = points_cam.shape[0]
-    flat, energy, _ = _candidates(points_cam, K, height, width, kernel_lambda)
-    emin = torch.full((N * height * width,), float("inf"), dtype=points_cam.dtype, device=points_cam.device)
-    return emin.scatter_reduce(0, flat, energy, reduce="amin", include_self=True).reshape(N, height, width)
+    """Minimal splat energy per pixel (N, H, W) in mm (inf where empty), the z-buffer of
+    :func:`splat` without retrieving the winners."""
+    best = _packed_zbuffer(points_cam, K, height, width, kernel_lambda)
+    e = (best >> _IDX_BITS).to(points_cam.dtype) / _Q
+    return torch.where(best < _VALID_BELOW, e, torch.full_like(e, float("inf")))
 
 
 def splat(
@@ -137,33 +156,26 @@ def splat(
     Each point with z > near_mm projects to (u, v), rounded to the pixel (u0, v0) (pixel centres
     at integers), and competes for the 9 pixels (u0+du, v0+dv) with energy
     E = z + lambda * K[dv][du] (K in mm: 0 centre, 1 edge, 2 corner neighbours). Per pixel the
-    point of minimal E wins (ties: the lower point index); its camera XYZ and colour are written.
-    Implementation: two scatter_reduce(amin) passes over the flattened (N*H*W) buffer.
+    point of minimal E wins (E compared at 1/256 mm; ties: the lower point index); its camera
+    XYZ and colour are written (index-map retrieval).
+    Implementation: scatter_reduce(amin) of a packed (energy, index) key over the flattened
+    (N*H*W) buffer, then a 9-tap min (see :func:`_packed_zbuffer`).
     """
     N, P, _ = points_cam.shape
     device, dtype = points_cam.device, points_cam.dtype
-    flat, energy, cand = _candidates(points_cam, K, height, width, kernel_lambda, near_mm)
-    total = N * height * width
-    emin = torch.full((total,), float("inf"), dtype=dtype, device=device)
-    emin = emin.scatter_reduce(0, flat, energy, reduce="amin", include_self=True)
-    win = energy <= emin[flat]  # candidates achieving the minimum
-    big = N * P
-    best = torch.full((total,), big, dtype=torch.long, device=device)
-    best = best.scatter_reduce(0, flat[win], cand[win], reduce="amin", include_self=True)
-    valid = best < big
-    best_c = torch.where(valid, best, torch.zeros_like(best))
-    pts_flat = points_cam.reshape(N * P, 3)
-    xyz = torch.where(valid[:, None], pts_flat[best_c], torch.zeros((), dtype=dtype, device=device))
+    best = _packed_zbuffer(points_cam, K, height, width, kernel_lambda, near_mm).reshape(-1)
+    valid = best < _VALID_BELOW
+    idx = torch.where(valid, best & _IDX_MASK, torch.zeros_like(best))  # point index in P
+    flat_idx = torch.arange(N, device=device).repeat_interleave(height * width) * P + idx
+    xyz = torch.where(valid[:, None], points_cam.reshape(N * P, 3)[flat_idx], torch.zeros((), dtype=dtype, device=device))
     if colors is None:
         rgb = torch.zeros_like(xyz)
     else:
-        colors = as_tensor(colors, device=device)
-        if colors.dim() == 2:  # shared by all hypotheses
-            col = colors[best_c % P]
-        else:
-            col = colors.reshape(N * P, -1)[best_c]
+        cdt = colors.dtype if isinstance(colors, torch.Tensor) and colors.is_floating_point() else torch.float32
+        colors = as_tensor(colors, dtype=cdt, device=device)
+        col = colors[idx] if colors.dim() == 2 else colors.reshape(N * P, -1)[flat_idx]
         rgb = torch.where(valid[:, None], col, torch.zeros((), dtype=col.dtype, device=device))
-    index = torch.where(valid, best_c % P, torch.full_like(best_c, -1))
+    index = torch.where(valid, idx, torch.full_like(idx, -1))
     return SplatOutput(
         xyz=xyz.reshape(N, height, width, 3),
         rgb=rgb.reshape(N, height, width, -1),
@@ -180,15 +192,19 @@ def project_reference(points_obj, colors, R, t, K, height, width) -> SplatOutput
 
 def self_check_distortions(points_obj, colors, R_ref, t_ref, K_ref, depth_ref_mm, valid_ref, size_mm):
     """Symmetry self-check. For each candidate plane (x, y, z) and "none": fuse, self-project at
-    the reference pose P_r with the reference K, and measure the mean absolute depth discrepancy
-    (mm) against the reference depth over the valid reference pixels, normalised by the object
-    size D (mm). All four candidates are splatted in one batched call.
+    the reference pose P_r with the reference K, and compare with the reference depth. All four
+    candidates are splatted in one batched call.
 
-    points_obj (P,3) mm, colors (P,3), R_ref (3,3), t_ref (3,) mm, K_ref (3,3),
-    depth_ref_mm (H,W), valid_ref (H,W) bool, size_mm float. Returns {plane: distortion}.
+    Distortion = mean over the pixels valid in the reference or in the projection of
+    |z_proj - z_ref| / D where both are valid, and 0.5 (one radius) where only one is: a
+    mirrored point that lands in front of the observed surface, or outside the observed
+    silhouette (impossible for a truly symmetric object, whose mirror image is itself), costs.
+
+    points_obj (P,3) mm, colors (P,3) (unused, kept for the signature), R_ref (3,3), t_ref (3,)
+    mm, K_ref (3,3), depth_ref_mm (H,W), valid_ref (H,W) bool, size_mm float.
+    Returns {plane: distortion} for "x", "y", "z", "none".
     """
     H, W = depth_ref_mm.shape
-    P = points_obj.shape[0]
     # one batch of 4 "hypotheses", each with its own point set (originals + mirror, or
     # originals twice for "none" so that every batch row has 2P points)
     sets = [torch.cat([points_obj, mirror_points(points_obj, p)], 0) for p in MIRROR_PLANES]
@@ -197,11 +213,9 @@ def self_check_distortions(points_obj, colors, R_ref, t_ref, K_ref, depth_ref_mm
     cam = torch.einsum("ij,npj->npi", R_ref, pts) + t_ref
     out = splat(cam, None, K_ref, H, W)
     zproj = out.xyz[..., 2]
-    m = valid_ref[None] & out.valid
-    diff = (zproj - depth_ref_mm[None]).abs()
-    # pixels of the reference that received no point count as a full-size miss
-    miss = valid_ref[None] & ~out.valid
-    err = (diff * m).sum((1, 2)) + miss.sum((1, 2)) * size_mm
-    err = err / valid_ref.sum().clamp_min(1) / size_mm
+    both = valid_ref[None] & out.valid
+    one = valid_ref[None] ^ out.valid
+    err = ((zproj - depth_ref_mm[None]).abs() / size_mm * both).sum((1, 2)) + 0.5 * one.sum((1, 2))
+    err = err / (valid_ref[None] | out.valid).sum((1, 2)).clamp_min(1)
     names = list(MIRROR_PLANES) + ["none"]
     return {n: float(e) for n, e in zip(names, err)}

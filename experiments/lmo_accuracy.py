@@ -65,6 +65,7 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], help="config override key=value")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--diag", action="store_true", help="oracle best-of-N and scores at GT")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     over = {}
@@ -106,7 +107,7 @@ def main(argv=None):
                 models[o] = ds.model(o).vertices
                 models[o] = models[o][np.random.default_rng(0).choice(len(models[o]), min(2000, len(models[o])), replace=False)]
             try:
-                est = method.estimate(refs[o], rgb, depth, K, mask)
+                est = method.estimate(refs[o], rgb, depth, K, mask, keep_all=args.diag)
             except BopInputError as e:
                 rows.append(dict(im=im, obj=o, miss=True, why=str(e)))
                 continue
@@ -115,16 +116,32 @@ def main(argv=None):
             e_add = add_err(est.R, est.t, gt.R, gt.t, models[o], sym)
             r = dict(im=im, obj=o, add=e_add, ok=e_add < 0.1 * diam, re=rot_err(est.R, gt.R),
                      te=float(np.linalg.norm(est.t - gt.t)), time=est.time, score=est.score)
+            if args.diag:
+                errs = [add_err(Ra, ta, gt.R, gt.t, models[o], sym) for Ra, ta in zip(est.R_all, est.t_all)]
+                r["oracle_ok"] = min(errs) < 0.1 * diam
+                ctx = method.context(refs[o], rgb, depth, K, mask)
+                Rg = torch.as_tensor(gt.R, dtype=torch.float32)[None]
+                tg_ = torch.as_tensor(gt.t, dtype=torch.float32)[None]
+                Rr, tr = method.refiner.refine(ctx, Rg, tg_)
+                r["gt_score"] = float(method.scorer.score(ctx, Rg, tg_)[0])
+                r["gtref_score"] = float(method.scorer.score(ctx, Rr, tr)[0])
+                r["gtref_ok"] = add_err(Rr[0].double().numpy(), tr[0].double().numpy(), gt.R, gt.t, models[o], sym) < 0.1 * diam
             rows.append(r)
             csv_rows.append((2, im, o, est.score, est.R, est.t, est.time))
             if args.verbose:
-                print(f"im {im:4d} obj {o:2d} add {e_add:7.1f} ({'ok' if r['ok'] else '--'}) re {r['re']:6.1f} te {r['te']:6.1f} t {est.time:.2f}s", flush=True)
+                extra = ""
+                if args.diag:
+                    extra = f" | oracle {'ok' if r['oracle_ok'] else '--'} score {est.score:.3f} gt {r['gt_score']:.3f} gtref {r['gtref_score']:.3f} ({'ok' if r['gtref_ok'] else '--'})"
+                print(f"im {im:4d} obj {o:2d} add {e_add:7.1f} ({'ok' if r['ok'] else '--'}) re {r['re']:6.1f} te {r['te']:6.1f} t {est.time:.2f}s" + extra, flush=True)
     done = [r for r in rows if not r.get("miss")]
     print(f"config: {cfg}")
     print(f"targets {len(rows)} run {len(done)}; ADD(-S)<0.1d recall (of run) {np.mean([r['ok'] for r in done]):.3f}; "
           f"of all targets {sum(r['ok'] for r in done) / max(len(rows), 1):.3f}")
     print(f"median re {np.median([r['re'] for r in done]):.1f} deg, median te {np.median([r['te'] for r in done]):.1f} mm, "
           f"mean time {np.mean([r['time'] for r in done]):.3f} s")
+    if args.diag:
+        print(f"oracle best-of-N recall {np.mean([r['oracle_ok'] for r in done]):.3f}; GT refined stays ok {np.mean([r['gtref_ok'] for r in done]):.3f}; "
+              f"chosen score >= GT-refined score in {np.mean([r['score'] >= r['gtref_score'] - 1e-6 for r in done]):.3f}")
     for o in sorted({r['obj'] for r in done}):
         rr = [r for r in done if r['obj'] == o]
         print(f"  obj {o:2d}: n {len(rr):3d} recall {np.mean([r['ok'] for r in rr]):.2f} med re {np.median([r['re'] for r in rr]):6.1f} med te {np.median([r['te'] for r in rr]):6.1f}")

@@ -17,6 +17,25 @@ from ..projection import SplatOutput, splat, transform_points
 
 
 @dataclass
+class CropView:
+    """The query in a square window resampled to size x size (nearest neighbour): K (3, 3),
+    depth_mm (s, s), xyz (s, s, 3) mm, mask (s, s) bool, normals (s, s, 3) (0 = unknown),
+    rgb (s, s, 3) float [0, 1]."""
+
+    size: int
+    K: torch.Tensor
+    depth_mm: torch.Tensor
+    xyz: torch.Tensor
+    mask: torch.Tensor
+    normals: torch.Tensor
+    rgb: torch.Tensor
+
+    @property
+    def hw(self) -> tuple[int, int]:
+        return (self.size, self.size)
+
+
+@dataclass
 class QueryContext:
     """Everything about one (reference, query detection) pair, on one device.
 
@@ -58,6 +77,37 @@ class QueryContext:
     config: Any = None
     generator: Optional[torch.Generator] = None
     extras: dict = field(default_factory=dict)
+
+    def view(self, size: int | None = None) -> CropView:
+        """The working window resampled to size x size (default: the context's crop), cached."""
+        size = int(size or self.crop_depth_mm.shape[0])
+        key = ("view", size)
+        if key not in self.extras:
+            if size == self.crop_depth_mm.shape[0]:
+                v = CropView(size, self.crop_K, self.crop_depth_mm, self.crop_xyz, self.crop_mask,
+                             self.crop_normals, self.crop_rgb)
+            else:
+                x0, y0, side = self.crop_box
+                sc = size / side
+                full_n = self.extras["full_normals"]
+                v = CropView(size, crop_intrinsics(self.K, x0, y0, sc, sc), sample_crop(self.depth_mm, x0, y0, sc, size),
+                             sample_crop(self.xyz, x0, y0, sc, size), sample_crop(self.mask, x0, y0, sc, size),
+                             sample_crop(full_n, x0, y0, sc, size), sample_crop(self.rgb, x0, y0, sc, size).float() / 255.0)
+            self.extras[key] = v
+        return self.extras[key]
+
+    def subset(self, n: int | None):
+        """A seeded random subset of at most n fused reference points (the same for every call
+        with this n): (points_obj (n, 3) mm, colors (n, 3), is_mirrored (n,))."""
+        P = self.points_obj.shape[0]
+        if n is None or n >= P:
+            return self.points_obj, self.colors, self.is_mirrored
+        key = ("subset", int(n))
+        if key not in self.extras:
+            g = torch.Generator().manual_seed(int(getattr(self.config, "seed", 0)) + 7919 * int(n))
+            sel = torch.randperm(P, generator=g)[:n].sort().values.to(self.points_obj.device)
+            self.extras[key] = (self.points_obj[sel], self.colors[sel], self.is_mirrored[sel])
+        return self.extras[key]
 
     @property
     def device(self) -> torch.device:
@@ -153,12 +203,14 @@ def build_context(reference, rgb, depth_mm, K, mask, bbox=None, config=None, dev
     if ix1 > ix0 and iy1 > iy0:
         nrm[iy0:iy1, ix0:ix1] = normals_from_xyz(xyz[iy0:iy1, ix0:ix1])
     c_nrm = sample_crop(nrm, x0, y0, scale, size)
-    return QueryContext(
+    ctx = QueryContext(
         reference=ref, rgb=rgb_t, depth_mm=depth, xyz=xyz, K=K_t, mask=m, bbox=bbox,
         points_obj=pts, colors=col, is_mirrored=mir, size_mm=float(ref.size_mm),
         crop_box=(x0, y0, side), crop_scale=scale, crop_K=crop_K, crop_depth_mm=c_depth,
         crop_xyz=c_xyz, crop_mask=c_mask, crop_rgb=c_rgb, crop_normals=c_nrm, config=config, generator=gen,
     )
+    ctx.extras["full_normals"] = nrm
+    return ctx
 
 
 @runtime_checkable

@@ -1,17 +1,19 @@
 """Training-free refinement: batched coarse-to-fine projective ICP.
 
 For all N hypotheses at once, each Gauss-Newton step
-  1. transforms the (fused) reference points by the current poses and z-buffers them into the
-     working crop (3x3 weighted splat energies); a point is *visible* when it lies within
-     ``visibility_mm`` of the z-buffer at its pixel;
+  1. transforms the (fused, subsampled) reference points by the current poses and z-buffers
+     them into a crop of the query (3x3 weighted splat energies); a point is *visible* when it
+     lies within ``visibility`` of the z-buffer at its pixel;
   2. associates every visible point with the query point at its pixel (projective data
      association), keeping only query pixels with depth inside the (dilated) detection mask and
-     pairs closer than the current trimming radius (which shrinks geometrically from
-     ``icp_radius_start * D`` to ``icp_radius_end * D`` over the steps);
+     pairs closer than the current trimming radius (which shrinks geometrically over the steps);
   3. solves one damped 6x6 Gauss-Newton system per hypothesis for a rigid update about the
      object's current centre: point-to-plane rows (query normals) plus down-weighted
      point-to-point rows (robust at large misalignment), Tukey weights at the trimming radius;
   4. applies the update (rotation step clamped to ``max_step_deg``, translation to 0.3 D).
+
+Two stages (see :class:`ICPRefiner.refine`): *coarse* (small crop, few points, wide radius) for
+all hypotheses, *fine* (working crop, all points, narrow radius) for the ones kept.
 
 Units: mm; poses object-to-camera; R (N, 3, 3), t (N, 3).
 """
@@ -21,9 +23,9 @@ import math
 
 import torch
 
-from ..geometry import project, skew, so3_exp
+from ..geometry import cross, norm3, project, skew, so3_exp
 from ..projection import transform_points, zbuffer
-from .base import QueryContext
+from .base import CropView, QueryContext
 
 
 def dilate(mask: torch.Tensor, radius: int) -> torch.Tensor:
@@ -35,8 +37,9 @@ def dilate(mask: torch.Tensor, radius: int) -> torch.Tensor:
 
 
 class ICPRefiner:
-    """Batched projective ICP (see the module docstring). ``config``: a PipelineConfig;
-    ``steps`` = config.iterations * config.icp_iterations Gauss-Newton steps."""
+    """Batched projective ICP (see the module docstring) configured by a PipelineConfig."""
+
+    staged = True  # the pipeline may prune hypotheses between the coarse and the fine stage
 
     def __init__(self, config, point_to_point_weight: float = 0.2, visibility_frac: float = 0.03,
                  max_step_deg: float = 15.0, mask_dilation_px: int = 2):
@@ -46,89 +49,94 @@ class ICPRefiner:
         self.max_step_deg = max_step_deg
         self.mask_dilation_px = mask_dilation_px
 
-    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, steps: int | None = None,
-               radius_start: float | None = None, radius_end: float | None = None):
+    # -- the Refiner protocol -------------------------------------------------------------
+    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, stage: str = "full"):
+        """Refine N poses. ``stage``: "coarse", "fine", or "full" (coarse then fine)."""
         cfg = self.config
-        steps = cfg.iterations * cfg.icp_iterations if steps is None else steps
-        D = ctx.size_mm
-        r0 = (cfg.icp_radius_start if radius_start is None else radius_start) * D
-        r1 = (cfg.icp_radius_end if radius_end is None else radius_end) * D
-        R, t = R.clone(), t.clone()
-        for k in range(steps):
-            radius = r0 * (r1 / r0) ** (k / max(steps - 1, 1))
-            R, t = self.step(ctx, R, t, radius)
+        if stage in ("coarse", "full"):
+            R, t = self.run(ctx, R, t, cfg.coarse_steps, *cfg.coarse_radius, size=cfg.coarse_size,
+                            n_points=cfg.coarse_points)
+        if stage in ("fine", "full"):
+            R, t = self.run(ctx, R, t, cfg.fine_steps, *cfg.fine_radius, size=None, n_points=None)
         return R, t
 
-    def associate(self, ctx: QueryContext, R, t, radius_mm: float):
-        """Pairs of the current poses: returns (cam (N,P,3) mm, q (N,P,3) mm, nq (N,P,3),
-        weight (N,P) Tukey weight, 0 = no pair)."""
-        pts = ctx.points_obj
-        K = ctx.crop_K
-        h, w = ctx.crop_hw
+    def run(self, ctx: QueryContext, R, t, steps: int, radius_start: float, radius_end: float,
+            size: int | None = None, n_points: int | None = None):
+        """``steps`` Gauss-Newton steps, trimming radius from radius_start * D to radius_end * D
+        (geometric), in the crop view of side ``size`` px with ``n_points`` reference points."""
+        view = ctx.view(size)
+        pts = ctx.subset(n_points)[0]
+        D = ctx.size_mm
+        r0, r1 = radius_start * D, radius_end * D
+        region = dilate(view.mask, self.mask_dilation_px) & (view.depth_mm > 0)
+        for k in range(steps):
+            radius = r0 * (r1 / r0) ** (k / max(steps - 1, 1))
+            R, t = self.step(ctx, view, region, pts, R, t, radius)
+        return R, t
+
+    def associate(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float):
+        """Pairs at the current poses: (cam (N,P,3) mm, q (N,P,3) mm, nq (N,P,3), weight (N,P),
+        Tukey weight, 0 = no pair)."""
+        h, w = view.hw
         cam = transform_points(pts, R, t)  # (N,P,3)
-        zb = zbuffer(cam, K, h, w)  # (N,h,w)
-        uv = project(cam, K)
-        u = torch.round(uv[..., 0]).clamp(-1, w).long()
-        v = torch.round(uv[..., 1]).clamp(-1, h).long()
+        zb = zbuffer(cam, view.K, h, w)  # (N,h,w)
+        uv = project(cam, view.K)
+        u = torch.round(uv[..., 0]).nan_to_num(-1).clamp(-1, w).long()
+        v = torch.round(uv[..., 1]).nan_to_num(-1).clamp(-1, h).long()
         inb = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (cam[..., 2] > 1)
-        uc, vc = u.clamp(0, w - 1), v.clamp(0, h - 1)
-        pix = vc * w + uc  # (N,P)
+        pix = v.clamp(0, h - 1) * w + u.clamp(0, w - 1)  # (N,P)
         N = cam.shape[0]
         zpix = torch.gather(zb.reshape(N, -1), 1, pix)
         vis = inb & (cam[..., 2] <= zpix + max(3.0, self.visibility_frac * ctx.size_mm))
-        region = dilate(ctx.crop_mask, self.mask_dilation_px) & (ctx.crop_depth_mm > 0)
-        q = ctx.crop_xyz.reshape(-1, 3)[pix]  # (N,P,3)
-        nq = ctx.crop_normals.reshape(-1, 3)[pix] if ctx.crop_normals is not None else torch.zeros_like(q)
+        q = view.xyz.reshape(-1, 3)[pix]  # (N,P,3)
+        nq = view.normals.reshape(-1, 3)[pix]
         ok = vis & region.reshape(-1)[pix]
-        dist = (cam - q).norm(dim=-1)
+        dist = norm3(cam - q)
         ok = ok & (dist < radius_mm)
         wt = torch.where(ok, (1 - (dist / radius_mm) ** 2) ** 2, torch.zeros_like(dist))
         return cam, q, nq, wt
 
-    def step(self, ctx: QueryContext, R, t, radius_mm: float):
-        cam, q, nq, wt = self.associate(ctx, R, t, radius_mm)
+    def step(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float):
+        cam, q, nq, wt = self.associate(ctx, view, region, pts, R, t, radius_mm)
         c = (R @ ctx.reference.center_obj.to(R.dtype)) + t  # (N,3) current object centre
         d = cam - c[:, None]  # (N,P,3)
         diff = cam - q
         # point-to-plane: r = n.(p - q); J = [d x n, n]
-        has_n = (nq.abs().sum(-1) > 0).to(wt.dtype)
-        w_pl = wt * has_n
-        Jpl = torch.cat([torch.cross(d, nq, dim=-1), nq], -1)  # (N,P,6)
+        w_pl = wt * (nq.abs().sum(-1) > 0).to(wt.dtype)
+        Jpl = torch.cat([cross(d, nq), nq], -1)  # (N,P,6)
         rpl = (nq * diff).sum(-1)
-        A = torch.einsum("np,npi,npj->nij", w_pl, Jpl, Jpl)
-        b = torch.einsum("np,npi,np->ni", w_pl, Jpl, rpl)
-        # point-to-point: r = p - q; J = [-[d]_x, I]
+        WJ = Jpl * w_pl[..., None]
+        A = WJ.transpose(1, 2) @ Jpl  # (N,6,6)
+        b = (WJ * rpl[..., None]).sum(1)  # (N,6)
         if self.pt2pt > 0:
-            w_pt = self.pt2pt * wt
-            S = skew(d)  # (N,P,3,3)
-            # J^T J = [[S^T S, -S^T], [-S, I]]; J^T r = [-S^T r, r]
-            StS = torch.einsum("np,npki,npkj->nij", w_pt, S, S)
-            Ssum = torch.einsum("np,npij->nij", w_pt, S)
-            wsum = w_pt.sum(1)
+            # point-to-point: r = p - q; J = [-[d]_x, I]:
+            # J^T J = [[|d|^2 I - d d^T, [d]_x], [-[d]_x, I]],  J^T r = [d x r, r]
+            wp = self.pt2pt * wt
+            wd = d * wp[..., None]
+            sw = wp.sum(1)  # (N,)
+            swd = wd.sum(1)  # (N,3)
+            dd = wd.transpose(1, 2) @ d  # (N,3,3) sum w d d^T
             eye = torch.eye(3, dtype=R.dtype, device=R.device)
-            A_pt = torch.cat(
-                [torch.cat([StS, -Ssum.transpose(1, 2)], 2), torch.cat([-Ssum, wsum[:, None, None] * eye], 2)], 1
-            )
-            b_pt = torch.cat(
-                [-torch.einsum("np,npki,npk->ni", w_pt, S, diff), torch.einsum("np,npk->nk", w_pt, diff)], 1
-            )
+            tr = torch.diagonal(dd, dim1=1, dim2=2).sum(-1)
+            Sx = skew(swd)
+            A_pt = torch.cat([torch.cat([tr[:, None, None] * eye - dd, Sx], 2),
+                              torch.cat([-Sx, sw[:, None, None] * eye], 2)], 1)
+            b_pt = torch.cat([cross(wd, diff).sum(1), (diff * wp[..., None]).sum(1)], 1)
             A = A + A_pt
             b = b + b_pt
         n_pairs = (wt > 0).sum(1)
-        # Levenberg damping relative to the system's scale (rotation block in mm^2)
-        tr = torch.diagonal(A, dim1=1, dim2=2).sum(-1).clamp_min(1e-9)
-        lam = 1e-3 * tr / 6 + 1e-6
+        # Levenberg damping relative to the system's scale
+        trA = torch.diagonal(A, dim1=1, dim2=2).sum(-1).clamp_min(1e-9)
+        lam = 1e-3 * trA / 6 + 1e-6
         A = A + lam[:, None, None] * torch.eye(6, dtype=A.dtype, device=A.device)
         x = -torch.linalg.solve(A, b[..., None])[..., 0]
         good = (n_pairs >= 12) & torch.isfinite(x).all(-1)
         x = torch.where(good[:, None], x, torch.zeros_like(x))
         wv, tv = x[:, :3], x[:, 3:]
         ang = wv.norm(dim=-1, keepdim=True)
-        max_a = math.radians(self.max_step_deg)
-        wv = wv * torch.clamp(max_a / ang.clamp_min(1e-12), max=1.0)
+        wv = wv * torch.clamp(math.radians(self.max_step_deg) / ang.clamp_min(1e-12), max=1.0)
         tn = tv.norm(dim=-1, keepdim=True)
-        max_t = 0.3 * ctx.size_mm
-        tv = tv * torch.clamp(max_t / tn.clamp_min(1e-12), max=1.0)
+        tv = tv * torch.clamp(0.3 * ctx.size_mm / tn.clamp_min(1e-12), max=1.0)
         dR = so3_exp(wv)
         R_new = dR @ R
         t_new = (dR @ (t - c)[..., None])[..., 0] + c + tv

@@ -32,17 +32,20 @@ class GeometricScorer:
         self.min_inlier_mm = min_inlier_mm
         self.mask_dilation_px = mask_dilation_px
 
-    def terms(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor) -> dict:
-        """Per-hypothesis terms {inlier, violation, outside, color, iou} (N,) each."""
-        h, w = ctx.crop_hw
-        cam = transform_points(ctx.points_obj, R, t)
-        cols = ctx.colors
-        out = splat(cam, cols, ctx.crop_K, h, w)
+    def terms(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, size: int | None = None,
+              n_points: int | None = None) -> dict:
+        """Per-hypothesis terms {inlier, violation, outside, color, iou} (N,) each, in the crop
+        view of side ``size`` px with ``n_points`` reference points (default: the working crop,
+        all points)."""
+        view = ctx.view(size)
+        pts, cols, is_mir = ctx.subset(n_points)
+        h, w = view.hw
+        out = splat(transform_points(pts, R, t), cols, view.K, h, w)
         zp = out.xyz[..., 2]
         V = out.valid
-        zq = ctx.crop_depth_mm
+        zq = view.depth_mm
         Q = zq > 0
-        M = ctx.crop_mask
+        M = view.mask
         Md = dilate(M, self.mask_dilation_px)
         tau = max(self.min_inlier_mm, self.config.score_inlier_frac * ctx.size_mm)
         res = zp - zq[None]
@@ -55,9 +58,9 @@ class GeometricScorer:
         # outside the detection and not hidden behind observed stuff nearer than the projection
         outside = (V & ~Md[None] & ~(Q[None] & (res > tau))).sum((1, 2)) / n_proj
         # colour: mirrored points carry grey, compare with the query's grey there
-        qc = ctx.crop_rgb
+        qc = view.rgb
         qgrey = qc.mean(-1, keepdim=True).expand_as(qc)
-        mir = torch.where(out.index >= 0, ctx.is_mirrored[out.index.clamp_min(0)], torch.zeros_like(V))
+        mir = torch.where(out.index >= 0, is_mir[out.index.clamp_min(0)], torch.zeros_like(V))
         qcol = torch.where(mir[..., None], qgrey[None], qc[None])
         pc = out.rgb
         m_in = inl.to(zp.dtype)
@@ -76,6 +79,7 @@ class GeometricScorer:
         return (terms["inlier"] - self.w_violation * terms["violation"] - self.w_outside * terms["outside"]
                 + self.w_color * terms["color"] * terms["inlier"])
 
-    def score(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    def score(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, size: int | None = None,
+              n_points: int | None = None) -> torch.Tensor:
         """(N,) higher = better."""
-        return self.combine(self.terms(ctx, R, t))
+        return self.combine(self.terms(ctx, R, t, size, n_points))
