@@ -43,6 +43,12 @@ def test_regress_update_then_check(tmp_path, monkeypatch, capsys):
     csv_lines = (work / "mini" / "oneviewall_mini-test.csv").read_text().splitlines()
     assert len(csv_lines) > 20  # 32 targets, a few may be skipped or missed
 
+    # the CI guard: the mini suite must not fall below the repository's recorded baseline
+    if regress.DEFAULT_BASELINE.is_file():
+        repo = json.loads(regress.DEFAULT_BASELINE.read_text())
+        fails = regress.compare({"mini": rec}, repo, float(repo.get("tolerance", regress.DEFAULT_TOLERANCE)))
+        assert fails == [], "\n".join(fails) + "\n(if deliberate: python -m bop_toolkit_adapter.regress --update)"
+
     # the check path of main, on the recorded result (the pipeline's determinism is tested in test_run)
     recorded = json.loads(json.dumps(rec))
     monkeypatch.setattr(regress, "measure", lambda suite, work_dir, log=print: dict(recorded))
