@@ -83,7 +83,9 @@ def bench(items, modes, device=None, log=print):
 
     rows = {}
     for mode in modes:
-        est = OneViewAll(PipelineConfig(mode=mode, device=device))
+        base, _, opt = mode.partition("+")  # "standard+pruned": the mode with upright pruning forced on
+        extra = {"upright_pruning": True} if opt == "pruned" else {}
+        est = OneViewAll(PipelineConfig(mode=base, device=device, **extra))
         torch.manual_seed(0)
         est.estimate(*items[0][:5], bbox=items[0][5])  # warm-up
         t = defaultdict(list)
@@ -123,7 +125,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n-detections", type=int, default=8)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--modes", default="lightweight,standard,full")
+    p.add_argument("--modes", default="lightweight,standard+pruned,standard,full",
+                   help="comma-separated modes; MODE+pruned forces upright pruning on")
     p.add_argument("--data", choices=["lmo", "mini"], default=None, help="default: lmo when ../shared is present")
     p.add_argument("--device", default=None)
     p.add_argument("--out", type=Path, default=REPO / "results" / "bench_pipeline.md")

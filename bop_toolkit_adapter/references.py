@@ -528,6 +528,8 @@ class ReferenceProvider:
         key = (int(obj_id), tuple(sorted(kwargs.items())))
         if key not in self._refs:
             frame = self.get_frame(obj_id)
+            if frame is not None and self.device is not None:
+                kwargs = {"device": self.device, **kwargs}
             self._refs[key] = None if frame is None else frame.to_reference(**kwargs)
         return self._refs[key]
 
