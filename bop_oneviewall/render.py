@@ -28,10 +28,16 @@ Conventions
   edge). No lighting/shading (albedo only).
 
 Algorithm (no Python loop over faces or pixels): project the vertices, clip/cull faces, compute each
-face's integer pixel bounding box, enumerate the candidate (face, pixel) pairs with
-``repeat_interleave`` (in chunks of at most ``max_pairs`` pairs), run the edge-function inside test,
-z-buffer with one ``scatter_reduce(amin)`` on a 64-bit key (float32 bits of z << 32 | face id), then a
+face's integer pixel bounding box, enumerate the candidate (face, pixel) samples -- the first sample of
+every face elementwise, the other samples of small faces with ``repeat_interleave``, big faces in 8x8
+tiles whose coefficients broadcast over the tile (all in chunks of about ``max_pairs`` samples) -- run
+the edge-function inside test, z-buffer with ``scatter_reduce(amin)`` on a 64-bit key (float32 bits of
+z << 32 | face id; nearest wins, ties go to the lower face id) into one window per pose, then a
 per-pixel pass on the winners for the exact depth and the barycentric colour.
+
+Speed (CPU, one thread, LM-O 640x480 at GT poses; ``benchmarks/bench_render.py``): about 2 ms per
+render for obj 1 (11.7k faces) and 6 ms for obj 5 (45.7k faces); batched calls cost the same per pose.
+Results are bit-identical whatever the batch size or chunking (the same elementwise operations).
 """
 from __future__ import annotations
 
@@ -405,6 +411,32 @@ def _cull(X3, Y3, win_lo, win_hi):
 
 
 _ROT = {}
+_TILE = 8  # big triangles are rasterised in tiles of _TILE x _TILE samples
+_TILE_MIN = 48  # ... from this many candidate samples on
+
+
+def _enumerate(counts: torch.Tensor, max_items: int):
+    """Enumerate ``counts[i]`` items for each i, in chunks of about ``max_items`` items.
+
+    Yields (ti, k): ti (P,) the index i of each item, k (P,) its rank 0 .. counts[i]-1.
+    """
+    cum = counts.cumsum(0)
+    total = int(cum[-1])
+    n = counts.numel()
+    if total <= max_items:
+        bounds = [0, n]
+    else:  # chunks of about max_items (a single bigger count alone)
+        marks = torch.arange(max_items, total, max_items, device=counts.device, dtype=cum.dtype)
+        bounds = sorted(set([0, n] + torch.searchsorted(cum, marks, right=True).tolist()))
+    excl = cum - counts
+    for s, e in zip(bounds[:-1], bounds[1:]):
+        before = int(cum[s - 1]) if s > 0 else 0
+        P = int(cum[e - 1]) - before
+        if P == 0:
+            continue
+        ti = torch.repeat_interleave(counts[s:e], output_size=P) + s
+        k = torch.arange(before, before + P, device=counts.device) - (excl.index_select(0, ti))
+        yield ti, k
 
 
 def _rot_index(dev):
@@ -582,51 +614,64 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
     zbuf = torch.full((zsize,), _INT64_MAX, dtype=torch.int64, device=dev)
 
     def splat(c, fid, xs, ys, flat):
-        """z-test samples at sample-space (xs, ys) (P,), zbuf index flat (P,), against table columns c (17,P)."""
+        """z-test samples at sample-space coordinates (xs, ys) with z-buffer indices ``flat`` against
+        the triangle table ``c`` (17, *S) whose rows broadcast against the samples' shape S."""
         E = c[0:3] * xs + c[3:6] * ys + c[6:9]
         m = (torch.sign(E) + c[14:17]).amin(0)
         iz = torch.clamp(c[9] * xs + c[10] * ys + c[11], c[12], c[13])
         z32 = torch.reciprocal(iz).to(torch.float32)
         key = (z32.view(torch.int32).to(torch.int64) << 32) | fid
         key = torch.maximum(key, (m < 0.5).to(torch.int64) * _INT64_MAX)
-        zbuf.scatter_reduce_(0, flat, key, reduce="amin", include_self=True)
+        zbuf.scatter_reduce_(0, flat.reshape(-1), key.reshape(-1), reduce="amin", include_self=True)
 
     # pass 1: the first candidate (xlo, ylo) of every triangle, elementwise (most faces have only one)
     splat(Tf, tf, xlo, ylo, pylo * stride + pxlo + pix_base)
-    # pass 2: the other candidates of the triangles that have more, enumerated with repeat_interleave
-    rest = nx * ny - 1
-    multi = _nz(rest > 0)
-    if multi.numel():
-        rest = rest.index_select(0, multi)
-        mx, my, mnx = (a.index_select(0, multi) for a in (pxlo, pylo, nx))
-        mbase = None if tb is None else pix_base.index_select(0, multi)
-        mstride = None if tb is None else stride.index_select(0, multi)
-        cum = rest.cumsum(0)
-        total = int(cum[-1])
-        Tm = multi.numel()
-        if total <= max_pairs:
-            bounds = [0, Tm]
-        else:  # chunks of about max_pairs pairs (a single bigger face alone)
-            marks = torch.arange(max_pairs, total, max_pairs, device=dev, dtype=cum.dtype)
-            bounds = sorted(set([0, Tm] + torch.searchsorted(cum, marks, right=True).tolist()))
-        excl = cum - rest
-        for s, e in zip(bounds[:-1], bounds[1:]):
-            before = int(cum[s - 1]) if s > 0 else 0
-            P = int(cum[e - 1]) - before
-            if P == 0:
-                continue
-            ti = torch.repeat_interleave(rest[s:e], output_size=P) + s  # (P,) index into multi
-            k = torch.arange(before + 1, before + P + 1, device=dev) - excl.index_select(0, ti)  # 1..count-1
-            nxi = mnx.index_select(0, ti)
-            dy = torch.div(k, nxi, rounding_mode="floor")
-            py = my.index_select(0, ti) + dy
-            px = mx.index_select(0, ti) + (k - dy * nxi)
-            gti = multi.index_select(0, ti)
-            if mbase is None:
-                flat = py * stride + px + pix_base
-            else:
-                flat = py * mstride.index_select(0, ti) + px + mbase.index_select(0, ti)
-            splat(Tf.index_select(1, gti), tf.index_select(0, gti), (px - ox).to(dt), (py - oy).to(dt), flat)
+    count = nx * ny
+    if not bool((count > 1).any()):
+        pass
+    else:
+        TfT = Tf.t().contiguous()  # (T,17): one row gather per sample / tile
+        # pass 2: the other candidates of small triangles (2 .. _TILE_MIN - 1 samples), one by one
+        small = _nz((count > 1) & (count < _TILE_MIN))
+        if small.numel():
+            rest = count.index_select(0, small) - 1
+            for ti, k in _enumerate(rest, max_pairs):
+                g = small.index_select(0, ti)
+                k = k + 1  # candidates 1 .. count-1 (0 was pass 1)
+                nxi = nx.index_select(0, g)
+                dy = torch.div(k, nxi, rounding_mode="floor")
+                py = pylo.index_select(0, g) + dy
+                px = pxlo.index_select(0, g) + (k - dy * nxi)
+                if tb is None:
+                    flat = py * stride + px + pix_base
+                else:
+                    flat = py * stride.index_select(0, g) + px + pix_base.index_select(0, g)
+                splat(TfT.index_select(0, g).t(), tf.index_select(0, g), (px - ox).to(dt), (py - oy).to(dt), flat)
+        # pass 3: big triangles in tiles of _TILE x _TILE samples: the table row is gathered once per
+        # tile and broadcast over its samples (samples past the triangle's box are clamped onto its
+        # last row/column: duplicates of real candidates, harmless for the min)
+        big = _nz(count >= _TILE_MIN)
+        if big.numel():
+            bnx, bny = nx.index_select(0, big), ny.index_select(0, big)
+            tx = torch.div(bnx + (_TILE - 1), _TILE, rounding_mode="floor")
+            ty = torch.div(bny + (_TILE - 1), _TILE, rounding_mode="floor")
+            dxy = torch.arange(_TILE, device=dev)
+            ddx = dxy.repeat(_TILE)[None]  # (1, TILE*TILE)
+            ddy = dxy.repeat_interleave(_TILE)[None]
+            for ti, k in _enumerate(tx * ty, max(1, max_pairs // (_TILE * _TILE))):
+                g = big.index_select(0, ti)
+                txi = tx.index_select(0, ti)
+                ky = torch.div(k, txi, rounding_mode="floor")
+                x0 = pxlo.index_select(0, g)
+                y0 = pylo.index_select(0, g)
+                px = torch.minimum((x0 + (k - ky * txi) * _TILE)[:, None] + ddx, (x0 + bnx.index_select(0, ti) - 1)[:, None])
+                py = torch.minimum((y0 + ky * _TILE)[:, None] + ddy, (y0 + bny.index_select(0, ti) - 1)[:, None])
+                if tb is None:
+                    flat = py * stride + px + pix_base
+                else:
+                    flat = py * stride.index_select(0, g)[:, None] + px + pix_base.index_select(0, g)[:, None]
+                splat(TfT.index_select(0, g).t()[:, :, None], tf.index_select(0, g)[:, None],
+                      (px - ox).to(dt), (py - oy).to(dt), flat)
 
     # winners: exact depth (pixel ray / face plane in camera space) and barycentric colour
     won = _nz(zbuf != _INT64_MAX)
