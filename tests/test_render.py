@@ -359,6 +359,26 @@ def test_mesh_partly_behind_camera_is_clipped():
     assert ((d2 > 0) == (ref2 > 0)).mean() > 0.995 and (d2[d2 > 0] >= 150.0).all()
 
 
+def test_big_faces_batched_match_raycast():
+    """Faces covering most of the image (the tiled path) in front of small ones, two poses at once."""
+    quad = np.array([[-300.0, -300, 0], [300, -300, 0], [300, 300, 0], [-300, 300, 0]])
+    sph = trimesh.creation.icosphere(subdivisions=2, radius=30.0)
+    V = np.concatenate([quad, np.asarray(sph.vertices) + (0, 0, 40.0)])
+    F = np.concatenate([[[0, 1, 2], [0, 2, 3]], np.asarray(sph.faces) + 4])
+    R = np.stack([look_at((0, 0, 400.0), (0, 0, 0))[0], look_at((120.0, -80, 380), (0, 0, 0))[0]])
+    t = np.stack([look_at((0, 0, 400.0), (0, 0, 0))[1], look_at((120.0, -80, 380), (0, 0, 0))[1]])
+    out = render_mesh(V, F, K_SMALL, R, t, H_SMALL, W_SMALL, dtype=torch.float64, return_face_id=True)
+    tiny = render_mesh(V, F, K_SMALL, R, t, H_SMALL, W_SMALL, dtype=torch.float64, return_face_id=True,
+                       max_pairs=1)
+    assert torch.equal(out.depth, tiny.depth) and torch.equal(out.face_id, tiny.face_id)
+    for b in range(2):
+        ref, rf = raycast(V, F, K_SMALL, R[b], t[b], H_SMALL, W_SMALL)
+        d = out.depth[b].numpy()
+        assert ((d > 0) == (ref > 0)).all()
+        assert np.abs(d - ref).max() < 1e-6
+        assert (rf < 2).sum() > 1000 and ((out.face_id[b].numpy() < 2) == (rf < 2)).mean() > 0.995
+
+
 def test_bbox_window():
     V, F = make_mesh()
     R, t = poses(2, seed=6)
