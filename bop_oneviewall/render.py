@@ -41,7 +41,6 @@ Results are bit-identical whatever the batch size or chunking (the same elementw
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -610,7 +609,7 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
     # tie rule for E == 0: take the sample iff moving it by (eps, eps^2) puts it inside, i.e. iff
     # a > 0 or (a == 0 and b > 0)  <=>  2 sign(a) + sign(b) > 0. The sample is inside iff for every
     # edge sign(E) + tie >= 1.
-    torch.gt(2 * torch.sign(ea) + torch.sign(eb), 0, out=Tf[14:17])
+    Tf[14:17] = (2 * torch.sign(ea) + torch.sign(eb)) > 0
     zbuf = torch.full((zsize,), _INT64_MAX, dtype=torch.int64, device=dev)
 
     def splat(c, fid, xs, ys, flat):
@@ -630,7 +629,6 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
     if not bool((count > 1).any()):
         pass
     else:
-        TfT = Tf.t().contiguous()  # (T,17): one row gather per sample / tile
         # pass 2: the other candidates of small triangles (2 .. _TILE_MIN - 1 samples), one by one
         small = _nz((count > 1) & (count < _TILE_MIN))
         if small.numel():
@@ -646,7 +644,7 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
                     flat = py * stride + px + pix_base
                 else:
                     flat = py * stride.index_select(0, g) + px + pix_base.index_select(0, g)
-                splat(TfT.index_select(0, g).t(), tf.index_select(0, g), (px - ox).to(dt), (py - oy).to(dt), flat)
+                splat(Tf.index_select(1, g), tf.index_select(0, g), (px - ox).to(dt), (py - oy).to(dt), flat)
         # pass 3: big triangles in tiles of _TILE x _TILE samples: the table row is gathered once per
         # tile and broadcast over its samples (samples past the triangle's box are clamped onto its
         # last row/column: duplicates of real candidates, harmless for the min)
@@ -655,6 +653,7 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
             bnx, bny = nx.index_select(0, big), ny.index_select(0, big)
             tx = torch.div(bnx + (_TILE - 1), _TILE, rounding_mode="floor")
             ty = torch.div(bny + (_TILE - 1), _TILE, rounding_mode="floor")
+            Tbig = Tf.index_select(1, big).t().contiguous()  # (nb,17): one row gather per tile
             dxy = torch.arange(_TILE, device=dev)
             ddx = dxy.repeat(_TILE)[None]  # (1, TILE*TILE)
             ddy = dxy.repeat_interleave(_TILE)[None]
@@ -670,7 +669,7 @@ def _render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_
                     flat = py * stride + px + pix_base
                 else:
                     flat = py * stride.index_select(0, g)[:, None] + px + pix_base.index_select(0, g)[:, None]
-                splat(TfT.index_select(0, g).t()[:, :, None], tf.index_select(0, g)[:, None],
+                splat(Tbig.index_select(0, ti).t()[:, :, None], tf.index_select(0, g)[:, None],
                       (px - ox).to(dt), (py - oy).to(dt), flat)
 
     # winners: exact depth (pixel ray / face plane in camera space) and barycentric colour
