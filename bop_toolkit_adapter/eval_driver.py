@@ -237,6 +237,10 @@ def _main(args, command: str) -> int:
     run_summary = None
     if args.results:
         csv_path = Path(args.results)
+        src = csv_path.with_name(csv_path.stem + "_run.json")  # the run that made the CSV, if ours
+        if src.is_file():
+            run_summary = json.loads(src.read_text())
+            (out_dir / "source_run.json").write_text(json.dumps(run_summary, indent=1))
     else:
         from .run import run_from_args
 
