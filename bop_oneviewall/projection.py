@@ -195,10 +195,11 @@ def self_check_distortions(points_obj, colors, R_ref, t_ref, K_ref, depth_ref_mm
     the reference pose P_r with the reference K, and compare with the reference depth. All four
     candidates are splatted in one batched call.
 
-    Distortion = mean over the pixels valid in the reference or in the projection of
-    |z_proj - z_ref| / D where both are valid, and 0.5 (one radius) where only one is: a
-    mirrored point that lands in front of the observed surface, or outside the observed
-    silhouette (impossible for a truly symmetric object, whose mirror image is itself), costs.
+    Distortion, in units of the object radius D/2 (as the code's normalised XYZ maps) = mean
+    over the pixels valid in the reference or in the projection of |z_proj - z_ref| / (D/2)
+    where both are valid, and 1 where only one is: a mirrored point that lands in front of the
+    observed surface, or outside the observed silhouette (impossible for a truly symmetric
+    object, whose mirror image is itself), costs.
 
     points_obj (P,3) mm, colors (P,3) (unused, kept for the signature), R_ref (3,3), t_ref (3,)
     mm, K_ref (3,3), depth_ref_mm (H,W), valid_ref (H,W) bool, size_mm float.
@@ -215,7 +216,7 @@ def self_check_distortions(points_obj, colors, R_ref, t_ref, K_ref, depth_ref_mm
     zproj = out.xyz[..., 2]
     both = valid_ref[None] & out.valid
     one = valid_ref[None] ^ out.valid
-    err = ((zproj - depth_ref_mm[None]).abs() / size_mm * both).sum((1, 2)) + 0.5 * one.sum((1, 2))
+    err = ((zproj - depth_ref_mm[None]).abs() / (size_mm / 2) * both).sum((1, 2)) + one.sum((1, 2))
     err = err / (valid_ref[None] | out.valid).sum((1, 2)).clamp_min(1)
     names = list(MIRROR_PLANES) + ["none"]
     return {n: float(e) for n, e in zip(names, err)}

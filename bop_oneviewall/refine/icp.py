@@ -5,8 +5,10 @@ For all N hypotheses at once, each Gauss-Newton step
      them into a crop of the query (3x3 weighted splat energies); a point is *visible* when it
      lies within ``visibility`` of the z-buffer at its pixel;
   2. associates every visible point with the query point at its pixel (projective data
-     association), keeping only query pixels with depth inside the (dilated) detection mask and
-     pairs closer than the current trimming radius (which shrinks geometrically over the steps);
+     association; in the fine stage the nearest query point in the 3x3 pixels around it, which
+     also sees lateral offsets), keeping only query pixels with depth inside the (dilated)
+     detection mask and pairs closer than the current trimming radius (which shrinks
+     geometrically over the steps);
   3. solves one damped 6x6 Gauss-Newton system per hypothesis for a rigid update about the
      object's current centre: point-to-plane rows (query normals) plus down-weighted
      point-to-point rows (robust at large misalignment), Tukey weights at the trimming radius;
@@ -41,13 +43,14 @@ class ICPRefiner:
 
     staged = True  # the pipeline may prune hypotheses between the coarse and the fine stage
 
-    def __init__(self, config, point_to_point_weight: float = 0.2, visibility_frac: float = 0.03,
-                 max_step_deg: float = 15.0, mask_dilation_px: int = 2):
+    def __init__(self, config, point_to_point_weight: float = 0.05, visibility_frac: float = 0.03,
+                 max_step_deg: float = 15.0, mask_dilation_px: int = 2, search_px: tuple = (1, 2)):
         self.config = config
         self.pt2pt = point_to_point_weight
         self.visibility_frac = visibility_frac
         self.max_step_deg = max_step_deg
         self.mask_dilation_px = mask_dilation_px
+        self.search_px = search_px
 
     # -- the Refiner protocol -------------------------------------------------------------
     def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, stage: str = "full"):
@@ -55,13 +58,14 @@ class ICPRefiner:
         cfg = self.config
         if stage in ("coarse", "full"):
             R, t = self.run(ctx, R, t, cfg.coarse_steps, *cfg.coarse_radius, size=cfg.coarse_size,
-                            n_points=cfg.coarse_points)
+                            n_points=cfg.coarse_points, search_px=self.search_px[0])
         if stage in ("fine", "full"):
-            R, t = self.run(ctx, R, t, cfg.fine_steps, *cfg.fine_radius, size=None, n_points=None)
+            R, t = self.run(ctx, R, t, cfg.fine_steps, *cfg.fine_radius, size=None, n_points=None,
+                            search_px=self.search_px[1])
         return R, t
 
     def run(self, ctx: QueryContext, R, t, steps: int, radius_start: float, radius_end: float,
-            size: int | None = None, n_points: int | None = None):
+            size: int | None = None, n_points: int | None = None, search_px: int = 0):
         """``steps`` Gauss-Newton steps, trimming radius from radius_start * D to radius_end * D
         (geometric), in the crop view of side ``size`` px with ``n_points`` reference points."""
         view = ctx.view(size)
@@ -71,10 +75,10 @@ class ICPRefiner:
         region = dilate(view.mask, self.mask_dilation_px) & (view.depth_mm > 0)
         for k in range(steps):
             radius = r0 * (r1 / r0) ** (k / max(steps - 1, 1))
-            R, t = self.step(ctx, view, region, pts, R, t, radius)
+            R, t = self.step(ctx, view, region, pts, R, t, radius, search_px)
         return R, t
 
-    def associate(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float):
+    def associate(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
         """Pairs at the current poses: (cam (N,P,3) mm, q (N,P,3) mm, nq (N,P,3), weight (N,P),
         Tukey weight, 0 = no pair)."""
         h, w = view.hw
@@ -88,16 +92,37 @@ class ICPRefiner:
         N = cam.shape[0]
         zpix = torch.gather(zb.reshape(N, -1), 1, pix)
         vis = inb & (cam[..., 2] <= zpix + max(3.0, self.visibility_frac * ctx.size_mm))
-        q = view.xyz.reshape(-1, 3)[pix]  # (N,P,3)
-        nq = view.normals.reshape(-1, 3)[pix]
-        ok = vis & region.reshape(-1)[pix]
-        dist = norm3(cam - q)
-        ok = ok & (dist < radius_mm)
+        # association: the nearest (3-D) query point with depth inside the detection among the
+        # (2s+1)^2 pixels around the point's pixel (projective association + local search,
+        # which also sees lateral offsets)
+        sp = int(search_px)
+        if sp <= 0:  # plain projective association
+            q = view.xyz.reshape(-1, 3)[pix]
+            nq = view.normals.reshape(-1, 3)[pix]
+            dist = norm3(cam - q)
+            ok = vis & region.reshape(-1)[pix] & (dist < radius_mm)
+        else:
+            offs = torch.arange(-sp, sp + 1, device=cam.device)
+            dv_, du_ = torch.meshgrid(offs, offs, indexing="ij")
+            uu = (u.clamp(0, w - 1)[..., None] + du_.reshape(-1)).clamp(0, w - 1)  # (N,P,S)
+            vv = (v.clamp(0, h - 1)[..., None] + dv_.reshape(-1)).clamp(0, h - 1)
+            cpix = vv * w + uu
+            qc = view.xyz.reshape(-1, 3)[cpix]  # (N,P,S,3)
+            dc = cam[..., None, :] - qc
+            d2 = (dc * dc).sum(-1)
+            d2 = torch.where(region.reshape(-1)[cpix], d2, torch.full_like(d2, float("inf")))
+            d2min, best = d2.min(-1, keepdim=True)  # (N,P,1)
+            bpix = torch.gather(cpix, 2, best)[..., 0]
+            dist = d2min[..., 0].sqrt()
+            q = view.xyz.reshape(-1, 3)[bpix]
+            nq = view.normals.reshape(-1, 3)[bpix]
+            ok = vis & torch.isfinite(dist) & (dist < radius_mm)
+        dist = torch.where(ok, dist, torch.zeros_like(dist))
         wt = torch.where(ok, (1 - (dist / radius_mm) ** 2) ** 2, torch.zeros_like(dist))
         return cam, q, nq, wt
 
-    def step(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float):
-        cam, q, nq, wt = self.associate(ctx, view, region, pts, R, t, radius_mm)
+    def step(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
+        cam, q, nq, wt = self.associate(ctx, view, region, pts, R, t, radius_mm, search_px)
         c = (R @ ctx.reference.center_obj.to(R.dtype)) + t  # (N,3) current object centre
         d = cam - c[:, None]  # (N,P,3)
         diff = cam - q
@@ -125,10 +150,10 @@ class ICPRefiner:
             A = A + A_pt
             b = b + b_pt
         n_pairs = (wt > 0).sum(1)
-        # Levenberg damping relative to the system's scale
-        trA = torch.diagonal(A, dim1=1, dim2=2).sum(-1).clamp_min(1e-9)
-        lam = 1e-3 * trA / 6 + 1e-6
-        A = A + lam[:, None, None] * torch.eye(6, dtype=A.dtype, device=A.device)
+        # Marquardt damping (relative to each diagonal entry, so that weakly constrained
+        # directions are not swamped by the rotation block's mm^2 scale) + a tiny absolute term
+        diag = torch.diagonal(A, dim1=1, dim2=2)
+        A = A + torch.diag_embed(1e-3 * diag + 1e-6 * (1 + diag.mean(-1, keepdim=True)))
         x = -torch.linalg.solve(A, b[..., None])[..., 0]
         good = (n_pairs >= 12) & torch.isfinite(x).all(-1)
         x = torch.where(good[:, None], x, torch.zeros_like(x))
