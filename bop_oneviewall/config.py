@@ -103,6 +103,10 @@ class PipelineConfig:
     #: fine stage (kept hypotheses): steps and radius schedule (at work_size, max_reference_points).
     fine_steps: int = 6
     fine_radius: tuple = (0.12, 0.03)
+    #: polish: the best ``polish_k`` after the fine stage get ``polish_steps`` more steps.
+    polish_k: int = 3
+    polish_steps: int = 10
+    polish_radius: tuple = (0.1, 0.03)
     #: inlier threshold of the scorer's depth residual, as a fraction of D (and at least 5 mm).
     score_inlier_frac: float = 0.05
     #: move the initial translation from the visible surface toward the centre by this fraction

@@ -37,7 +37,7 @@ from .score import make_scorer
 class PoseEstimate:
     """R (3, 3) and t (3,) mm (numpy float64, object-to-camera), score (higher = better),
     timings {"projection", "refinement", "scoring"} in seconds ("projection" = hypothesis
-    generation and context building), n_hypotheses, and optionally all refined hypotheses
+    generation and context building; "scoring" includes the polish of the best few), n_hypotheses, and optionally all refined hypotheses
     (R_all (N,3,3), t_all (N,3), scores_all (N,)) when ``keep_all``."""
 
     R: np.ndarray
@@ -132,6 +132,13 @@ class OneViewAll:
         _sync(dev)
         t2 = time.perf_counter()
         s = self.scorer.score(ctx, R, t)
+        if self.config.iterations > 0 and getattr(self.refiner, "staged", False) and self.config.polish_k > 0:
+            # polish the best few and re-score them
+            top = torch.topk(s, min(self.config.polish_k, s.shape[0])).indices
+            Rp, tp = self.refiner.refine(ctx, R[top], t[top], stage="polish")
+            sp = self.scorer.score(ctx, Rp, tp)
+            R, t, s = R.clone(), t.clone(), s.clone()
+            R[top], t[top], s[top] = Rp, tp, sp
         best = int(torch.argmax(s))
         _sync(dev)
         t3 = time.perf_counter()
@@ -164,6 +171,7 @@ class OneViewAll:
             R, t = Rp, tp
         elif getattr(self.refiner, "staged", False):
             R, t = self.refiner.refine(ctx, Rp, tp, stage="fine")
+            R, t = self.refiner.refine(ctx, R, t, stage="polish")
         else:
             R, t = self.refiner.refine(ctx, Rp, tp)
         _sync(dev)

@@ -54,13 +54,16 @@ class ICPRefiner:
 
     # -- the Refiner protocol -------------------------------------------------------------
     def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, stage: str = "full"):
-        """Refine N poses. ``stage``: "coarse", "fine", or "full" (coarse then fine)."""
+        """Refine N poses. ``stage``: "coarse", "fine", "polish", or "full" (coarse then fine)."""
         cfg = self.config
         if stage in ("coarse", "full"):
             R, t = self.run(ctx, R, t, cfg.coarse_steps, *cfg.coarse_radius, size=cfg.coarse_size,
                             n_points=cfg.coarse_points, search_px=self.search_px[0])
         if stage in ("fine", "full"):
             R, t = self.run(ctx, R, t, cfg.fine_steps, *cfg.fine_radius, size=None, n_points=None,
+                            search_px=self.search_px[1])
+        if stage == "polish":
+            R, t = self.run(ctx, R, t, cfg.polish_steps, *cfg.polish_radius, size=None, n_points=None,
                             search_px=self.search_px[1])
         return R, t
 

@@ -4,9 +4,10 @@ reference at each hypothesis and the query, in the working crop, all N hypothese
 Terms (pixels of the crop; tau = max(min_inlier_mm, score_inlier_frac * D)):
   - inlier fraction: detection pixels with query depth whose projected depth is within tau,
     over all detection pixels with query depth (how much of the observed object is explained);
-  - free-space violations: projected pixels that lie more than tau *in front of* the observed
-    surface (wherever the query has depth: that space is seen to be empty), over projected
-    pixels; occlusion never causes these, a partial (single-view) projection neither;
+  - free-space violations: projected pixels that lie more than tau *in front of* the nearest
+    observed surface in their 3x3 neighbourhood (wherever the query has depth: that space is
+    seen to be empty), over projected pixels; occlusion never causes these, a partial
+    (single-view) projection neither;
   - outside: projected pixels outside the (dilated) detection mask where the query depth does
     not hide them (the projection spills onto the background), over projected pixels;
   - colour agreement: mean over inlier pixels of 1 - |c_proj - c_query| (grey vs grey for
@@ -54,7 +55,11 @@ class GeometricScorer:
         n_obs = (M & Q).sum().clamp_min(1).to(zp.dtype)
         n_proj = V.sum((1, 2)).clamp_min(1).to(zp.dtype)
         inlier = inl.sum((1, 2)) / n_obs
-        violation = (both & (res < -tau)).sum((1, 2)) / n_proj
+        # in front of the nearest observed surface of the 3x3 neighbourhood (a 1-px shift at an
+        # occluding edge is not a violation)
+        zq_inf = torch.where(Q, zq, torch.full_like(zq, float("inf")))
+        zq_min = -torch.nn.functional.max_pool2d(-zq_inf[None, None], 3, stride=1, padding=1)[0, 0]
+        violation = (both & (zp < zq_min[None] - tau)).sum((1, 2)) / n_proj
         # outside the detection and not hidden behind observed stuff nearer than the projection
         outside = (V & ~Md[None] & ~(Q[None] & (res > tau))).sum((1, 2)) / n_proj
         # colour: mirrored points carry grey, compare with the query's grey there
