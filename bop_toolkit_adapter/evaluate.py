@@ -35,7 +35,7 @@ from .metrics import errors as perr
 from .metrics.matching import greedy_match, top_estimates, valid_gt_ids
 from .metrics.recall import auc_recall_curve, recalls
 from .metrics.symmetries import symmetry_transformations
-from .metrics.vsd import crop_windows, projected_bboxes, union_boxes, vsd_from_distances
+from .metrics.vsd import crop_windows, hull_points, projected_bboxes, union_boxes, vsd_from_distances
 from .submission import Estimate, atomic_write_text, average_time_per_image, read_csv
 
 # thresholds exactly as the toolkit builds them (np.arange floats, e.g. 0.15000000000000002)
@@ -46,6 +46,8 @@ MSPD_THRESHOLDS = np.arange(5, 51, 5).astype(np.float64)
 AD_THRESHOLD = 0.1
 MAX_SYM_DISC_STEP = 0.01
 AUC_MAX_MM = 100.0
+# render only inside each pose's projected box (a speed hint: the result is the same)
+_RENDER_BBOX = True
 
 OBJECT_NAMES = {
     "lm": {1: "ape", 2: "benchvise", 3: "bowl", 4: "camera", 5: "can", 6: "cat", 7: "cup", 8: "driller",
@@ -124,9 +126,76 @@ def _build_groups(dataset: BopDataset, ests: list[Estimate], targets):
     return groups, pairs
 
 
+class _RenderCache:
+    """LRU cache of GT depth renders, cropped to their projected box, keyed by content (model file,
+    pose, K, image size), so repeated evaluations (several CSVs, the regression check) render each
+    GT instance once. Bounded in bytes."""
+
+    def __init__(self, max_bytes: int = 512 << 20):
+        from collections import OrderedDict
+
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self.items: "OrderedDict[tuple, tuple[torch.Tensor, torch.Tensor]]" = OrderedDict()
+
+    @staticmethod
+    def key(model_path, R, t, K, H, W):
+        return (str(model_path), np.asarray(R, np.float64).tobytes(), np.asarray(t, np.float64).tobytes(),
+                np.asarray(K, np.float64).tobytes(), int(H), int(W))
+
+    def get(self, key):
+        v = self.items.get(key)
+        if v is not None:
+            self.items.move_to_end(key)
+        return v
+
+    def put(self, key, box: torch.Tensor, crop: torch.Tensor):
+        if key in self.items:
+            return
+        self.items[key] = (box.cpu(), crop.cpu())
+        self.bytes += crop.numel() * crop.element_size()
+        while self.bytes > self.max_bytes and len(self.items) > 1:
+            _, (_, c) = self.items.popitem(last=False)
+            self.bytes -= c.numel() * c.element_size()
+
+    def clear(self):
+        self.items.clear()
+        self.bytes = 0
+
+
+GT_RENDER_CACHE = _RenderCache()
+
+
+_HULLS: dict[str, np.ndarray] = {}
+
+
+def _hull(key: str, vertices: np.ndarray) -> torch.Tensor:
+    if key not in _HULLS:
+        _HULLS[key] = hull_points(vertices)
+    return torch.as_tensor(_HULLS[key])
+
+
+def _own_crops(rend: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """Crop each render (B, H, W) to its own box (B, 4) -> (B, hmax, wmax), origin = box[:, :2]."""
+    return crop_windows(rend, torch.arange(rend.shape[0], device=rend.device), boxes)
+
+
+def _stack_crops(crops: list[torch.Tensor], device) -> torch.Tensor:
+    h = max([c.shape[0] for c in crops] + [1])
+    w = max([c.shape[1] for c in crops] + [1])
+    out = torch.zeros((len(crops), h, w), dtype=torch.float32, device=device)
+    for i, c in enumerate(crops):
+        out[i, : c.shape[0], : c.shape[1]] = c.to(device)
+    return out
+
+
 def _vsd_errors(dataset: BopDataset, pairs: _Pairs, sel: np.ndarray, device, timings, progress: bool,
                 images_per_block: int = 8) -> np.ndarray:
-    """VSD errors (len(sel), n_tau) of the pairs ``sel`` (whose bounding-sphere projections overlap)."""
+    """VSD errors (len(sel), n_tau) of the pairs ``sel`` (whose bounding-sphere projections overlap).
+
+    Per block of images and per object: render the estimates (an estimate identical to its GT
+    reuses the GT render) and the GT instances not in :data:`GT_RENDER_CACHE`, each only inside
+    its projected box; then evaluate every pair on the union of its two boxes, batched."""
     from bop_oneviewall.render import render_mesh
 
     out = np.ones((len(sel), len(VSD_TAUS)))
@@ -147,9 +216,7 @@ def _vsd_errors(dataset: BopDataset, pairs: _Pairs, sel: np.ndarray, device, tim
         it = blocks
     for block in it:
         t0 = time.perf_counter()
-        # test depth of the block's images as float32 distance maps (the toolkit compares in float32)
-        depth = []
-        Ks = []
+        depth, Ks = [], []
         for s, i in block:
             sc = dataset.scene(s)
             d = sc.depth_mm(i)
@@ -159,7 +226,8 @@ def _vsd_errors(dataset: BopDataset, pairs: _Pairs, sel: np.ndarray, device, tim
             depth.append(d)
             Ks.append(sc.K(i))
         depth_t = torch.as_tensor(np.stack(depth), device=device)  # (n, H, W) float32 mm
-        K_t = torch.as_tensor(np.stack(Ks), dtype=torch.float64, device=device)
+        K_np = np.stack(Ks)
+        K_t = torch.as_tensor(K_np, dtype=torch.float64, device=device)
         img_index = {key: n for n, key in enumerate(block)}
         js = np.concatenate([pos_of[key] for key in block])
         timings["vsd_loading"] += time.perf_counter() - t0
@@ -169,54 +237,86 @@ def _vsd_errors(dataset: BopDataset, pairs: _Pairs, sel: np.ndarray, device, tim
             jo = js[pairs.obj[pj] == obj_id]
             po = sel[jo]
             model = dataset.model(int(obj_id), eval_models=True)
+            model_path = dataset.models_dir(True) / f"obj_{int(obj_id):06d}.ply"
             diameter = dataset.models_info[int(obj_id)].diameter
             verts = torch.as_tensor(model.vertices, device=device)
             faces = torch.as_tensor(model.faces, device=device)
-            # unique estimates and GT instances to render (a GT render serves all its pairs)
-            est_keys, est_inv = np.unique(pairs.est[po], return_inverse=True)
-            gt_keys = [(int(pairs.scene[p]), int(pairs.im[p]), int(pairs.gt_id[p])) for p in po]
-            uniq_gt = {k: n for n, k in enumerate(dict.fromkeys(gt_keys))}
-            gt_inv = np.array([uniq_gt[k] for k in gt_keys], dtype=np.int64)
-            first_pair_of_est = np.zeros(len(est_keys), dtype=np.int64)
-            first_pair_of_est[est_inv[::-1]] = np.arange(len(po))[::-1]
-            first_pair_of_gt = np.zeros(len(uniq_gt), dtype=np.int64)
-            first_pair_of_gt[gt_inv[::-1]] = np.arange(len(po))[::-1]
-            R = np.concatenate([pairs.R_e[po[first_pair_of_est]], pairs.R_g[po[first_pair_of_gt]]])
-            tt = np.concatenate([pairs.t_e[po[first_pair_of_est]], pairs.t_g[po[first_pair_of_gt]]])
             im_of = np.array([img_index[(int(pairs.scene[p]), int(pairs.im[p]))] for p in po])
-            im_of_pose = np.concatenate([im_of[first_pair_of_est], im_of[first_pair_of_gt]])
-            R_t = torch.as_tensor(R, dtype=torch.float64, device=device)
-            t_t = torch.as_tensor(tt, dtype=torch.float64, device=device)
-            Kp = K_t[torch.as_tensor(im_of_pose, device=device)]
-            boxes = projected_bboxes(verts, R_t, t_t, Kp, H, W)
-            rend = render_mesh(verts, faces, Kp, R_t.to(verts.dtype), t_t.to(verts.dtype), H, W,
-                               pixel_offset=0.5, bbox=boxes).depth  # (Q+U, H, W) float32 mm
+            # GT instances: from the cache or rendered now
+            gt_keys = [(int(pairs.scene[p]), int(pairs.im[p]), int(pairs.gt_id[p])) for p in po]
+            uniq = {k: n for n, k in enumerate(dict.fromkeys(gt_keys))}
+            gt_inv = np.array([uniq[k] for k in gt_keys], dtype=np.int64)
+            first_gt = np.zeros(len(uniq), dtype=np.int64)
+            first_gt[gt_inv[::-1]] = np.arange(len(po))[::-1]
+            ckeys = [GT_RENDER_CACHE.key(model_path, pairs.R_g[po[f]], pairs.t_g[po[f]], K_np[im_of[f]], H, W)
+                     for f in first_gt]
+            cached = [GT_RENDER_CACHE.get(k) for k in ckeys]
+            # estimates: identical to their pair's GT -> reuse that GT render
+            same = np.array([np.array_equal(pairs.R_e[p], pairs.R_g[p]) and np.array_equal(pairs.t_e[p], pairs.t_g[p])
+                             for p in po], dtype=bool)
+            need = ~same
+            est_ids = np.unique(pairs.est[po[need]]) if need.any() else np.zeros(0, np.int64)
+            est_pos = {int(e): n for n, e in enumerate(est_ids)}
+            first_est = np.array([np.nonzero((pairs.est[po] == e) & need)[0][0] for e in est_ids], dtype=np.int64)
+            todo_gt = [n for n, c in enumerate(cached) if c is None]
+            R = np.concatenate([pairs.R_e[po[first_est]].reshape(-1, 3, 3),
+                                pairs.R_g[po[first_gt[todo_gt]]].reshape(-1, 3, 3)])
+            tt = np.concatenate([pairs.t_e[po[first_est]].reshape(-1, 3), pairs.t_g[po[first_gt[todo_gt]]].reshape(-1, 3)])
+            im_pose = np.concatenate([im_of[first_est], im_of[first_gt[todo_gt]]]).astype(np.int64)
+            if len(R):
+                R_t = torch.as_tensor(R, dtype=torch.float64, device=device)
+                t_t = torch.as_tensor(tt, dtype=torch.float64, device=device)
+                Kp = K_t[torch.as_tensor(im_pose, device=device)]
+                boxes = projected_bboxes(_hull(str(model_path), model.vertices), R_t, t_t, Kp, H, W)
+                rend = render_mesh(verts, faces, Kp, R_t.to(verts.dtype), t_t.to(verts.dtype), H, W,
+                                   pixel_offset=0.5, bbox=boxes if _RENDER_BBOX else None).depth
+                crops = _own_crops(rend.to(torch.float32), boxes)  # (Q + Un, hmax, wmax)
+                del rend
+                nq = len(est_ids)
+                for n_local, n in enumerate(todo_gt):
+                    bx = boxes[nq + n_local]
+                    c = crops[nq + n_local, : int(bx[3] - bx[1]), : int(bx[2] - bx[0])].clone()
+                    GT_RENDER_CACHE.put(ckeys[n], bx, c)
+                    cached[n] = (bx.cpu(), c.cpu())
+                est_crops, est_boxes = crops[:nq], boxes[:nq]
+            else:
+                est_crops = torch.zeros((0, 1, 1), dtype=torch.float32, device=device)
+                est_boxes = torch.zeros((0, 4), dtype=torch.int64, device=device)
+            gt_crops = _stack_crops([c for _, c in cached], device)
+            gt_boxes = torch.stack([b for b, _ in cached]).to(device)
+            # one stack of sources: estimates then GTs
+            nq = est_crops.shape[0]
+            hh = max(est_crops.shape[1], gt_crops.shape[1])
+            ww = max(est_crops.shape[2], gt_crops.shape[2])
+            src = torch.zeros((nq + gt_crops.shape[0], hh, ww), dtype=torch.float32, device=device)
+            src[:nq, : est_crops.shape[1], : est_crops.shape[2]] = est_crops
+            src[nq:, : gt_crops.shape[1], : gt_crops.shape[2]] = gt_crops
+            src_box = torch.cat([est_boxes, gt_boxes])
+            ig_np = gt_inv + nq
+            ie_np = np.array([est_pos[int(pairs.est[p])] if n else 0 for p, n in zip(po, need)], dtype=np.int64)
+            ie_np = np.where(need, ie_np, ig_np)
             timings["vsd_renders"] += time.perf_counter() - t1
             t2 = time.perf_counter()
-            nq = len(est_keys)
-            ie = torch.as_tensor(est_inv, device=device)
-            ig = torch.as_tensor(gt_inv + nq, device=device)
-            win = union_boxes(boxes[ie], boxes[ig])  # (Po, 4)
+            ie = torch.as_tensor(ie_np, device=device)
+            ig = torch.as_tensor(ig_np, device=device)
+            win = union_boxes(src_box[ie], src_box[ig])  # (Po, 4)
             im_t = torch.as_tensor(im_of, device=device)
-            # batches of pairs, bounded in pixels
+            origin = src_box[:, :2]
             area = ((win[:, 2] - win[:, 0]) * (win[:, 3] - win[:, 1])).cpu().numpy()
             order = np.argsort(area, kind="stable")
             start = 0
-            while start < len(order):
+            while start < len(order):  # batches of pairs bounded in pixels
                 stop = start + 1
-                while stop < len(order) and (stop - start + 1) * area[order[stop]] * len(VSD_TAUS) <= 6_000_000:
+                while stop < len(order) and (stop - start + 1) * max(int(area[order[stop]]), 1) <= 2_000_000:
                     stop += 1
                 b = torch.as_tensor(order[start:stop], device=device)
                 wb = win[b]
-                d_est = crop_windows(rend, ie[b], wb)
-                d_gt = crop_windows(rend, ig[b], wb)
+                d_est = crop_windows(src, ie[b], wb, origin)
+                d_gt = crop_windows(src, ig[b], wb, origin)
                 d_test = crop_windows(depth_t, im_t[b], wb)
-                fac_x, fac_y = _pixel_rays(K_t[im_t[b]], wb, d_est.shape[1], d_est.shape[2])
-                dist_test = _dist(d_test, fac_x, fac_y)
-                dist_est = _dist(d_est, fac_x, fac_y)
-                dist_gt = _dist(d_gt, fac_x, fac_y)
-                e = vsd_from_distances(dist_test, dist_est, dist_gt, delta, VSD_TAUS,
-                                       np.full(len(b), diameter))
+                fx, fy = _pixel_rays(K_t[im_t[b]], wb, d_est.shape[1], d_est.shape[2])
+                e = vsd_from_distances(_dist(d_test, fx, fy), _dist(d_est, fx, fy), _dist(d_gt, fx, fy), delta,
+                                       VSD_TAUS, np.full(len(b), diameter))
                 out[jo[order[start:stop]]] = e.cpu().numpy()
                 start = stop
             timings["vsd_pixels"] += time.perf_counter() - t2

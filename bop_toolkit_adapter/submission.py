@@ -298,7 +298,7 @@ def validate_csv(path, dataset: str | None = None, obj_ids: Sequence[int] | None
         return problems + [Problem(None, "not a text file (UTF-8)")]
     if lines and lines[-1] == "":
         lines = lines[:-1]  # the final newline
-    if not lines:
+    if not "".join(lines).strip():
         return problems + [Problem(None, "empty file (the toolkit rejects empty results)")]
     first = lines[0].rstrip("\r")
     start = 1

@@ -40,11 +40,26 @@ def depth_to_dist(depth, factor: torch.Tensor) -> torch.Tensor:
     return d * factor
 
 
+def hull_points(pts) -> np.ndarray:
+    """Vertices of the convex hull of ``pts`` (V, 3): their projections have the same bounding box
+    as all points' (perspective projection keeps convexity in front of the camera)."""
+    p = np.asarray(pts, dtype=np.float64)
+    if len(p) < 8:
+        return p
+    try:
+        from scipy.spatial import ConvexHull
+
+        return p[np.unique(ConvexHull(p).vertices)]
+    except Exception:  # degenerate (flat) point sets: keep them all
+        return p
+
+
 def projected_bboxes(pts, R, t, K, height: int, width: int, margin: int = 2) -> torch.Tensor:
     """(B, 4) int64 half-open pixel windows (x0, y0, x1, y1) that contain every pixel the model can
     cover under each pose (bounding box of the projected vertices, widened by ``margin``, clipped to
     the image). A pose with a vertex at z <= 0 gets the whole image."""
     dev = R.device
+    pts = torch.as_tensor(pts) if not isinstance(pts, torch.Tensor) else pts
     P = pts.to(dev, torch.float64) @ R.to(torch.float64).transpose(1, 2) + t.to(torch.float64)[:, None]
     K = torch.as_tensor(np.asarray(K) if not isinstance(K, torch.Tensor) else K, dtype=torch.float64, device=dev)
     K = K.reshape(-1, 3, 3).expand(P.shape[0], 3, 3)
@@ -131,7 +146,14 @@ def vsd_from_distances(dist_test: torch.Tensor, dist_est: torch.Tensor, dist_gt:
     n_union = union.flatten(1).sum(-1).to(torch.float64)  # (B,)
     n_inter = inter.flatten(1).sum(-1).to(torch.float64)
     d = (dist_gt.to(torch.float64) - dist_est.to(torch.float64)).abs() / diam[:, None, None]
-    d = torch.where(inter, d, torch.full_like(d, -1.0)).flatten(1)  # -1: never >= tau
-    cost = (d[:, :, None] >= taus[None, None, :]).sum(1).to(torch.float64)  # (B, n_tau)
+    # cost[b, i] = #(inter pixels with d >= tau_i): histogram of "how many taus are <= d"
+    n_tau = taus.numel()
+    k = torch.searchsorted(taus, d[inter], right=True)  # (#inter,) in 0..n_tau
+    b_idx = inter.nonzero()[:, 0]
+    hist = torch.zeros(d.shape[0] * (n_tau + 1), dtype=torch.int64, device=dev)
+    hist.index_add_(0, b_idx * (n_tau + 1) + k, torch.ones_like(k))
+    hist = hist.view(-1, n_tau + 1)
+    # pixels with k > i satisfy d >= tau_i
+    cost = hist.flip(1).cumsum(1).flip(1)[:, 1:].to(torch.float64)  # (B, n_tau)
     err = (cost + (n_union - n_inter)[:, None]) / n_union.clamp_min(1.0)[:, None]
     return torch.where((n_union > 0)[:, None], err, torch.ones_like(err))

@@ -1,0 +1,177 @@
+"""End-to-end BOP19 scoring: a synthetic dataset with hand-computed scores (no ../shared needed),
+and the official toolkit's numbers on the real LM-O split in ../shared."""
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from bop_toolkit_adapter.cli import main as cli_main
+from bop_toolkit_adapter.dataset import BopDataset
+from bop_toolkit_adapter.evaluate import GT_RENDER_CACHE, evaluate
+from bop_toolkit_adapter.submission import Estimate, write_csv
+
+RZ180 = np.diag([-1.0, -1.0, 1.0])
+K = [100.0, 0.0, 32.0, 0.0, 100.0, 24.0, 0.0, 0.0, 1.0]
+EXTENTS = {1: (40.0, 30.0, 20.0), 2: (30.0, 20.0, 16.0)}
+
+
+def _rot(deg, axis):
+    from bop_toolkit_adapter.metrics.symmetries import axis_angle_matrix
+
+    return axis_angle_matrix(math.radians(deg), axis)
+
+
+GT = {  # im_id -> [(obj_id, R, t mm, visib_fract)]
+    0: [(1, _rot(20, [1, 1, 0]), [-15.0, 0.0, 400.0], 0.9), (2, _rot(-30, [0, 1, 1]), [20.0, 5.0, 420.0], 0.8),
+        (1, _rot(50, [0, 0, 1]), [5.0, -15.0, 450.0], 0.3)],
+    1: [(1, _rot(10, [0, 1, 0]), [0.0, 0.0, 380.0], 0.7)],
+    2: [(1, np.eye(3), [0.0, 0.0, 400.0], 0.9)],
+}
+TARGETS = [(0, 1, 1), (0, 2, 1), (1, 1, 1)]  # (im_id, obj_id, inst_count); image 2 is not a target
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    import trimesh
+
+    root = tmp_path_factory.mktemp("bop") / "synth"
+    scene = root / "test" / "000001"
+    (scene / "depth").mkdir(parents=True)
+    (root / "models_eval").mkdir()
+    info = {}
+    for obj_id, ext in EXTENTS.items():
+        mesh = trimesh.creation.box(extents=ext)
+        mesh.export(root / "models_eval" / f"obj_{obj_id:06d}.ply", encoding="binary")
+        info[str(obj_id)] = {"diameter": float(np.linalg.norm(ext))}
+    # object 2: 180 deg about z is a symmetry (a box)
+    info["2"]["symmetries_discrete"] = [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]
+    (root / "models_eval" / "models_info.json").write_text(json.dumps(info))
+    (root / "dataset_params.json").write_text(json.dumps({"obj_ids": [1, 2], "im_size": [64, 48],
+                                                          "vsd_delta_mm": 15, "symmetric_obj_ids": [2]}))
+    cam, gt, gti = {}, {}, {}
+    import imageio.v3 as iio
+
+    for im_id, insts in GT.items():
+        cam[str(im_id)] = {"cam_K": K, "depth_scale": 1.0}
+        gt[str(im_id)] = [{"obj_id": o, "cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": list(t)} for o, R, t, _ in insts]
+        gti[str(im_id)] = [{"visib_fract": v} for *_, v in insts]
+        iio.imwrite(scene / "depth" / f"{im_id:06d}.png", np.zeros((48, 64), np.uint16))  # no measurements
+    (scene / "scene_camera.json").write_text(json.dumps(cam))
+    (scene / "scene_gt.json").write_text(json.dumps(gt))
+    (scene / "scene_gt_info.json").write_text(json.dumps(gti))
+    (root / "test_targets_bop19.json").write_text(json.dumps(
+        [{"scene_id": 1, "im_id": i, "obj_id": o, "inst_count": n} for i, o, n in TARGETS]))
+    return BopDataset("synth", root.parent)
+
+
+def _gt_est(im_id, k, score=1.0, R=None, dt=(0.0, 0.0, 0.0), obj_id=None, time=0.5):
+    o, Rg, t, _ = GT[im_id][k]
+    return Estimate(1, im_id, obj_id or o, score, Rg if R is None else R, np.add(t, dt), time)
+
+
+def test_ground_truth_scores_one(synth, tmp_path):
+    ests = [_gt_est(0, 0), _gt_est(0, 1), _gt_est(1, 0, time=1.5)]
+    s = evaluate(synth, ests, tmp_path, progress=False)
+    for k in ("bop19_average_recall_vsd", "bop19_average_recall_mssd", "bop19_average_recall_mspd",
+              "bop19_average_recall", "add_s_0.1d", "add_s_auc"):
+        assert s[k] == 1.0, k
+    assert s["bop19_average_time_per_image"] == 1.0 and s["n_targets"] == 3
+    assert s["per_object"]["1"]["n_targets"] == 2 and s["per_object"]["2"]["AR"] == 1.0
+    saved = json.loads((tmp_path / "scores_bop19.json").read_text())
+    assert saved["bop19_average_recall"] == 1.0 and set(saved["per_object"]) == {"1", "2"}
+    md = (tmp_path / "summary.md").read_text()
+    assert "| AR_VSD | AR_MSSD | AR_MSPD | AR |" in md and "| 2 |  | 1 | 1.0000 |" in md
+    assert (tmp_path / "per_object_recall.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # atomic: no temp files left
+
+
+def test_selection_duplicates_missing_and_non_targets(synth):
+    ests = [
+        # image 0, object 1: a wrong pose with the higher score hides the exact GT (inst_count 1)
+        _gt_est(0, 0, score=0.9, dt=(150.0, 0.0, 0.0)),
+        _gt_est(0, 0, score=0.5),
+        # image 0, object 2: the symmetric twin of the GT pose (180 deg about its z axis)
+        _gt_est(0, 1, R=GT[0][1][1] @ RZ180),
+        # image 1, object 1: missing. Ignored: a non-target object, a non-target image, another scene
+        _gt_est(1, 0, obj_id=2),
+        _gt_est(2, 0),
+        Estimate(7, 0, 1, 1.0, np.eye(3), [0, 0, 400.0], 0.5),
+    ]
+    s = evaluate(synth, ests, None, progress=False)
+    third = 1.0 / 3.0
+    assert s["n_estimates"] == 6 and s["n_estimates_scored"] == 2
+    for k in ("bop19_average_recall_vsd", "bop19_average_recall_mssd", "bop19_average_recall_mspd",
+              "bop19_average_recall", "add_s_0.1d"):
+        assert s[k] == pytest.approx(third, abs=1e-12), k
+    assert s["recalls"]["mssd"] == [pytest.approx(third)] * 10 and len(s["recalls"]["vsd"]) == 100
+    assert s["per_object"]["1"]["AR"] == 0.0 and s["per_object"]["2"]["AR"] == 1.0
+    assert s["per_object"]["2"]["add_s_0.1d"] == 1.0  # ADI for the symmetric object: 0 mm
+    # with the symmetric twin scored by ADD (object 2 treated as asymmetric) it fails
+    s_add = evaluate(synth, ests, None, errors=("add",), progress=False)
+    assert s_add["add_0.1d"] == 0.0
+
+
+def test_ties_in_score_keep_file_order_and_thresholds(synth):
+    d1 = float(np.linalg.norm(EXTENTS[1]))
+    # first estimate (in file order) of a score tie is kept: 3 mm off along x -> MSSD = ADD = 3 mm
+    ests = [_gt_est(1, 0, score=0.7, dt=(3.0, 0.0, 0.0)), _gt_est(1, 0, score=0.7)]
+    s = evaluate(synth, ests, None, errors=("mssd", "mspd", "ad"), progress=False)
+    # MSSD / diameter = 3 / 53.85 = 0.0557: wrong at 0.05 only -> 9 of 10 thresholds, 1 of 3 targets
+    assert 3.0 / d1 > 0.05 and 3.0 / d1 < 0.1
+    assert s["recalls"]["mssd"] == [0.0] + [pytest.approx(1 / 3)] * 9
+    # MSPD: 3 mm at z = 380 mm with f = 100 px -> 0.79 px (x 640 / 64 = 7.9 px): wrong at 5 px only
+    assert s["recalls"]["mspd"] == [0.0] + [pytest.approx(1 / 3)] * 9
+    assert s["add_s_0.1d"] == pytest.approx(1 / 3)
+    assert s["per_object"]["1"]["add_s_auc"] == pytest.approx(0.5 * (1 - 3.0 / 100.0), abs=1e-3)
+    swapped = evaluate(synth, ests[::-1], None, errors=("mssd",), progress=False)
+    assert swapped["recalls"]["mssd"] == [pytest.approx(1 / 3)] * 10
+
+
+def test_eval_command(synth, tmp_path, capsys):
+    csv = write_csv(tmp_path / "gtcopy_synth-test.csv", [_gt_est(0, 0), _gt_est(0, 1), _gt_est(1, 0)])
+    out = tmp_path / "out"
+    rc = cli_main(["eval", "--dataset", "synth", "--bop-path", str(synth.bop_path), "--results", str(csv),
+                   "--out", str(out), "--no-progress"])
+    assert rc == 0
+    assert "bop19_average_recall: 1.0000" in capsys.readouterr().out
+    assert json.loads((out / "scores_bop19.json").read_text())["method"] == "gtcopy"
+    bad = tmp_path / "bad_synth-test.csv"
+    bad.write_text(csv.read_text().replace(",1,1.0,", ",9,1.0,", 1))
+    assert cli_main(["eval", "--dataset", "synth", "--bop-path", str(synth.bop_path), "--results", str(bad),
+                     "--out", str(out)]) == 2
+
+
+# ---------------------------------------------------------------------------------------------
+# The official toolkit's scores on the real LM-O split (../shared).
+# ---------------------------------------------------------------------------------------------
+
+KEYS = {"bop19_average_recall_vsd": "AR_VSD", "bop19_average_recall_mssd": "AR_MSSD",
+        "bop19_average_recall_mspd": "AR_MSPD", "bop19_average_recall": "AR", "add_s_0.1d": "ADD(-S)_0.1d_recall"}
+# VSD (renders) for three CSVs by default; BOP_ONEVIEWALL_FULL_EVAL_TEST=1 scores all six fully
+FULL = {"test-gt_lmo-test.csv", "test-megapose_lmo-test.csv", "test-mix_lmo-test.csv"}
+ALL = ["test-gt_lmo-test.csv", "test-small_lmo-test.csv", "test-large_lmo-test.csv", "test-sym_lmo-test.csv",
+       "test-mix_lmo-test.csv", "test-megapose_lmo-test.csv"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ALL)
+def test_matches_the_official_toolkit(lmo_dataset, lmo_bop_path, name):
+    expected = json.loads((lmo_bop_path / "results" / "expected_bop_toolkit_scores.json").read_text())["results"][name]
+    full = name in FULL or os.environ.get("BOP_ONEVIEWALL_FULL_EVAL_TEST") == "1"
+    errors = ("vsd", "mssd", "mspd", "ad") if full else ("mssd", "mspd", "ad")
+    s = evaluate(lmo_dataset, lmo_bop_path / "results" / name, None, errors=errors, progress=False)
+    for ours, theirs in KEYS.items():
+        if ours in s:
+            assert abs(s[ours] - expected[theirs]) < 1e-3, (ours, s[ours], expected[theirs])
+    assert s["bop19_average_time_per_image"] == pytest.approx(expected["average_time_per_image"], rel=1e-12)
+    for o, v in expected["per_object"]["AR_MSSD"].items():
+        assert abs(s["per_object"][o]["AR_MSSD"] - v) < 1e-3
+        assert abs(s["per_object"][o]["add_s_0.1d"] - expected["per_object"]["ADD(-S)_0.1d"][o]) < 1e-3
+    if name == "test-gt_lmo-test.csv":
+        assert all(s[k] == 1.0 for k in KEYS if k in s) and s["add_s_auc"] == 1.0
+    if full:
+        assert "bop19_average_recall" in s

@@ -1,0 +1,105 @@
+"""VSD pieces on hand-made distance maps, windows, boxes."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bop_toolkit_adapter.metrics.vsd import (crop_windows, depth_to_dist, distance_factor, hull_points,
+                                             projected_bboxes, union_boxes, vsd_from_distances)
+
+TAUS = np.arange(0.05, 0.51, 0.05)
+
+
+def _maps(h=4, w=5):
+    z = torch.zeros((1, h, w), dtype=torch.float64)
+    return z.clone(), z.clone(), z.clone()
+
+
+def test_identical_and_disjoint():
+    test, est, gt = _maps()
+    gt[0, :2, :2] = 500.0
+    est[0, :2, :2] = 500.0
+    assert vsd_from_distances(test, est, gt, 15.0, TAUS, [100.0]).tolist() == [[0.0] * 10]
+    est[:] = 0
+    est[0, 3, 3:] = 500.0  # 2 pixels elsewhere: union 6, intersection 0
+    assert vsd_from_distances(test, est, gt, 15.0, TAUS, [100.0]).tolist() == [[1.0] * 10]
+    est[:] = 0
+    gt[:] = 0
+    assert vsd_from_distances(test, est, gt, 15.0, TAUS, [100.0]).tolist() == [[1.0] * 10]  # empty union
+
+
+def test_step_cost_per_tau_and_visibility():
+    test, est, gt = _maps()
+    gt[0, 0, :4] = 500.0
+    est[0, 0, :4] = torch.tensor([500.0, 510.0, 530.0, 560.0])  # |diff| / 100 = 0, .1, .3, .6
+    e = vsd_from_distances(test, est, gt, 15.0, TAUS, [100.0])[0]
+    # test depth 0 everywhere: all visible; union = intersection = 4 px;
+    # costs: 3 px at tau 0.05 and 0.1, 2 px at 0.15..0.25, 1 px from tau 0.3 on (the toolkit's tau
+    # np.arange(...)[5] is 0.30000000000000004 > 0.3), so errors 0.75 ... 0.25
+    taus = TAUS
+    want = [(np.array([0.0, 0.1, 0.3, 0.6]) >= t).sum() / 4 for t in taus]
+    assert e.tolist() == pytest.approx(want)
+    assert want[0] == 0.75 and want[-1] == 0.25
+    # an occluder 20 mm in front of the model (test = 480 < 500 - 15) hides the GT pixels; the
+    # estimate is hidden too except where the OR rule keeps it (GT-visible and est > 0)
+    test[0, 0, :2] = 480.0
+    e = vsd_from_distances(test, est, gt, 15.0, TAUS, [100.0])[0]
+    # pixels 0, 1: GT hidden; est pixel 0 (500) and 1 (510) hidden as well -> only pixels 2, 3 count
+    want = [(np.array([0.3, 0.6]) >= t).sum() / 2 for t in taus]
+    assert e.tolist() == pytest.approx(want)
+
+
+def test_visibility_delta_is_inclusive_and_or_rule():
+    test, est, gt = _maps(1, 3)
+    test[0, 0, 0] = 500.0
+    gt[0, 0, 0] = 515.0  # exactly delta behind the test surface: visible (<=)
+    gt[0, 0, 1] = 520.0  # test depth 0 at this pixel: visible
+    est[0, 0, 0] = 600.0  # far behind: not visible by itself, kept by the OR rule (GT visible, est > 0)
+    e = vsd_from_distances(test, est, gt, 15.0, TAUS, [1000.0])[0]
+    # union: pixels 0 (both), 1 (GT only) -> 2; intersection: pixel 0 with |diff| = 85 / 1000 = 0.085
+    want = [((0.085 >= t) + 1) / 2 for t in TAUS]
+    assert e.tolist() == pytest.approx(want)
+
+
+def test_distance_factor_and_windows():
+    K = np.array([[500.0, 0, 2.0], [0, 400.0, 1.0], [0, 0, 1]])
+    f = distance_factor(K, 3, 5)
+    assert f[1, 2].item() == 1.0  # the principal point (u = x convention)
+    assert f[1, 3].item() == pytest.approx(np.sqrt(1 + (1 / 500) ** 2))
+    d = torch.full((3, 5), 1000.0)
+    assert depth_to_dist(d, f)[0, 0].item() == pytest.approx(1000 * np.sqrt(1 + (2 / 500) ** 2 + (1 / 400) ** 2))
+    img = torch.arange(2 * 4 * 6, dtype=torch.float32).reshape(2, 4, 6)
+    win = torch.tensor([[1, 1, 4, 3], [4, 0, 6, 4]])
+    c = crop_windows(img, torch.tensor([0, 1]), win)
+    assert c.shape == (2, 4, 3)
+    assert torch.equal(c[0, :2, :3], img[0, 1:3, 1:4]) and (c[0, 2:] == 0).all()
+    assert torch.equal(c[1, :, :2], img[1, :, 4:6]) and (c[1, :, 2] == 0).all()
+    # a source with an origin: pixel (y, x) of the source is image pixel (y + 1, x + 4)
+    c2 = crop_windows(img[1:, :, :2].clone(), torch.tensor([0]), torch.tensor([[3, 1, 6, 3]]),
+                      origin=torch.tensor([[4, 1]]))
+    assert c2[0, 0].tolist() == [0.0, img[1, 0, 0].item(), img[1, 0, 1].item()]
+    u = union_boxes(torch.tensor([[0, 0, 2, 2], [5, 5, 5, 9]]), torch.tensor([[1, 3, 4, 4], [1, 1, 2, 2]]))
+    assert u.tolist() == [[0, 0, 4, 4], [1, 1, 2, 2]]  # an empty box is ignored
+
+
+def test_projected_boxes_contain_the_rendered_pixels():
+    render = pytest.importorskip("bop_oneviewall.render")
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=40.0)
+    v = np.asarray(mesh.vertices, np.float32)
+    f = np.asarray(mesh.faces, np.int64)
+    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
+    R = torch.eye(3, dtype=torch.float64).expand(3, 3, 3)
+    t = torch.tensor([[0.0, 0, 600], [250, -180, 700], [-400, 0, 500]], dtype=torch.float64)  # the last one off-image
+    boxes = projected_bboxes(torch.as_tensor(hull_points(v)), R, t, K, 480, 640)
+    out = render.render_mesh(v, f, K, R.float(), t.float(), 480, 640, pixel_offset=0.5)
+    for b in range(3):
+        ys, xs = np.nonzero(out.depth[b].numpy() > 0)
+        x0, y0, x1, y1 = boxes[b].tolist()
+        if len(xs):
+            assert x0 <= xs.min() and xs.max() < x1 and y0 <= ys.min() and ys.max() < y1
+    assert boxes[0].tolist()[0] > 200 and boxes[0].tolist()[2] < 450
+    clipped = render.render_mesh(v, f, K, R.float(), t.float(), 480, 640, pixel_offset=0.5, bbox=boxes).depth
+    assert torch.equal(clipped, out.depth)  # the box is a pure speed hint
