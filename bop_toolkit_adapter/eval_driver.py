@@ -181,11 +181,28 @@ def write_eval_md(out_dir: Path, scores: dict, csv_path: Path, command: str, run
             lines.append(f"| {obj} | {d.get('name') or '-'} | {d.get('n_targets', '-')} | "
                          + " | ".join(_fmt(d.get(c)) for c in cols) + " |")
         lines.append("")
+    lines += [f"Code: {_code_version()}.", ""]
     if run_summary:
         lines += [f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
                   f"{run_summary.get('n_skipped')} skipped, {run_summary.get('n_targets_without_detection')} targets "
                   f"without detection; references: {run_summary.get('references')}.", ""]
     (out_dir / "eval.md").write_text("\n".join(lines))
+
+
+def _code_version() -> str:
+    """git commit of the repository, plus the method files changed since (the run used the working tree)."""
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--", "bop_oneviewall",
+                                "bop_toolkit_adapter"], capture_output=True, text=True, timeout=10).stdout.split("\n")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    changed = [ln[3:] for ln in dirty if ln.strip()]
+    return f"commit {head}" + (f" + uncommitted changes in {', '.join(changed)}" if changed else "")
 
 
 def _fmt(v) -> str:
