@@ -499,6 +499,10 @@ def run_from_args(args, log=print) -> RunResult:
     """Everything ``bop-oneviewall run`` does, from parsed arguments (also used by eval_driver)."""
     from .references import ReferenceProvider
 
+    if getattr(args, "threads", None):
+        import torch
+
+        torch.set_num_threads(int(args.threads))
     dataset = BopDataset(args.dataset, args.bop_path, split=args.split)
     detections = load_detections_arg(args.detections)
     targets_by_image = defaultdict(dict)
@@ -551,6 +555,8 @@ def add_arguments(p: argparse.ArgumentParser):
                         "(lightweight: on; standard, full: off)")
     p.add_argument("--device", default=None, help="torch device (default: the method's default)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's; 1 is much faster on a busy shared machine)")
     p.add_argument("--max-images", type=int, default=None, help="only the first N target images (sorted)")
     p.add_argument("--images", default=None, help="comma-separated image ids or scene/image, e.g. 3,2/5")
     p.add_argument("--out", required=True, help="results CSV (BOP name METHOD_DATASET-SPLIT.csv)")
