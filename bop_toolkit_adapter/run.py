@@ -298,7 +298,8 @@ def process_image(dataset: BopDataset, scene_id: int, im_id: int, dets: list, re
             "timings": {k: float(v) for k, v in (getattr(est, "timings", None) or {}).items()},
             "n_hypotheses": int(getattr(est, "n_hypotheses", 0) or 0),
         })
-    det_time = max([float(getattr(d, "time", 0.0) or 0.0) for d in dets], default=0.0)
+    # the detector's time for the image (one value per image in CNOS files; -1 = unknown -> 0)
+    det_time = max([float(getattr(d, "time", 0.0) or 0.0) for d in dets] + [0.0])
     rec["time"] = est_time + det_time
     return rec
 
