@@ -149,6 +149,8 @@ def load_network(kind: str, weights: str | os.PathLike | None = None, device="cp
     except RuntimeError as e:
         raise BopInputError(f"checkpoint does not match the {kind} network layout (width {ck_width:g}): {e}",
                             path=path) from e
+    if isinstance(obj, dict) and "crop_size" in obj:  # small CPU variants may use smaller crops
+        net.crop_size = int(obj["crop_size"])
     return net.to(device).eval()
 
 
@@ -158,6 +160,8 @@ def save_checkpoint(path: str | os.PathLike, net: nn.Module, kind: str, **extra)
     path.parent.mkdir(parents=True, exist_ok=True)
     obj = {"model": {k: v.detach().cpu() for k, v in net.state_dict().items()}, "kind": kind,
            "width": float(getattr(net, "width", 1.0)), **extra}
+    if getattr(net, "crop_size", 160) != 160:
+        obj["crop_size"] = int(net.crop_size)
     tmp = path.with_name(path.name + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)

@@ -234,3 +234,26 @@ def test_small_width_checkpoint_roundtrip(tmp_path):
                                          weights_only=True)).keys() == net.state_dict().keys()
     with pytest.raises(BopInputError, match="missing the refine checkpoint"):
         load_network("refine", tmp_path)
+
+
+def test_small_variant_crop_size_is_stored_and_used(tmp_path):
+    torch.manual_seed(4)
+    net = RefineNet(width=0.125)
+    net.crop_size = 80
+    save_checkpoint(tmp_path / "oneviewall-refine-w0.125" / "model_best.pth", net, "refine")
+    back = load_network("refine", tmp_path)
+    assert back.crop_size == 80
+    from bop_oneviewall.refine.learned import LearnedRefiner
+
+    seen = []
+    back.register_forward_pre_hook(lambda m, inp: seen.append(tuple(inp[0].shape)))
+    g = torch.Generator().manual_seed(0)
+    pts = torch.randn(300, 3, generator=g) * 30
+    K = torch.tensor([[300.0, 0, 80], [0, 300.0, 60], [0, 0, 1]])
+    depth = torch.full((120, 160), 600.0)
+    from bop_oneviewall.crops import query_xyz_map
+
+    LearnedRefiner(back, iterations=1).refine_arrays(
+        points_obj=pts, colors=torch.rand(300, 3, generator=g), rgb=torch.zeros(120, 160, 3, dtype=torch.uint8),
+        xyz_map=query_xyz_map(depth, K), K=K, diameter_mm=100.0, R=torch.eye(3)[None], t=torch.tensor([[0, 0, 600.0]]))
+    assert seen == [(1, 6, 80, 80)]

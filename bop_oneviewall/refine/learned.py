@@ -164,7 +164,8 @@ class LearnedRefiner:
             R_new, t_new = torch.empty_like(R), torch.empty_like(t)
             for sl in chunks(n, bs):
                 A, B = make_pair_inputs(pts, col, rgb, xyz_map, K, diameter_mm, R[sl], t[sl],
-                                        crop_ratio=self.crop_ratio, z_min_mm=Z_MIN_REFINE_MM, out_size=CROP_SIZE)
+                                        crop_ratio=self.crop_ratio, z_min_mm=Z_MIN_REFINE_MM,
+                                        out_size=int(getattr(self.net, "crop_size", CROP_SIZE)))
                 with autocast_context(dev, self.amp):
                     out = self.net(A, B)
                 R_new[sl], t_new[sl] = apply_update(R[sl], t[sl], out["trans"].float(), out["rot"].float(),

@@ -66,7 +66,8 @@ class LearnedScorer:
         feats = []
         for sl in chunks(n, bs):
             A, B = make_pair_inputs(pts, col, rgb, xyz_map, K, D, R[sl], t[sl], crop_ratio=self.crop_ratio,
-                                    z_min_mm=Z_MIN_SCORE_MM, out_size=CROP_SIZE)
+                                    z_min_mm=Z_MIN_SCORE_MM,
+                                    out_size=int(getattr(self.net, "crop_size", CROP_SIZE)))
             with autocast_context(dev, self.amp):
                 feats.append(self.net.extract_feat(A, B))
         return torch.cat(feats, 0)

@@ -43,6 +43,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         q.add_argument("--n-val", type=int, default=d.n_val, help="held-out validation samples")
         q.add_argument("--rot-deg", type=float, default=d.rot_deg, help="max rotation perturbation, degrees")
         q.add_argument("--trans-frac", type=float, default=d.trans_frac, help="max translation perturbation / D")
+        q.add_argument("--crop-size", type=int, default=d.crop_size,
+                       help="network crop side (160 = checkpoint layout; smaller only for small widths)")
         q.add_argument("--device", default=d.device)
         q.add_argument("--threads", type=int, default=None, help="torch CPU threads")
         q.add_argument("--resume", action="store_true", help="continue from <run>/model_last.pth")
@@ -67,7 +69,8 @@ def config_from_args(args) -> TrainConfig:
     kw = dict(kind=args.train_kind, out_dir=args.out, meshes=args.meshes, n_meshes=args.n_meshes, width=args.width,
               steps=args.steps, objects_per_step=args.objects_per_step, hyp_per_object=args.hyp_per_object,
               lr=args.lr, seed=args.seed, val_every=args.val_every, n_val=args.n_val, device=args.device,
-              rot_deg=args.rot_deg, trans_frac=args.trans_frac, num_threads=args.threads)
+              rot_deg=args.rot_deg, trans_frac=args.trans_frac, num_threads=args.threads,
+              crop_size=args.crop_size)
     names = {f.name for f in fields(TrainConfig)}
     return TrainConfig(**{k: v for k, v in kw.items() if k in names})
 

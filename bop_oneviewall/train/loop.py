@@ -76,6 +76,9 @@ class TrainConfig:
     #: cycle over this many distinct training batches (None = fresh synthetic data at every step);
     #: a small pool is an overfitting check of the optimisation (used by the tests)
     pool: Optional[int] = None
+    #: network crop side, px (160 = the checkpoint layout; a multiple of 8 <= 160 for faster CPU variants,
+    #: stored in the checkpoint and used by the learned modules at inference)
+    crop_size: int = 160
 
     def __post_init__(self):
         if self.kind not in ("refine", "score"):
@@ -133,7 +136,8 @@ def _batch(cfg: TrainConfig, meshes: list[Mesh], step: int, device, val: bool = 
         tgc = to_centered(s.R_gt[None], s.t_gt[None], c).expand_as(tc)
         with torch.no_grad():
             A, B = make_pair_inputs(pts, s.colors.to(device), s.rgb.to(device), s.xyz.to(device), s.K.to(device),
-                                    s.size_mm, R.to(device), tc.to(device), crop_ratio=cfg.crop_ratio, z_min_mm=z_min)
+                                    s.size_mm, R.to(device), tc.to(device), crop_ratio=cfg.crop_ratio, z_min_mm=z_min,
+                                    out_size=cfg.crop_size)
         out["A"].append(A)
         out["B"].append(B)
         out["R"].append(R)
@@ -193,6 +197,10 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
             torch.nn.init.zeros_(head[1].bias)
     else:
         net = ScoreNet(width=cfg.width).to(device)
+    if cfg.crop_size != 160:
+        if cfg.width == 1.0 or cfg.crop_size % 8 or not 8 <= cfg.crop_size <= 160:
+            raise BopInputError("crop_size: the full layout needs 160; small variants a multiple of 8 in 8..160")
+        net.crop_size = int(cfg.crop_size)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     run = cfg.run_dir
     run.mkdir(parents=True, exist_ok=True)
