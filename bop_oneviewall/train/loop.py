@@ -371,7 +371,8 @@ def evaluate_and_plot(weights, out_dir="results/training", meshes=None, n_meshes
         ax.fill_between(its, q1, q3, alpha=0.25)
         ax.plot(its, med, "o-", label=f"learned (w {summary['width']:g}), median + IQR")
         if icp is not None:
-            ax.plot([0, iterations], icp[key].median(dim=1).values, "s--", label="training-free ICP, median")
+            ax.plot([0, iterations], icp[key].median(dim=1).values, "s--",
+                    label="training-free ICP (start, after its own schedule), median")
         ax.set_xlabel("refinement iteration (0 = start)")
         ax.set_ylabel(lab)
         ax.set_xticks(its)
