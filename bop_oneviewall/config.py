@@ -94,14 +94,15 @@ class PipelineConfig:
     #: coarse stage (all hypotheses): crop side px, reference points, Gauss-Newton steps, and the
     #: trimming radius schedule (fractions of the object size D, first -> last step).
     coarse_size: int = 48
-    coarse_points: int = 700
+    coarse_points: int = 500
     coarse_steps: int = 5
     coarse_radius: tuple = (0.4, 0.1)
     #: hypotheses kept after the coarse stage: max(keep_min, ceil(N * keep_frac)).
     keep_frac: float = 0.125
     keep_min: int = 6
-    #: fine stage (kept hypotheses): steps and radius schedule (at work_size, max_reference_points).
+    #: fine stage (kept hypotheses): steps, points and radius schedule (at work_size).
     fine_steps: int = 6
+    fine_points: int = 1500
     fine_radius: tuple = (0.12, 0.03)
     #: polish: the best ``polish_k`` after the fine stage get ``polish_steps`` more steps.
     polish_k: int = 3

@@ -141,3 +141,16 @@ def test_self_projection_returns_the_reference_on_real_data(shared_dir):
     assert float(torch.quantile(err, 0.95)) < 10.0
     own = err < 0.01
     assert torch.allclose(out.xyz[0][v][own], backproject(ref.depth_mm, ref.K)[v][own], atol=0.05)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (the CPU path is tested above)")
+def test_splat_cuda_matches_cpu():
+    g = torch.Generator().manual_seed(5)
+    pts = torch.randn(8, 500, 3, generator=g) * 20 + torch.tensor([0.0, 0.0, 600.0])
+    col = torch.rand(500, 3, generator=g)
+    K = torch.tensor([[500.0, 0, 31.5], [0, 500.0, 31.5], [0, 0, 1]])
+    a = splat(pts, col, K, 64, 64)
+    b = splat(pts.cuda(), col.cuda(), K.cuda(), 64, 64)
+    assert b.xyz.device.type == "cuda"
+    assert torch.equal(a.index, b.index.cpu())
+    assert torch.allclose(a.xyz, b.xyz.cpu(), atol=1e-3)

@@ -5,8 +5,8 @@ For all N hypotheses at once, each Gauss-Newton step
      them into a crop of the query (3x3 weighted splat energies); a point is *visible* when it
      lies within ``visibility`` of the z-buffer at its pixel;
   2. associates every visible point with the query point at its pixel (projective data
-     association; in the fine stage the nearest query point in the 3x3 pixels around it, which
-     also sees lateral offsets), keeping only query pixels with depth inside the (dilated)
+     association + local search: the nearest query point among the 3x3 pixels at stride s around
+     its pixel, s = 1 coarse / 2 fine, which also sees lateral offsets), keeping only query pixels with depth inside the (dilated)
      detection mask and pairs closer than the current trimming radius (which shrinks
      geometrically over the steps);
   3. solves one damped 6x6 Gauss-Newton system per hypothesis for a rigid update about the
@@ -58,9 +58,9 @@ class ICPRefiner:
         cfg = self.config
         if stage in ("coarse", "full"):
             R, t = self.run(ctx, R, t, cfg.coarse_steps, *cfg.coarse_radius, size=cfg.coarse_size,
-                            n_points=cfg.coarse_points, search_px=self.search_px[0])
+                            n_points=cfg.coarse_points, search_px=self.search_px[0], search_last=2)
         if stage in ("fine", "full"):
-            R, t = self.run(ctx, R, t, cfg.fine_steps, *cfg.fine_radius, size=None, n_points=None,
+            R, t = self.run(ctx, R, t, cfg.fine_steps, *cfg.fine_radius, size=None, n_points=cfg.fine_points,
                             search_px=self.search_px[1])
         if stage == "polish":
             R, t = self.run(ctx, R, t, cfg.polish_steps, *cfg.polish_radius, size=None, n_points=None,
@@ -68,9 +68,11 @@ class ICPRefiner:
         return R, t
 
     def run(self, ctx: QueryContext, R, t, steps: int, radius_start: float, radius_end: float,
-            size: int | None = None, n_points: int | None = None, search_px: int = 0):
+            size: int | None = None, n_points: int | None = None, search_px: int = 0,
+            search_last: int | None = None):
         """``steps`` Gauss-Newton steps, trimming radius from radius_start * D to radius_end * D
-        (geometric), in the crop view of side ``size`` px with ``n_points`` reference points."""
+        (geometric), in the crop view of side ``size`` px with ``n_points`` reference points;
+        the local search (stride ``search_px``) in the last ``search_last`` steps (None = all)."""
         view = ctx.view(size)
         pts = ctx.subset(n_points)[0]
         D = ctx.size_mm
@@ -78,48 +80,59 @@ class ICPRefiner:
         region = dilate(view.mask, self.mask_dilation_px) & (view.depth_mm > 0)
         for k in range(steps):
             radius = r0 * (r1 / r0) ** (k / max(steps - 1, 1))
-            R, t = self.step(ctx, view, region, pts, R, t, radius, search_px)
+            sp = search_px if search_last is None or k >= steps - search_last else 0
+            R, t = self.step(ctx, view, region, pts, R, t, radius, sp)
         return R, t
+
+    def _padded(self, ctx: QueryContext, view: CropView, region, pad: int):
+        """The view's query points and normals, padded by ``pad`` px and flattened ((h+2p)(w+2p), 3);
+        pixels outside the association region (no depth, outside the dilated detection) are put
+        1e6 mm away so they never pair. Cached per view and pad."""
+        key = ("icp_padded", view.size, pad, self.mask_dilation_px)
+        if key not in ctx.extras:
+            far = torch.full_like(view.xyz, 1e6)
+            X = torch.where(region[..., None], view.xyz, far)
+            X = torch.nn.functional.pad(X.permute(2, 0, 1), (pad, pad, pad, pad), value=1e6).permute(1, 2, 0)
+            Nn = torch.nn.functional.pad(view.normals.permute(2, 0, 1), (pad, pad, pad, pad)).permute(1, 2, 0)
+            ctx.extras[key] = (X.reshape(-1, 3).contiguous(), Nn.reshape(-1, 3).contiguous())
+        return ctx.extras[key]
 
     def associate(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
         """Pairs at the current poses: (cam (N,P,3) mm, q (N,P,3) mm, nq (N,P,3), weight (N,P),
         Tukey weight, 0 = no pair)."""
         h, w = view.hw
+        N = R.shape[0]
         cam = transform_points(pts, R, t)  # (N,P,3)
         zb = zbuffer(cam, view.K, h, w)  # (N,h,w)
         uv = project(cam, view.K)
         u = torch.round(uv[..., 0]).nan_to_num(-1).clamp(-1, w).long()
         v = torch.round(uv[..., 1]).nan_to_num(-1).clamp(-1, h).long()
         inb = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (cam[..., 2] > 1)
-        pix = v.clamp(0, h - 1) * w + u.clamp(0, w - 1)  # (N,P)
-        N = cam.shape[0]
+        pix = torch.where(inb, v * w + u, torch.zeros_like(u))  # (N,P)
         zpix = torch.gather(zb.reshape(N, -1), 1, pix)
         vis = inb & (cam[..., 2] <= zpix + max(3.0, self.visibility_frac * ctx.size_mm))
         # association: the nearest (3-D) query point with depth inside the detection among the
-        # (2s+1)^2 pixels around the point's pixel (projective association + local search,
-        # which also sees lateral offsets)
+        # 3x3 pixels at stride sp around the point's pixel (sp = 0: plain projective)
         sp = int(search_px)
-        if sp <= 0:  # plain projective association
-            q = view.xyz.reshape(-1, 3)[pix]
-            nq = view.normals.reshape(-1, 3)[pix]
+        pad = sp + 1
+        X, Nn = self._padded(ctx, view, region, pad)
+        Wp = w + 2 * pad
+        base = (v + pad) * Wp + (u + pad)  # (N,P), valid for u, v in [-1, w] x [-1, h]
+        if sp <= 0:
+            bpix = base
+            q = X[bpix]
             dist = norm3(cam - q)
-            ok = vis & region.reshape(-1)[pix] & (dist < radius_mm)
         else:
-            offs = torch.arange(-sp, sp + 1, device=cam.device)
-            dv_, du_ = torch.meshgrid(offs, offs, indexing="ij")
-            uu = (u.clamp(0, w - 1)[..., None] + du_.reshape(-1)).clamp(0, w - 1)  # (N,P,S)
-            vv = (v.clamp(0, h - 1)[..., None] + dv_.reshape(-1)).clamp(0, h - 1)
-            cpix = vv * w + uu
-            qc = view.xyz.reshape(-1, 3)[cpix]  # (N,P,S,3)
-            dc = cam[..., None, :] - qc
-            d2 = (dc * dc).sum(-1)
-            d2 = torch.where(region.reshape(-1)[cpix], d2, torch.full_like(d2, float("inf")))
-            d2min, best = d2.min(-1, keepdim=True)  # (N,P,1)
-            bpix = torch.gather(cpix, 2, best)[..., 0]
-            dist = d2min[..., 0].sqrt()
-            q = view.xyz.reshape(-1, 3)[bpix]
-            nq = view.normals.reshape(-1, 3)[bpix]
-            ok = vis & torch.isfinite(dist) & (dist < radius_mm)
+            o = torch.tensor([-sp, 0, sp], device=cam.device)
+            offs = (o[:, None] * Wp + o[None, :]).reshape(-1)  # (9,)
+            cpix = base[..., None] + offs  # (N,P,9)
+            dc = cam[..., None, :] - X[cpix]
+            d2min, best = (dc * dc).sum(-1).min(-1)  # (N,P)
+            bpix = torch.gather(cpix, 2, best[..., None])[..., 0]
+            q = X[bpix]
+            dist = d2min.sqrt()
+        nq = Nn[bpix]
+        ok = vis & (dist < radius_mm)
         dist = torch.where(ok, dist, torch.zeros_like(dist))
         wt = torch.where(ok, (1 - (dist / radius_mm) ** 2) ** 2, torch.zeros_like(dist))
         return cam, q, nq, wt
