@@ -210,7 +210,8 @@ def prepare_mesh(vertices, faces, *, vertex_colors=None, uv=None, texture=None, 
 def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_colors=None, uv=None,
                 texture=None, pixel_offset: float = 0.5, bbox=None, near: float = DEFAULT_NEAR_MM,
                 device=None, dtype: Optional[torch.dtype] = None, return_face_id: bool = False,
-                max_pairs: int = 1 << 21, max_faces_per_chunk: int = 1 << 16) -> RenderOutput:
+                max_pairs: int = 1 << 21, max_faces_per_chunk: int = 1 << 16,
+                cpu_threads: Optional[int] = 1) -> RenderOutput:
     """Rasterise a triangle mesh under B poses (see the module docstring for all conventions).
 
     Args:
@@ -235,6 +236,9 @@ def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_col
         max_pairs: at most about this many candidate (face, pixel) pairs are processed at once (memory).
         max_faces_per_chunk: poses are processed in groups of at most this many face instances
             (keeps the working set in cache; the outputs are the same for any value).
+        cpu_threads: torch intra-op threads while rendering on CPU (restored afterwards); None keeps
+            the caller's setting. Default 1: the rasteriser's many small ops gain nothing from OpenMP,
+            and on a loaded machine 2 threads made it 10-30x slower (spinning, oversubscription).
 
     Returns:
         RenderOutput(depth (B,H,W) mm, mask (B,H,W) bool, rgb (B,H,W,3) in [0,1] or None, face_id).
@@ -308,17 +312,37 @@ def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_col
         Kinv = np.linalg.inv(Kc.reshape(B, 3, 3)).reshape(B, 9)
         winn = None if win is None else win.cpu().numpy()
         bc = max(1, min(B, int(max_faces_per_chunk) // nF))
-        for b0 in range(0, B, bc):
-            b1 = min(B, b0 + bc)
-            _render_chunk(mesh, Kc[b0:b1], Kinv[b0:b1], Rt[b0:b1], tt[b0:b1],
-                          None if winn is None else winn[b0:b1], b0, H, W, float(pixel_offset), float(near),
-                          depth, rgb, face_out, int(max_pairs))
+        with _cpu_threads(dev, cpu_threads):
+            for b0 in range(0, B, bc):
+                b1 = min(B, b0 + bc)
+                _render_chunk(mesh, Kc[b0:b1], Kinv[b0:b1], Rt[b0:b1], tt[b0:b1],
+                              None if winn is None else winn[b0:b1], b0, H, W, float(pixel_offset), float(near),
+                              depth, rgb, face_out, int(max_pairs))
 
     return RenderOutput(
         depth=depth.view(B, H, W),
         rgb=rgb.view(B, H, W, 3) if rgb is not None else None,
         face_id=face_out.view(B, H, W) if face_out is not None else None,
     )
+
+
+class _cpu_threads:
+    """Context: torch intra-op threads = n while rendering on a CPU device (n None: unchanged)."""
+
+    def __init__(self, dev: torch.device, n: Optional[int]):
+        self.n = n if (dev.type == "cpu" and n) else None
+        self.prev = None
+
+    def __enter__(self):
+        if self.n is not None and torch.get_num_threads() != self.n:
+            self.prev = torch.get_num_threads()
+            torch.set_num_threads(self.n)
+        return self
+
+    def __exit__(self, *exc):
+        if self.prev is not None:
+            torch.set_num_threads(self.prev)
+        return False
 
 
 def render_depth(vertices, faces, K, R, t, height: int, width: int, **kwargs) -> torch.Tensor:

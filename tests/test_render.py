@@ -406,6 +406,21 @@ def test_prepared_mesh_and_render_depth():
     assert c.depth.dtype == torch.float64 and torch.equal(c.depth, a.depth)
 
 
+def test_cpu_threads_are_restored():
+    V, F = make_mesh()
+    R, t = poses(1)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        a = render_mesh(V, F, K_SMALL, R, t, H_SMALL, W_SMALL)  # renders with 1 thread
+        assert torch.get_num_threads() == 2
+        b = render_mesh(V, F, K_SMALL, R, t, H_SMALL, W_SMALL, cpu_threads=None)  # caller's setting
+        assert torch.get_num_threads() == 2
+        assert torch.equal(a.depth, b.depth)
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_bad_inputs_raise():
     V, F = make_mesh()
     R, t = poses(1)
