@@ -146,9 +146,13 @@ def main(argv=None):
         rr = [r for r in done if r['obj'] == o]
         print(f"  obj {o:2d}: n {len(rr):3d} recall {np.mean([r['ok'] for r in rr]):.2f} med re {np.median([r['re'] for r in rr]):6.1f} med te {np.median([r['te'] for r in rr]):6.1f}")
     if args.csv:
+        per_image = {}
+        for _, im, _, _, _, _, tm in csv_rows:  # BOP: one time per image (sum of its estimates)
+            per_image[im] = per_image.get(im, 0.0) + tm
         with open(args.csv, "w") as f:
             f.write("scene_id,im_id,obj_id,score,R,t,time\n")
-            for s, im, o, sc, R, t, tm in csv_rows:
+            for s, im, o, sc, R, t, _ in csv_rows:
+                tm = per_image[im]
                 f.write(f"{s},{im},{o},{sc},{' '.join(f'{v:.8f}' for v in R.reshape(-1))},{' '.join(f'{v:.4f}' for v in t)},{tm}\n")
 
 
