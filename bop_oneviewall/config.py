@@ -62,8 +62,9 @@ class PipelineConfig:
     """Everything the pipeline needs to know; defaults are the training-free method.
 
     mode: lightweight | standard | full (see :data:`MODES`).
-    iterations: refinement iterations K (paper: 3 for the network; the ICP refiner uses its own
-        inner schedule, ``icp_iterations`` per outer iteration).
+    iterations: refinement iterations K of the learned refiner (paper: 3); for the ICP refiner
+        0 disables refinement and any other value runs its own schedule (coarse_steps on all
+        hypotheses, fine_steps on the kept ones, polish_steps on the best polish_k).
     refiner: "icp" (training-free, default) or "learned" (networks, needs ``weights_dir``).
     scorer: "geometric" (training-free, default) or "learned".
     mirror_fusion: "auto" (symmetry self-check decides), "on" (use the best plane even if the

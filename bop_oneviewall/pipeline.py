@@ -16,6 +16,7 @@ Units: mm everywhere; poses object(reference frame)-to-camera.
 """
 from __future__ import annotations
 
+import inspect
 import time
 from dataclasses import dataclass, field
 from typing import Optional
@@ -104,9 +105,9 @@ class OneViewAll:
         R, t = self.refiner.refine(ctx, R, t, stage="coarse")
         n_keep = max(cfg.keep_min, int(np.ceil(cfg.keep_frac * R.shape[0])))
         if n_keep < R.shape[0]:
-            try:
+            if "size" in inspect.signature(self.scorer.score).parameters:
                 s = self.scorer.score(ctx, R, t, size=cfg.coarse_size, n_points=cfg.coarse_points)
-            except TypeError:  # a scorer without resolution options
+            else:  # a scorer without resolution options (the learned one)
                 s = self.scorer.score(ctx, R, t)
             keep = torch.topk(s, n_keep).indices.sort().values
             R, t = R[keep], t[keep]
