@@ -280,9 +280,19 @@ def test_vertex_colors_are_perspective_correct():
     rgb = out.rgb[0].numpy()
     assert np.abs(rgb[m] - rc[m]).max() < 1e-6
     assert (rgb[~out.mask[0].numpy()] == 0).all()
-    # the surface point of each pixel (ray cast) gives the same colour: a screen-affine interpolation
-    # would be off by several percent on this oblique quad
     assert np.ptp(rgb[m][:, 1]) > 0.5
+    # the test is sensitive: screen-space (affine, not perspective-correct) interpolation of the
+    # colours differs by more than 2 % somewhere on this oblique quad
+    P = V @ R.T + t
+    uv2 = np.stack([K_SMALL[0, 0] * P[:, 0] / P[:, 2] + K_SMALL[0, 2], K_SMALL[1, 1] * P[:, 1] / P[:, 2] + K_SMALL[1, 2]], 1)
+    ys, xs = np.nonzero(m)
+    q = np.stack([xs + 0.5, ys + 0.5], 1)
+    tri = uv2[F[rf[ys, xs]]]  # (n,3,2)
+    T2 = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]], 2)  # (n,2,2)
+    w12 = np.linalg.solve(T2, (q - tri[:, 0])[..., None])[..., 0]
+    w = np.concatenate([1 - w12.sum(1, keepdims=True), w12], 1)
+    affine = (C[F[rf[ys, xs]]] * w[..., None]).sum(1)
+    assert np.abs(affine - rgb[ys, xs]).max() > 0.02
 
 
 def test_two_colour_mesh():
