@@ -11,7 +11,7 @@ import pytest
 
 from bop_toolkit_adapter.cli import main as cli_main
 from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.evaluate import GT_RENDER_CACHE, evaluate
+from bop_toolkit_adapter.evaluate import evaluate
 from bop_toolkit_adapter.submission import Estimate, write_csv
 
 RZ180 = np.diag([-1.0, -1.0, 1.0])
@@ -151,27 +151,37 @@ def test_eval_command(synth, tmp_path, capsys):
 
 KEYS = {"bop19_average_recall_vsd": "AR_VSD", "bop19_average_recall_mssd": "AR_MSSD",
         "bop19_average_recall_mspd": "AR_MSPD", "bop19_average_recall": "AR", "add_s_0.1d": "ADD(-S)_0.1d_recall"}
-# VSD (renders) for three CSVs by default; BOP_ONEVIEWALL_FULL_EVAL_TEST=1 scores all six fully
-FULL = {"test-gt_lmo-test.csv", "test-megapose_lmo-test.csv", "test-mix_lmo-test.csv"}
-ALL = ["test-gt_lmo-test.csv", "test-small_lmo-test.csv", "test-large_lmo-test.csv", "test-sym_lmo-test.csv",
-       "test-mix_lmo-test.csv", "test-megapose_lmo-test.csv"]
+# To keep the suite fast on 2 cores: VSD (renders) for the GT and the MegaPose CSVs, ADD(-S) (k-d trees)
+# also for the small-noise and symmetric CSVs, MSSD / MSPD for all six.
+# BOP_ONEVIEWALL_FULL_EVAL_TEST=1 scores all six fully.
+ERRORS = {"test-gt_lmo-test.csv": ("vsd", "mssd", "mspd", "ad"), "test-megapose_lmo-test.csv": ("vsd", "mssd", "mspd", "ad"),
+          "test-small_lmo-test.csv": ("mssd", "mspd", "ad"), "test-sym_lmo-test.csv": ("mssd", "mspd", "ad"),
+          "test-large_lmo-test.csv": ("mssd", "mspd"), "test-mix_lmo-test.csv": ("mssd", "mspd")}
+ALL = list(ERRORS)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ALL)
 def test_matches_the_official_toolkit(lmo_dataset, lmo_bop_path, name):
     expected = json.loads((lmo_bop_path / "results" / "expected_bop_toolkit_scores.json").read_text())["results"][name]
-    full = name in FULL or os.environ.get("BOP_ONEVIEWALL_FULL_EVAL_TEST") == "1"
-    errors = ("vsd", "mssd", "mspd", "ad") if full else ("mssd", "mspd", "ad")
+    full = os.environ.get("BOP_ONEVIEWALL_FULL_EVAL_TEST") == "1"
+    errors = ("vsd", "mssd", "mspd", "ad") if full else ERRORS[name]
     s = evaluate(lmo_dataset, lmo_bop_path / "results" / name, None, errors=errors, progress=False)
+    checked = 0
     for ours, theirs in KEYS.items():
         if ours in s:
             assert abs(s[ours] - expected[theirs]) < 1e-3, (ours, s[ours], expected[theirs])
+            checked += 1
+    assert checked >= 2
     assert s["bop19_average_time_per_image"] == pytest.approx(expected["average_time_per_image"], rel=1e-12)
-    for o, v in expected["per_object"]["AR_MSSD"].items():
-        assert abs(s["per_object"][o]["AR_MSSD"] - v) < 1e-3
-        assert abs(s["per_object"][o]["add_s_0.1d"] - expected["per_object"]["ADD(-S)_0.1d"][o]) < 1e-3
+    per = expected["per_object"]
+    for o in per["AR_MSSD"]:
+        assert abs(s["per_object"][o]["AR_MSSD"] - per["AR_MSSD"][o]) < 1e-3
+        assert abs(s["per_object"][o]["AR_MSPD"] - per["AR_MSPD"][o]) < 1e-3
+        if "ad" in errors:
+            assert abs(s["per_object"][o]["add_s_0.1d"] - per["ADD(-S)_0.1d"][o]) < 1e-3
+        if "vsd" in errors:
+            assert abs(s["per_object"][o]["AR_VSD"] - per["AR_VSD"][o]) < 2e-3
     if name == "test-gt_lmo-test.csv":
         assert all(s[k] == 1.0 for k in KEYS if k in s) and s["add_s_auc"] == 1.0
-    if full:
         assert "bop19_average_recall" in s
