@@ -27,21 +27,22 @@ config() {
     im3-sam6d)              run $1 --detections $BOP/detections/sam6d-ism_lmo-test_im3.json --references $REAL --mode standard --upright-pruning on --images 3 ;;
     im3-simcnos)            run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images 3 ;;
     real-standard)          run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on ;;
-    rendered-standard)      run $1 --detections $DETS --references rendered --mode standard --upright-pruning on ;;
+    rendered-standard-on20) run $1 --detections $DETS --references rendered --mode standard --upright-pruning on --images $IMAGES20 ;;
     real-lightweight)       run $1 --detections $DETS --references $REAL --mode lightweight ;;
-    mirror-on-lightweight)  run $1 --detections $DETS --references $REAL --mode lightweight --mirror-fusion on ;;
-    mirror-off-lightweight) run $1 --detections $DETS --references $REAL --mode lightweight --mirror-fusion off ;;
-    rendered-lightweight)   run $1 --detections $DETS --references rendered --mode lightweight ;;
-    full-on20)              run $1 --detections $DETS --references $REAL --mode full --images $IMAGES20 ;;
-    standard-on20)          run $1 --detections $DETS --results $D/real-standard/oneviewall_lmo-test.csv --images $IMAGES20 ;;
-    lightweight-on20)       run $1 --detections $DETS --results $D/real-lightweight/oneviewall_lmo-test.csv --images $IMAGES20 ;;
+    mirror-on-lightweight-on20)  run $1 --detections $DETS --references $REAL --mode lightweight --mirror-fusion on --images $IMAGES20 ;;
+    mirror-off-lightweight-on20) run $1 --detections $DETS --references $REAL --mode lightweight --mirror-fusion off --images $IMAGES20 ;;
+    rendered-lightweight-on20)   run $1 --detections $DETS --references rendered --mode lightweight --images $IMAGES20 ;;
+    full-on10)              run $1 --detections $DETS --references $REAL --mode full --images $IMAGES10 ;;
     bopframe-lightweight-on10) run $1 --detections $DETS --references auto:test --mode lightweight --images $IMAGES10 ;;
-    real-lightweight-on10)  run $1 --detections $DETS --results $D/real-lightweight/oneviewall_lmo-test.csv --images $IMAGES10 ;;
+    standard-on20)          run $1 --detections $DETS --results $D/real-standard/oneviewall_lmo-test.csv --images $IMAGES20 ;;
+    standard-on10)          run $1 --detections $DETS --results $D/real-standard/oneviewall_lmo-test.csv --images $IMAGES10 ;;
+    lightweight-on20)       run $1 --detections $DETS --results $D/real-lightweight/oneviewall_lmo-test.csv --images $IMAGES20 ;;
+    lightweight-on10)       run $1 --detections $DETS --results $D/real-lightweight/oneviewall_lmo-test.csv --images $IMAGES10 ;;
     gt-masks-lightweight)   run $1 --detections gt --references $REAL --mode lightweight ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac
 }
 
-ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight mirror-on-lightweight mirror-off-lightweight full-on20 standard-on20 lightweight-on20 bopframe-lightweight-on10 real-lightweight-on10 rendered-lightweight gt-masks-lightweight"
+ALL="im3-sam6d im3-simcnos real-standard real-lightweight rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight"
 for c in ${@:-$ALL}; do config $c; done
 $PY $D/summarize.py

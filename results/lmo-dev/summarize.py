@@ -9,9 +9,9 @@ import re
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["real-standard", "rendered-standard", "real-lightweight", "rendered-lightweight", "mirror-on-lightweight",
-         "mirror-off-lightweight", "lightweight-on20", "standard-on20", "full-on20", "real-lightweight-on10",
-         "bopframe-lightweight-on10", "gt-masks-lightweight", "im3-sam6d", "im3-simcnos"]
+ORDER = ["real-standard", "real-lightweight", "standard-on20", "rendered-standard-on20", "lightweight-on20",
+         "rendered-lightweight-on20", "mirror-on-lightweight-on20", "mirror-off-lightweight-on20", "lightweight-on10",
+         "standard-on10", "full-on10", "bopframe-lightweight-on10", "gt-masks-lightweight", "im3-sam6d", "im3-simcnos"]
 
 
 def f(x, d=3):
