@@ -18,7 +18,7 @@ OUT ?= results/$(DATASET)
 RESULTS ?=
 PYTEST_ARGS ?=
 
-.PHONY: setup test eval demo regress bench bench-eval mini clean help
+.PHONY: setup test eval demo regress bench bench-eval bench-render mini clean help
 
 help:
 	@echo "make setup            virtual env + torch 2.13.0 (CPU wheel) + this package"
@@ -28,6 +28,7 @@ help:
 	@echo "make regress          regression check of AR against results/regression_baseline.json"
 	@echo "make bench            per-detection latency of the three modes"
 	@echo "make bench-eval       BOP19 scoring speed on the LM-O dev split"
+	@echo "make bench-render     renderer speed (640x480 LM-O models)"
 
 $(PYTHON):
 	$(PY) -m venv $(VENV)
@@ -63,6 +64,9 @@ bench:
 
 bench-eval:
 	$(PYTHON) benchmarks/bench_eval.py
+
+bench-render:
+	$(PYTHON) benchmarks/bench_render.py
 
 clean:
 	rm -rf work_dirs .pytest_cache
