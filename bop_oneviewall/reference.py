@@ -33,12 +33,12 @@ def estimate_size_mm(points: torch.Tensor, n_sigma: float = 3.0) -> float:
 
 def clean_reference_mask(depth_mm: torch.Tensor, mask: torch.Tensor, K: torch.Tensor,
                          jump_mm: float = 15.0, n_mad: float = 4.0, min_points: int = 30) -> torch.Tensor:
-    """Valid object pixels of a reference (H, W) bool: inside the mask, with depth, not on a depth
-    discontinuity (mixed pixels: a 4-neighbour inside the mask farther than ``jump_mm`` in z on
-    both sides is not needed; a pixel is dropped when it is more than jump_mm behind its nearest
-    4-neighbour), and not background bleed: points whose distance to the median point exceeds
-    median + n_mad * 1.4826 * MAD of those distances (iterated twice) are dropped, and so are
-    points more than half that radius behind the median depth plus the spread."""
+    """Valid object pixels of a reference (H, W) bool.
+
+    Kept: inside the mask, with depth, not a mixed pixel at a silhouette edge (more than
+    ``jump_mm`` behind its nearest valid 4-neighbour), and not background bleed: points whose
+    distance to the median point exceeds median + n_mad * 1.4826 * MAD of those distances are
+    dropped (two rounds). Raises BopInputError when fewer than ``min_points`` remain."""
     valid = mask & (depth_mm > 0)
     if int(valid.sum()) < min_points:
         raise BopInputError(f"reference has only {int(valid.sum())} valid depth pixels inside the mask")

@@ -159,7 +159,7 @@ def build_context(reference, rgb, depth_mm, K, mask, bbox=None, config=None, dev
 
     config = config or PipelineConfig()
     if device is None:
-        device = config.device or (reference.points_obj.device if config.device is None else None)
+        device = config.device or reference.points_obj.device
     depth = as_tensor(depth_mm, device=device)
     if depth.dim() != 2:
         raise BopInputError(f"query depth must be (H, W), got {tuple(depth.shape)}")
