@@ -33,7 +33,8 @@ def main(argv=None) -> int:
     ap.add_argument("--dataset", default="lmo")
     ap.add_argument("--bop-path", default=str(REPO.parent / "shared" / "data" / "bop"))
     ap.add_argument("--results", default=None, help="CSV (default: the MegaPose submission in <bop-path>/results)")
-    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch CPU threads (1: on a shared 2-core machine two threads oversubscribe)")
     ap.add_argument("--out", default=str(REPO / "results" / "bench_eval.md"))
     ap.add_argument("--no-warm", action="store_true", help="skip the second (GT renders cached) run")
     ap.add_argument("--errors", default="vsd,mssd,mspd,ad")

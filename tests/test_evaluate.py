@@ -160,9 +160,20 @@ ERRORS = {"test-gt_lmo-test.csv": ("vsd", "mssd", "mspd", "ad"), "test-megapose_
 ALL = list(ERRORS)
 
 
+@pytest.fixture
+def one_thread():
+    """The renders dominate; on the shared 2-core machine one torch thread is faster than two."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ALL)
-def test_matches_the_official_toolkit(lmo_dataset, lmo_bop_path, name):
+def test_matches_the_official_toolkit(lmo_dataset, lmo_bop_path, name, one_thread):
     expected = json.loads((lmo_bop_path / "results" / "expected_bop_toolkit_scores.json").read_text())["results"][name]
     full = os.environ.get("BOP_ONEVIEWALL_FULL_EVAL_TEST") == "1"
     errors = ("vsd", "mssd", "mspd", "ad") if full else ERRORS[name]
