@@ -48,6 +48,8 @@ MAX_SYM_DISC_STEP = 0.01
 AUC_MAX_MM = 100.0
 # render only inside each pose's projected box (a speed hint: the result is the same)
 _RENDER_BBOX = True
+# skip the renders of estimates whose VSD provably exceeds every threshold (scores unchanged)
+_SKIP_HOPELESS = True
 
 OBJECT_NAMES = {
     "lm": {1: "ape", 2: "benchvise", 3: "bowl", 4: "camera", 5: "can", 6: "cat", 7: "cup", 8: "driller",
@@ -251,39 +253,49 @@ def _vsd_errors(dataset: BopDataset, pairs: _Pairs, sel: np.ndarray, device, tim
             ckeys = [GT_RENDER_CACHE.key(model_path, pairs.R_g[po[f]], pairs.t_g[po[f]], K_np[im_of[f]], H, W)
                      for f in first_gt]
             cached = [GT_RENDER_CACHE.get(k) for k in ckeys]
-            # estimates: identical to their pair's GT -> reuse that GT render
+            hull = _hull(str(model_path), model.vertices)
+
+            def render_crops(Rs, ts, ims):
+                """Render poses inside their projected boxes -> (crops (B, h, w) float32, boxes (B, 4))."""
+                R_t = torch.as_tensor(Rs, dtype=torch.float64, device=device).reshape(-1, 3, 3)
+                t_t = torch.as_tensor(ts, dtype=torch.float64, device=device).reshape(-1, 3)
+                Kp = K_t[torch.as_tensor(np.asarray(ims, dtype=np.int64), device=device)]
+                boxes = projected_bboxes(hull, R_t, t_t, Kp, H, W)
+                rend = render_mesh(verts, faces, Kp, R_t.to(verts.dtype), t_t.to(verts.dtype), H, W,
+                                   pixel_offset=0.5, bbox=boxes if _RENDER_BBOX else None).depth
+                return _own_crops(rend.to(torch.float32), boxes), boxes
+
+            todo_gt = [n for n, c in enumerate(cached) if c is None]
+            if todo_gt:
+                fg = first_gt[todo_gt]
+                crops, boxes = render_crops(pairs.R_g[po[fg]], pairs.t_g[po[fg]], im_of[fg])
+                for n_local, n in enumerate(todo_gt):
+                    bx = boxes[n_local]
+                    c = crops[n_local, : int(bx[3] - bx[1]), : int(bx[2] - bx[0])].clone()
+                    GT_RENDER_CACHE.put(ckeys[n], bx, c)
+                    cached[n] = (bx.cpu(), c.cpu())
+            gt_crops = _stack_crops([c for _, c in cached], device)
+            gt_boxes = torch.stack([b for b, _ in cached]).to(device)
+            # estimates identical to their pair's GT reuse that GT render
             same = np.array([np.array_equal(pairs.R_e[p], pairs.R_g[p]) and np.array_equal(pairs.t_e[p], pairs.t_g[p])
                              for p in po], dtype=bool)
             need = ~same
+            if need.any() and _SKIP_HOPELESS:  # estimates that cannot be correct at any threshold: not rendered
+                hopeless = _hopeless_pairs(gt_crops, gt_boxes, first_gt, gt_inv, depth_t, K_t, im_of, hull,
+                                           pairs.R_e[po], pairs.t_e[po], delta, H, W, device)
+                need &= ~hopeless
+                skipped = ~same & ~need
+                out[jo[skipped]] = 1.0
+                timings["vsd_skipped_pairs"] += int(skipped.sum())
+            active = np.nonzero(same | need)[0]
             est_ids = np.unique(pairs.est[po[need]]) if need.any() else np.zeros(0, np.int64)
             est_pos = {int(e): n for n, e in enumerate(est_ids)}
             first_est = np.array([np.nonzero((pairs.est[po] == e) & need)[0][0] for e in est_ids], dtype=np.int64)
-            todo_gt = [n for n, c in enumerate(cached) if c is None]
-            R = np.concatenate([pairs.R_e[po[first_est]].reshape(-1, 3, 3),
-                                pairs.R_g[po[first_gt[todo_gt]]].reshape(-1, 3, 3)])
-            tt = np.concatenate([pairs.t_e[po[first_est]].reshape(-1, 3), pairs.t_g[po[first_gt[todo_gt]]].reshape(-1, 3)])
-            im_pose = np.concatenate([im_of[first_est], im_of[first_gt[todo_gt]]]).astype(np.int64)
-            if len(R):
-                R_t = torch.as_tensor(R, dtype=torch.float64, device=device)
-                t_t = torch.as_tensor(tt, dtype=torch.float64, device=device)
-                Kp = K_t[torch.as_tensor(im_pose, device=device)]
-                boxes = projected_bboxes(_hull(str(model_path), model.vertices), R_t, t_t, Kp, H, W)
-                rend = render_mesh(verts, faces, Kp, R_t.to(verts.dtype), t_t.to(verts.dtype), H, W,
-                                   pixel_offset=0.5, bbox=boxes if _RENDER_BBOX else None).depth
-                crops = _own_crops(rend.to(torch.float32), boxes)  # (Q + Un, hmax, wmax)
-                del rend
-                nq = len(est_ids)
-                for n_local, n in enumerate(todo_gt):
-                    bx = boxes[nq + n_local]
-                    c = crops[nq + n_local, : int(bx[3] - bx[1]), : int(bx[2] - bx[0])].clone()
-                    GT_RENDER_CACHE.put(ckeys[n], bx, c)
-                    cached[n] = (bx.cpu(), c.cpu())
-                est_crops, est_boxes = crops[:nq], boxes[:nq]
+            if len(first_est):
+                est_crops, est_boxes = render_crops(pairs.R_e[po[first_est]], pairs.t_e[po[first_est]], im_of[first_est])
             else:
                 est_crops = torch.zeros((0, 1, 1), dtype=torch.float32, device=device)
                 est_boxes = torch.zeros((0, 4), dtype=torch.int64, device=device)
-            gt_crops = _stack_crops([c for _, c in cached], device)
-            gt_boxes = torch.stack([b for b, _ in cached]).to(device)
             # one stack of sources: estimates then GTs
             nq = est_crops.shape[0]
             hh = max(est_crops.shape[1], gt_crops.shape[1])
@@ -295,12 +307,13 @@ def _vsd_errors(dataset: BopDataset, pairs: _Pairs, sel: np.ndarray, device, tim
             ig_np = gt_inv + nq
             ie_np = np.array([est_pos[int(pairs.est[p])] if n else 0 for p, n in zip(po, need)], dtype=np.int64)
             ie_np = np.where(need, ie_np, ig_np)
+            ie_np, ig_np, im_act, jo_act = ie_np[active], ig_np[active], im_of[active], jo[active]
             timings["vsd_renders"] += time.perf_counter() - t1
             t2 = time.perf_counter()
             ie = torch.as_tensor(ie_np, device=device)
             ig = torch.as_tensor(ig_np, device=device)
             win = union_boxes(src_box[ie], src_box[ig])  # (Po, 4)
-            im_t = torch.as_tensor(im_of, device=device)
+            im_t = torch.as_tensor(im_act, device=device)
             origin = src_box[:, :2]
             area = ((win[:, 2] - win[:, 0]) * (win[:, 3] - win[:, 1])).cpu().numpy()
             order = np.argsort(area, kind="stable")
@@ -317,10 +330,42 @@ def _vsd_errors(dataset: BopDataset, pairs: _Pairs, sel: np.ndarray, device, tim
                 fx, fy = _pixel_rays(K_t[im_t[b]], wb, d_est.shape[1], d_est.shape[2])
                 e = vsd_from_distances(_dist(d_test, fx, fy), _dist(d_est, fx, fy), _dist(d_gt, fx, fy), delta,
                                        VSD_TAUS, np.full(len(b), diameter))
-                out[jo[order[start:stop]]] = e.cpu().numpy()
+                out[jo_act[order[start:stop]]] = e.cpu().numpy()
                 start = stop
             timings["vsd_pixels"] += time.perf_counter() - t2
     return out
+
+
+def _hopeless_pairs(gt_crops, gt_boxes, first_gt, gt_inv, depth_t, K_t, im_of, hull, R_e, t_e, delta, H, W,
+                   device) -> np.ndarray:
+    """(P,) bool: pairs whose VSD exceeds 0.55 for every tau, proven without rendering the estimate.
+
+    The intersection of the two visible masks lies inside the GT's visible mask and inside the
+    estimate's projected box, and the union contains the GT's visible mask, so
+    VSD >= 1 - |visib_gt in box_est| / |visib_gt| (and VSD = 1 when visib_gt is empty). Such a pair
+    is incorrect at every threshold (<= 0.5), exactly as if it were evaluated."""
+    ug = torch.as_tensor(im_of[first_gt], device=device)
+    d_test = crop_windows(depth_t, ug, gt_boxes, shape=tuple(gt_crops.shape[1:]))
+    fx, fy = _pixel_rays(K_t[ug], gt_boxes, gt_crops.shape[1], gt_crops.shape[2])
+    t32 = _dist(d_test, fx, fy).to(torch.float32)
+    g64 = _dist(gt_crops, fx, fy)
+    visib = (((g64.to(torch.float32) - t32) <= delta) | (d_test == 0)) & (g64 > 0)  # (U, h, w)
+    S = torch.zeros((visib.shape[0], visib.shape[1] + 1, visib.shape[2] + 1), dtype=torch.int64, device=device)
+    S[:, 1:, 1:] = visib.to(torch.int64).cumsum(1).cumsum(2)
+    R = torch.as_tensor(R_e, dtype=torch.float64, device=device)
+    t = torch.as_tensor(t_e, dtype=torch.float64, device=device)
+    be = projected_bboxes(hull, R, t, K_t[torch.as_tensor(im_of, device=device)], H, W)
+    u = torch.as_tensor(gt_inv, device=device)
+    bg = gt_boxes[u]
+    hg, wg = bg[:, 3] - bg[:, 1], bg[:, 2] - bg[:, 0]
+    x0 = (torch.maximum(be[:, 0], bg[:, 0]) - bg[:, 0]).clamp(0)
+    x1 = torch.minimum(be[:, 2] - bg[:, 0], wg).clamp(0)
+    y0 = (torch.maximum(be[:, 1], bg[:, 1]) - bg[:, 1]).clamp(0)
+    y1 = torch.minimum(be[:, 3] - bg[:, 1], hg).clamp(0)
+    x1, y1 = torch.maximum(x1, x0), torch.maximum(y1, y0)
+    inside = S[u, y1, x1] - S[u, y0, x1] - S[u, y1, x0] + S[u, y0, x0]
+    total = S[u, -1, -1]
+    return ((total == 0) | (inside.to(torch.float64) < 0.45 * total.to(torch.float64))).cpu().numpy()
 
 
 def _pixel_rays(K: torch.Tensor, win: torch.Tensor, Hc: int, Wc: int):
@@ -511,6 +556,7 @@ def evaluate(dataset: BopDataset, estimates_or_csv, out_dir=None, *, targets_fil
     scores["bop19_average_time_per_image"] = average_time_per_image(ests)
     scores.update(extra)
     timings["total"] = time.perf_counter() - t_all
+    n_skipped = int(timings.pop("vsd_skipped_pairs", 0))
     scores.update({
         "dataset": dataset.name,
         "split": dataset.split_name,
@@ -519,6 +565,7 @@ def evaluate(dataset: BopDataset, estimates_or_csv, out_dir=None, *, targets_fil
         "n_targets": int(n_valid.sum()),
         "n_estimates": len(ests),
         "n_estimates_scored": int(sum(len(g[3]) for g in groups)),
+        "n_vsd_pairs_not_rendered": n_skipped,
         "per_object": per_object,
         "per_scene": per_scene,
         "recalls": {k: [float(x) for x in v] for k, v in result_recalls.items()},
