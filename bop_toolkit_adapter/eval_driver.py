@@ -166,7 +166,8 @@ def _is_num(x) -> bool:
         return False
 
 
-def write_eval_md(out_dir: Path, scores: dict, csv_path: Path, command: str, run_summary: dict | None = None):
+def write_eval_md(out_dir: Path, scores: dict, csv_path: Path, command: str, run_summary: dict | None = None,
+                  code_version: str | None = None):
     lines = [f"# {csv_path.name}", "", "Command:", "", "```", command, "```", "",
              "| AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S)-0.1d | time/image (s) |", "|---|---|---|---|---|---|",
              "| " + " | ".join(_fmt(scores.get(k)) for k in (
@@ -181,7 +182,7 @@ def write_eval_md(out_dir: Path, scores: dict, csv_path: Path, command: str, run
             lines.append(f"| {obj} | {d.get('name') or '-'} | {d.get('n_targets', '-')} | "
                          + " | ".join(_fmt(d.get(c)) for c in cols) + " |")
         lines.append("")
-    lines += [f"Code: {_code_version()}.", ""]
+    lines += [f"Code (at the start of this command): {code_version or _code_version()}.", ""]
     if run_summary:
         lines += [f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
                   f"{run_summary.get('n_skipped')} skipped, {run_summary.get('n_targets_without_detection')} targets "
@@ -248,6 +249,7 @@ def _main(args, command: str) -> int:
     from .dataset import BopDataset
     from .submission import result_filename
 
+    code_version = _code_version()  # before the run: the modules are imported now
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset = BopDataset(args.dataset, args.bop_path, split=args.split)
@@ -284,7 +286,7 @@ def _main(args, command: str) -> int:
 
         paths = write_overlays(dataset, csv_path, out_dir / "overlays", n_images=args.overlays)
         print(f"overlays: {len(paths)} images in {out_dir / 'overlays'}")
-    write_eval_md(out_dir, scores, csv_path, command, run_summary)
+    write_eval_md(out_dir, scores, csv_path, command, run_summary, code_version)
     print(f"summary: {out_dir / 'eval.md'}")
     return 0
 
