@@ -171,8 +171,7 @@ class OneViewAll:
         if self.config.iterations <= 0:
             R, t = Rp, tp
         elif getattr(self.refiner, "staged", False):
-            R, t = self.refiner.refine(ctx, Rp, tp, stage="fine")
-            R, t = self.refiner.refine(ctx, R, t, stage="polish")
+            R, t = self.refiner.refine(ctx, Rp, tp, stage="track")
         else:
             R, t = self.refiner.refine(ctx, Rp, tp)
         _sync(dev)

@@ -23,6 +23,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--targets", type=int, default=10)
     ap.add_argument("--modes", default="lightweight,standard,full")
+    ap.add_argument("--set", action="append", default=[], help="config override key=value (tuples: a/b)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     ds = BopDataset("lmo", SHARED / "bop")
@@ -35,7 +36,12 @@ def main():
     refs = {g.obj_id: load_reference(g.obj_id) for _, g in items}
     data = [(sc.rgb(im), sc.depth_mm(im), sc.K(im), sc.mask_visib(im, g.gt_id) > 0, refs[g.obj_id]) for im, g in items]
     for mode in args.modes.split(","):
-        m = OneViewAll(PipelineConfig(mode=mode, device="cpu"))
+        over = {}
+        for kv in args.set:
+            k, v = kv.split("=")
+            d = getattr(PipelineConfig(), k)
+            over[k] = tuple(float(x) for x in v.split("/")) if isinstance(d, tuple) else type(d)(v)
+        m = OneViewAll(PipelineConfig(mode=mode, device="cpu", **over))
         m.estimate(data[0][4], *data[0][:3], data[0][3])  # warm-up
         cpu, wall, parts = [], [], []
         for rgb, depth, K, mask, ref in data:

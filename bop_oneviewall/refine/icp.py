@@ -54,7 +54,8 @@ class ICPRefiner:
 
     # -- the Refiner protocol -------------------------------------------------------------
     def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, stage: str = "full"):
-        """Refine N poses. ``stage``: "coarse", "fine", "polish", or "full" (coarse then fine)."""
+        """Refine N poses. ``stage``: "coarse", "fine", "polish", "track" (fine, then
+        track_polish_steps polish steps) or "full" (coarse then fine)."""
         cfg = self.config
         if stage in ("coarse", "full"):
             R, t = self.run(ctx, R, t, cfg.coarse_steps, *cfg.coarse_radius, size=cfg.coarse_size,
@@ -62,8 +63,12 @@ class ICPRefiner:
         if stage in ("fine", "full"):
             R, t = self.run(ctx, R, t, cfg.fine_steps, *cfg.fine_radius, size=None, n_points=cfg.fine_points,
                             search_px=self.search_px[1])
-        if stage == "polish":
-            R, t = self.run(ctx, R, t, cfg.polish_steps, *cfg.polish_radius, size=None, n_points=None,
+        if stage in ("polish", "track"):
+            steps = cfg.polish_steps if stage == "polish" else cfg.track_polish_steps
+            if stage == "track":
+                R, t = self.run(ctx, R, t, cfg.fine_steps, *cfg.fine_radius, size=None, n_points=cfg.fine_points,
+                                search_px=self.search_px[1])
+            R, t = self.run(ctx, R, t, steps, *cfg.polish_radius, size=None, n_points=None,
                             search_px=self.search_px[1])
         return R, t
 
