@@ -36,7 +36,7 @@ from .metrics.matching import greedy_match, top_estimates, valid_gt_ids
 from .metrics.recall import auc_recall_curve, recalls
 from .metrics.symmetries import symmetry_transformations
 from .metrics.vsd import crop_windows, hull_points, projected_bboxes, union_boxes, vsd_from_distances
-from .submission import Estimate, atomic_write_text, average_time_per_image, read_csv
+from .submission import Estimate, _umask, atomic_write_text, average_time_per_image, read_csv
 
 # thresholds exactly as the toolkit builds them (np.arange floats, e.g. 0.15000000000000002)
 VSD_TAUS = np.arange(0.05, 0.51, 0.05)
@@ -646,6 +646,7 @@ def plot_per_object(scores: dict, path) -> None:
     os.close(fd)
     try:
         fig.savefig(tmp, format="png")
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     finally:
         plt.close(fig)
