@@ -683,6 +683,8 @@ def add_parser(subparsers):
     p.add_argument("--errors", default=",".join(DEFAULT_ERRORS),
                    help=f"comma-separated error types (of {','.join(ALL_ERRORS)})")
     p.add_argument("--device", default=None, help="torch device (default cpu)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's; 1 is faster on a busy shared machine)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -690,6 +692,8 @@ def add_parser(subparsers):
 def main(args) -> int:
     from .submission import validate_csv
 
+    if getattr(args, "threads", None):
+        torch.set_num_threads(int(args.threads))
     ds = BopDataset(args.dataset, args.bop_path, split=args.split)
     problems = [p for p in validate_csv(args.results, obj_ids=ds.params.obj_ids, check_name=False)
                 if p.severity == "error"]
