@@ -151,7 +151,24 @@ def load_network(kind: str, weights: str | os.PathLike | None = None, device="cp
                             path=path) from e
     if isinstance(obj, dict) and "crop_size" in obj:  # small CPU variants may use smaller crops
         net.crop_size = int(obj["crop_size"])
+    ratio = _config_crop_ratio(path.parent / "config.yml")
+    if ratio is not None:  # the run's own crop ratio (FoundationPose's config.yml), used by the learned modules
+        net.crop_ratio = ratio
     return net.to(device).eval()
+
+
+def _config_crop_ratio(path: Path):
+    """crop_ratio from a run folder's config.yml (FoundationPose writes one next to model_best.pth), or None."""
+    if not path.is_file():
+        return None
+    try:
+        import yaml
+
+        cfg = yaml.safe_load(path.read_text())
+        v = cfg.get("crop_ratio") if isinstance(cfg, dict) else None
+        return float(v) if v is not None else None
+    except Exception:  # noqa: BLE001 - an unreadable config leaves the default
+        return None
 
 
 def save_checkpoint(path: str | os.PathLike, net: nn.Module, kind: str, **extra) -> Path:

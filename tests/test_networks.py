@@ -257,3 +257,21 @@ def test_small_variant_crop_size_is_stored_and_used(tmp_path):
         points_obj=pts, colors=torch.rand(300, 3, generator=g), rgb=torch.zeros(120, 160, 3, dtype=torch.uint8),
         xyz_map=query_xyz_map(depth, K), K=K, diameter_mm=100.0, R=torch.eye(3)[None], t=torch.tensor([[0, 0, 600.0]]))
     assert seen == [(1, 6, 80, 80)]
+
+
+def test_run_config_crop_ratio_is_used(tmp_path):
+    """FoundationPose keeps config.yml next to model_best.pth; its crop_ratio drives the crops."""
+    from bop_oneviewall.refine.learned import LearnedRefiner
+    from bop_oneviewall.score.learned import LearnedScorer
+
+    run = tmp_path / FOUNDATIONPOSE_FOLDERS["score"]
+    run.mkdir()
+    torch.save({"model": ScoreNet(width=0.125).state_dict(), "width": 0.125}, run / "model_best.pth")
+    net = load_network("score", run / "model_best.pth")
+    assert not hasattr(net, "crop_ratio") and LearnedScorer(net).crop_ratio == 1.2  # default without config
+    (run / "config.yml").write_text("crop_ratio: 1.1\nc_in: 6\n")
+    net = load_network("score", tmp_path)
+    assert net.crop_ratio == pytest.approx(1.1)
+    assert LearnedScorer(net).crop_ratio == pytest.approx(1.1)
+    assert LearnedScorer(net, crop_ratio=1.3).crop_ratio == pytest.approx(1.3)  # explicit wins
+    assert LearnedRefiner(RefineNet(width=0.125)).crop_ratio == 1.2

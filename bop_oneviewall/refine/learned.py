@@ -99,7 +99,7 @@ class LearnedRefiner:
     ``LearnedRefiner.from_config(PipelineConfig)``.
     """
 
-    def __init__(self, net, iterations: int = ITERATIONS, crop_ratio: float = CROP_RATIO,
+    def __init__(self, net, iterations: int = ITERATIONS, crop_ratio: Optional[float] = None,
                  amp: Optional[str] = "fp16", memory_budget_mb: float = MEMORY_BUDGET_MB,
                  max_batch: Optional[int] = None):
         """``net``: a RefineNet, or a PipelineConfig (then the weights are loaded from its
@@ -111,7 +111,8 @@ class LearnedRefiner:
             iterations = config.iterations
         self.net = net.eval()
         self.iterations = int(iterations)
-        self.crop_ratio = float(crop_ratio)
+        # None: the checkpoint's run config (config.yml crop_ratio) if it had one, else 1.2
+        self.crop_ratio = float(crop_ratio if crop_ratio is not None else getattr(net, "crop_ratio", CROP_RATIO))
         self.amp = amp
         self.memory_budget_mb = memory_budget_mb
         self.max_batch = max_batch

@@ -29,7 +29,7 @@ class LearnedScorer:
     ``score(ctx, R (N,3,3), t (N,3) mm) -> (N,)`` float32, higher = better (comparable within one call).
     """
 
-    def __init__(self, net: torch.nn.Module, crop_ratio: float = CROP_RATIO, amp: Optional[str] = "fp16",
+    def __init__(self, net: torch.nn.Module, crop_ratio: Optional[float] = None, amp: Optional[str] = "fp16",
                  memory_budget_mb: float = MEMORY_BUDGET_MB, max_batch: Optional[int] = None,
                  rescore_above: int = RESCORE_ABOVE):
         """``net``: a ScoreNet, or a PipelineConfig (weights from its ``weights_dir`` onto its
@@ -37,7 +37,7 @@ class LearnedScorer:
         if not isinstance(net, torch.nn.Module):  # a PipelineConfig
             net = _load("score", net.weights_dir, net.device)
         self.net = net.eval()
-        self.crop_ratio = float(crop_ratio)
+        self.crop_ratio = float(crop_ratio if crop_ratio is not None else getattr(net, "crop_ratio", CROP_RATIO))
         self.amp = amp
         self.memory_budget_mb = memory_budget_mb
         self.max_batch = max_batch
