@@ -18,7 +18,7 @@ OUT ?= results/$(DATASET)
 RESULTS ?=
 PYTEST_ARGS ?=
 
-.PHONY: setup test eval demo regress bench bench-eval bench-render mini clean help
+.PHONY: setup test eval demo regress bench bench-eval bench-render bench-gpu mini clean help
 
 help:
 	@echo "make setup            virtual env + torch 2.13.0 (CPU wheel) + this package"
@@ -29,6 +29,7 @@ help:
 	@echo "make bench            per-detection latency of the three modes"
 	@echo "make bench-eval       BOP19 scoring speed on the LM-O dev split"
 	@echo "make bench-render     renderer speed (640x480 LM-O models)"
+	@echo "make bench-gpu        learned pipeline latency / peak memory on CUDA (N = 14, 78, 240)"
 
 $(PYTHON):
 	$(PY) -m venv $(VENV)
@@ -67,6 +68,9 @@ bench-eval:
 
 bench-render:
 	$(PYTHON) benchmarks/bench_render.py
+
+bench-gpu:
+	$(PYTHON) benchmarks/bench_gpu.py --device cuda
 
 clean:
 	rm -rf work_dirs .pytest_cache
