@@ -96,10 +96,10 @@ class PipelineConfig:
     #: trimming radius schedule (fractions of the object size D, first -> last step).
     coarse_size: int = 48
     coarse_points: int = 500
-    coarse_steps: int = 4
+    coarse_steps: int = 5
     coarse_radius: tuple = (0.4, 0.1)
     #: hypotheses kept after the coarse stage: max(keep_min, ceil(N * keep_frac)).
-    keep_frac: float = 0.08
+    keep_frac: float = 0.125
     keep_min: int = 6
     #: fine stage (kept hypotheses): steps, points and radius schedule (at work_size).
     fine_steps: int = 6
@@ -107,7 +107,7 @@ class PipelineConfig:
     fine_radius: tuple = (0.12, 0.03)
     #: polish: the best ``polish_k`` after the fine stage get ``polish_steps`` more steps.
     polish_k: int = 3
-    polish_steps: int = 8
+    polish_steps: int = 10
     polish_radius: tuple = (0.1, 0.03)
     #: tracking (one hypothesis from the previous pose): fine stage, then this many polish steps.
     track_polish_steps: int = 12
