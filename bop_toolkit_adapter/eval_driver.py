@@ -275,6 +275,8 @@ def _main(args, command: str) -> int:
     targets_file = write_targets_subset(dataset, args.images, args.max_images, out_dir / "targets_evaluated.json")
     if targets_file:
         print(f"scoring the targets of the images that were run only ({targets_file})")
+    elif (out_dir / "targets_evaluated.json").is_file():  # left by an earlier subset run: not this one
+        (out_dir / "targets_evaluated.json").unlink()
     scores = evaluate_csv(dataset, csv_path, out_dir, targets_file)
     if args.errors_table:
         rows = per_estimate_errors(dataset, csv_path)

@@ -28,10 +28,13 @@ config() {
     im3-simcnos)            run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images 3 ;;
     real-standard)          run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on ;;
     rendered-standard-on20) run $1 --detections $DETS --references rendered --mode standard --upright-pruning on --images $IMAGES20 ;;
+    real-standard-on20)     run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES20 ;;
     real-lightweight)       run $1 --detections $DETS --references $REAL --mode lightweight ;;
     mirror-on-lightweight-on20)  run $1 --detections $DETS --references $REAL --mode lightweight --mirror-fusion on --images $IMAGES20 ;;
     mirror-off-lightweight-on20) run $1 --detections $DETS --references $REAL --mode lightweight --mirror-fusion off --images $IMAGES20 ;;
     rendered-lightweight-on20)   run $1 --detections $DETS --references rendered --mode lightweight --images $IMAGES20 ;;
+    modes-on10-lightweight) run $1 --detections $DETS --references $REAL --mode lightweight --images $IMAGES10 ;;
+    modes-on10-standard)    run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES10 ;;
     full-on10)              run $1 --detections $DETS --references $REAL --mode full --images $IMAGES10 ;;
     bopframe-lightweight-on10) run $1 --detections $DETS --references auto:test --mode lightweight --images $IMAGES10 ;;
     standard-on20)          run $1 --detections $DETS --results $D/real-standard/oneviewall_lmo-test.csv --images $IMAGES20 ;;
@@ -43,6 +46,6 @@ config() {
   esac
 }
 
-ALL="im3-sam6d im3-simcnos real-standard real-lightweight rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight"
+ALL="im3-sam6d im3-simcnos real-standard real-lightweight real-standard-on20 rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 modes-on10-lightweight modes-on10-standard full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight"
 for c in ${@:-$ALL}; do config $c; done
 $PY $D/summarize.py
