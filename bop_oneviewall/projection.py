@@ -90,6 +90,52 @@ def _kernel_taps():
     return [(du, dv, SPLAT_KERNEL_MM[dv + 1][du + 1]) for dv in (-1, 0, 1) for du in (-1, 0, 1)]
 
 
+def _pixels(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int, near_mm: float = 1.0):
+    """Rounded pixels of (N, P, 3) camera points: (u0, v0) (N, P) long (clamped to a 10-px margin,
+    NaN -> -10) and ``ok`` (N, P) bool: in front (z > near_mm) with the centre pixel inside the
+    image or one pixel outside (such a point may still reach the image through the kernel)."""
+    K = as_tensor(K, dtype=points_cam.dtype, device=points_cam.device)
+    uv = project(points_cam, K)  # (N,P,2)
+    z = points_cam[..., 2]
+    u0 = torch.round(uv[..., 0]).nan_to_num(-10).clamp(-10, width + 10).long()
+    v0 = torch.round(uv[..., 1]).nan_to_num(-10).clamp(-10, height + 10).long()
+    ok = (z > near_mm) & (u0 >= -1) & (u0 <= width) & (v0 >= -1) & (v0 <= height)
+    return u0, v0, ok
+
+
+def _packed_zbuffer1(points_cam: torch.Tensor, u0, v0, ok, height: int, width: int) -> torch.Tensor:
+    """The ordinary 1-pixel z-buffer of packed keys with a 1-px margin, flattened:
+    ((N * (height + 2) * (width + 2)) + 1,) int64, entry (n, v + 1, u + 1) = the minimal key
+    round(z * 256) << 24 | index of the points of hypothesis n whose rounded pixel is (u, v)
+    (``_EMPTY`` where none; the last entry is a dump slot)."""
+    N, P, _ = points_cam.shape
+    if P > _IDX_MASK:
+        raise ValueError(f"splat: at most {_IDX_MASK} points per hypothesis, got {P}")
+    device = points_cam.device
+    Hp, Wp = height + 2, width + 2
+    total = N * Hp * Wp
+    pix = (torch.arange(N, device=device)[:, None] * Hp + (v0 + 1)) * Wp + (u0 + 1)
+    pix = torch.where(ok, pix, torch.full_like(pix, total))
+    zq = torch.round(points_cam[..., 2].double() * _Q).clamp(0, (1 << 36)).long()
+    key = (zq << _IDX_BITS) | torch.arange(P, device=device)[None, :]
+    buf = torch.full((total + 1,), _EMPTY, dtype=torch.long, device=device)
+    return buf.scatter_reduce(0, pix.reshape(-1), key.reshape(-1), reduce="amin", include_self=True)
+
+
+def _tap_adds(kernel_lambda: float):
+    """Integer key increments of the 9 taps {(du, dv): round(lambda K(du, dv) 256) << 24}."""
+    return {(du, dv): int(round(kernel_lambda * k * _Q)) << _IDX_BITS for du, dv, k in _kernel_taps()}
+
+
+def _separable(adds: dict):
+    """(a(dv), b(du)) with adds[(du, dv)] == a[dv] + b[du] for every tap, or None."""
+    a = {dv: adds[(0, dv)] for dv in (-1, 0, 1)}
+    b = {du: adds[(du, 0)] - adds[(0, 0)] for du in (-1, 0, 1)}
+    if all(adds[(du, dv)] == a[dv] + b[du] for du in (-1, 0, 1) for dv in (-1, 0, 1)):
+        return a, b
+    return None
+
+
 def _packed_zbuffer(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int,
                     kernel_lambda: float = SPLAT_LAMBDA, near_mm: float = 1.0) -> torch.Tensor:
     """Per-pixel minimal packed key (N, H, W) int64 (``_EMPTY`` where no point): key =
@@ -99,44 +145,96 @@ def _packed_zbuffer(points_cam: torch.Tensor, K: torch.Tensor, height: int, widt
     z + lambda K(du, dv); so pixel p's minimum is min over the 9 taps of (zbuf1[p - (du, dv)] +
     lambda K(du, dv)), where zbuf1 is the ordinary 1-pixel z-buffer of packed keys (one
     scatter_reduce amin over all N*P points, flattened to N*H*W) -- identical winners, 9x less
-    scattering."""
+    scattering. The kernel of the paper is separable (K(du, dv) = k(du) + k(dv)), so the 9-tap
+    min is done as a 3-tap min over rows then over columns (min and + commute exactly on the
+    integer keys)."""
     if points_cam.dim() != 3 or points_cam.shape[-1] != 3:
         raise ValueError(f"points_cam must be (N, P, 3), got {tuple(points_cam.shape)}")
-    N, P, _ = points_cam.shape
-    if P > _IDX_MASK:
-        raise ValueError(f"splat: at most {_IDX_MASK} points per hypothesis, got {P}")
-    device, dtype = points_cam.device, points_cam.dtype
-    K = as_tensor(K, dtype=dtype, device=device)
-    uv = project(points_cam, K)  # (N,P,2)
-    z = points_cam[..., 2]
-    u0 = torch.round(uv[..., 0]).nan_to_num(-10).clamp(-10, width + 10).long()
-    v0 = torch.round(uv[..., 1]).nan_to_num(-10).clamp(-10, height + 10).long()
-    # a point may still reach the image if its centre pixel is one outside: keep a 1-px margin
-    Hp, Wp = height + 2, width + 2
-    ok = (z > near_mm) & (u0 >= -1) & (u0 <= width) & (v0 >= -1) & (v0 <= height)
-    total = N * Hp * Wp
-    pix = (torch.arange(N, device=device)[:, None] * Hp + (v0 + 1)) * Wp + (u0 + 1)
-    pix = torch.where(ok, pix, torch.full_like(pix, total))
-    zq = torch.round(z.double() * _Q).clamp(0, (1 << 36)).long()
-    key = (zq << _IDX_BITS) | torch.arange(P, device=device)[None, :]
-    buf = torch.full((total + 1,), _EMPTY, dtype=torch.long, device=device)
-    buf = buf.scatter_reduce(0, pix.reshape(-1), key.reshape(-1), reduce="amin", include_self=True)
-    buf = buf[:-1].reshape(N, Hp, Wp)  # padded 1-px z-buffer: buf[:, c_v + 1, c_u + 1]
-    best = torch.full((N, height, width), _EMPTY, dtype=torch.long, device=device)
-    for du, dv, k in _kernel_taps():  # 9 fixed taps (not a loop over points or hypotheses)
+    N = points_cam.shape[0]
+    u0, v0, ok = _pixels(points_cam, K, height, width, near_mm)
+    buf = _packed_zbuffer1(points_cam, u0, v0, ok, height, width)
+    buf = buf[:-1].reshape(N, height + 2, width + 2)  # padded 1-px z-buffer: buf[:, c_v + 1, c_u + 1]
+    adds = _tap_adds(kernel_lambda)
+    sep = _separable(adds)
+    if sep is not None:
+        a, b = sep
+        # rows: tmp[:, y, x'] = min_dv buf[:, y + 1 - dv, x'] + a(dv)   (N, H, W + 2)
+        tmp = buf[:, 1:1 + height] + a[0] if a[0] else buf[:, 1:1 + height].clone()
+        for dv in (-1, 1):
+            tmp = torch.minimum(tmp, buf[:, 1 - dv: 1 - dv + height] + a[dv])
+        best = tmp[:, :, 1:1 + width] + b[0] if b[0] else tmp[:, :, 1:1 + width].clone()
+        for du in (-1, 1):
+            best = torch.minimum(best, tmp[:, :, 1 - du: 1 - du + width] + b[du])
+        return best
+    best = torch.full((N, height, width), _EMPTY, dtype=torch.long, device=points_cam.device)
+    for (du, dv), add in adds.items():  # 9 fixed taps (not a loop over points or hypotheses)
         src = buf[:, 1 - dv: 1 - dv + height, 1 - du: 1 - du + width]
-        add = int(round(kernel_lambda * k * _Q)) << _IDX_BITS
         best = torch.minimum(best, src + add)  # _EMPTY + add stays above every real key
     return best
+
+
+#: the float z-buffer quantises z to 1/256 mm exactly like the packed keys; float32 holds those
+#: values exactly below 2^24 / 256 mm = 65.5 m (farther points are clamped there)
+_FLOAT_Z_MAX_MM = float((1 << 24) - 1) / _Q
+
+
+def _float_zbuffer(points_cam: torch.Tensor, u0, v0, ok, height: int, width: int,
+                   kernel_lambda: float = SPLAT_LAMBDA) -> torch.Tensor:
+    """Minimal splat energy per pixel (N, H, W) float32 mm (inf where empty) from float keys:
+    the same values as the packed-key z-buffer (z rounded to 1/256 mm, kernel taps in whole
+    1/256 mm, all exact in float32), at a quarter of the memory traffic, for callers that need
+    no winner index."""
+    N = points_cam.shape[0]
+    Hp, Wp = height + 2, width + 2
+    total = N * Hp * Wp
+    pix = (torch.arange(N, device=points_cam.device)[:, None] * Hp + (v0 + 1)) * Wp + (u0 + 1)
+    pix = torch.where(ok, pix, torch.full_like(pix, total))
+    zq = torch.round(points_cam[..., 2].float().clamp(0, _FLOAT_Z_MAX_MM) * _Q) / _Q
+    buf = torch.full((total + 1,), float("inf"), dtype=torch.float32, device=points_cam.device)
+    buf = buf.scatter_reduce(0, pix.reshape(-1), zq.reshape(-1), reduce="amin", include_self=True)
+    buf = buf[:-1].reshape(N, Hp, Wp)
+    adds = _tap_adds(kernel_lambda)
+    sep = _separable(adds)
+    if sep is None:
+        best = torch.full((N, height, width), float("inf"), dtype=torch.float32, device=points_cam.device)
+        for (du, dv), add in adds.items():
+            best = torch.minimum(best, buf[:, 1 - dv: 1 - dv + height, 1 - du: 1 - du + width] + (add >> _IDX_BITS) / _Q)
+        return best
+    a, b = ({k: (v >> _IDX_BITS) / _Q for k, v in d.items()} for d in sep)
+    tmp = buf[:, 1:1 + height] + a[0]
+    for dv in (-1, 1):
+        tmp = torch.minimum(tmp, buf[:, 1 - dv: 1 - dv + height] + a[dv])
+    best = tmp[:, :, 1:1 + width] + b[0]
+    for du in (-1, 1):
+        best = torch.minimum(best, tmp[:, :, 1 - du: 1 - du + width] + b[du])
+    return best
+
+
+def zbuffer_at_points(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int,
+                      kernel_lambda: float = SPLAT_LAMBDA, near_mm: float = 1.0):
+    """The splat z-buffer of :func:`zbuffer` read at each point's own rounded pixel, sharing
+    the projection: (energy (N, P) mm, inf where the point's pixel is outside the image or the
+    point is behind ``near_mm``; u0, v0 (N, P) long; inside (N, P) bool). Equal to
+    ``zbuffer(...)[n, v0, u0]``."""
+    N, P, _ = points_cam.shape
+    u0, v0, ok = _pixels(points_cam, K, height, width, near_mm)
+    zb = _float_zbuffer(points_cam, u0, v0, ok, height, width, kernel_lambda)
+    inside = ok & (u0 >= 0) & (u0 < width) & (v0 >= 0) & (v0 < height)
+    pix = torch.arange(N, device=points_cam.device)[:, None] * (height * width) + v0 * width + u0
+    pix = torch.where(inside, pix, torch.zeros_like(pix))
+    e = zb.reshape(-1)[pix].to(points_cam.dtype)
+    e = torch.where(inside, e, torch.full_like(e, float("inf")))
+    return e, u0, v0, inside
 
 
 def zbuffer(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int,
             kernel_lambda: float = SPLAT_LAMBDA) -> torch.Tensor:
     """Minimal splat energy per pixel (N, H, W) in mm (inf where empty), the z-buffer of
-    :func:`splat` without retrieving the winners."""
-    best = _packed_zbuffer(points_cam, K, height, width, kernel_lambda)
-    e = (best >> _IDX_BITS).to(points_cam.dtype) / _Q
-    return torch.where(best < _VALID_BELOW, e, torch.full_like(e, float("inf")))
+    :func:`splat` without retrieving the winners (same values, computed on float keys)."""
+    if points_cam.dim() != 3 or points_cam.shape[-1] != 3:
+        raise ValueError(f"points_cam must be (N, P, 3), got {tuple(points_cam.shape)}")
+    u0, v0, ok = _pixels(points_cam, K, height, width)
+    return _float_zbuffer(points_cam, u0, v0, ok, height, width, kernel_lambda).to(points_cam.dtype)
 
 
 def splat(

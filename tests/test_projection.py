@@ -154,3 +154,28 @@ def test_splat_cuda_matches_cpu():
     assert b.xyz.device.type == "cuda"
     assert torch.equal(a.index, b.index.cpu())
     assert torch.allclose(a.xyz, b.xyz.cpu(), atol=1e-3)
+
+
+def test_float_zbuffer_and_per_point_lookup_match_brute_force():
+    """zbuffer (float keys, separable 3x3 min) equals the brute-force minimal energy (to the
+    1/256 mm quantisation), and zbuffer_at_points reads it at each point's own pixel."""
+    from bop_oneviewall.projection import zbuffer_at_points
+
+    g = torch.Generator().manual_seed(3)
+    N, P, H, W = 3, 60, 9, 11
+    pts = torch.randn(N, P, 3, generator=g) * torch.tensor([8.0, 8.0, 20.0]) + torch.tensor([0.0, 0.0, 300.0])
+    pts[0, :5, 2] = 0.5  # behind the near plane: ignored
+    K = torch.tensor([[60.0, 0, 5.0], [0, 60.0, 4.0], [0, 0, 1]])
+    _, en = brute_force_splat(pts.double().numpy(), K.double().numpy(), H, W)
+    zb = zbuffer(pts, K, H, W)
+    fin = np.isfinite(en)
+    assert np.array_equal(fin, torch.isfinite(zb).numpy())
+    assert np.abs(zb.numpy()[fin] - en[fin]).max() <= 1 / 256 + 1e-4
+    e, u0, v0, inside = zbuffer_at_points(pts, K, H, W)
+    n_idx = torch.arange(N)[:, None].expand(N, P)
+    want = zb[n_idx[inside], v0[inside], u0[inside]]
+    assert inside.sum() > 50 and not inside[0, :5].any()
+    assert torch.equal(e[inside], want)
+    assert torch.isinf(e[~inside]).all()
+    # each point's own pixel can only be as far as the point itself (it competes there)
+    assert (e[inside] <= pts[..., 2][inside] + 1 / 256).all()

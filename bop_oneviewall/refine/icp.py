@@ -26,7 +26,7 @@ import math
 import torch
 
 from ..geometry import cross, norm3, project, skew, so3_exp
-from ..projection import transform_points, zbuffer
+from ..projection import transform_points, zbuffer_at_points
 from .base import CropView, QueryContext
 
 
@@ -102,20 +102,35 @@ class ICPRefiner:
             ctx.extras[key] = (X.reshape(-1, 3).contiguous(), Nn.reshape(-1, 3).contiguous())
         return ctx.extras[key]
 
+    def _neighbourhoods(self, ctx: QueryContext, view: CropView, region, sp: int):
+        """For the local search at stride ``sp``: (Xn (M, 9, 3) mm, offs (9,) long) with M =
+        (h+2p)(w+2p), p = sp + 1, Xn[m, j] = the padded query point at flat pixel m + offs[j]
+        (1e6 mm where outside the grid), so that one row gather per point fetches its 3x3
+        candidates contiguously. Cached per view and stride."""
+        key = ("icp_nbhd", view.size, sp, self.mask_dilation_px)
+        if key not in ctx.extras:
+            pad = sp + 1
+            X, _ = self._padded(ctx, view, region, pad)
+            h, w = view.hw
+            Hp, Wp = h + 2 * pad, w + 2 * pad
+            G = torch.nn.functional.pad(X.reshape(Hp, Wp, 3).permute(2, 0, 1), (sp, sp, sp, sp), value=1e6)
+            o = (-sp, 0, sp)
+            shifted = [G[:, sp + dv: sp + dv + Hp, sp + du: sp + du + Wp] for dv in o for du in o]  # (3, Hp, Wp) each
+            Xn = torch.stack(shifted, 0).permute(2, 3, 0, 1).reshape(Hp * Wp, 9, 3).contiguous()
+            offs = torch.tensor([dv * Wp + du for dv in o for du in o], device=X.device)
+            ctx.extras[key] = (Xn, offs)
+        return ctx.extras[key]
+
     def associate(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
         """Pairs at the current poses: (cam (N,P,3) mm, q (N,P,3) mm, nq (N,P,3), weight (N,P),
         Tukey weight, 0 = no pair)."""
         h, w = view.hw
-        N = R.shape[0]
         cam = transform_points(pts, R, t)  # (N,P,3)
-        zb = zbuffer(cam, view.K, h, w)  # (N,h,w)
-        uv = project(cam, view.K)
-        u = torch.round(uv[..., 0]).nan_to_num(-1).clamp(-1, w).long()
-        v = torch.round(uv[..., 1]).nan_to_num(-1).clamp(-1, h).long()
-        inb = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (cam[..., 2] > 1)
-        pix = torch.where(inb, v * w + u, torch.zeros_like(u))  # (N,P)
-        zpix = torch.gather(zb.reshape(N, -1), 1, pix)
+        # splat z-buffer read at each point's own pixel (no full (N,h,w) image needed)
+        zpix, u, v, inb = zbuffer_at_points(cam, view.K, h, w)
         vis = inb & (cam[..., 2] <= zpix + max(3.0, self.visibility_frac * ctx.size_mm))
+        u = u.clamp(-1, w)
+        v = v.clamp(-1, h)
         # association: the nearest (3-D) query point with depth inside the detection among the
         # 3x3 pixels at stride sp around the point's pixel (sp = 0: plain projective)
         sp = int(search_px)
@@ -128,13 +143,12 @@ class ICPRefiner:
             q = X[bpix]
             dist = norm3(cam - q)
         else:
-            o = torch.tensor([-sp, 0, sp], device=cam.device)
-            offs = (o[:, None] * Wp + o[None, :]).reshape(-1)  # (9,)
-            cpix = base[..., None] + offs  # (N,P,9)
-            dc = cam[..., None, :] - X[cpix]
+            Xn, offs = self._neighbourhoods(ctx, view, region, sp)
+            cand = Xn[base]  # (N,P,9,3)
+            dc = cam[..., None, :] - cand
             d2min, best = (dc * dc).sum(-1).min(-1)  # (N,P)
-            bpix = torch.gather(cpix, 2, best[..., None])[..., 0]
-            q = X[bpix]
+            q = torch.gather(cand, 2, best[..., None, None].expand(*best.shape, 1, 3))[..., 0, :]
+            bpix = base + offs[best]
             dist = d2min.sqrt()
         nq = Nn[bpix]
         ok = vis & (dist < radius_mm)
