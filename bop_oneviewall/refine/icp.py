@@ -103,22 +103,29 @@ class ICPRefiner:
         return ctx.extras[key]
 
     def _neighbourhoods(self, ctx: QueryContext, view: CropView, region, sp: int):
-        """For the local search at stride ``sp``: (Xn (M, 9, 3) mm, offs (9,) long) with M =
-        (h+2p)(w+2p), p = sp + 1, Xn[m, j] = the padded query point at flat pixel m + offs[j]
-        (1e6 mm where outside the grid), so that one row gather per point fetches its 3x3
-        candidates contiguously. Cached per view and stride."""
+        """For the local search at stride ``sp``: (Xn (M, 9, 3) mm, Xsq (M, 9) mm^2, centre (3,)
+        mm, offs (9,) long) with M = (h+2p)(w+2p), p = sp + 1: Xn[m, j] = the padded query point
+        at flat pixel m + offs[j] minus ``centre`` (the mean query point of the region; 1e6 mm
+        where outside the region or the grid), Xsq its squared norm, so that one contiguous row
+        gather per point fetches its 3x3 candidates and the distances come from one small
+        matrix product (|c - x|^2 = |c|^2 - 2 c.x + |x|^2, centred to keep float32 precise).
+        Cached per view and stride."""
         key = ("icp_nbhd", view.size, sp, self.mask_dilation_px)
         if key not in ctx.extras:
             pad = sp + 1
             X, _ = self._padded(ctx, view, region, pad)
             h, w = view.hw
             Hp, Wp = h + 2 * pad, w + 2 * pad
-            G = torch.nn.functional.pad(X.reshape(Hp, Wp, 3).permute(2, 0, 1), (sp, sp, sp, sp), value=1e6)
+            real = X[:, 2] < 1e5
+            centre = X[real].mean(0) if bool(real.any()) else torch.zeros(3, dtype=X.dtype, device=X.device)
+            Xc = torch.where(real[:, None], X - centre, X)
+            G = torch.nn.functional.pad(Xc.reshape(Hp, Wp, 3).permute(2, 0, 1), (sp, sp, sp, sp), value=1e6)
             o = (-sp, 0, sp)
             shifted = [G[:, sp + dv: sp + dv + Hp, sp + du: sp + du + Wp] for dv in o for du in o]  # (3, Hp, Wp) each
             Xn = torch.stack(shifted, 0).permute(2, 3, 0, 1).reshape(Hp * Wp, 9, 3).contiguous()
+            Xsq = (Xn * Xn).sum(-1)
             offs = torch.tensor([dv * Wp + du for dv in o for du in o], device=X.device)
-            ctx.extras[key] = (Xn, offs)
+            ctx.extras[key] = (Xn, Xsq, centre, offs)
         return ctx.extras[key]
 
     def associate(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
@@ -143,13 +150,14 @@ class ICPRefiner:
             q = X[bpix]
             dist = norm3(cam - q)
         else:
-            Xn, offs = self._neighbourhoods(ctx, view, region, sp)
-            cand = Xn[base]  # (N,P,9,3)
-            dc = cam[..., None, :] - cand
-            d2min, best = (dc * dc).sum(-1).min(-1)  # (N,P)
-            q = torch.gather(cand, 2, best[..., None, None].expand(*best.shape, 1, 3))[..., 0, :]
+            Xn, Xsq, centre, offs = self._neighbourhoods(ctx, view, region, sp)
+            cand = Xn[base]  # (N,P,9,3), centred
+            camc = cam - centre
+            d2 = Xsq[base] - 2 * (cand @ camc[..., None])[..., 0]  # (N,P,9) = |c - x|^2 - |c|^2
+            d2min, best = d2.min(-1)  # (N,P)
+            q = torch.gather(cand, 2, best[..., None, None].expand(*best.shape, 1, 3))[..., 0, :] + centre
             bpix = base + offs[best]
-            dist = d2min.sqrt()
+            dist = (d2min + (camc * camc).sum(-1)).clamp_min(0).sqrt()
         nq = Nn[bpix]
         ok = vis & (dist < radius_mm)
         dist = torch.where(ok, dist, torch.zeros_like(dist))
@@ -161,29 +169,31 @@ class ICPRefiner:
         c = (R @ ctx.reference.center_obj.to(R.dtype)) + t  # (N,3) current object centre
         d = cam - c[:, None]  # (N,P,3)
         diff = cam - q
-        # point-to-plane: r = n.(p - q); J = [d x n, n]
-        w_pl = wt * (nq.abs().sum(-1) > 0).to(wt.dtype)
-        Jpl = torch.cat([cross(d, nq), nq], -1)  # (N,P,6)
-        rpl = (nq * diff).sum(-1)
-        WJ = Jpl * w_pl[..., None]
-        A = WJ.transpose(1, 2) @ Jpl  # (N,6,6)
-        b = (WJ * rpl[..., None]).sum(1)  # (N,6)
+        # point-to-plane: r = n.(p - q); J = [d x n, n]. One product gives A = J^T W J and
+        # b = J^T W r: F = [J, r] (N,P,7), F^T W F = [[A, b], [b^T, .]]
+        w_pl = wt * ((nq * nq).sum(-1) > 0).to(wt.dtype)
+        F = torch.cat([cross(d, nq), nq, (nq * diff).sum(-1, keepdim=True)], -1)  # (N,P,7)
+        M = (F * w_pl[..., None]).transpose(1, 2) @ F  # (N,7,7)
+        A = M[:, :6, :6]
+        b = M[:, :6, 6]
         if self.pt2pt > 0:
             # point-to-point: r = p - q; J = [-[d]_x, I]:
-            # J^T J = [[|d|^2 I - d d^T, [d]_x], [-[d]_x, I]],  J^T r = [d x r, r]
+            # J^T J = [[|d|^2 I - d d^T, [d]_x], [-[d]_x, I]],  J^T r = [d x r, r]; all sums
+            # from one product: G = [d, r, 1] (N,P,7), G^T W G holds sum w d d^T, sum w d r^T,
+            # sum w d, sum w r, sum w
             wp = self.pt2pt * wt
-            wd = d * wp[..., None]
-            sw = wp.sum(1)  # (N,)
-            swd = wd.sum(1)  # (N,3)
-            dd = wd.transpose(1, 2) @ d  # (N,3,3) sum w d d^T
+            G = torch.cat([d, diff, torch.ones_like(wt)[..., None]], -1)
+            S = (G * wp[..., None]).transpose(1, 2) @ G  # (N,7,7)
+            dd, de = S[:, :3, :3], S[:, :3, 3:6]
+            swd, swr, sw = S[:, :3, 6], S[:, 3:6, 6], S[:, 6, 6]
             eye = torch.eye(3, dtype=R.dtype, device=R.device)
             tr = torch.diagonal(dd, dim1=1, dim2=2).sum(-1)
             Sx = skew(swd)
             A_pt = torch.cat([torch.cat([tr[:, None, None] * eye - dd, Sx], 2),
                               torch.cat([-Sx, sw[:, None, None] * eye], 2)], 1)
-            b_pt = torch.cat([cross(wd, diff).sum(1), (diff * wp[..., None]).sum(1)], 1)
+            dxr = torch.stack([de[:, 1, 2] - de[:, 2, 1], de[:, 2, 0] - de[:, 0, 2], de[:, 0, 1] - de[:, 1, 0]], -1)
             A = A + A_pt
-            b = b + b_pt
+            b = b + torch.cat([dxr, swr], 1)
         n_pairs = (wt > 0).sum(1)
         # Marquardt damping (relative to each diagonal entry, so that weakly constrained
         # directions are not swamped by the rotation block's mm^2 scale) + a tiny absolute term
