@@ -282,6 +282,20 @@ def splat(
     )
 
 
+def splat_depth(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int, *,
+                kernel_lambda: float = SPLAT_LAMBDA, near_mm: float = 1.0):
+    """The winners of :func:`splat` without the xyz / colour images, for scorers that need the
+    depth and the winner only: (z (N, H, W) mm of the winning point, meaningless (but finite)
+    where not valid; valid (N, H, W) bool; index (N, H, W) long, the winner's index in P,
+    0 where not valid -- mask with ``valid``)."""
+    N, P, _ = points_cam.shape
+    best = _packed_zbuffer(points_cam, K, height, width, kernel_lambda, near_mm)
+    valid = best < _VALID_BELOW
+    idx = best & _IDX_MASK  # 0 where empty (_EMPTY and the tap increments have no low bits)
+    z = torch.gather(points_cam[..., 2], 1, idx.reshape(N, -1)).reshape(N, height, width)
+    return z, valid, idx
+
+
 def project_reference(points_obj, colors, R, t, K, height, width) -> SplatOutput:
     """Pi for object-frame (already fused) points (P, 3): transform by N poses and splat.
     R (N,3,3), t (N,3) mm, K (3,3)|(N,3,3)."""

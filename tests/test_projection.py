@@ -179,3 +179,16 @@ def test_float_zbuffer_and_per_point_lookup_match_brute_force():
     assert torch.isinf(e[~inside]).all()
     # each point's own pixel can only be as far as the point itself (it competes there)
     assert (e[inside] <= pts[..., 2][inside] + 1 / 256).all()
+
+
+def test_splat_depth_equals_splat_winners():
+    from bop_oneviewall.projection import splat_depth
+
+    g = torch.Generator().manual_seed(5)
+    pts = torch.randn(4, 80, 3, generator=g) * torch.tensor([10.0, 10.0, 15.0]) + torch.tensor([0.0, 0.0, 400.0])
+    K = torch.tensor([[50.0, 0, 6.0], [0, 50.0, 6.0], [0, 0, 1]])
+    out = splat(pts, None, K, 13, 13)
+    z, valid, idx = splat_depth(pts, K, 13, 13)
+    assert torch.equal(valid, out.valid) and 0.3 < valid.float().mean() < 1
+    assert torch.equal(idx[valid], out.index[valid]) and (idx[~valid] == 0).all()
+    assert torch.equal(z[valid], out.xyz[..., 2][valid])

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import torch
 
-from ..projection import splat, transform_points
+from ..projection import splat_depth, transform_points
 from ..refine.base import QueryContext
 from ..refine.icp import dilate
 
@@ -41,20 +41,19 @@ class GeometricScorer:
         view = ctx.view(size)
         pts, cols, is_mir = ctx.subset(n_points)
         h, w = view.hw
-        out = splat(transform_points(pts, R, t), cols, view.K, h, w)
-        zp = out.xyz[..., 2]
-        V = out.valid
+        zp, V, idx = splat_depth(transform_points(pts, R, t), view.K, h, w)
         zq = view.depth_mm
         Q = zq > 0
         M = view.mask
-        Md = dilate(M, self.mask_dilation_px)
+        Md = self._dilated(ctx, view)
         tau = max(self.min_inlier_mm, self.config.score_inlier_frac * ctx.size_mm)
         res = zp - zq[None]
         both = V & Q[None]
         inl = both & (res.abs() < tau) & M[None]
         n_obs = (M & Q).sum().clamp_min(1).to(zp.dtype)
         n_proj = V.sum((1, 2)).clamp_min(1).to(zp.dtype)
-        inlier = inl.sum((1, 2)) / n_obs
+        n_inl = inl.sum((1, 2))
+        inlier = n_inl / n_obs
         # in front of the nearest observed surface of the 3x3 neighbourhood (a 1-px shift at an
         # occluding edge is not a violation)
         zq_inf = torch.where(Q, zq, torch.full_like(zq, float("inf")))
@@ -62,23 +61,35 @@ class GeometricScorer:
         violation = (both & (zp < zq_min[None] - tau)).sum((1, 2)) / n_proj
         # outside the detection and not hidden behind observed stuff nearer than the projection
         outside = (V & ~Md[None] & ~(Q[None] & (res > tau))).sum((1, 2)) / n_proj
-        # colour: mirrored points carry grey, compare with the query's grey there
+        # colour: mirrored points carry grey, compare with the query's grey there; the mean
+        # colour difference over the inlier set of each hypothesis is removed (= removing each
+        # image's mean colour there). Only inlier pixels count, so the winners' colours need no
+        # masking elsewhere.
         qc = view.rgb
-        qgrey = qc.mean(-1, keepdim=True).expand_as(qc)
-        mir = torch.where(out.index >= 0, is_mir[out.index.clamp_min(0)], torch.zeros_like(V))
-        qcol = torch.where(mir[..., None], qgrey[None], qc[None])
-        pc = out.rgb
+        flat = idx.reshape(-1)
+        pc = cols.index_select(0, flat).reshape(*idx.shape, 3)  # (N,h,w,3)
+        if bool(is_mir.any()):
+            qgrey = qc.mean(-1, keepdim=True).expand_as(qc)
+            qcol = torch.where(is_mir.index_select(0, flat).reshape(idx.shape)[..., None], qgrey[None], qc[None])
+            diff = pc - qcol
+        else:
+            diff = pc - qc[None]
         m_in = inl.to(zp.dtype)
-        n_in = m_in.sum((1, 2)).clamp_min(1)
-        # remove mean colour over the inlier set of each (hypothesis, image) pair
-        pc_mean = (pc * m_in[..., None]).sum((1, 2)) / n_in[:, None]
-        qc_mean = (qcol * m_in[..., None]).sum((1, 2)) / n_in[:, None]
-        err = ((pc - pc_mean[:, None, None]) - (qcol - qc_mean[:, None, None])).abs().mean(-1)
+        n_in = n_inl.clamp_min(1).to(zp.dtype)
+        d_mean = (diff * m_in[..., None]).sum((1, 2)) / n_in[:, None]  # (N,3)
+        err = (diff - d_mean[:, None, None]).abs().mean(-1)
         color = 1 - (err * m_in).sum((1, 2)) / n_in
-        color = torch.where(inl.sum((1, 2)) > 0, color, torch.zeros_like(color))
+        color = torch.where(n_inl > 0, color, torch.zeros_like(color))
         union = (V | M[None]).sum((1, 2)).clamp_min(1).to(zp.dtype)
         iou = (V & M[None]).sum((1, 2)) / union
         return {"inlier": inlier, "violation": violation, "outside": outside, "color": color, "iou": iou}
+
+    def _dilated(self, ctx: QueryContext, view) -> torch.Tensor:
+        """The view's detection mask dilated by mask_dilation_px (cached per view)."""
+        key = ("score_dilated", view.size, self.mask_dilation_px)
+        if key not in ctx.extras:
+            ctx.extras[key] = dilate(view.mask, self.mask_dilation_px)
+        return ctx.extras[key]
 
     def combine(self, terms: dict) -> torch.Tensor:
         return (terms["inlier"] - self.w_violation * terms["violation"] - self.w_outside * terms["outside"]
