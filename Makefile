@@ -10,8 +10,13 @@ CLI := $(BIN)/bop-oneviewall
 DATASET ?= lmo
 SPLIT ?= test
 BOP_PATH ?= $(if $(wildcard ../shared/data/bop/$(DATASET)),../shared/data/bop,$(HOME)/bop_datasets)
-DETECTIONS ?= $(if $(wildcard ../shared/data/bop/detections/sim-cnos_$(DATASET)-$(SPLIT).json),../shared/data/bop/detections/sim-cnos_$(DATASET)-$(SPLIT).json,$(BOP_PATH)/detections/cnos-fastsam_$(DATASET)-$(SPLIT).json)
-REFERENCES ?= auto
+# detections: the BOP default CNOS file under $(BOP_PATH)/detections/ (cnos-fastsam_<dataset>-<split>_<id>.json);
+# the simulated CNOS file of ../shared for its LM-O split
+DETECTIONS ?= $(firstword $(wildcard ../shared/data/bop/detections/sim-cnos_$(DATASET)-$(SPLIT).json) $(wildcard $(BOP_PATH)/detections/cnos-fastsam_$(DATASET)-$(SPLIT)*.json) $(BOP_PATH)/detections/cnos-fastsam_$(DATASET)-$(SPLIT).json)
+# references: the real LINEMOD single frames when they are at hand for LINEMOD datasets, else 'auto'
+# (the most visible instance of each object in train / train_pbr / val, never an evaluated image)
+LINEMOD_REFS := ../shared/data/references/linemod_real
+REFERENCES ?= $(if $(and $(filter lm lmo,$(DATASET)),$(wildcard $(LINEMOD_REFS))),$(LINEMOD_REFS),auto)
 MODE ?= standard
 METHOD ?= oneviewall
 OUT ?= results/$(DATASET)
