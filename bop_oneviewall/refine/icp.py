@@ -103,8 +103,9 @@ class ICPRefiner:
         return ctx.extras[key]
 
     def _neighbourhoods(self, ctx: QueryContext, view: CropView, region, sp: int):
-        """For the local search at stride ``sp``: (Xn (M, 9, 3) mm, Xsq (M, 9) mm^2, centre (3,)
-        mm, offs (9,) long) with M = (h+2p)(w+2p), p = sp + 1: Xn[m, j] = the padded query point
+        """For the local search at stride ``sp``: (table (M, 36) = [Xn (M, 27), Xsq (M, 9)],
+        centre (3,) mm, offs (9,) long) with M = (h+2p)(w+2p), p = sp + 1: Xn[m, j] (mm, (9, 3)
+        per row) = the padded query point
         at flat pixel m + offs[j] minus ``centre`` (the mean query point of the region; 1e6 mm
         where outside the region or the grid), Xsq its squared norm, so that one contiguous row
         gather per point fetches its 3x3 candidates and the distances come from one small
@@ -125,7 +126,8 @@ class ICPRefiner:
             Xn = torch.stack(shifted, 0).permute(2, 3, 0, 1).reshape(Hp * Wp, 9, 3).contiguous()
             Xsq = (Xn * Xn).sum(-1)
             offs = torch.tensor([dv * Wp + du for dv in o for du in o], device=X.device)
-            ctx.extras[key] = (Xn, Xsq, centre, offs)
+            # one row of 36 floats per pixel: the 9 centred candidates (27) and their |x|^2 (9)
+            ctx.extras[key] = (torch.cat([Xn.reshape(-1, 27), Xsq], 1).contiguous(), centre, offs)
         return ctx.extras[key]
 
     def associate(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
@@ -150,10 +152,11 @@ class ICPRefiner:
             q = X[bpix]
             dist = norm3(cam - q)
         else:
-            Xn, Xsq, centre, offs = self._neighbourhoods(ctx, view, region, sp)
-            cand = Xn[base]  # (N,P,9,3), centred
+            table, centre, offs = self._neighbourhoods(ctx, view, region, sp)
+            rows = table.index_select(0, base.reshape(-1)).reshape(*base.shape, 36)
+            cand = rows[..., :27].reshape(*base.shape, 9, 3)  # (N,P,9,3), centred
             camc = cam - centre
-            d2 = Xsq[base] - 2 * (cand @ camc[..., None])[..., 0]  # (N,P,9) = |c - x|^2 - |c|^2
+            d2 = rows[..., 27:] - 2 * torch.einsum("npjc,npc->npj", cand, camc)  # (N,P,9) = |c - x|^2 - |c|^2
             d2min, best = d2.min(-1)  # (N,P)
             q = torch.gather(cand, 2, best[..., None, None].expand(*best.shape, 1, 3))[..., 0, :] + centre
             bpix = base + offs[best]
