@@ -27,6 +27,7 @@ config() {
     im3-sam6d)              run $1 --detections $BOP/detections/sam6d-ism_lmo-test_im3.json --references $REAL --mode standard --upright-pruning on --images 3 ;;
     im3-simcnos)            run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images 3 ;;
     real-standard)          run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on ;;
+    rendered-standard)      run $1 --detections $DETS --references rendered --mode standard --upright-pruning on ;;
     rendered-standard-on20) run $1 --detections $DETS --references rendered --mode standard --upright-pruning on --images $IMAGES20 ;;
     real-standard-on20)     run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES20 ;;
     real-lightweight)       run $1 --detections $DETS --references $REAL --mode lightweight ;;
@@ -46,6 +47,6 @@ config() {
   esac
 }
 
-ALL="im3-sam6d im3-simcnos real-standard real-lightweight real-standard-on20 rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 modes-on10-lightweight modes-on10-standard full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight"
+ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight real-standard-on20 rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 modes-on10-lightweight modes-on10-standard full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight"
 for c in ${@:-$ALL}; do config $c; done
 $PY $D/summarize.py

@@ -9,7 +9,7 @@ import re
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["real-standard", "real-lightweight", "standard-on20", "real-standard-on20", "rendered-standard-on20", "lightweight-on20",
+ORDER = ["real-standard", "rendered-standard", "real-lightweight", "standard-on20", "real-standard-on20", "rendered-standard-on20", "lightweight-on20",
          "rendered-lightweight-on20", "mirror-on-lightweight-on20", "mirror-off-lightweight-on20", "lightweight-on10",
          "standard-on10", "modes-on10-lightweight", "modes-on10-standard", "full-on10", "bopframe-lightweight-on10", "gt-masks-lightweight", "im3-sam6d", "im3-simcnos"]
 
