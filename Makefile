@@ -59,7 +59,7 @@ mini:
 demo:
 	$(CLI) make-mini --out work_dirs/mini --seed 0
 	$(CLI) run --dataset mini --bop-path work_dirs/mini --detections work_dirs/mini/detections/sim-cnos_mini-test.json \
-	  --references auto --mode lightweight --out work_dirs/demo/oneviewall_mini-test.csv
+	  --references auto --mode lightweight --no-resume --out work_dirs/demo/oneviewall_mini-test.csv
 	$(CLI) eval --dataset mini --bop-path work_dirs/mini --results work_dirs/demo/oneviewall_mini-test.csv --out work_dirs/demo
 
 regress:
