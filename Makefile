@@ -51,16 +51,18 @@ test:
 eval:
 	@$(PYTHON) -m bop_toolkit_adapter.eval_driver --dataset $(DATASET) --split $(SPLIT) \
 	  --bop-path "$(BOP_PATH)" --detections "$(DETECTIONS)" --references "$(REFERENCES)" \
-	  --mode $(MODE) --method $(METHOD) --out "$(OUT)" $(if $(RESULTS),--results "$(RESULTS)",)
+	  --mode $(MODE) --method $(METHOD) --out "$(OUT)" $(if $(RESULTS),--results "$(RESULTS)",) \
+  $(if $(IMAGES),--images $(IMAGES),) $(if $(MAX_IMAGES),--max-images $(MAX_IMAGES),) $(if $(THREADS),--threads $(THREADS),)
 
 mini:
 	$(CLI) make-mini --out work_dirs/mini --seed 0
 
 demo:
 	$(CLI) make-mini --out work_dirs/mini --seed 0
-	$(CLI) run --dataset mini --bop-path work_dirs/mini --detections work_dirs/mini/detections/sim-cnos_mini-test.json \
-	  --references auto --mode lightweight --no-resume --out work_dirs/demo/oneviewall_mini-test.csv
-	$(CLI) eval --dataset mini --bop-path work_dirs/mini --results work_dirs/demo/oneviewall_mini-test.csv --out work_dirs/demo
+	$(PYTHON) -m bop_toolkit_adapter.eval_driver --dataset mini --bop-path work_dirs/mini \
+	  --detections work_dirs/mini/detections/sim-cnos_mini-test.json --references auto --mode lightweight \
+	  --method oneviewall --out work_dirs/demo --no-resume --threads 1
+	@echo "demo: results, scores and overlays in work_dirs/demo/ (eval.md)"
 
 regress:
 	$(PYTHON) -m bop_toolkit_adapter.regress
