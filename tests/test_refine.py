@@ -102,3 +102,95 @@ def test_context_crop_and_bad_inputs(scene):
         build_context(ref, rgb, np.zeros_like(depth), K_Q, mask, config=cfg)
     with pytest.raises(BopInputError, match="shape"):
         build_context(ref, rgb, depth, K_Q, mask[:5], config=cfg)
+
+
+@pytest.mark.parametrize("sp", [1, 2])
+def test_local_search_association_equals_brute_force(scene, sp):
+    """associate(search_px=sp) pairs each visible point with the nearest query point among the
+    3x3 pixels at stride sp (checked against a plain loop over the 9 candidates), with the
+    Tukey weight of its distance, and drops the occluded / out-of-radius ones."""
+    from bop_oneviewall.geometry import project
+    from bop_oneviewall.projection import transform_points, zbuffer
+    from bop_oneviewall.refine.icp import dilate
+
+    ref, (rgb, depth, mask), (Rq, tq) = scene
+    cfg = PipelineConfig(device="cpu")
+    ctx = build_context(ref, rgb, depth, K_Q, mask, config=cfg)
+    R0, t0 = perturb(Rq, tq, 10.0, 8.0, 3, seed=2)
+    icp = ICPRefiner(cfg)
+    view = ctx.view(None)
+    region = dilate(view.mask, icp.mask_dilation_px) & (view.depth_mm > 0)
+    pts = ctx.subset(800)[0]
+    radius = 0.3 * ctx.size_mm
+    cam, q, nq, wt = icp.associate(ctx, view, region, pts, R0, t0, radius, search_px=sp)
+    # brute force
+    h, w = view.hw
+    zb = zbuffer(transform_points(pts, R0, t0), view.K, h, w)
+    uv = torch.round(project(cam, view.K)).long()
+    X = torch.where(region[..., None], view.xyz, torch.full_like(view.xyz, 1e6))
+    n_checked = 0
+    for n in range(3):
+        for i in range(0, pts.shape[0], 7):
+            u, v = int(uv[n, i, 0]), int(uv[n, i, 1])
+            if not (0 <= u < w and 0 <= v < h) or cam[n, i, 2] > zb[n, v, u] + max(3.0, icp.visibility_frac * ctx.size_mm):
+                assert wt[n, i] == 0
+                continue
+            best, bq = float("inf"), None
+            for dv in (-sp, 0, sp):
+                for du in (-sp, 0, sp):
+                    uu, vv = u + du, v + dv
+                    x = X[vv, uu] if (0 <= uu < w and 0 <= vv < h) else torch.full((3,), 1e6)
+                    d = float((cam[n, i] - x).norm())
+                    if d < best:
+                        best, bq = d, x
+            if best < radius - 0.05:
+                n_checked += 1
+                assert wt[n, i] > 0 and torch.allclose(q[n, i], bq, atol=1e-3)
+                assert abs(float(wt[n, i]) - (1 - (best / radius) ** 2) ** 2) < 1e-3
+            elif best > radius + 0.05:
+                assert wt[n, i] == 0
+    assert n_checked > 100
+
+
+def test_step_normal_equations_equal_textbook_sums(scene):
+    """step() builds A = sum_i J_i^T W_i J_i and b = sum_i J_i^T W_i r_i from two small matrix
+    products; check against explicit per-point Jacobians (point-to-plane rows [d x n, n] and
+    point-to-point rows [-[d]_x, I]) in float64."""
+    from bop_oneviewall.geometry import skew, so3_exp
+    from bop_oneviewall.refine.icp import dilate
+
+    ref, (rgb, depth, mask), (Rq, tq) = scene
+    cfg = PipelineConfig(device="cpu")
+    ctx = build_context(ref, rgb, depth, K_Q, mask, config=cfg)
+    R0, t0 = perturb(Rq, tq, 6.0, 5.0, 2, seed=4)
+    icp = ICPRefiner(cfg)
+    view = ctx.view(None)
+    region = dilate(view.mask, icp.mask_dilation_px) & (view.depth_mm > 0)
+    pts = ctx.subset(600)[0]
+    radius = 0.1 * ctx.size_mm
+    R1, t1 = icp.step(ctx, view, region, pts, R0, t0, radius, search_px=2)
+    cam, q, nq, wt = icp.associate(ctx, view, region, pts, R0, t0, radius, search_px=2)
+    for n in range(2):
+        c = (R0[n] @ ctx.reference.center_obj + t0[n]).double()
+        d, r = cam[n].double() - c, (cam[n] - q[n]).double()
+        nn, w = nq[n].double(), wt[n].double()
+        has_n = (nn.abs().sum(-1) > 0).double()
+        Jpl = torch.cat([torch.linalg.cross(d, nn), nn], -1)  # (P, 6)
+        rpl = (nn * r).sum(-1)
+        A = (Jpl.T * (w * has_n)) @ Jpl
+        b = (Jpl.T * (w * has_n)) @ rpl
+        Jpt = torch.cat([-skew(d), torch.eye(3, dtype=torch.float64).expand(d.shape[0], 3, 3)], -1)  # (P, 3, 6)
+        wp = icp.pt2pt * w
+        A = A + torch.einsum("p,pki,pkj->ij", wp, Jpt, Jpt)
+        b = b + torch.einsum("p,pki,pk->i", wp, Jpt, r)
+        diag = torch.diagonal(A)
+        A = A + torch.diag(1e-3 * diag + 1e-6 * (1 + diag.mean()))
+        x = -torch.linalg.solve(A, b)
+        wv, tv = x[:3], x[3:]
+        assert float(wv.norm()) < np.radians(icp.max_step_deg) and float(tv.norm()) < 0.3 * ctx.size_mm
+        dR = so3_exp(wv[None])[0]
+        R_exp = dR @ R0[n].double()
+        t_exp = dR @ (t0[n].double() - c) + c + tv
+        assert torch.allclose(R1[n].double(), R_exp, atol=2e-4), (R1[n], R_exp)
+        assert torch.allclose(t1[n].double(), t_exp, atol=0.05), (t1[n], t_exp)
+        assert float((t_exp - t0[n].double()).norm()) > 0.5  # the step moves (the test can fail)
