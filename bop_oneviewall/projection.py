@@ -182,14 +182,15 @@ def _float_zbuffer(points_cam: torch.Tensor, u0, v0, ok, height: int, width: int
                    kernel_lambda: float = SPLAT_LAMBDA) -> torch.Tensor:
     """Minimal splat energy per pixel (N, H, W) float32 mm (inf where empty) from float keys:
     the same values as the packed-key z-buffer (z rounded to 1/256 mm, kernel taps in whole
-    1/256 mm, all exact in float32), at a quarter of the memory traffic, for callers that need
+    1/256 mm, all exact in float32), at half the memory traffic of int64 keys, for callers that need
     no winner index."""
     N = points_cam.shape[0]
     Hp, Wp = height + 2, width + 2
     total = N * Hp * Wp
     pix = (torch.arange(N, device=points_cam.device)[:, None] * Hp + (v0 + 1)) * Wp + (u0 + 1)
     pix = torch.where(ok, pix, torch.full_like(pix, total))
-    zq = torch.round(points_cam[..., 2].float().clamp(0, _FLOAT_Z_MAX_MM) * _Q) / _Q
+    # quantise in the input dtype (float64 points round exactly like the packed keys), then float32
+    zq = (torch.round(points_cam[..., 2].clamp(0, _FLOAT_Z_MAX_MM) * _Q) / _Q).float()
     buf = torch.full((total + 1,), float("inf"), dtype=torch.float32, device=points_cam.device)
     buf = buf.scatter_reduce(0, pix.reshape(-1), zq.reshape(-1), reduce="amin", include_self=True)
     buf = buf[:-1].reshape(N, Hp, Wp)
