@@ -38,6 +38,44 @@ def dilate(mask: torch.Tensor, radius: int) -> torch.Tensor:
     return torch.nn.functional.max_pool2d(m, 2 * radius + 1, stride=1, padding=radius)[0, 0] > 0
 
 
+_BASIS_CACHE: dict = {}
+
+
+def _skew_basis(dtype, device) -> torch.Tensor:
+    """(3, 9) with w @ B = [w]_x flattened row-major (entries 0 / +-1, so the product is exact);
+    cached per dtype and device."""
+    key = (dtype, str(device))
+    if key not in _BASIS_CACHE:
+        _BASIS_CACHE[key] = _make_skew_basis(dtype, device)
+    return _BASIS_CACHE[key]
+
+
+def _make_skew_basis(dtype, device) -> torch.Tensor:
+    B = torch.zeros(3, 3, 3, dtype=dtype, device=device)
+    B[0, 2, 1], B[0, 1, 2] = 1, -1
+    B[1, 0, 2], B[1, 2, 0] = 1, -1
+    B[2, 1, 0], B[2, 0, 1] = 1, -1
+    return B.reshape(3, 9)
+
+
+def _skew(w: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
+    """(N, 3) -> (N, 3, 3) [w]_x in one product (equal to geometry.skew)."""
+    return (w @ basis).reshape(-1, 3, 3)
+
+
+def _rodrigues(w: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
+    """geometry.so3_exp for (N, 3) with fewer small ops (same formulas, same values)."""
+    theta2 = (w * w).sum(-1, keepdim=True).unsqueeze(-1)  # (N,1,1)
+    theta = theta2.clamp_min(0).sqrt()
+    small = theta < 1e-4
+    th_safe = torch.where(small, torch.ones_like(theta), theta)
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(th_safe) / th_safe)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(th_safe)) / (th_safe * th_safe))
+    W = _skew(w, basis)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(W)
+    return eye + a * W + b * (W @ W)
+
+
 class ICPRefiner:
     """Batched projective ICP (see the module docstring) configured by a PipelineConfig."""
 
@@ -169,6 +207,7 @@ class ICPRefiner:
 
     def step(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
         cam, q, nq, wt = self.associate(ctx, view, region, pts, R, t, radius_mm, search_px)
+        basis = _skew_basis(R.dtype, R.device)
         c = (R @ ctx.reference.center_obj.to(R.dtype)) + t  # (N,3) current object centre
         d = cam - c[:, None]  # (N,P,3)
         diff = cam - q
@@ -191,10 +230,10 @@ class ICPRefiner:
             swd, swr, sw = S[:, :3, 6], S[:, 3:6, 6], S[:, 6, 6]
             eye = torch.eye(3, dtype=R.dtype, device=R.device)
             tr = torch.diagonal(dd, dim1=1, dim2=2).sum(-1)
-            Sx = skew(swd)
+            Sx = _skew(swd, basis)
             A_pt = torch.cat([torch.cat([tr[:, None, None] * eye - dd, Sx], 2),
                               torch.cat([-Sx, sw[:, None, None] * eye], 2)], 1)
-            dxr = torch.stack([de[:, 1, 2] - de[:, 2, 1], de[:, 2, 0] - de[:, 0, 2], de[:, 0, 1] - de[:, 1, 0]], -1)
+            dxr = -(de.reshape(-1, 9) @ basis.T)  # sum w d x r: (de_12 - de_21, de_20 - de_02, de_01 - de_10)
             A = A + A_pt
             b = b + torch.cat([dxr, swr], 1)
         n_pairs = (wt > 0).sum(1)
@@ -210,7 +249,7 @@ class ICPRefiner:
         wv = wv * torch.clamp(math.radians(self.max_step_deg) / ang.clamp_min(1e-12), max=1.0)
         tn = tv.norm(dim=-1, keepdim=True)
         tv = tv * torch.clamp(0.3 * ctx.size_mm / tn.clamp_min(1e-12), max=1.0)
-        dR = so3_exp(wv)
+        dR = _rodrigues(wv, basis)
         R_new = dR @ R
         t_new = (dR @ (t - c)[..., None])[..., 0] + c + tv
         return R_new, t_new
