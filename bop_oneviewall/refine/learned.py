@@ -91,13 +91,47 @@ def from_centered(R, t_c, center_obj):
     return t_c - (R @ center_obj.to(t_c.dtype)[:, None])[..., 0]
 
 
-class LearnedRefiner:
+class LearnedModule:
+    """What the learned refiner and scorer share: the network (eval mode), the crop ratio (None:
+    the checkpoint's run config ``crop_ratio`` if it had one, else 1.2), autocast and the
+    memory-sized batching settings. ``kind`` ("refine" | "score") names the checkpoint to load."""
+
+    kind = ""
+
+    def __init__(self, net: torch.nn.Module, crop_ratio: Optional[float] = None, amp: Optional[str] = "fp16",
+                 memory_budget_mb: float = MEMORY_BUDGET_MB, max_batch: Optional[int] = None):
+        self.net = net.eval()
+        self.crop_ratio = float(crop_ratio if crop_ratio is not None else getattr(net, "crop_ratio", CROP_RATIO))
+        self.amp = amp
+        self.memory_budget_mb = memory_budget_mb
+        self.max_batch = max_batch
+        self.last_batch_size: Optional[int] = None
+
+    @classmethod
+    def from_weights(cls, weights_dir=None, device=None, **kw):
+        """Load this kind's ``model_best.pth`` from ``weights_dir`` (FoundationPose layout, or a
+        small-width trained one). Raises BopInputError naming the missing file and where to obtain it."""
+        return cls(_load(cls.kind, weights_dir, device), **kw)
+
+    @classmethod
+    def from_config(cls, config):
+        """From a PipelineConfig: weights_dir, device (and, for the refiner, iterations)."""
+        return cls(config)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.net.parameters()).device
+
+
+class LearnedRefiner(LearnedModule):
     """Refiner protocol implementation around a :class:`~bop_oneviewall.networks.RefineNet`.
 
     ``refine(ctx, R (N,3,3), t (N,3) mm) -> (R, t)``; ``refine_arrays(...)`` does the same on plain
     tensors. Construct with ``LearnedRefiner.from_weights(weights_dir, device)`` or
     ``LearnedRefiner.from_config(PipelineConfig)``.
     """
+
+    kind = "refine"
 
     def __init__(self, net, iterations: int = ITERATIONS, crop_ratio: Optional[float] = None,
                  amp: Optional[str] = "fp16", memory_budget_mb: float = MEMORY_BUDGET_MB,
@@ -109,29 +143,8 @@ class LearnedRefiner:
             config = net
             net = _load("refine", config.weights_dir, config.device)
             iterations = config.iterations
-        self.net = net.eval()
+        super().__init__(net, crop_ratio, amp, memory_budget_mb, max_batch)
         self.iterations = int(iterations)
-        # None: the checkpoint's run config (config.yml crop_ratio) if it had one, else 1.2
-        self.crop_ratio = float(crop_ratio if crop_ratio is not None else getattr(net, "crop_ratio", CROP_RATIO))
-        self.amp = amp
-        self.memory_budget_mb = memory_budget_mb
-        self.max_batch = max_batch
-        self.last_batch_size: Optional[int] = None
-
-    @classmethod
-    def from_weights(cls, weights_dir=None, device=None, **kw) -> "LearnedRefiner":
-        """Load ``<weights_dir>/2023-10-28-18-33-37/model_best.pth`` (or a small-width trained one).
-        Raises BopInputError naming the missing file and where to obtain it."""
-        return cls(_load("refine", weights_dir, device), **kw)
-
-    @classmethod
-    def from_config(cls, config) -> "LearnedRefiner":
-        """From a PipelineConfig: weights_dir, device, iterations."""
-        return cls(config)
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.net.parameters()).device
 
     @torch.no_grad()
     def refine_arrays(self, *, points_obj, colors, rgb, xyz_map, K, diameter_mm, R, t,

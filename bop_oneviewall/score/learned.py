@@ -14,20 +14,22 @@ from typing import Optional
 
 import torch
 
-from ..crops import CROP_RATIO, CROP_SIZE, Z_MIN_SCORE_MM, make_pair_inputs
+from ..crops import CROP_SIZE, Z_MIN_SCORE_MM, make_pair_inputs
 from ..geometry import as_tensor
-from ..refine.learned import (MEMORY_BUDGET_MB, _load, autocast_context, batch_size_for, chunks, context_arrays,
+from ..refine.learned import (MEMORY_BUDGET_MB, LearnedModule, _load, autocast_context, batch_size_for, chunks, context_arrays,
                               to_centered)
 
 #: groups larger than this get the top-half re-scoring pass
 RESCORE_ABOVE = 32
 
 
-class LearnedScorer:
+class LearnedScorer(LearnedModule):
     """Scorer protocol implementation around a :class:`~bop_oneviewall.networks.ScoreNet`.
 
     ``score(ctx, R (N,3,3), t (N,3) mm) -> (N,)`` float32, higher = better (comparable within one call).
     """
+
+    kind = "score"
 
     def __init__(self, net: torch.nn.Module, crop_ratio: Optional[float] = None, amp: Optional[str] = "fp16",
                  memory_budget_mb: float = MEMORY_BUDGET_MB, max_batch: Optional[int] = None,
@@ -36,26 +38,8 @@ class LearnedScorer:
         ``device``; what ``score.make_scorer`` calls)."""
         if not isinstance(net, torch.nn.Module):  # a PipelineConfig
             net = _load("score", net.weights_dir, net.device)
-        self.net = net.eval()
-        self.crop_ratio = float(crop_ratio if crop_ratio is not None else getattr(net, "crop_ratio", CROP_RATIO))
-        self.amp = amp
-        self.memory_budget_mb = memory_budget_mb
-        self.max_batch = max_batch
+        super().__init__(net, crop_ratio, amp, memory_budget_mb, max_batch)
         self.rescore_above = int(rescore_above)
-        self.last_batch_size: Optional[int] = None
-
-    @classmethod
-    def from_weights(cls, weights_dir=None, device=None, **kw) -> "LearnedScorer":
-        """Load ``<weights_dir>/2024-01-11-20-02-45/model_best.pth`` (or a small-width trained one)."""
-        return cls(_load("score", weights_dir, device), **kw)
-
-    @classmethod
-    def from_config(cls, config) -> "LearnedScorer":
-        return cls(config)
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.net.parameters()).device
 
     def _features(self, pts, col, rgb, xyz_map, K, D, R, t) -> torch.Tensor:
         dev = self.device
