@@ -9,7 +9,7 @@ import math
 
 import torch
 
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 from .config import MODES, UPRIGHT_TAU, ModeSpec
 from .geometry import as_tensor, fibonacci_sphere, look_at, rot_z

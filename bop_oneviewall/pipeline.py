@@ -24,7 +24,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 from .config import PipelineConfig
 from .geometry import as_tensor

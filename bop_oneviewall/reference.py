@@ -12,7 +12,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 from .config import SELF_CHECK_THRESHOLD
 from .geometry import as_tensor, backproject

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 from .networks import RefineNet, ScoreNet
 

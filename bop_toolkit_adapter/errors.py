@@ -1,16 +1,9 @@
-"""Errors that are reported to the user as one readable line (no traceback)."""
+"""Errors reported to the user as one readable line (no traceback).
 
+The error type lives in the method core (``bop_oneviewall.errors``) so that the core never imports
+this adapter; it is re-exported here for the adapter's modules and for users.
+"""
 
-class BopInputError(ValueError):
-    """Bad or missing input; the message names the file, line or field."""
+from bop_oneviewall.errors import BopInputError
 
-    def __init__(self, message: str, path=None, line: int | None = None):
-        where = ""
-        if path is not None:
-            where = f"{path}"
-            if line is not None:
-                where += f":{line}"
-            where += ": "
-        super().__init__(where + message)
-        self.path = path
-        self.line = line
+__all__ = ["BopInputError"]

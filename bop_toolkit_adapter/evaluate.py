@@ -36,7 +36,9 @@ from .metrics.matching import greedy_match, top_estimates, valid_gt_ids
 from .metrics.recall import auc_recall_curve, recalls
 from .metrics.symmetries import symmetry_transformations
 from .metrics.vsd import crop_windows, hull_points, projected_bboxes, union_boxes, vsd_from_distances
-from .submission import Estimate, _umask, atomic_write_text, average_time_per_image, read_csv
+from bop_oneviewall.io import atomic_path, atomic_write_text
+
+from .submission import Estimate, average_time_per_image, read_csv
 
 # thresholds exactly as the toolkit builds them (np.arange floats, e.g. 0.15000000000000002)
 VSD_TAUS = np.arange(0.05, 0.51, 0.05)
@@ -617,7 +619,6 @@ def summary_markdown(scores: dict) -> str:
 def plot_per_object(scores: dict, path) -> None:
     """Grouped bar chart of the per-object recalls (PNG, matplotlib Agg), written atomically."""
     import os
-    import tempfile
 
     import matplotlib
 
@@ -641,17 +642,11 @@ def plot_per_object(scores: dict, path) -> None:
                  f"{_f(scores.get('bop19_average_recall'), 3)}")
     ax.legend(fontsize=7, ncol=len(keys), loc="upper center", bbox_to_anchor=(0.5, -0.15))
     fig.tight_layout()
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, format="png")
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, format="png")
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def write_outputs(scores: dict, out_dir) -> dict[str, Path]:

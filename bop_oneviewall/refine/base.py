@@ -10,7 +10,7 @@ from typing import Any, Optional, Protocol, runtime_checkable
 
 import torch
 
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 from ..geometry import as_tensor, backproject, crop_intrinsics, normals_from_xyz
 from ..projection import SplatOutput, splat, transform_points

@@ -17,7 +17,7 @@ import json
 from dataclasses import fields
 from pathlib import Path
 
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 from .loop import TrainConfig
 

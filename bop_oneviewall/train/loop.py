@@ -28,7 +28,7 @@ from typing import Optional
 
 import torch
 
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 from ..geometry import so3_exp, so3_log
 from ..crops import CROP_RATIO, Z_MIN_REFINE_MM, Z_MIN_SCORE_MM, make_pair_inputs
