@@ -1,0 +1,118 @@
+"""Build the README's generated blocks (``results/readme/NAME.md``) from the files under results/.
+
+    python results/readme_snippets.py
+
+Each snippet is made only from outputs of the project's own commands (``make results``): the LM-O
+dev matrix (``results/lmo-dev/<config>/scores_bop19.json``), the scorer agreement table
+(``results/scorer_agreement.md``) and the speed benchmarks (``results/bench_*.json``). Figures quoted
+from elsewhere (the paper, the official toolkit's scores of the MegaPose submission) are read from
+the files that hold them (``results/cited.json``, ``../shared/data/bop/results``), each with its source.
+A snippet whose inputs are missing says so instead of showing a figure.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "results"
+LMO = RESULTS / "lmo-dev"
+OUT = RESULTS / "readme"
+SHARED = Path(os.environ.get("BOP_ONEVIEWALL_SHARED", REPO.parent / "shared"))
+STAMP = os.environ.get("BOP_ONEVIEWALL_PROVENANCE", "")
+
+
+def pct(x) -> str:
+    return "-" if x is None else f"{100 * float(x):.1f}"
+
+
+def scores(config: str) -> dict | None:
+    p = LMO / config / "scores_bop19.json"
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def n_images(config: str) -> int | None:
+    """Images scored: the targets subset of a partial run, else the run's own record."""
+    p = LMO / config / "targets_evaluated.json"
+    if p.is_file():
+        return len({(x["scene_id"], x["im_id"]) for x in json.loads(p.read_text())})
+    r = LMO / config / "oneviewall_lmo-test_run.json"
+    return json.loads(r.read_text()).get("n_images") if r.is_file() else None
+
+
+KEYS = ("bop19_average_recall", "bop19_average_recall_vsd", "bop19_average_recall_mssd",
+        "bop19_average_recall_mspd", "add_s_0.1d")
+
+# (label, mode, configs): one config gives a full row; several give "a / b / c" in the AR and ADD columns
+ROWS = [
+    ("real LINEMOD (one real crop per object)", "standard, pruned (80)", ["real-standard"]),
+    ("rendered (CAD model, one view)", "standard, pruned (80)", ["rendered-standard"]),
+    ("real LINEMOD", "lightweight (14)", ["real-lightweight"]),
+    ("real LINEMOD, GT masks instead of detections", "lightweight (14)", ["gt-masks-lightweight"]),
+    ("real LINEMOD: lightweight / standard pruned / full (240)", "", ["modes-on10-lightweight", "modes-on10-standard",
+                                                                     "full-on10"]),
+    ("real LINEMOD, mirror fusion auto / on / off", "lightweight (14)", ["lightweight-on20",
+                                                                          "mirror-on-lightweight-on20",
+                                                                          "mirror-off-lightweight-on20"]),
+    ("BOP frame (most visible instance in another image)", "lightweight (14)", ["bopframe-lightweight-on10"]),
+]
+
+
+def lmo_dev_table() -> str:
+    lines = ["| references | mode (N) | images | AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S)-0.1d |",
+             "|---|---|---|---|---|---|---|---|"]
+    for label, mode, configs in ROWS:
+        got = [scores(c) for c in configs]
+        if any(g is None for g in got):
+            lines.append(f"| {label} | {mode} | not run | | | | | |")
+            continue
+        if len(got) == 1:
+            s = got[0]
+            cells = [f"**{pct(s[KEYS[0]])}**"] + [pct(s.get(k)) for k in KEYS[1:]]
+        else:
+            cells = [" / ".join(pct(s[KEYS[0]]) for s in got), "", "", "",
+                     " / ".join(pct(s.get("add_s_0.1d")) for s in got)]
+        lines.append(f"| {label} | {mode} | {n_images(configs[0])} | " + " | ".join(cells) + " |")
+    lines += cited_rows()
+    lines += ["", f"{STAMP} Per-object tables and the command of every row: "
+              "[`results/lmo-dev/README.md`](results/lmo-dev/README.md)."]
+    return "\n".join(lines) + "\n"
+
+
+def cited_rows() -> list[str]:
+    """MegaPose's real submission as the official toolkit scored it, and the paper's LM-O figures."""
+    rows = []
+    exp = SHARED / "data" / "bop" / "results" / "expected_bop_toolkit_scores.json"
+    if exp.is_file():
+        mp = json.loads(exp.read_text()).get("results", {}).get("test-megapose_lmo-test.csv")
+        if mp:
+            rows.append("| *MegaPose (CAD model, real CNOS), its real submission, official toolkit* | | 100 | "
+                        + " | ".join(f"*{pct(mp.get(k))}*" for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD",
+                                                                    "ADD(-S)_0.1d_recall")) + " |")
+    cited = RESULTS / "cited.json"
+    if cited.is_file():
+        for c in json.loads(cited.read_text()).get("rows", []):
+            rows.append(f"| *{c['label']}* | {c.get('mode', '')} | | " + " | ".join(
+                f"*{pct(c.get(k))}*" if c.get(k) is not None else "" for k in KEYS) + " |")
+    return rows
+
+
+def agreement() -> str:
+    p = RESULTS / "scorer_agreement.md"
+    if not p.is_file():
+        return "Not measured yet: run `make results` (step `agreement`).\n"
+    body = [ln for ln in p.read_text().splitlines() if not ln.startswith("# ")]
+    return "\n".join(body).strip() + "\n"
+
+
+def main() -> None:
+    OUT.mkdir(exist_ok=True)
+    for name, text in {"lmo-dev": lmo_dev_table(), "scorer-agreement": agreement()}.items():
+        (OUT / f"{name}.md").write_text(text)
+        print(f"wrote {OUT / name}.md")
+
+
+if __name__ == "__main__":
+    main()
