@@ -8,7 +8,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Optional
 
-from bop_oneviewall.errors import BopInputError
+import torch
+
+from .errors import BopInputError
 
 
 @dataclass(frozen=True)
@@ -36,7 +38,7 @@ MODES: dict[str, ModeSpec] = {
         ModeSpec("lightweight", 20, 180.0, 40, 14, 14, True),
         # The paper's standard mode "can be used with or without height pruning"; for datasets
         # other than LINEMOD it is used without (paper Sec. 4), so pruning is off by default here.
-        ModeSpec("standard", 60, 90.0, 240, 80, 78, False),
+        ModeSpec("standard", 60, 90.0, 240, 80, 80, False),
         ModeSpec("full", 60, 90.0, 240, None, None, False),
     )
 }
@@ -52,6 +54,18 @@ SELF_CHECK_THRESHOLD = 0.3
 #: Candidate mirror planes (object frame): the coordinate that is negated.
 MIRROR_PLANES = ("x", "y", "z")
 
+def default_device(device=None) -> torch.device:
+    """``device`` as a torch.device; None / "" = CUDA when available, else CPU.
+
+    Example:
+        >>> default_device("cpu")
+        device(type='cpu')
+    """
+    if device:
+        return torch.device(device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
 REFINERS = ("icp", "learned")
 SCORERS = ("geometric", "learned")
 MIRROR_FUSION = ("auto", "on", "off")
@@ -62,9 +76,10 @@ class PipelineConfig:
     """Everything the pipeline needs to know; defaults are the training-free method.
 
     mode: lightweight | standard | full (see :data:`MODES`).
-    iterations: refinement iterations K of the learned refiner (paper: 3); for the ICP refiner
-        0 disables refinement and any other value runs its own schedule (coarse_steps on all
-        hypotheses, fine_steps on the kept ones, polish_steps on the best polish_k).
+    refine: False = score the unrefined hypotheses (no refinement with any refiner).
+    iterations: network update iterations K of the learned refiner (paper: 3); only the learned
+        refiner reads it. The ICP's schedule is its own: ``coarse_steps`` on all hypotheses,
+        ``fine_steps`` on the kept ones, ``polish_steps`` on the best ``polish_k``.
     refiner: "icp" (training-free, default) or "learned" (networks, needs ``weights_dir``).
     scorer: "geometric" (training-free, default) or "learned".
     mirror_fusion: "auto" (symmetry self-check decides), "on" (use the best plane even if the
@@ -73,9 +88,22 @@ class PipelineConfig:
     device: torch device string or None (= CUDA when available, else CPU).
     seed: seeds every random choice (point subsampling).
     weights_dir: folder with the learned networks' weights.
+
+    Every other field is a constant of the training-free method (units in the names: ``_mm``,
+    ``_px``, ``_deg``, ``_frac`` = a fraction of the object size D), so that
+    ``dataclasses.asdict(config)`` is the complete record of a run's method settings.
+
+    Example:
+        >>> cfg = PipelineConfig(mode="lightweight")
+        >>> cfg.mode_spec.n_max, cfg.prune, cfg.score_w_color
+        (40, True, 0.3)
+        >>> import dataclasses
+        >>> dataclasses.asdict(cfg)["icp_min_pairs"]
+        12
     """
 
     mode: str = "standard"
+    refine: bool = True
     iterations: int = 3
     refiner: str = "icp"
     scorer: str = "geometric"
@@ -117,6 +145,47 @@ class PipelineConfig:
     #: of the estimated radius (D/2) along the viewing ray.
     depth_radius_correction: float = 0.5
 
+    # --- projective ICP (refine/icp.py) ---
+    #: weight of the point-to-point rows relative to the point-to-plane rows of Gauss-Newton.
+    icp_point_to_point_weight: float = 0.05
+    #: a splatted point is visible when within max(icp_visibility_min_mm, icp_visibility_frac * D)
+    #: of the z-buffer at its pixel.
+    icp_visibility_frac: float = 0.03
+    icp_visibility_min_mm: float = 3.0
+    #: per-step clamps of the rigid update: rotation angle (deg) and translation (fraction of D).
+    icp_max_step_deg: float = 15.0
+    icp_max_translation_frac: float = 0.3
+    #: association region: the detection mask dilated by this many px (of the stage's crop).
+    icp_mask_dilation_px: int = 2
+    #: local-search stride (px) of the 3x3 association neighbourhood: (coarse stage, fine/polish).
+    icp_search_stride_px: tuple = (1, 2)
+    #: the coarse stage uses the local search only in its last this-many steps.
+    icp_coarse_search_last_steps: int = 2
+    #: Marquardt damping of the 6x6 normal equations: relative to each diagonal entry, plus an
+    #: absolute term times (1 + mean diagonal).
+    icp_damping_rel: float = 1e-3
+    icp_damping_abs: float = 1e-6
+    #: a hypothesis with fewer associated pairs than this keeps its pose for that step.
+    icp_min_pairs: int = 12
+
+    # --- geometric scorer (score/geometric.py) ---
+    #: score = inlier - w_violation * violation - w_outside * outside + w_color * colour * inlier.
+    score_w_violation: float = 1.0
+    score_w_outside: float = 0.5
+    score_w_color: float = 0.3
+    #: lower bound (mm) of the inlier threshold tau = max(score_min_inlier_mm, score_inlier_frac * D).
+    score_min_inlier_mm: float = 5.0
+    #: "outside" counts projected pixels outside the detection mask dilated by this many px.
+    score_mask_dilation_px: int = 2
+
+    #: upright pruning keeps views whose camera height on the unit sphere (object z) is >= this.
+    upright_tau: float = UPRIGHT_TAU
+
+    # --- projection (projection.py; the kernel table itself is SPLAT_KERNEL_MM) ---
+    #: splat energy E = z + splat_lambda * K(du, dv) (mm); points nearer than splat_near_mm are dropped.
+    splat_lambda: float = SPLAT_LAMBDA
+    splat_near_mm: float = 1.0
+
     def __post_init__(self):
         if self.mode not in MODES:
             raise BopInputError(f"mode: unknown {self.mode!r}; expected one of {sorted(MODES)}")
@@ -128,6 +197,8 @@ class PipelineConfig:
             raise BopInputError(
                 f"mirror_fusion: unknown {self.mirror_fusion!r}; expected one of {MIRROR_FUSION}"
             )
+        if not isinstance(self.refine, bool):
+            raise BopInputError(f"refine: expected True or False, got {self.refine!r}")
         if self.iterations < 0:
             raise BopInputError(f"iterations: must be >= 0, got {self.iterations}")
 
@@ -141,4 +212,5 @@ class PipelineConfig:
         return self.mode_spec.upright_pruning if self.upright_pruning is None else self.upright_pruning
 
     def replace(self, **kw) -> "PipelineConfig":
+        """A copy with the given fields changed (validated again)."""
         return replace(self, **kw)

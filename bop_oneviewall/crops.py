@@ -24,7 +24,7 @@ import torch
 from .geometry import as_tensor, backproject
 
 #: network crop side (pixels)
-CROP_SIZE = 160
+CROP_SIZE = 160  # 160 / 8 = 20 -> 400 network tokens
 #: default crop ratio (FoundationPose's default when the run config leaves it out)
 CROP_RATIO = 1.2
 #: camera z below which an XYZ pixel is invalid, mm (checkpoint training: refiner 0.001 m, scorer 0.1 m)
@@ -66,7 +66,7 @@ def crop_windows(K: torch.Tensor, t: torch.Tensor, diameter_mm: float | torch.Te
     return tf
 
 
-def crop_intrinsics(K: torch.Tensor, tf: torch.Tensor) -> torch.Tensor:
+def crop_transform_intrinsics(K: torch.Tensor, tf: torch.Tensor) -> torch.Tensor:
     """K_crop (N, 3, 3) = tf @ K for crop transforms tf (N, 3, 3) and K (3, 3)."""
     K = as_tensor(K, dtype=tf.dtype, device=tf.device)
     return tf @ K
@@ -154,7 +154,7 @@ class QueryCrops:
               out_size: int = CROP_SIZE) -> "QueryCrops":
         t = as_tensor(t)
         tf = crop_windows(K, t, diameter_mm, crop_ratio, out_size)
-        K_crop = crop_intrinsics(K, tf)
+        K_crop = crop_transform_intrinsics(K, tf)
         rgb_c = rgb_to_unit(warp_to_crops(as_tensor(rgb, device=t.device), tf, out_size, "bilinear"))
         xyz_c = warp_to_crops(as_tensor(xyz_map, device=t.device), tf, out_size, "nearest")
         return cls(tf, K_crop, rgb_c, xyz_c)

@@ -32,24 +32,53 @@ def norm3(x: torch.Tensor) -> torch.Tensor:
     return (x * x).sum(-1).sqrt()
 
 
+_SKEW_BASIS: dict = {}
+
+
+def skew_basis(dtype=torch.float32, device=None) -> torch.Tensor:
+    """(3, 9) matrix B with ``w @ B`` = [w]_x flattened row-major (entries 0 / +-1, so every
+    product is exact); cached per dtype and device. ``x.reshape(-1, 9) @ B.T`` gives the
+    vector of an antisymmetric part, e.g. the cross-product terms of a 3x3 sum."""
+    key = (dtype, str(device))
+    if key not in _SKEW_BASIS:
+        B = torch.zeros(3, 3, 3, dtype=dtype, device=device)
+        B[0, 2, 1], B[0, 1, 2] = 1, -1
+        B[1, 0, 2], B[1, 2, 0] = 1, -1
+        B[2, 1, 0], B[2, 0, 1] = 1, -1
+        _SKEW_BASIS[key] = B.reshape(3, 9)
+    return _SKEW_BASIS[key]
+
+
 def skew(w: torch.Tensor) -> torch.Tensor:
-    """(..., 3) -> (..., 3, 3) cross-product matrices [w]_x."""
-    z = torch.zeros_like(w[..., 0])
-    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
-    return torch.stack(
-        [torch.stack([z, -wz, wy], -1), torch.stack([wz, z, -wx], -1), torch.stack([-wy, wx, z], -1)],
-        -2,
-    )
+    """(..., 3) -> (..., 3, 3) cross-product matrices [w]_x (one product with :func:`skew_basis`).
+
+    Example:
+        >>> skew(torch.tensor([1.0, 2.0, 3.0]))
+        tensor([[ 0., -3.,  2.],
+                [ 3.,  0., -1.],
+                [-2.,  1.,  0.]])
+    """
+    return (w @ skew_basis(w.dtype, w.device)).reshape(*w.shape[:-1], 3, 3)
 
 
-def so3_exp(w: torch.Tensor) -> torch.Tensor:
-    """Rodrigues: axis-angle (..., 3) (radians) -> rotation matrices (..., 3, 3)."""
+def so3_exp(w: torch.Tensor, small_angle_rad: float = 1e-4) -> torch.Tensor:
+    """Rodrigues: axis-angle (..., 3) (radians) -> rotation matrices (..., 3, 3).
+
+    R = I + a [w]_x + b [w]_x^2 with a = sin(theta) / theta, b = (1 - cos(theta)) / theta^2;
+    below ``small_angle_rad`` the series a = 1 - theta^2 / 6, b = 1/2 - theta^2 / 24 is used.
+    The gradient is finite everywhere, also at w = 0 (no square root of 0 is differentiated);
+    the training loss uses ``small_angle_rad=1e-3`` (float32 1 - cos(theta) is inexact below).
+
+    Example:
+        >>> R = so3_exp(torch.tensor([0.0, 0.0, math.pi / 2]))
+        >>> torch.allclose(R @ torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 1.0, 0.0]), atol=1e-6)
+        True
+    """
     w = as_tensor(w) if not isinstance(w, torch.Tensor) else w
     theta2 = (w * w).sum(-1, keepdim=True).unsqueeze(-1)  # (...,1,1)
-    theta = theta2.clamp_min(0).sqrt()
-    small = theta < 1e-4
+    small = theta2.clamp_min(0).sqrt() < small_angle_rad
     # series for small angles, exact otherwise
-    th_safe = torch.where(small, torch.ones_like(theta), theta)
+    th_safe = torch.where(small, torch.ones_like(theta2), theta2).sqrt()
     a = torch.where(small, 1 - theta2 / 6, torch.sin(th_safe) / th_safe)
     b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(th_safe)) / (th_safe * th_safe))
     W = skew(w)

@@ -9,10 +9,10 @@ import math
 
 import torch
 
-from bop_oneviewall.errors import BopInputError
-
 from .config import MODES, UPRIGHT_TAU, ModeSpec
+from .errors import BopInputError
 from .geometry import as_tensor, fibonacci_sphere, look_at, rot_z
+from .windows import mask_bbox_xywh
 
 
 def rotation_hypotheses(
@@ -42,23 +42,20 @@ def rotation_hypotheses(
     return C.transpose(-1, -2).reshape(-1, 3, 3).to(dtype)
 
 
-def mode_hypotheses(mode: str | ModeSpec, prune: bool | None = None, device=None) -> torch.Tensor:
+def mode_hypotheses(mode: str | ModeSpec, prune: bool | None = None, device=None,
+                    tau: float = UPRIGHT_TAU) -> torch.Tensor:
     """Rotations (N, 3, 3) of a named mode (lightweight: 40, pruned 14; standard/full: 240,
-    pruned 80 with this lattice). ``prune`` None = the mode's default."""
+    pruned 80 with this lattice). ``prune`` None = the mode's default; ``tau``: the upright
+    threshold on the camera's object-frame height (unit sphere).
+
+    Example:
+        >>> mode_hypotheses("lightweight").shape, mode_hypotheses("standard", prune=True).shape[0]
+        (torch.Size([14, 3, 3]), 80)
+    """
     spec = MODES[mode] if isinstance(mode, str) else mode
     if prune is None:
         prune = spec.upright_pruning
-    return rotation_hypotheses(spec.n_sphere, spec.dphi_deg, prune, device=device)
-
-
-def mask_bbox(mask: torch.Tensor) -> tuple[int, int, int, int]:
-    """Tight box (x, y, w, h) of a (H, W) bool mask (w = x_max - x_min + 1)."""
-    ys, xs = torch.nonzero(mask, as_tuple=True)
-    if ys.numel() == 0:
-        raise BopInputError("detection mask is empty")
-    x0, x1 = int(xs.min()), int(xs.max())
-    y0, y1 = int(ys.min()), int(ys.max())
-    return x0, y0, x1 - x0 + 1, y1 - y0 + 1
+    return rotation_hypotheses(spec.n_sphere, spec.dphi_deg, prune, tau=tau, device=device)
 
 
 def guess_translation(
@@ -80,7 +77,7 @@ def guess_translation(
     K = as_tensor(K, device=depth_mm.device)
     if mask.shape != depth_mm.shape:
         raise BopInputError(f"mask shape {tuple(mask.shape)} != depth shape {tuple(depth_mm.shape)}")
-    x, y, w, h = mask_bbox(mask)
+    x, y, w, h = mask_bbox_xywh(mask)
     valid = mask & (depth_mm > 0)
     if not bool(valid.any()):
         raise BopInputError("no valid depth inside the detection mask")

@@ -32,8 +32,8 @@ import math
 import torch
 from torch import nn
 
-#: crop side (pixels) the networks expect; 160 / 8 = 20 -> 400 tokens
-CROP_SIZE = 160
+from .crops import CROP_SIZE  # the network input side (px), defined with the crops
+
 #: input channels: RGB [0, 1] then normalised XYZ
 C_IN = 6
 #: number of attention heads in every attention layer

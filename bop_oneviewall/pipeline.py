@@ -16,7 +16,6 @@ Units: mm everywhere; poses object(reference frame)-to-camera.
 """
 from __future__ import annotations
 
-import inspect
 import time
 from dataclasses import dataclass, field
 from typing import Optional
@@ -24,13 +23,13 @@ from typing import Optional
 import numpy as np
 import torch
 
-from bop_oneviewall.errors import BopInputError
-
-from .config import PipelineConfig
+from .config import PipelineConfig, default_device
+from .context import QueryContext, build_context
+from .errors import BopInputError
 from .geometry import as_tensor
 from .hypotheses import guess_translation, mode_hypotheses
+from .projection import splat, transform_points
 from .refine import make_refiner
-from .refine.base import QueryContext, build_context
 from .score import make_scorer
 
 
@@ -72,15 +71,14 @@ class OneViewAll:
 
     @property
     def device(self):
-        if self.config.device:
-            return torch.device(self.config.device)
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        return default_device(self.config.device)
 
     def hypotheses(self, device=None) -> torch.Tensor:
         """The mode's rotation hypotheses (N, 3, 3), cached per device."""
-        key = (self.config.mode, self.config.prune, str(device))
+        cfg = self.config
+        key = (cfg.mode, cfg.prune, cfg.upright_tau, str(device))
         if key not in self._rot_cache:
-            self._rot_cache[key] = mode_hypotheses(self.config.mode, self.config.prune).to(device)
+            self._rot_cache[key] = mode_hypotheses(cfg.mode, cfg.prune, tau=cfg.upright_tau).to(device)
         return self._rot_cache[key]
 
     def context(self, reference, rgb, depth_mm, K, mask, bbox=None) -> QueryContext:
@@ -95,20 +93,21 @@ class OneViewAll:
         t = c[None] - (R @ ctx.reference.center_obj.to(R.dtype))
         return R, t
 
+    def _has_stage(self, *stages: str) -> bool:
+        return all(s in self.refiner.stages for s in stages)
+
     def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor):
-        """Refine all hypotheses. A staged refiner (``refiner.staged``, the ICP) runs its coarse
-        stage on all N, the scorer keeps max(keep_min, ceil(keep_frac N)), and the fine stage
-        refines those; any other refiner refines all N in one call."""
+        """Refine all hypotheses. A refiner with the stages "coarse" and "fine" (the ICP) runs its
+        coarse stage on all N, the scorer (at ``coarse_size`` px, ``coarse_points`` points) keeps
+        max(keep_min, ceil(keep_frac N)), and the fine stage refines those; a refiner without
+        stages (the learned one) refines all N in one call."""
         cfg = self.config
-        if not getattr(self.refiner, "staged", False):
+        if not self._has_stage("coarse", "fine"):
             return self.refiner.refine(ctx, R, t)
         R, t = self.refiner.refine(ctx, R, t, stage="coarse")
         n_keep = max(cfg.keep_min, int(np.ceil(cfg.keep_frac * R.shape[0])))
         if n_keep < R.shape[0]:
-            if "size" in inspect.signature(self.scorer.score).parameters:
-                s = self.scorer.score(ctx, R, t, size=cfg.coarse_size, n_points=cfg.coarse_points)
-            else:  # a scorer without resolution options (the learned one)
-                s = self.scorer.score(ctx, R, t)
+            s = self.scorer.score(ctx, R, t, size=cfg.coarse_size, n_points=cfg.coarse_points)
             keep = torch.topk(s, n_keep).indices.sort().values
             R, t = R[keep], t[keep]
         return self.refiner.refine(ctx, R, t, stage="fine")
@@ -128,12 +127,12 @@ class OneViewAll:
         n_hyp = int(R.shape[0])
         _sync(dev)
         t1 = time.perf_counter()
-        if self.config.iterations > 0:
+        if self.config.refine:
             R, t = self.refine(ctx, R, t)
         _sync(dev)
         t2 = time.perf_counter()
         s = self.scorer.score(ctx, R, t)
-        if self.config.iterations > 0 and getattr(self.refiner, "staged", False) and self.config.polish_k > 0:
+        if self.config.refine and self._has_stage("polish") and self.config.polish_k > 0:
             # polish the best few and re-score them
             top = torch.topk(s, min(self.config.polish_k, s.shape[0])).indices
             Rp, tp = self.refiner.refine(ctx, R[top], t[top], stage="polish")
@@ -168,9 +167,9 @@ class OneViewAll:
         ctx = self.context(reference, rgb, depth, K_t, mask)
         _sync(dev)
         t1 = time.perf_counter()
-        if self.config.iterations <= 0:
+        if not self.config.refine:
             R, t = Rp, tp
-        elif getattr(self.refiner, "staged", False):
+        elif self._has_stage("track"):
             R, t = self.refiner.refine(ctx, Rp, tp, stage="track")
         else:
             R, t = self.refiner.refine(ctx, Rp, tp)
@@ -186,12 +185,11 @@ class OneViewAll:
 
     def _projected_mask(self, reference, R, t, K, depth) -> torch.Tensor:
         """(H, W) bool: the silhouette of the reference points at pose (R, t) in the full image."""
-        from .projection import splat, transform_points
-
         H, W = depth.shape
         ref = reference.to(depth.device)
         pts, _, _ = ref.fused(self.config.mirror_fusion)
-        out = splat(transform_points(pts, R, t), None, K, H, W)
+        cfg = self.config
+        out = splat(transform_points(pts, R, t), None, K, H, W, kernel_lambda=cfg.splat_lambda, near_mm=cfg.splat_near_mm)
         m = out.valid[0]
         if not bool(m.any()):
             raise BopInputError("tracking: the previous pose projects outside the image")

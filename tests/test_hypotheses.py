@@ -7,8 +7,9 @@ import torch
 
 from bop_oneviewall.config import MODES, PipelineConfig
 from bop_oneviewall.geometry import fibonacci_sphere, rotation_angle_deg
-from bop_oneviewall.hypotheses import guess_translation, mask_bbox, mode_hypotheses, rotation_hypotheses
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.hypotheses import guess_translation, mode_hypotheses, rotation_hypotheses
+from bop_oneviewall.windows import mask_bbox_xywh
+from bop_oneviewall.errors import BopInputError
 
 
 @pytest.mark.parametrize("mode,prune,count", [
@@ -79,7 +80,7 @@ def test_guess_translation_values():
     t2 = guess_translation(depth, mask, K, radius_mm=50.0)
     ray = torch.tensor([20 / 500, -15 / 500, 1.0])
     assert (t2 - t).tolist() == pytest.approx((50 * ray / ray.norm()).tolist(), abs=1e-3)
-    assert mask_bbox(mask) == (60, 20, 21, 11)
+    assert mask_bbox_xywh(mask) == (60, 20, 21, 11)
 
 
 def test_guess_translation_bad_inputs():

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from bop_oneviewall.crops import (QueryCrops, crop_intrinsics, crop_windows, make_pair_inputs, normalize_xyz,
+from bop_oneviewall.crops import (QueryCrops, crop_transform_intrinsics, crop_windows, make_pair_inputs, normalize_xyz,
                                   query_xyz_map, warp_to_crops)
 from bop_oneviewall.geometry import so3_exp
 from bop_oneviewall.networks import RefineNet, ScoreNet
@@ -15,7 +15,7 @@ from bop_oneviewall.refine.learned import (ROT_NORMALIZER_RAD, LearnedRefiner, a
                                            context_arrays)
 from bop_oneviewall.score.learned import LearnedScorer, rescore_top_half
 from bop_oneviewall.weights import save_checkpoint, small_folder_name, write_fixture_weights
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 torch.set_num_threads(1)
 K = torch.tensor([[500.0, 0.0, 160.0], [0.0, 510.0, 120.0], [0.0, 0.0, 1.0]])
@@ -40,7 +40,7 @@ def test_crop_intrinsics_project_into_the_crop():
     g = torch.Generator().manual_seed(0)
     t = torch.randn(5, 3, generator=g) * 40 + torch.tensor([0.0, 0.0, 700.0])
     tf = crop_windows(K, t, 120.0)
-    Kc = crop_intrinsics(K, tf)
+    Kc = crop_transform_intrinsics(K, tf)
     X = torch.randn(5, 3, generator=g) * 30 + t
     uv = (X @ K.T)
     uv = uv[:, :2] / uv[:, 2:]

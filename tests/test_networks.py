@@ -11,7 +11,7 @@ import torch
 from bop_oneviewall.networks import RefineNet, ScoreNet, layout, sinusoidal_table
 from bop_oneviewall.weights import (FOUNDATIONPOSE_FOLDERS, extract_state_dict, load_network,
                                     resolve_checkpoint, save_checkpoint)
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 torch.set_num_threads(1)
 

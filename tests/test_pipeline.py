@@ -8,7 +8,7 @@ from bop_oneviewall.config import PipelineConfig
 from bop_oneviewall.geometry import rotation_angle_deg, so3_exp
 from bop_oneviewall.pipeline import OneViewAll, PoseEstimate
 from bop_oneviewall.reference import Reference
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 from synthetic_objects import K_SYN, SYMMETRIC_X, render_view, view_pose
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from bop_oneviewall.reference import Reference, clean_reference_mask, estimate_size_mm
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 from synthetic_objects import ASYMMETRIC, K_SYN, SYMMETRIC_X, render_view, view_pose
 

@@ -7,9 +7,10 @@ import torch
 from bop_oneviewall.config import PipelineConfig
 from bop_oneviewall.geometry import rotation_angle_deg, so3_exp
 from bop_oneviewall.reference import Reference
-from bop_oneviewall.refine import Refiner, build_context, make_refiner
+from bop_oneviewall.context import build_context
+from bop_oneviewall.refine import Refiner, make_refiner
 from bop_oneviewall.refine.icp import ICPRefiner
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 from synthetic_objects import ASYMMETRIC, K_SYN, SYMMETRIC_X, render_view, view_pose
 
@@ -111,7 +112,7 @@ def test_local_search_association_equals_brute_force(scene, sp):
     Tukey weight of its distance, and drops the occluded / out-of-radius ones."""
     from bop_oneviewall.geometry import project
     from bop_oneviewall.projection import transform_points, zbuffer
-    from bop_oneviewall.refine.icp import dilate
+    from bop_oneviewall.windows import dilate
 
     ref, (rgb, depth, mask), (Rq, tq) = scene
     cfg = PipelineConfig(device="cpu")
@@ -157,7 +158,7 @@ def test_step_normal_equations_equal_textbook_sums(scene):
     products; check against explicit per-point Jacobians (point-to-plane rows [d x n, n] and
     point-to-point rows [-[d]_x, I]) in float64."""
     from bop_oneviewall.geometry import skew, so3_exp
-    from bop_oneviewall.refine.icp import dilate
+    from bop_oneviewall.windows import dilate
 
     ref, (rgb, depth, mask), (Rq, tq) = scene
     cfg = PipelineConfig(device="cpu")

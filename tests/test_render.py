@@ -12,7 +12,7 @@ import torch
 import trimesh
 
 from bop_oneviewall.render import PreparedMesh, prepare_mesh, render_depth, render_mesh
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 torch.set_num_threads(1)
 

@@ -7,7 +7,7 @@ import torch
 from bop_oneviewall.config import PipelineConfig
 from bop_oneviewall.geometry import so3_exp
 from bop_oneviewall.reference import Reference
-from bop_oneviewall.refine import build_context
+from bop_oneviewall.context import build_context
 from bop_oneviewall.score import Scorer, make_scorer
 from bop_oneviewall.score.geometric import GeometricScorer
 

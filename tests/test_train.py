@@ -14,7 +14,7 @@ from bop_oneviewall.train.losses import conf_loss, pose_energy, refine_loss
 from bop_oneviewall.train.loop import TrainConfig, evaluate_refiner, split_meshes, train
 from bop_oneviewall.train.synth import SynthConfig, load_mesh_folder, make_sample, pose_errors, procedural_meshes
 from bop_oneviewall.weights import load_network
-from bop_toolkit_adapter.errors import BopInputError
+from bop_oneviewall.errors import BopInputError
 
 torch.set_num_threads(1)
 SMALL = dict(n_meshes=4, width=0.125, objects_per_step=2, hyp_per_object=2, n_val=2, height=120, width_px=160,

@@ -12,10 +12,14 @@ For all N hypotheses at once, each Gauss-Newton step
   3. solves one damped 6x6 Gauss-Newton system per hypothesis for a rigid update about the
      object's current centre: point-to-plane rows (query normals) plus down-weighted
      point-to-point rows (robust at large misalignment), Tukey weights at the trimming radius;
-  4. applies the update (rotation step clamped to ``max_step_deg``, translation to 0.3 D).
+  4. applies the update (rotation step clamped to ``icp_max_step_deg``, translation to
+     ``icp_max_translation_frac`` D).
 
-Two stages (see :class:`ICPRefiner.refine`): *coarse* (small crop, few points, wide radius) for
-all hypotheses, *fine* (working crop, all points, narrow radius) for the ones kept.
+Four stages (see :class:`ICPRefiner.refine`; every constant is a field of PipelineConfig):
+*coarse* (small crop, few points, wide radius) for all hypotheses, *fine* (working crop, all
+points, narrow radius) for the ones the scorer keeps, *polish* (more steps at the narrowest
+radius) for the best few after scoring, and *track* (fine, then polish steps) for a single
+hypothesis from the previous frame.
 
 Units: mm; poses object-to-camera; R (N, 3, 3), t (N, 3).
 """
@@ -25,79 +29,44 @@ import math
 
 import torch
 
-from ..geometry import cross, norm3, project, skew, so3_exp
+from ..context import CropView, QueryContext
+from ..geometry import cross, norm3, skew, skew_basis, so3_exp
 from ..projection import transform_points, zbuffer_at_points
-from .base import CropView, QueryContext
-
-
-def dilate(mask: torch.Tensor, radius: int) -> torch.Tensor:
-    """Binary dilation of (H, W) bool with a (2r+1)^2 square."""
-    if radius <= 0:
-        return mask
-    m = mask[None, None].float()
-    return torch.nn.functional.max_pool2d(m, 2 * radius + 1, stride=1, padding=radius)[0, 0] > 0
-
-
-_BASIS_CACHE: dict = {}
-
-
-def _skew_basis(dtype, device) -> torch.Tensor:
-    """(3, 9) with w @ B = [w]_x flattened row-major (entries 0 / +-1, so the product is exact);
-    cached per dtype and device."""
-    key = (dtype, str(device))
-    if key not in _BASIS_CACHE:
-        _BASIS_CACHE[key] = _make_skew_basis(dtype, device)
-    return _BASIS_CACHE[key]
-
-
-def _make_skew_basis(dtype, device) -> torch.Tensor:
-    B = torch.zeros(3, 3, 3, dtype=dtype, device=device)
-    B[0, 2, 1], B[0, 1, 2] = 1, -1
-    B[1, 0, 2], B[1, 2, 0] = 1, -1
-    B[2, 1, 0], B[2, 0, 1] = 1, -1
-    return B.reshape(3, 9)
-
-
-def _skew(w: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
-    """(N, 3) -> (N, 3, 3) [w]_x in one product (equal to geometry.skew)."""
-    return (w @ basis).reshape(-1, 3, 3)
-
-
-def _rodrigues(w: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
-    """geometry.so3_exp for (N, 3) with fewer small ops (same formulas, same values)."""
-    theta2 = (w * w).sum(-1, keepdim=True).unsqueeze(-1)  # (N,1,1)
-    theta = theta2.clamp_min(0).sqrt()
-    small = theta < 1e-4
-    th_safe = torch.where(small, torch.ones_like(theta), theta)
-    a = torch.where(small, 1 - theta2 / 6, torch.sin(th_safe) / th_safe)
-    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(th_safe)) / (th_safe * th_safe))
-    W = _skew(w, basis)
-    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(W)
-    return eye + a * W + b * (W @ W)
+from ..windows import dilate
 
 
 class ICPRefiner:
     """Batched projective ICP (see the module docstring) configured by a PipelineConfig."""
 
-    staged = True  # the pipeline may prune hypotheses between the coarse and the fine stage
+    #: the pipeline prunes hypotheses between "coarse" and "fine", polishes the best few, tracks
+    stages: tuple[str, ...] = ("coarse", "fine", "polish", "track")
 
-    def __init__(self, config, point_to_point_weight: float = 0.05, visibility_frac: float = 0.03,
-                 max_step_deg: float = 15.0, mask_dilation_px: int = 2, search_px: tuple = (1, 2)):
+    def __init__(self, config, point_to_point_weight: float | None = None, visibility_frac: float | None = None,
+                 max_step_deg: float | None = None, mask_dilation_px: int | None = None,
+                 search_px: tuple | None = None):
+        """Constants from ``config`` (a PipelineConfig, fields ``icp_*``); an argument given here
+        overrides its field."""
         self.config = config
-        self.pt2pt = point_to_point_weight
-        self.visibility_frac = visibility_frac
-        self.max_step_deg = max_step_deg
-        self.mask_dilation_px = mask_dilation_px
-        self.search_px = search_px
+
+        def pick(value, field_name):
+            return getattr(config, field_name) if value is None else value
+
+        self.pt2pt = pick(point_to_point_weight, "icp_point_to_point_weight")
+        self.visibility_frac = pick(visibility_frac, "icp_visibility_frac")
+        self.max_step_deg = pick(max_step_deg, "icp_max_step_deg")
+        self.mask_dilation_px = pick(mask_dilation_px, "icp_mask_dilation_px")
+        self.search_px = pick(search_px, "icp_search_stride_px")
 
     # -- the Refiner protocol -------------------------------------------------------------
-    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, stage: str = "full"):
+    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, stage: str | None = None):
         """Refine N poses. ``stage``: "coarse", "fine", "polish", "track" (fine, then
-        track_polish_steps polish steps) or "full" (coarse then fine)."""
+        track_polish_steps polish steps) or None / "full" (coarse then fine)."""
         cfg = self.config
+        stage = stage or "full"
         if stage in ("coarse", "full"):
             R, t = self.run(ctx, R, t, cfg.coarse_steps, *cfg.coarse_radius, size=cfg.coarse_size,
-                            n_points=cfg.coarse_points, search_px=self.search_px[0], search_last=2)
+                            n_points=cfg.coarse_points, search_px=self.search_px[0],
+                            search_last=cfg.icp_coarse_search_last_steps)
         if stage in ("fine", "full"):
             R, t = self.run(ctx, R, t, cfg.fine_steps, *cfg.fine_radius, size=None, n_points=cfg.fine_points,
                             search_px=self.search_px[1])
@@ -174,8 +143,9 @@ class ICPRefiner:
         h, w = view.hw
         cam = transform_points(pts, R, t)  # (N,P,3)
         # splat z-buffer read at each point's own pixel (no full (N,h,w) image needed)
-        zpix, u, v, inb = zbuffer_at_points(cam, view.K, h, w)
-        vis = inb & (cam[..., 2] <= zpix + max(3.0, self.visibility_frac * ctx.size_mm))
+        cfg = self.config
+        zpix, u, v, inb = zbuffer_at_points(cam, view.K, h, w, kernel_lambda=cfg.splat_lambda, near_mm=cfg.splat_near_mm)
+        vis = inb & (cam[..., 2] <= zpix + max(cfg.icp_visibility_min_mm, self.visibility_frac * ctx.size_mm))
         u = u.clamp(-1, w)
         v = v.clamp(-1, h)
         # association: the nearest (3-D) query point with depth inside the detection among the
@@ -207,7 +177,7 @@ class ICPRefiner:
 
     def step(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
         cam, q, nq, wt = self.associate(ctx, view, region, pts, R, t, radius_mm, search_px)
-        basis = _skew_basis(R.dtype, R.device)
+        basis = skew_basis(R.dtype, R.device)
         c = (R @ ctx.reference.center_obj.to(R.dtype)) + t  # (N,3) current object centre
         d = cam - c[:, None]  # (N,P,3)
         diff = cam - q
@@ -230,7 +200,7 @@ class ICPRefiner:
             swd, swr, sw = S[:, :3, 6], S[:, 3:6, 6], S[:, 6, 6]
             eye = torch.eye(3, dtype=R.dtype, device=R.device)
             tr = torch.diagonal(dd, dim1=1, dim2=2).sum(-1)
-            Sx = _skew(swd, basis)
+            Sx = skew(swd)
             A_pt = torch.cat([torch.cat([tr[:, None, None] * eye - dd, Sx], 2),
                               torch.cat([-Sx, sw[:, None, None] * eye], 2)], 1)
             dxr = -(de.reshape(-1, 9) @ basis.T)  # sum w d x r: (de_12 - de_21, de_20 - de_02, de_01 - de_10)
@@ -240,16 +210,17 @@ class ICPRefiner:
         # Marquardt damping (relative to each diagonal entry, so that weakly constrained
         # directions are not swamped by the rotation block's mm^2 scale) + a tiny absolute term
         diag = torch.diagonal(A, dim1=1, dim2=2)
-        A = A + torch.diag_embed(1e-3 * diag + 1e-6 * (1 + diag.mean(-1, keepdim=True)))
+        cfg = self.config
+        A = A + torch.diag_embed(cfg.icp_damping_rel * diag + cfg.icp_damping_abs * (1 + diag.mean(-1, keepdim=True)))
         x = -torch.linalg.solve(A, b[..., None])[..., 0]
-        good = (n_pairs >= 12) & torch.isfinite(x).all(-1)
+        good = (n_pairs >= cfg.icp_min_pairs) & torch.isfinite(x).all(-1)
         x = torch.where(good[:, None], x, torch.zeros_like(x))
         wv, tv = x[:, :3], x[:, 3:]
         ang = wv.norm(dim=-1, keepdim=True)
         wv = wv * torch.clamp(math.radians(self.max_step_deg) / ang.clamp_min(1e-12), max=1.0)
         tn = tv.norm(dim=-1, keepdim=True)
-        tv = tv * torch.clamp(0.3 * ctx.size_mm / tn.clamp_min(1e-12), max=1.0)
-        dR = _rodrigues(wv, basis)
+        tv = tv * torch.clamp(cfg.icp_max_translation_frac * ctx.size_mm / tn.clamp_min(1e-12), max=1.0)
+        dR = so3_exp(wv)
         R_new = dR @ R
         t_new = (dR @ (t - c)[..., None])[..., 0] + c + tv
         return R_new, t_new

@@ -24,7 +24,9 @@ from typing import Iterator, Optional
 import torch
 
 from ..crops import CROP_RATIO, CROP_SIZE, Z_MIN_REFINE_MM, make_pair_inputs, query_xyz_map
+from ..config import default_device
 from ..geometry import as_tensor, so3_exp
+from ..weights import load_network
 
 #: rotation normaliser of the checkpoint, radians (20 degrees)
 ROT_NORMALIZER_RAD = math.radians(20.0)
@@ -111,7 +113,7 @@ class LearnedModule:
     def from_weights(cls, weights_dir=None, device=None, **kw):
         """Load this kind's ``model_best.pth`` from ``weights_dir`` (FoundationPose layout, or a
         small-width trained one). Raises BopInputError naming the missing file and where to obtain it."""
-        return cls(_load(cls.kind, weights_dir, device), **kw)
+        return cls(load_network(cls.kind, weights_dir, device=default_device(device)), **kw)
 
     @classmethod
     def from_config(cls, config):
@@ -132,6 +134,8 @@ class LearnedRefiner(LearnedModule):
     """
 
     kind = "refine"
+    #: one call refines everything (no coarse / fine stages; see refine.base.Refiner)
+    stages: tuple[str, ...] = ()
 
     def __init__(self, net, iterations: int = ITERATIONS, crop_ratio: Optional[float] = None,
                  amp: Optional[str] = "fp16", memory_budget_mb: float = MEMORY_BUDGET_MB,
@@ -141,7 +145,7 @@ class LearnedRefiner(LearnedModule):
         ``refine.make_refiner`` calls)."""
         if not isinstance(net, torch.nn.Module):  # a PipelineConfig
             config = net
-            net = _load("refine", config.weights_dir, config.device)
+            net = load_network("refine", config.weights_dir, device=default_device(config.device))
             iterations = config.iterations
         super().__init__(net, crop_ratio, amp, memory_budget_mb, max_batch)
         self.iterations = int(iterations)
@@ -187,17 +191,13 @@ class LearnedRefiner(LearnedModule):
             R, t = R_new, t_new
         return R, from_centered(R, t, c)
 
-    def refine(self, ctx, R, t):
-        """Refiner protocol: ``ctx`` is the pipeline's QueryContext (see :func:`context_arrays`)."""
+    def refine(self, ctx, R, t, stage: Optional[str] = None):
+        """Refiner protocol: ``ctx`` is the pipeline's QueryContext (see :func:`context_arrays`);
+        ``self.iterations`` network updates. This refiner has no stages (``stage`` must be None)."""
+        if stage is not None:
+            raise ValueError(f"LearnedRefiner has no stages, got stage={stage!r}")
         a = context_arrays(ctx, self.device)
         return self.refine_arrays(R=R, t=t, **a)
-
-
-def _load(kind: str, weights_dir, device) -> torch.nn.Module:
-    from ..weights import load_network
-
-    dev = torch.device(device) if device else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return load_network(kind, weights_dir, device=dev)
 
 
 def context_arrays(ctx, device) -> dict:

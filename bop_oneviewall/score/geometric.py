@@ -12,26 +12,36 @@ Terms (pixels of the crop; tau = max(min_inlier_mm, score_inlier_frac * D)):
     not hide them (the projection spills onto the background), over projected pixels;
   - colour agreement: mean over inlier pixels of 1 - |c_proj - c_query| (grey vs grey for
     mirrored points), L1 over channels / 3, after removing each image's mean colour.
-score = inlier - w_violation * violation - w_outside * outside + w_color * colour.
+score = inlier - w_violation * violation - w_outside * outside + w_color * colour * inlier
+(weights: PipelineConfig.score_w_violation 1.0, score_w_outside 0.5, score_w_color 0.3; the colour
+term is weighted by the inlier fraction so that a few well-coloured pixels cannot win).
 """
 from __future__ import annotations
 
 import torch
 
 from ..projection import splat_depth, transform_points
-from ..refine.base import QueryContext
-from ..refine.icp import dilate
+from ..context import QueryContext
+from ..windows import dilate
 
 
 class GeometricScorer:
-    def __init__(self, config, w_violation: float = 1.0, w_outside: float = 0.5, w_color: float = 0.3,
-                 min_inlier_mm: float = 5.0, mask_dilation_px: int = 2):
+    """Scorer protocol implementation (see the module docstring) configured by a PipelineConfig."""
+
+    def __init__(self, config, w_violation: float | None = None, w_outside: float | None = None,
+                 w_color: float | None = None, min_inlier_mm: float | None = None,
+                 mask_dilation_px: int | None = None):
+        """Constants from ``config`` (fields ``score_*``); an argument given here overrides its field."""
         self.config = config
-        self.w_violation = w_violation
-        self.w_outside = w_outside
-        self.w_color = w_color
-        self.min_inlier_mm = min_inlier_mm
-        self.mask_dilation_px = mask_dilation_px
+
+        def pick(value, field_name):
+            return getattr(config, field_name) if value is None else value
+
+        self.w_violation = pick(w_violation, "score_w_violation")
+        self.w_outside = pick(w_outside, "score_w_outside")
+        self.w_color = pick(w_color, "score_w_color")
+        self.min_inlier_mm = pick(min_inlier_mm, "score_min_inlier_mm")
+        self.mask_dilation_px = pick(mask_dilation_px, "score_mask_dilation_px")
 
     def terms(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, size: int | None = None,
               n_points: int | None = None) -> dict:
@@ -41,7 +51,8 @@ class GeometricScorer:
         view = ctx.view(size)
         pts, cols, is_mir = ctx.subset(n_points)
         h, w = view.hw
-        zp, V, idx = splat_depth(transform_points(pts, R, t), view.K, h, w)
+        zp, V, idx = splat_depth(transform_points(pts, R, t), view.K, h, w, kernel_lambda=self.config.splat_lambda,
+                                 near_mm=self.config.splat_near_mm)
         zq = view.depth_mm
         Q = zq > 0
         M = view.mask

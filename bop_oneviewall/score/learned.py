@@ -16,8 +16,10 @@ import torch
 
 from ..crops import CROP_SIZE, Z_MIN_SCORE_MM, make_pair_inputs
 from ..geometry import as_tensor
-from ..refine.learned import (MEMORY_BUDGET_MB, LearnedModule, _load, autocast_context, batch_size_for, chunks, context_arrays,
+from ..config import default_device
+from ..refine.learned import (MEMORY_BUDGET_MB, LearnedModule, autocast_context, batch_size_for, chunks, context_arrays,
                               to_centered)
+from ..weights import load_network
 
 #: groups larger than this get the top-half re-scoring pass
 RESCORE_ABOVE = 32
@@ -37,7 +39,7 @@ class LearnedScorer(LearnedModule):
         """``net``: a ScoreNet, or a PipelineConfig (weights from its ``weights_dir`` onto its
         ``device``; what ``score.make_scorer`` calls)."""
         if not isinstance(net, torch.nn.Module):  # a PipelineConfig
-            net = _load("score", net.weights_dir, net.device)
+            net = load_network("score", net.weights_dir, device=default_device(net.device))
         super().__init__(net, crop_ratio, amp, memory_budget_mb, max_batch)
         self.rescore_above = int(rescore_above)
 
@@ -79,7 +81,9 @@ class LearnedScorer(LearnedModule):
         feat = self._features(pts, col, rgb, xyz_map, K, diameter_mm, R, t)
         return rescore_top_half(feat, self._group, self.rescore_above)
 
-    def score(self, ctx, R, t) -> torch.Tensor:
+    def score(self, ctx, R, t, size: Optional[int] = None, n_points: Optional[int] = None) -> torch.Tensor:
+        """Scorer protocol. ``size`` / ``n_points`` are ignored: the network's input is its own
+        fixed-size crop of every hypothesis, built from all fused reference points."""
         a = context_arrays(ctx, self.device)
         return self.score_arrays(R=R, t=t, **a)
 

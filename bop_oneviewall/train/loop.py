@@ -302,7 +302,7 @@ def evaluate_icp(meshes: list[Mesh], n_samples: int, seed: int, hyp_per_object: 
     """The training-free refiner (refine/icp.py) on the same held-out samples as :func:`evaluate_refiner`:
     {"rot_deg": (2, M), "trans_mm": (2, M)} (start, after its full schedule)."""
     from ..config import PipelineConfig
-    from ..refine.base import build_context
+    from ..context import build_context
     from ..refine.icp import ICPRefiner
 
     config = config or PipelineConfig(device="cpu")

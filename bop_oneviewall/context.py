@@ -1,0 +1,187 @@
+"""The QueryContext: everything refiners and scorers know about one (reference, query detection)
+pair, on one device, and :func:`build_context`, which validates a query and builds it.
+
+Units: mm for points, depth and translations; pixels for images. Poses are object-to-camera.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import torch
+
+from .config import PipelineConfig
+from .errors import BopInputError
+from .geometry import as_tensor, backproject, crop_intrinsics, normals_from_xyz
+from .projection import SplatOutput, splat, transform_points
+from .windows import crop_window, mask_bbox_xywh, sample_crop
+
+
+@dataclass
+class CropView:
+    """The query in a square window resampled to size x size (nearest neighbour): K (3, 3),
+    depth_mm (s, s), xyz (s, s, 3) mm, mask (s, s) bool, normals (s, s, 3) (0 = unknown),
+    rgb (s, s, 3) float [0, 1]."""
+
+    size: int
+    K: torch.Tensor
+    depth_mm: torch.Tensor
+    xyz: torch.Tensor
+    mask: torch.Tensor
+    normals: torch.Tensor
+    rgb: torch.Tensor
+
+    @property
+    def hw(self) -> tuple[int, int]:
+        return (self.size, self.size)
+
+
+@dataclass
+class QueryContext:
+    """Everything about one (reference, query detection) pair, on one device.
+
+    Full query image:
+        rgb (H, W, 3) uint8, depth_mm (H, W) float32 (0 = invalid), xyz (H, W, 3) mm (the
+        back-projected depth, 0 where invalid), K (3, 3), mask (H, W) bool (the detection),
+        bbox (x, y, w, h) px of the detection.
+    Reference (fused with its mirror when enabled, subsampled):
+        reference (the Reference), points_obj (P, 3) mm object frame, colors (P, 3) float [0, 1],
+        is_mirrored (P,) bool, size_mm (D, estimated from the reference points).
+    Working crop for the training-free modules (square window around the detection, resampled
+    with nearest neighbour to crop_size x crop_size):
+        crop_box (x0, y0, side) in full-image px (crop pixel u' samples u = x0 + u' / scale),
+        crop_scale (crop px per image px), crop_K (3, 3), crop_depth_mm (h, w), crop_xyz
+        (h, w, 3) mm, crop_mask (h, w) bool, crop_rgb (h, w, 3) float [0, 1], crop_normals
+        (h, w, 3) unit query normals (0 where unknown).
+    config: the PipelineConfig; generator: a seeded torch.Generator (CPU).
+    """
+
+    reference: Any
+    rgb: torch.Tensor
+    depth_mm: torch.Tensor
+    xyz: torch.Tensor
+    K: torch.Tensor
+    mask: torch.Tensor
+    bbox: tuple
+    points_obj: torch.Tensor
+    colors: torch.Tensor
+    is_mirrored: torch.Tensor
+    size_mm: float
+    crop_box: tuple
+    crop_scale: float
+    crop_K: torch.Tensor
+    crop_depth_mm: torch.Tensor
+    crop_xyz: torch.Tensor
+    crop_mask: torch.Tensor
+    crop_rgb: torch.Tensor
+    crop_normals: Optional[torch.Tensor] = None
+    config: Any = None
+    generator: Optional[torch.Generator] = None
+    extras: dict = field(default_factory=dict)
+
+    def view(self, size: int | None = None) -> CropView:
+        """The working window resampled to size x size (default: the context's crop), cached."""
+        size = int(size or self.crop_depth_mm.shape[0])
+        key = ("view", size)
+        if key not in self.extras:
+            if size == self.crop_depth_mm.shape[0]:
+                v = CropView(size, self.crop_K, self.crop_depth_mm, self.crop_xyz, self.crop_mask,
+                             self.crop_normals, self.crop_rgb)
+            else:
+                x0, y0, side = self.crop_box
+                sc = size / side
+                full_n = self.extras["full_normals"]
+                v = CropView(size, crop_intrinsics(self.K, x0, y0, sc, sc), sample_crop(self.depth_mm, x0, y0, sc, size),
+                             sample_crop(self.xyz, x0, y0, sc, size), sample_crop(self.mask, x0, y0, sc, size),
+                             sample_crop(full_n, x0, y0, sc, size), sample_crop(self.rgb, x0, y0, sc, size).float() / 255.0)
+            self.extras[key] = v
+        return self.extras[key]
+
+    def subset(self, n: int | None):
+        """A seeded random subset of at most n fused reference points (the same for every call
+        with this n): (points_obj (n, 3) mm, colors (n, 3), is_mirrored (n,))."""
+        P = self.points_obj.shape[0]
+        if n is None or n >= P:
+            return self.points_obj, self.colors, self.is_mirrored
+        key = ("subset", int(n))
+        if key not in self.extras:
+            g = torch.Generator().manual_seed(int(getattr(self.config, "seed", 0)) + 7919 * int(n))
+            sel = torch.randperm(P, generator=g)[:n].sort().values.to(self.points_obj.device)
+            self.extras[key] = (self.points_obj[sel], self.colors[sel], self.is_mirrored[sel])
+        return self.extras[key]
+
+    @property
+    def device(self) -> torch.device:
+        return self.depth_mm.device
+
+    @property
+    def crop_hw(self) -> tuple[int, int]:
+        return tuple(self.crop_depth_mm.shape)
+
+    def project(self, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor | None = None,
+                height: int | None = None, width: int | None = None) -> SplatOutput:
+        """Pi: splat the fused reference points at N poses (R (N,3,3), t (N,3) mm) with K
+        (3,3)|(N,3,3) (default: the working crop's) into height x width (default: the crop)."""
+        if K is None:
+            K, (height, width) = self.crop_K, self.crop_hw
+        return splat(transform_points(self.points_obj, R, t), self.colors, K, height, width)
+
+
+def build_context(reference, rgb, depth_mm, K, mask, bbox=None, config=None, device=None) -> QueryContext:
+    """Validate a query and build its QueryContext (fused, seeded-subsampled reference points,
+    back-projected query, working crop). Raises BopInputError on an empty mask, a mask without
+    valid depth, or mismatched shapes."""
+    config = config or PipelineConfig()
+    if device is None:
+        device = config.device or reference.points_obj.device
+    depth = as_tensor(depth_mm, device=device)
+    if depth.dim() != 2:
+        raise BopInputError(f"query depth must be (H, W), got {tuple(depth.shape)}")
+    H, W = depth.shape
+    m = as_tensor(mask, dtype=torch.bool, device=depth.device)
+    if tuple(m.shape) != (H, W):
+        raise BopInputError(f"detection mask shape {tuple(m.shape)} != depth shape {(H, W)}")
+    if not bool(m.any()):
+        raise BopInputError("detection mask is empty")
+    if not bool((m & (depth > 0)).any()):
+        raise BopInputError("no valid depth inside the detection mask")
+    rgb_t = as_tensor(rgb, dtype=torch.uint8, device=depth.device) if not isinstance(rgb, torch.Tensor) else rgb.to(depth.device)
+    if rgb_t.dim() == 2:
+        rgb_t = rgb_t[..., None].expand(H, W, 3)
+    if tuple(rgb_t.shape[:2]) != (H, W):
+        raise BopInputError(f"query rgb shape {tuple(rgb_t.shape)} != depth shape {(H, W)}")
+    K_t = as_tensor(K, device=depth.device).reshape(3, 3)
+    if bbox is None:
+        bbox = mask_bbox_xywh(m)
+    bbox = tuple(float(b) for b in bbox)
+    ref = reference.to(depth.device) if reference.points_obj.device != depth.device else reference
+    pts, col, mir = ref.fused(config.mirror_fusion)
+    gen = torch.Generator().manual_seed(int(config.seed))
+    P = pts.shape[0]
+    if P > config.max_reference_points:
+        sel = torch.randperm(P, generator=gen)[: config.max_reference_points].sort().values.to(pts.device)
+        pts, col, mir = pts[sel], col[sel], mir[sel]
+    xyz = backproject(depth, K_t)
+    x0, y0, side = crop_window(bbox, (H, W), config.crop_scale)
+    size = int(config.work_size)
+    scale = size / side
+    crop_K = crop_intrinsics(K_t, x0, y0, scale, scale)
+    c_depth = sample_crop(depth, x0, y0, scale, size)
+    c_xyz = sample_crop(xyz, x0, y0, scale, size)
+    c_mask = sample_crop(m, x0, y0, scale, size)
+    c_rgb = sample_crop(rgb_t, x0, y0, scale, size).float() / 255.0
+    # normals at full resolution inside the window (then sampled like the rest)
+    ix0, iy0 = max(0, int(x0) - 2), max(0, int(y0) - 2)
+    ix1, iy1 = min(W, int(x0 + side) + 3), min(H, int(y0 + side) + 3)
+    nrm = torch.zeros_like(xyz)
+    if ix1 > ix0 and iy1 > iy0:
+        nrm[iy0:iy1, ix0:ix1] = normals_from_xyz(xyz[iy0:iy1, ix0:ix1])
+    c_nrm = sample_crop(nrm, x0, y0, scale, size)
+    ctx = QueryContext(
+        reference=ref, rgb=rgb_t, depth_mm=depth, xyz=xyz, K=K_t, mask=m, bbox=bbox,
+        points_obj=pts, colors=col, is_mirrored=mir, size_mm=float(ref.size_mm),
+        crop_box=(x0, y0, side), crop_scale=scale, crop_K=crop_K, crop_depth_mm=c_depth,
+        crop_xyz=c_xyz, crop_mask=c_mask, crop_rgb=c_rgb, crop_normals=c_nrm, config=config, generator=gen,
+    )
+    ctx.extras["full_normals"] = nrm
+    return ctx
