@@ -22,6 +22,7 @@ from __future__ import annotations
 import torch
 
 from .geometry import as_tensor, backproject
+from .projection import splat, transform_points
 
 #: network crop side (pixels)
 CROP_SIZE = 160  # 160 / 8 = 20 -> 400 network tokens
@@ -187,8 +188,6 @@ def make_pair_inputs(points_obj: torch.Tensor, colors: torch.Tensor, rgb: torch.
     K (3, 3); R (N, 3, 3), t (N, 3) mm. Returns A (projected reference, splatted with the
     per-hypothesis K_crop) and B (query crop), each (N, 6, S, S) float32.
     """
-    from .projection import splat, transform_points
-
     crops = QueryCrops.build(rgb, xyz_map, K, t, diameter_mm, crop_ratio, out_size)
     pts_cam = transform_points(points_obj.to(t.dtype), R, t)  # (N,P,3)
     sp = splat(pts_cam, colors, crops.K_crop, out_size, out_size)

@@ -9,12 +9,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
+import imageio.v3 as iio
 import numpy as np
 import torch
 
-from bop_oneviewall.errors import BopInputError
-
 from .config import SELF_CHECK_THRESHOLD
+from .errors import BopInputError
 from .geometry import as_tensor, backproject
 from .projection import mirror_fuse, self_check_distortions
 
@@ -173,8 +173,6 @@ class Reference:
                    obj_id: int | None = None, **kw) -> "Reference":
         """Build a reference from image files: rgb (any format imageio reads), depth (16-bit PNG;
         value * depth_scale = mm), mask (nonzero = object)."""
-        import imageio.v3 as iio
-
         def read(p):
             p = Path(p)
             if not p.exists():

@@ -47,7 +47,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from bop_oneviewall.errors import BopInputError
+from .errors import BopInputError
 
 __all__ = ["RenderOutput", "PreparedMesh", "prepare_mesh", "render_mesh", "render_depth", "DEFAULT_NEAR_MM"]
 

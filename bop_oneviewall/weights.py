@@ -16,13 +16,18 @@ Loading is ``strict=True``: a layout mismatch is an error naming the missing / u
 """
 from __future__ import annotations
 
+import importlib.util
+import json
 import os
 from pathlib import Path
 
 import torch
+import yaml
 from torch import nn
 
-from bop_oneviewall.errors import BopInputError
+from .crops import CROP_SIZE
+from .errors import BopInputError
+from .io import atomic_path
 
 from .networks import RefineNet, ScoreNet
 
@@ -162,8 +167,6 @@ def _config_crop_ratio(path: Path):
     if not path.is_file():
         return None
     try:
-        import yaml
-
         cfg = yaml.safe_load(path.read_text())
         v = cfg.get("crop_ratio") if isinstance(cfg, dict) else None
         return float(v) if v is not None else None
@@ -172,16 +175,15 @@ def _config_crop_ratio(path: Path):
 
 
 def save_checkpoint(path: str | os.PathLike, net: nn.Module, kind: str, **extra) -> Path:
-    """Write ``{"model": state_dict, "kind", "width", **extra}`` atomically (tmp + rename)."""
+    """Write ``{"model": state_dict, "kind", "width", **extra}`` atomically (:func:`bop_oneviewall.io.atomic_path`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     obj = {"model": {k: v.detach().cpu() for k, v in net.state_dict().items()}, "kind": kind,
            "width": float(getattr(net, "width", 1.0)), **extra}
-    if getattr(net, "crop_size", 160) != 160:
+    if getattr(net, "crop_size", CROP_SIZE) != CROP_SIZE:
         obj["crop_size"] = int(net.crop_size)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
     return path
 
 
@@ -190,9 +192,6 @@ def write_fixture_weights(fixture_dir: str | os.PathLike, out_dir: str | os.Path
     manifest.json; refine seed 1, score seed 2) as a weights folder laid out like FoundationPose's:
     ``out_dir/2023-10-28-18-33-37/model_best.pth`` and ``out_dir/2024-01-11-20-02-45/model_best.pth``
     (state dict under 'model'). For end-to-end checks of the learned path only (random weights)."""
-    import importlib.util
-    import json
-
     fixture_dir = Path(fixture_dir)
     man_path, mw_path = fixture_dir / "manifest.json", fixture_dir / "make_weights.py"
     for p in (man_path, mw_path):
@@ -209,7 +208,7 @@ def write_fixture_weights(fixture_dir: str | os.PathLike, out_dir: str | os.Path
         sd = {k: (v if v is not None else net.state_dict()[k]) for k, v in sd.items()}
         net.load_state_dict(sd, strict=True)
         path = Path(out_dir) / FOUNDATIONPOSE_FOLDERS[kind] / CHECKPOINT_NAME
-        path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"model": sd}, path)
+        with atomic_path(path) as tmp:
+            torch.save({"model": sd}, tmp)
         out[kind] = path
     return out

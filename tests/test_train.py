@@ -161,7 +161,13 @@ def test_score_training_step_and_checkpoint(tmp_path):
     cfg = TrainConfig(kind="score", out_dir=str(tmp_path), steps=2, val_every=2, lr=1e-3,
                       **{**SMALL, "hyp_per_object": 4, "objects_per_step": 1})
     res = train(cfg, log=lambda *_: None)
-    assert all(math.isfinite(r.get("train_loss", 0.0)) for r in res["history"])
+    h = res["history"]
+    # step 0: validation only; steps 1 and 2: a training loss each, step 2 also validated
+    assert [r["step"] for r in h] == [0, 1, 2]
+    assert "train_loss" not in h[0] and "val_loss" in h[0] and "val_loss" in h[2]
+    tl = [r["train_loss"] for r in h[1:]]
+    # a soft cross-entropy over 4 hypotheses: positive, finite (log 4 = 1.39 for uniform logits)
+    assert all(math.isfinite(v) and 0.0 < v < 20.0 for v in tl)
     sc = LearnedScorer.from_weights(tmp_path, "cpu")
     assert sc.net.width == 0.125
     net = load_network("score", tmp_path)
@@ -191,3 +197,7 @@ def test_refine_loss_gradient_is_finite_at_zero_outputs():
     assert torch.isfinite(rot.grad).all() and float(rot.grad.abs().sum()) > 0
     w = torch.tensor([[0.3, -0.2, 0.1], [1e-5, 0.0, 0.0]])
     torch.testing.assert_close(rodrigues(w), so3_exp(w), atol=1e-6, rtol=1e-6)
+    # and the value at a 5e-4 rad rotation (series region) is the float64 truth
+    w = torch.tensor([[5e-4, 0.0, 0.0]])
+    truth = so3_exp(w.double())
+    torch.testing.assert_close(rodrigues(w).double(), truth, atol=1e-7, rtol=0)

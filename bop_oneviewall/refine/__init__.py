@@ -1,14 +1,13 @@
 """Refiners: training-free projective ICP (default) and the learned network refiner."""
 from .base import STAGES, Refiner
 from .icp import ICPRefiner
+from .learned import LearnedRefiner
 
-__all__ = ["Refiner", "STAGES", "make_refiner"]
+__all__ = ["ICPRefiner", "LearnedRefiner", "Refiner", "STAGES", "make_refiner"]
 
 
 def make_refiner(config):
     """The refiner named by ``config.refiner`` ("icp" or "learned")."""
     if config.refiner == "icp":
         return ICPRefiner(config)
-    from .learned import LearnedRefiner  # lazy: pulls in the networks and their weights loader
-
     return LearnedRefiner(config)

@@ -17,9 +17,9 @@ import json
 from dataclasses import fields
 from pathlib import Path
 
-from bop_oneviewall.errors import BopInputError
-
-from .loop import TrainConfig
+from ..errors import BopInputError
+from ..weights import write_fixture_weights
+from .loop import TrainConfig, evaluate_and_plot, train
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -78,23 +78,17 @@ def config_from_args(args) -> TrainConfig:
 def main(args) -> int:
     cmd = args.train_command
     if cmd in ("refine", "score"):
-        from .loop import train
-
         cfg = config_from_args(args)
         res = train(cfg, resume=args.resume)
         print(f"checkpoints in {res['run_dir']} (best validation loss {res['best_val']:.4f}, step {res['step']})")
         return 0
     if cmd == "eval-refine":
-        from .loop import evaluate_and_plot
-
         summary = evaluate_and_plot(args.weights, out_dir=args.out, meshes=args.meshes, n_meshes=args.n_meshes,
                                     seed=args.seed, n_samples=args.samples, iterations=args.iterations,
                                     device=args.device)
         print(json.dumps(summary, indent=1))
         return 0
     if cmd == "fixture-weights":
-        from ..weights import write_fixture_weights
-
         for kind, path in write_fixture_weights(args.fixture, args.out).items():
             print(f"{kind}: {path}")
         return 0

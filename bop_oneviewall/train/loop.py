@@ -27,14 +27,18 @@ from pathlib import Path
 from typing import Optional
 
 import torch
+import yaml
 
-from bop_oneviewall.errors import BopInputError
-
-from ..geometry import so3_exp, so3_log
+from ..config import PipelineConfig
+from ..context import build_context
 from ..crops import CROP_RATIO, Z_MIN_REFINE_MM, Z_MIN_SCORE_MM, make_pair_inputs
+from ..errors import BopInputError
+from ..geometry import so3_exp, so3_log
+from ..io import atomic_path, atomic_write_json, atomic_write_text
 from ..networks import RefineNet, ScoreNet
+from ..refine.icp import ICPRefiner
 from ..refine.learned import LearnedRefiner, to_centered
-from ..weights import CHECKPOINT_NAME, run_folder_name, save_checkpoint
+from ..weights import CHECKPOINT_NAME, load_network, resolve_checkpoint, run_folder_name, save_checkpoint
 from .losses import SIGMA, conf_loss, pose_energy, refine_loss
 from .synth import Mesh, SynthConfig, load_mesh_folder, make_sample, pose_errors, procedural_meshes
 
@@ -176,7 +180,8 @@ def _plot(history: list[dict], path: Path, title: str) -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
@@ -223,7 +228,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     if start == 0:  # the untrained network's validation loss, the curve's starting point
         history.append({"step": 0, "val_loss": validation_loss(net, cfg, val_batch), "seconds": 0.0})
         log(f"step 0: val {history[-1]['val_loss']:.4f}")
-        open(run / "log.jsonl", "w").write(json.dumps(history[-1]) + "\n")
+        atomic_write_text(run / "log.jsonl", json.dumps(history[-1]) + "\n")
     for step in range(start + 1, cfg.steps + 1):
         torch.manual_seed(_sample_seed(cfg.seed, step, 99991))
         net.train()
@@ -263,12 +268,10 @@ def validation_loss(net, cfg: TrainConfig, val_batch) -> float:
 
 
 def _write_config(cfg: TrainConfig, run: Path) -> None:
-    import yaml
-
     d = asdict(cfg)
     d.update({"c_in": 6, "use_BN": True, "normalize_xyz": True, "rot_rep": "axis_angle", "rot_normalizer_deg": 20.0,
               "input_resize": [160, 160], "trans_normalizer": "D/2"})
-    (run / "config.yml").write_text(yaml.safe_dump(d, sort_keys=False))
+    atomic_write_text(run / "config.yml", yaml.safe_dump(d, sort_keys=False))
 
 
 @torch.no_grad()
@@ -301,10 +304,6 @@ def evaluate_icp(meshes: list[Mesh], n_samples: int, seed: int, hyp_per_object: 
                  synth: SynthConfig = SynthConfig(), config=None) -> dict:
     """The training-free refiner (refine/icp.py) on the same held-out samples as :func:`evaluate_refiner`:
     {"rot_deg": (2, M), "trans_mm": (2, M)} (start, after its full schedule)."""
-    from ..config import PipelineConfig
-    from ..context import build_context
-    from ..refine.icp import ICPRefiner
-
     config = config or PipelineConfig(device="cpu")
     icp = ICPRefiner(config)
     rot, tra = [], []
@@ -335,8 +334,6 @@ def evaluate_and_plot(weights, out_dir="results/training", meshes=None, n_meshes
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..weights import load_network, resolve_checkpoint
-
     net = load_network("refine", weights, device=device)
     cfg = TrainConfig(meshes=meshes, n_meshes=n_meshes, seed=seed)
     _, val_meshes = split_meshes(cfg)
@@ -362,7 +359,7 @@ def evaluate_and_plot(weights, out_dir="results/training", meshes=None, n_meshes
             summary["icp"] = f"not measured ({type(e).__name__}: {e})"
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "refine_eval.json").write_text(json.dumps(summary, indent=1))
+    atomic_write_json(out / "refine_eval.json", summary)
     fig, axs = plt.subplots(1, 2, figsize=(9, 3.6))
     its = list(range(iterations + 1))
     for ax, key, lab in ((axs[0], "rot_deg", "rotation error (deg)"), (axs[1], "trans_mm", "translation error (mm)")):
@@ -380,6 +377,7 @@ def evaluate_and_plot(weights, out_dir="results/training", meshes=None, n_meshes
     axs[0].legend(fontsize=8)
     fig.suptitle(f"held-out synthetic set: {summary['n_hypotheses']} hypotheses on {len(val_meshes)} unseen meshes")
     fig.tight_layout()
-    fig.savefig(out / "refine_eval.png", dpi=110)
+    with atomic_path(out / "refine_eval.png", suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
     return summary

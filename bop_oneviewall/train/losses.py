@@ -11,26 +11,21 @@ from __future__ import annotations
 
 import torch
 
-from ..geometry import so3_log
+from ..geometry import so3_exp, so3_log
 from ..refine.learned import ROT_NORMALIZER_RAD
 
 #: temperature of the confidence targets (E units: radians / diameters)
 SIGMA = 0.1
 
 
+#: below this rotation angle (rad) Rodrigues uses its series (float32 1 - cos is inexact below)
+SMALL_ANGLE_RAD = 1e-3
+
+
 def rodrigues(w: torch.Tensor) -> torch.Tensor:
-    """Axis-angle (..., 3) -> rotation (..., 3, 3) with finite gradients everywhere, also at w = 0
-    (where a plain sqrt of |w|^2 has an infinite derivative): the series is used below 1e-3 rad."""
-    th2 = (w * w).sum(-1, keepdim=True)[..., None]  # (...,1,1)
-    small = th2 < 1e-6
-    th = torch.where(small, torch.ones_like(th2), th2).sqrt()
-    a = torch.where(small, 1 - th2 / 6, torch.sin(th) / th)
-    b = torch.where(small, 0.5 - th2 / 24, (1 - torch.cos(th)) / (th * th))
-    z = torch.zeros_like(w[..., 0])
-    W = torch.stack([torch.stack([z, -w[..., 2], w[..., 1]], -1), torch.stack([w[..., 2], z, -w[..., 0]], -1),
-                     torch.stack([-w[..., 1], w[..., 0], z], -1)], -2)
-    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(W)
-    return eye + a * W + b * (W @ W)
+    """:func:`bop_oneviewall.geometry.so3_exp` with the series below ``SMALL_ANGLE_RAD``: finite
+    gradients everywhere, also at w = 0 (zero-initialised heads output exactly 0)."""
+    return so3_exp(w, small_angle_rad=SMALL_ANGLE_RAD)
 
 
 def refine_targets(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor):

@@ -25,9 +25,10 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from bop_oneviewall.errors import BopInputError
-
-from ..geometry import backproject, so3_exp
+from ..errors import BopInputError
+from ..geometry import backproject, rotation_angle_deg, so3_exp
+from ..reference import Reference
+from ..render import render_mesh
 
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".glb", ".gltf")
 
@@ -221,9 +222,6 @@ def _pose_in_view(g, cfg: SynthConfig, diameter: float, K: torch.Tensor):
 def make_sample(mesh: Mesh, n_hyp: int, seed: int, cfg: SynthConfig = SynthConfig(),
                 rot_deg: Optional[float] = None, trans_frac: Optional[float] = None) -> Sample:
     """Render reference + query of ``mesh`` and draw ``n_hyp`` hypotheses (deterministic in ``seed``)."""
-    from ..reference import Reference
-    from ..render import render_mesh
-
     g = torch.Generator().manual_seed(int(seed))
     H, W = cfg.height, cfg.width
     K = torch.tensor([[cfg.focal_px, 0, (W - 1) / 2], [0, cfg.focal_px, (H - 1) / 2], [0, 0, 1]], dtype=torch.float32)
@@ -262,6 +260,4 @@ def make_sample(mesh: Mesh, n_hyp: int, seed: int, cfg: SynthConfig = SynthConfi
 
 def pose_errors(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor):
     """(rotation error deg (N,), translation error mm (N,)) of poses (N,3,3)/(N,3) against one GT."""
-    from ..geometry import rotation_angle_deg
-
     return rotation_angle_deg(R_gt[None].expand_as(R).transpose(-1, -2) @ R), (t - t_gt[None]).norm(dim=-1)
