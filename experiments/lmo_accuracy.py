@@ -10,7 +10,7 @@ Writes a BOP CSV (--csv) for the official-style scorers.
 from __future__ import annotations
 
 import argparse
-import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,31 +26,27 @@ from bop_oneviewall.config import PipelineConfig  # noqa: E402
 from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
 from bop_oneviewall.reference import Reference  # noqa: E402
 from bop_toolkit_adapter.errors import BopInputError  # noqa: E402
+from bop_toolkit_adapter.metrics.errors import add, adi, re  # noqa: E402
+from bop_toolkit_adapter.references import load_single_frame  # noqa: E402
 
-SHARED = Path("/work/shared/data")
+#: ../shared/data next to the repository (override with $BOP_ONEVIEWALL_SHARED, the folder holding data/)
+SHARED = Path(os.environ.get("BOP_ONEVIEWALL_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data"
 
 
 def load_reference(obj_id: int, **kw) -> Reference:
-    d = SHARED / "references" / "linemod_real" / f"obj_{obj_id:06d}"
-    f = json.loads((d / "frame.json").read_text())
-    return Reference.from_files(d / "rgb.png", d / "depth.png", d / "mask.png", np.array(f["cam_K"]).reshape(3, 3),
-                                np.array(f["cam_R_m2c"]).reshape(3, 3), f["cam_t_m2c"], depth_scale=f["depth_scale"],
-                                obj_id=obj_id, **kw)
+    """The real LINEMOD single-frame reference of ``obj_id`` (the adapter's folder reader)."""
+    frame = load_single_frame(SHARED / "references" / "linemod_real" / f"obj_{obj_id:06d}", obj_id=obj_id)
+    return frame.to_reference(**kw)
 
 
-def add_err(R_e, t_e, R_g, t_g, pts, sym):
-    pe = pts @ R_e.T + t_e
-    pg = pts @ R_g.T + t_g
-    if not sym:
-        return float(np.linalg.norm(pe - pg, axis=1).mean())
-    a = torch.as_tensor(pe, dtype=torch.float32)
-    b = torch.as_tensor(pg, dtype=torch.float32)
-    return float(torch.cdist(b, a).min(1).values.mean())
+def add_err(R_e, t_e, R_g, t_g, pts, sym) -> float:
+    """ADD (mm), or ADD-S (ADI) for a symmetric object: the bundled BOP scorers' definitions."""
+    return float((adi if sym else add)(R_e, t_e, R_g, t_g, pts)[0])
 
 
-def rot_err(R_e, R_g):
-    c = (np.trace(R_e @ R_g.T) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
+def rot_err(R_e, R_g) -> float:
+    """Rotation error (deg), the bundled BOP scorers' ``re``."""
+    return float(re(R_e, R_g)[0])
 
 
 def main(argv=None):

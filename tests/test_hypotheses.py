@@ -22,7 +22,22 @@ def test_counts_per_mode(mode, prune, count):
     assert R.shape == (count, 3, 3)
     assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(count, 3, 3), atol=1e-5)
     assert torch.allclose(torch.det(R), torch.ones(count), atol=1e-5)
-    assert MODES[mode].n_max == MODES[mode].n_sphere * round(360 / MODES[mode].dphi_deg)
+
+
+# the paper's pose-initialisation table (OneViewAll, Table pose_modes, tau = 0.35): views, in-plane step,
+# N_max, N after height pruning (full: no pruning)
+PAPER_TABLE = {"lightweight": (20, 180.0, 40, 14), "standard": (60, 90.0, 240, 80), "full": (60, 90.0, 240, None)}
+
+
+@pytest.mark.parametrize("mode", sorted(PAPER_TABLE))
+def test_mode_table_is_the_papers(mode):
+    n_sphere, dphi, n_max, n_pruned = PAPER_TABLE[mode]
+    spec = MODES[mode]
+    assert (spec.n_sphere, spec.dphi_deg, spec.n_max, spec.n_pruned_paper) == (n_sphere, dphi, n_max, n_pruned)
+    # what the code's lattice actually gives, as the table records it
+    assert mode_hypotheses(mode, prune=False).shape[0] == n_max
+    if spec.n_pruned_code is not None:
+        assert mode_hypotheses(mode, prune=True).shape[0] == spec.n_pruned_code
 
 
 def test_mode_defaults():
@@ -54,7 +69,8 @@ def test_pruned_views_are_upright():
 
 
 def test_lattice_covers_so3():
-    """Every random rotation is within 60 deg of one of the 240 hypotheses (coverage check)."""
+    """Every one of 200 seeded random rotations is within 47 deg of one of the 240 hypotheses (measured:
+    44.9 deg worst, 21.8 deg median; the bound keeps a small margin), half of them within 25 deg."""
     R = mode_hypotheses("full")
     g = torch.Generator().manual_seed(0)
     q = torch.randn(200, 4, generator=g)
@@ -65,7 +81,9 @@ def test_lattice_covers_so3():
         torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
         torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
     ang = rotation_angle_deg(Rr[:, None], R[None])  # (200, 240)
-    assert float(ang.min(1).values.max()) < 60.0
+    nearest = ang.min(1).values
+    assert float(nearest.max()) < 47.0
+    assert float(nearest.median()) < 25.0
 
 
 def test_guess_translation_values():

@@ -11,6 +11,7 @@ import pytest
 import torch
 import trimesh
 
+from bop_oneviewall.geometry import look_at as geometry_look_at
 from bop_oneviewall.render import PreparedMesh, prepare_mesh, render_depth, render_mesh
 from bop_oneviewall.errors import BopInputError
 
@@ -74,15 +75,11 @@ def raycast(vertices, faces, K, R, t, height, width, offset=0.5, near=1.0, color
 
 
 def look_at(eye, target, up=(0.0, -1.0, 0.0)):
-    """Model-to-camera (R, t) of a camera at ``eye`` (mm) looking at ``target`` (OpenCV axes)."""
-    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ eye
+    """Model-to-camera (R, t) of a camera at ``eye`` (mm) looking at ``target`` (OpenCV axes), from
+    the core's camera-to-world :func:`bop_oneviewall.geometry.look_at`."""
+    eye, target, up = (torch.as_tensor(np.asarray(a, np.float64)) for a in (eye, target, up))
+    R = geometry_look_at(eye[None], target[None], up)[0].T.numpy()
+    return R, -R @ eye.numpy()
 
 
 def make_mesh():
