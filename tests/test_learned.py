@@ -157,6 +157,28 @@ def test_refiner_iterations_and_chunking_with_constant_network():
     torch.testing.assert_close(t, s.t + 3 * torch.tensor([0.01, 0.02, -0.01]) * s.size_mm / 2, atol=1e-3, rtol=1e-6)
 
 
+def test_oracle_outputs_move_a_perturbed_pose_to_the_truth():
+    """With outputs that encode the exact correction (known 'weights': trans = (t* - t) / (D/2),
+    rot = atanh(log(R R*^T) / 20 deg)), one iteration of the refiner lands on the ground truth, and
+    halving those outputs (trans) halves the translation error: the update rule moves toward the truth."""
+    from bop_oneviewall.geometry import rotation_angle_deg, so3_log
+
+    s = _synthetic_query(3, n_hyp=1)
+    R0, t0 = s.R, s.t
+    assert float(rotation_angle_deg(R0[0], s.R_gt)) > 1.0 and float((t0[0] - s.t_gt).norm()) > 1.0
+    half = s.size_mm / 2
+    trans = ((s.t_gt - t0[0]) / half).tolist()
+    w = so3_log(R0[0].double() @ s.R_gt.double().T)  # dR^T = R* R^T  <=>  dR = R R*^T
+    rot = torch.atanh(w / ROT_NORMALIZER_RAD).float().tolist()
+    R1, t1 = LearnedRefiner(_ConstRefine(trans, rot), iterations=1).refine_arrays(R=R0, t=t0, **_arrays(s))
+    assert float(rotation_angle_deg(R1[0], s.R_gt)) < 0.05
+    torch.testing.assert_close(t1[0], s.t_gt, atol=1e-3, rtol=0)
+    Rh, th = LearnedRefiner(_ConstRefine([v / 2 for v in trans], [0.0, 0.0, 0.0]), iterations=1).refine_arrays(
+        R=R0, t=t0, **_arrays(s))
+    torch.testing.assert_close(Rh, R0)  # rot = 0: no rotation
+    assert float((th[0] - s.t_gt).norm()) == pytest.approx(0.5 * float((t0[0] - s.t_gt).norm()), rel=1e-4)
+
+
 def test_centring_keeps_the_callers_object_frame():
     """With a centre c the network works on t_c = t + R c; a pure translation update gives the same
     t shift whatever c is, and a rotation update rotates about the centre (t - t_c moves with R)."""
@@ -270,8 +292,19 @@ def test_standin_weights_end_to_end(tmp_path, shared_dir):
     s = _synthetic_query(4)
     cfg = PipelineConfig(mode="lightweight", refiner="learned", scorer="learned", weights_dir=str(tmp_path),
                          device="cpu", iterations=1)
-    est = OneViewAll(cfg).estimate(s.reference, s.rgb, s.depth_mm, s.K, s.mask)
-    assert torch.isfinite(torch.as_tensor(est.t)).all() and est.n_hypotheses == 14
+    ova = OneViewAll(cfg)
+    est = ova.estimate(s.reference, s.rgb, s.depth_mm, s.K, s.mask, keep_all=True)
+    assert est.n_hypotheses == 14
+    # the learned path is: all 14 lattice poses refined in one call (no stages), scored, argmax
+    ctx = ova.context(s.reference, s.rgb, s.depth_mm, s.K, s.mask)
+    R0, t0 = ova.initial_poses(ctx)
+    R1, t1 = ova.refiner.refine(ctx, R0, t0)
+    sc = ova.scorer.score(ctx, R1, t1)
+    torch.testing.assert_close(torch.as_tensor(est.t_all), t1, atol=1e-4, rtol=0)
+    torch.testing.assert_close(torch.as_tensor(est.scores_all), sc, atol=1e-5, rtol=1e-5)
+    best = int(torch.argmax(sc))
+    torch.testing.assert_close(torch.as_tensor(est.t, dtype=torch.float32), t1[best], atol=1e-4, rtol=0)
+    assert not torch.allclose(t1, t0)  # the stand-in network does move the poses
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

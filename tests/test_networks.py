@@ -157,25 +157,122 @@ def _small_inputs(n, seed=0, size=160):
     return torch.rand(n, 6, size, size, generator=g), torch.rand(n, 6, size, size, generator=g)
 
 
-def test_refine_outputs_are_per_pair_and_head_order():
-    """A batch gives the same outputs as its items run one by one (no mixing across the batch in
-    eval mode), and the trans/rot heads differ (head order = layout order)."""
-    torch.manual_seed(0)
-    net = RefineNet(width=0.125).eval()
-    A, B = _small_inputs(3)
+# An independent re-implementation of both networks from their state dicts alone, with plain tensor
+# operations (no module's forward is called), following the FoundationPose architecture: encoder
+# (7x7/2 and 3x3/2 conv-BN-ReLU, two residual blocks) shared by A and B, pair encoder on the
+# channel concatenation, tokens + sinusoidal positions, post-norm transformer layers / attention.
+
+def _f_conv_bn_relu(x, sd, pre, stride):
+    w = sd[pre + "net.0.weight"]
+    x = torch.nn.functional.conv2d(x, w, sd[pre + "net.0.bias"], stride, (w.shape[-1] - 1) // 2)
+    return torch.relu(_f_bn(x, sd, pre + "net.1."))
+
+
+def _f_bn(x, sd, pre):
+    scale = sd[pre + "weight"] / torch.sqrt(sd[pre + "running_var"] + 1e-5)
+    shift = sd[pre + "bias"] - sd[pre + "running_mean"] * scale
+    return x * scale[:, None, None] + shift[:, None, None]
+
+
+def _f_block(x, sd, pre):
+    y = torch.nn.functional.conv2d(x, sd[pre + "conv1.weight"], sd[pre + "conv1.bias"], 1, 1)
+    y = torch.relu(_f_bn(y, sd, pre + "bn1."))
+    y = _f_bn(torch.nn.functional.conv2d(y, sd[pre + "conv2.weight"], sd[pre + "conv2.bias"], 1, 1), sd, pre + "bn2.")
+    return torch.relu(y + x)
+
+
+def _f_attention(q_in, kv_in, sd, pre, heads=4):
+    """Multi-head attention: softmax(Q K^T / sqrt(d_h)) V per head, then the output projection."""
+    d = q_in.shape[-1]
+    W, b = sd[pre + "in_proj_weight"], sd[pre + "in_proj_bias"]
+    q = q_in @ W[:d].T + b[:d]
+    k = kv_in @ W[d:2 * d].T + b[d:2 * d]
+    v = kv_in @ W[2 * d:].T + b[2 * d:]
+    split = lambda x: x.reshape(*x.shape[:-1], heads, d // heads).transpose(-2, -3)  # (B, h, T, dh)
+    att = torch.softmax(split(q) @ split(k).transpose(-1, -2) / math.sqrt(d // heads), dim=-1)
+    o = (att @ split(v)).transpose(-2, -3).reshape(q_in.shape)
+    return o @ sd[pre + "out_proj.weight"].T + sd[pre + "out_proj.bias"]
+
+
+def _f_layer_norm(x, sd, pre):
+    return torch.nn.functional.layer_norm(x, x.shape[-1:], sd[pre + "weight"], sd[pre + "bias"], 1e-5)
+
+
+def _f_encoder_layer(x, sd, pre):
+    """Post-norm transformer layer (PyTorch's default): x = LN1(x + SA(x)); x = LN2(x + FF(x))."""
+    x = _f_layer_norm(x + _f_attention(x, x, sd, pre + "self_attn."), sd, pre + "norm1.")
+    ff = torch.relu(x @ sd[pre + "linear1.weight"].T + sd[pre + "linear1.bias"])
+    ff = ff @ sd[pre + "linear2.weight"].T + sd[pre + "linear2.bias"]
+    return _f_layer_norm(x + ff, sd, pre + "norm2.")
+
+
+def _f_tokens(A, B, sd, single, pair):
+    x = torch.cat([A, B])
+    x = _f_conv_bn_relu(x, sd, f"{single}.0.", 2)
+    x = _f_conv_bn_relu(x, sd, f"{single}.1.", 2)
+    x = _f_block(_f_block(x, sd, f"{single}.2."), sd, f"{single}.3.")
+    n = A.shape[0]
+    x = torch.cat([x[:n], x[n:]], 1)
+    x = _f_block(_f_block(x, sd, f"{pair}.0."), sd, f"{pair}.1.")
+    x = _f_conv_bn_relu(x, sd, f"{pair}.2.", 2)
+    x = _f_block(_f_block(x, sd, f"{pair}.3."), sd, f"{pair}.4.")
+    tok = x.flatten(2).transpose(1, 2)
+    return tok + sinusoidal_table(tok.shape[1], tok.shape[2])
+
+
+def _f_refine(A, B, sd):
+    tok = _f_tokens(A, B, sd, "encodeA", "encodeAB")
+    out = {}
+    for head, key in (("trans_head", "trans"), ("rot_head", "rot")):
+        y = _f_encoder_layer(tok, sd, f"{head}.0.").mean(1)
+        out[key] = y @ sd[f"{head}.1.weight"].T + sd[f"{head}.1.bias"]
+    return out
+
+
+def _f_score(A, B, L, sd):
+    tok = _f_tokens(A, B, sd, "encoderA", "encoderAB")
+    feat = _f_attention(tok, tok, sd, "att.").mean(1).reshape(-1, L, tok.shape[-1])
+    x = _f_attention(feat, feat, sd, "att_cross.")
+    return (x @ sd["linear.weight"].T + sd["linear.bias"]).reshape(-1, L)
+
+
+def _randomised(net, seed):
+    """The net with random weights and BatchNorm statistics (not the zero-init heads), eval mode."""
+    g = torch.Generator().manual_seed(seed)
+    sd = {k: (torch.randn(v.shape, generator=g) * 0.2 if v.is_floating_point() and not k.endswith(".pe") else v)
+          for k, v in net.state_dict().items()}
+    for k in sd:
+        if k.endswith("running_var"):
+            sd[k] = sd[k].abs() + 0.5
+    net.load_state_dict(sd)
+    return net.eval(), sd
+
+
+def test_refine_net_equals_an_independent_reimplementation():
+    """RefineNet's forward equals the functional re-implementation above, and a batch gives the
+    same outputs as its items one by one (no mixing across the batch in eval mode)."""
+    net, sd = _randomised(RefineNet(width=0.125), 0)
+    A, B = _small_inputs(3, size=32)
     with torch.no_grad():
         full = net(A, B)
         one = net(A[1:2], B[1:2])
-    torch.testing.assert_close(full["trans"][1:2], one["trans"], atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(full["rot"][1:2], one["rot"], atol=1e-5, rtol=1e-5)
-    # trans = mean over tokens of Linear(encoder layer(tokens)) = Linear(mean of tokens)
-    with torch.no_grad():
-        feats = net.encodeA(torch.cat([A, B]))
-        ab = net.encodeAB(torch.cat([feats[:3], feats[3:]], 1))
-        tok = net.pos_embed(ab.flatten(2).transpose(1, 2))
-        t = net.trans_head[1](net.trans_head[0](tok).mean(1))
-    torch.testing.assert_close(t, full["trans"], atol=1e-5, rtol=1e-5)
+        ref = _f_refine(A, B, sd)
+    for k in ("trans", "rot"):
+        torch.testing.assert_close(full[k], ref[k], atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(full[k][1:2], one[k], atol=1e-5, rtol=1e-5)
+    assert float(ref["trans"].abs().max()) > 1e-2  # the comparison is not of two zero vectors
     assert not torch.allclose(full["trans"], full["rot"])
+
+
+def test_score_net_equals_an_independent_reimplementation():
+    net, sd = _randomised(ScoreNet(width=0.125), 1)
+    A, B = _small_inputs(6, seed=2, size=32)
+    with torch.no_grad():
+        got = net(A, B, 3)["score_logit"]
+        ref = _f_score(A, B, 3, sd)
+    assert got.shape == (2, 3)
+    torch.testing.assert_close(got, ref, atol=1e-4, rtol=1e-4)
+    assert float(ref.std()) > 1e-3
 
 
 def test_score_groups_are_independent_and_permutation_equivariant():
