@@ -181,6 +181,20 @@ class PipelineConfig:
     #: upright pruning keeps views whose camera height on the unit sphere (object z) is >= this.
     upright_tau: float = UPRIGHT_TAU
 
+    # --- the reference view (reference.py: Reference.from_rgbd(..., config=) reads these) ---
+    #: symmetry self-check: mirror fusion is off when the best plane's distortion (units of D/2) exceeds this.
+    self_check_threshold: float = SELF_CHECK_THRESHOLD
+    #: cleaning: a pixel more than this behind its nearest valid 4-neighbour is a mixed edge pixel (mm).
+    reference_edge_jump_mm: float = 15.0
+    #: cleaning: points farther from the median point than median + n * 1.4826 MAD are background bleed.
+    reference_outlier_n_mad: float = 4.0
+    #: fewer clean points than this: the reference is refused.
+    reference_min_points: int = 30
+    #: size D: points beyond this many standard deviations (per axis) are dropped before the 5-95 % spans.
+    reference_size_n_sigma: float = 3.0
+    #: query normals: zero across depth jumps larger than this (mm) (context.py).
+    normals_max_jump_mm: float = 20.0
+
     # --- projection (projection.py; the kernel table itself is SPLAT_KERNEL_MM) ---
     #: splat energy E = z + splat_lambda * K(du, dv) (mm); points nearer than splat_near_mm are dropped.
     splat_lambda: float = SPLAT_LAMBDA

@@ -175,7 +175,7 @@ def build_context(reference, rgb, depth_mm, K, mask, bbox=None, config=None, dev
     ix1, iy1 = min(W, int(x0 + side) + 3), min(H, int(y0 + side) + 3)
     nrm = torch.zeros_like(xyz)
     if ix1 > ix0 and iy1 > iy0:
-        nrm[iy0:iy1, ix0:ix1] = normals_from_xyz(xyz[iy0:iy1, ix0:ix1])
+        nrm[iy0:iy1, ix0:ix1] = normals_from_xyz(xyz[iy0:iy1, ix0:ix1], max_jump_mm=config.normals_max_jump_mm)
     c_nrm = sample_crop(nrm, x0, y0, scale, size)
     ctx = QueryContext(
         reference=ref, rgb=rgb_t, depth_mm=depth, xyz=xyz, K=K_t, mask=m, bbox=bbox,

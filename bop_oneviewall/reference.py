@@ -13,7 +13,7 @@ import imageio.v3 as iio
 import numpy as np
 import torch
 
-from .config import SELF_CHECK_THRESHOLD
+from .config import PipelineConfig
 from .errors import BopInputError
 from .geometry import as_tensor, backproject
 from .projection import mirror_fuse, self_check_distortions
@@ -108,16 +108,22 @@ class Reference:
         obj_id: int | None = None,
         *,
         symmetry_plane: str | None = "auto",
-        self_check_threshold: float = SELF_CHECK_THRESHOLD,
+        self_check_threshold: float | None = None,
         device=None,
+        config: PipelineConfig | None = None,
     ) -> "Reference":
         """Build a reference from arrays (numpy or torch).
 
         rgb (H, W, 3) uint8; depth_mm (H, W) float mm, 0 = invalid; mask (H, W) bool (may bleed
         onto the background); K (3, 3); R_m2c (3, 3), t_m2c (3,) mm: the object's pose in this
         frame (it defines the object frame). ``symmetry_plane``: "auto" = run the self-check,
-        or "x" / "y" / "z" / None to set it. Raises BopInputError on bad input.
+        or "x" / "y" / "z" / None to set it. ``config``: the PipelineConfig whose reference
+        constants (self_check_threshold, reference_*) are used (None = the defaults);
+        ``self_check_threshold`` given here overrides the config's. Raises BopInputError on bad input.
         """
+        cfg = config if config is not None else PipelineConfig()
+        if self_check_threshold is None:
+            self_check_threshold = cfg.self_check_threshold
         depth = as_tensor(depth_mm, device=device)
         dev = depth.device
         if depth.dim() != 2:
@@ -144,12 +150,13 @@ class Reference:
             raise BopInputError("reference has no valid depth inside the mask")
         if abs(float(torch.det(R)) - 1) > 1e-3:
             raise BopInputError(f"reference R_m2c is not a rotation (det {float(torch.det(R)):.4f})")
-        valid = clean_reference_mask(depth, m, K_t)
+        valid = clean_reference_mask(depth, m, K_t, jump_mm=cfg.reference_edge_jump_mm,
+                                     n_mad=cfg.reference_outlier_n_mad, min_points=cfg.reference_min_points)
         xyz = backproject(depth, K_t)
         pts_cam = xyz[valid]
         pts_obj = (pts_cam - t) @ R  # R^T (p - t)
         colors = rgb_t[valid].float() / 255.0
-        size = estimate_size_mm(pts_obj)
+        size = estimate_size_mm(pts_obj, n_sigma=cfg.reference_size_n_sigma)
         lo, hi = pts_obj.min(0).values, pts_obj.max(0).values
         ref = cls(
             points_obj=pts_obj, colors=colors, R_m2c=R, t_m2c=t, K=K_t,

@@ -1,0 +1,95 @@
+"""bop_oneviewall.config: PipelineConfig is the complete record of the method's constants, and those
+fields are live (changing one changes what the refiner / scorer / pipeline do)."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from bop_oneviewall.config import MODES, PipelineConfig
+from bop_oneviewall.context import build_context
+from bop_oneviewall.errors import BopInputError
+from bop_oneviewall.geometry import so3_exp
+from bop_oneviewall.pipeline import OneViewAll
+from bop_oneviewall.reference import Reference
+from bop_oneviewall.refine.icp import ICPRefiner
+from bop_oneviewall.score.geometric import GeometricScorer
+
+from synthetic_objects import K_SYN, SYMMETRIC_X, render_view, view_pose
+
+K_Q = np.array([[600.0, 0, 99.5], [0, 600.0, 99.5], [0, 0, 1]])
+
+#: the method's constants as published / as they were before they moved into the config
+DEFAULTS = {
+    "score_w_violation": 1.0, "score_w_outside": 0.5, "score_w_color": 0.3, "score_min_inlier_mm": 5.0,
+    "score_inlier_frac": 0.05, "icp_visibility_min_mm": 3.0, "icp_visibility_frac": 0.03,
+    "icp_damping_rel": 1e-3, "icp_damping_abs": 1e-6, "icp_min_pairs": 12, "icp_max_translation_frac": 0.3,
+    "icp_max_step_deg": 15.0, "icp_point_to_point_weight": 0.05, "icp_search_stride_px": (1, 2),
+    "icp_coarse_search_last_steps": 2, "icp_mask_dilation_px": 2, "score_mask_dilation_px": 2,
+    "coarse_radius": (0.4, 0.1), "fine_radius": (0.12, 0.03), "polish_radius": (0.1, 0.03),
+    "upright_tau": 0.35, "splat_lambda": 1.0, "splat_near_mm": 1.0, "self_check_threshold": 0.3,
+    "reference_edge_jump_mm": 15.0, "reference_outlier_n_mad": 4.0, "reference_min_points": 30,
+    "reference_size_n_sigma": 3.0, "normals_max_jump_mm": 20.0, "iterations": 3, "refine": True,
+}
+
+
+def test_asdict_is_the_complete_record_with_the_published_defaults():
+    d = dataclasses.asdict(PipelineConfig())
+    for k, v in DEFAULTS.items():
+        assert d[k] == v, k
+    # every field is plain data (the record serialises)
+    assert all(isinstance(v, (int, float, str, bool, tuple, type(None))) for v in d.values())
+
+
+def test_validation_names_the_field():
+    with pytest.raises(BopInputError, match="refine"):
+        PipelineConfig(refine="yes")
+    with pytest.raises(BopInputError, match="iterations"):
+        PipelineConfig(iterations=-1)
+    assert PipelineConfig().replace(mode="full").mode_spec is MODES["full"]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    torch.set_num_threads(1)
+    Rr, tr = view_pose([0.5, -1.0, 0.8])
+    ref = Reference.from_rgbd(*render_view(SYMMETRIC_X, Rr, tr), K_SYN, Rr, tr)
+    Rq, tq = view_pose([0.3, -1.0, 0.7], distance=520.0, inplane_deg=-15.0)
+    q = render_view(SYMMETRIC_X, Rq, tq, K=K_Q, size=200)
+    return ref, q, torch.as_tensor(Rq, dtype=torch.float32), torch.as_tensor(tq, dtype=torch.float32)
+
+
+def test_icp_and_scorer_read_their_constants_from_the_config(scene):
+    ref, (rgb, depth, mask), Rg, tg = scene
+    cfg = PipelineConfig(device="cpu")
+    ctx = build_context(ref, rgb, depth, K_Q, mask, config=cfg)
+    R0 = so3_exp(torch.tensor([[0.1, -0.05, 0.08]])) @ Rg
+    t0 = tg[None] + torch.tensor([[4.0, -3.0, 5.0]])
+    R1, t1 = ICPRefiner(cfg).refine(ctx, R0, t0, stage="fine")
+    assert float((t1 - tg).norm()) < float((t0 - tg).norm())  # the default moves toward the truth
+    # no hypothesis ever has 10^9 pairs: every step keeps its pose
+    Rn, tn = ICPRefiner(cfg.replace(icp_min_pairs=10**9)).refine(ctx, R0, t0, stage="fine")
+    assert torch.equal(Rn, R0) and torch.equal(tn, t0)
+    # a zero translation clamp: the translation moves only with the rotation about the centre
+    _, tz = ICPRefiner(cfg.replace(icp_max_translation_frac=0.0, icp_max_step_deg=0.0)).refine(ctx, R0, t0,
+                                                                                               stage="fine")
+    torch.testing.assert_close(tz, t0)
+    sc = GeometricScorer(cfg)
+    terms = sc.terms(ctx, R0, t0)
+    for w in ("score_w_violation", "score_w_outside", "score_w_color"):
+        s2 = GeometricScorer(cfg.replace(**{w: 0.0})).combine(terms)
+        key = {"score_w_violation": "violation", "score_w_outside": "outside", "score_w_color": "color"}[w]
+        extra = terms["inlier"] if key == "color" else 1.0
+        torch.testing.assert_close(sc.combine(terms) - s2, getattr(sc, w[6:]) * terms[key] * extra
+                                   * (1 if key == "color" else -1))
+    # an argument to the constructor still overrides the field
+    assert GeometricScorer(cfg, w_color=0.7).w_color == 0.7 and ICPRefiner(cfg, max_step_deg=3.0).max_step_deg == 3.0
+
+
+def test_refine_false_scores_the_lattice(scene):
+    ref, (rgb, depth, mask), _, _ = scene
+    m = OneViewAll(PipelineConfig(mode="lightweight", device="cpu", refine=False))
+    est = m.estimate(ref, rgb, depth, K_Q, mask, keep_all=True)
+    ctx = m.context(ref, rgb, depth, K_Q, mask)
+    R0, t0 = m.initial_poses(ctx)
+    assert torch.equal(torch.as_tensor(est.R_all), R0) and torch.equal(torch.as_tensor(est.t_all), t0)
