@@ -5,7 +5,7 @@ Units: millimetres for lengths, degrees for angles, pixels for image sizes.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import torch

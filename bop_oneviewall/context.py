@@ -91,9 +91,10 @@ class QueryContext:
                 x0, y0, side = self.crop_box
                 sc = size / side
                 full_n = self.extras["full_normals"]
-                v = CropView(size, crop_intrinsics(self.K, x0, y0, sc, sc), sample_crop(self.depth_mm, x0, y0, sc, size),
-                             sample_crop(self.xyz, x0, y0, sc, size), sample_crop(self.mask, x0, y0, sc, size),
-                             sample_crop(full_n, x0, y0, sc, size), sample_crop(self.rgb, x0, y0, sc, size).float() / 255.0)
+                v = CropView(size, crop_intrinsics(self.K, x0, y0, sc, sc),
+                             sample_crop(self.depth_mm, x0, y0, sc, size), sample_crop(self.xyz, x0, y0, sc, size),
+                             sample_crop(self.mask, x0, y0, sc, size), sample_crop(full_n, x0, y0, sc, size),
+                             sample_crop(self.rgb, x0, y0, sc, size).float() / 255.0)
             self.extras[key] = v
         return self.extras[key]
 
@@ -145,7 +146,10 @@ def build_context(reference, rgb, depth_mm, K, mask, bbox=None, config=None, dev
         raise BopInputError("detection mask is empty")
     if not bool((m & (depth > 0)).any()):
         raise BopInputError("no valid depth inside the detection mask")
-    rgb_t = as_tensor(rgb, dtype=torch.uint8, device=depth.device) if not isinstance(rgb, torch.Tensor) else rgb.to(depth.device)
+    if isinstance(rgb, torch.Tensor):
+        rgb_t = rgb.to(depth.device)
+    else:
+        rgb_t = as_tensor(rgb, dtype=torch.uint8, device=depth.device)
     if rgb_t.dim() == 2:
         rgb_t = rgb_t[..., None].expand(H, W, 3)
     if tuple(rgb_t.shape[:2]) != (H, W):

@@ -101,7 +101,8 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
     sin = torch.sin(theta)
     small = theta < 1e-4
     near_pi = theta > 2.5
-    scale = torch.where(small, 0.5 + theta**2 / 12, theta / (2 * torch.where(small, torch.ones_like(sin), sin).clamp_min(1e-12)))
+    sin_safe = torch.where(small, torch.ones_like(sin), sin).clamp_min(1e-12)
+    scale = torch.where(small, 0.5 + theta**2 / 12, theta / (2 * sin_safe))
     w = v * scale.unsqueeze(-1)
     if bool(near_pi.any()):
         # large angles: axis from the symmetric part, sym(R) - cos I = (1 - cos) a a^T
@@ -120,7 +121,14 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
 
 
 def rotation_angle_deg(R_a: torch.Tensor, R_b: torch.Tensor | None = None) -> torch.Tensor:
-    """Geodesic angle (degrees) of R_a, or between R_a and R_b: angle(R_a R_b^T). (...,3,3) -> (...)."""
+    """Geodesic angle (degrees) of R_a, or between R_a and R_b: angle(R_a R_b^T). (...,3,3) -> (...).
+
+    This is the BOP rotation error ``re`` (bop_toolkit_lib/pose_error.py: arccos((tr(R_e R_g^-1) - 1) / 2)).
+
+    Example:
+        >>> round(float(rotation_angle_deg(rot_z(torch.tensor(math.pi / 6)), torch.eye(3))), 4)
+        30.0
+    """
     R_a = as_tensor(R_a) if not isinstance(R_a, torch.Tensor) else R_a
     if R_b is not None:
         R_b = as_tensor(R_b, dtype=R_a.dtype, device=R_a.device) if not isinstance(R_b, torch.Tensor) else R_b
@@ -137,7 +145,13 @@ def rot_z(angle: torch.Tensor) -> torch.Tensor:
 
 
 def orthonormalize(R: torch.Tensor) -> torch.Tensor:
-    """Nearest rotation (SVD, det +1) of (..., 3, 3)."""
+    """Nearest rotation (SVD, det +1) of (..., 3, 3).
+
+    Example:
+        >>> R = orthonormalize(torch.eye(3) + 0.01 * torch.randn(3, 3, generator=torch.Generator().manual_seed(0)))
+        >>> bool(torch.allclose(R @ R.T, torch.eye(3), atol=1e-6)), round(float(torch.det(R)), 5)
+        (True, 1.0)
+    """
     U, _, Vh = torch.linalg.svd(R)
     d = torch.det(U @ Vh)
     D = torch.ones_like(R[..., 0])
@@ -147,7 +161,13 @@ def orthonormalize(R: torch.Tensor) -> torch.Tensor:
 
 def backproject(depth_mm: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Depth (H, W) mm (0 = invalid) and K (3, 3) -> camera-frame points (H, W, 3) mm
-    (x = (u - cx) z / fx, y = (v - cy) z / fy; invalid pixels give (0, 0, 0))."""
+    (x = (u - cx) z / fx, y = (v - cy) z / fy; invalid pixels give (0, 0, 0)).
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 1], [0, 100.0, 1], [0, 0, 1]])
+        >>> backproject(torch.full((3, 3), 500.0), K)[2, 1]  # pixel u = 1, v = 2
+        tensor([  0.,   5., 500.])
+    """
     depth = as_tensor(depth_mm) if not isinstance(depth_mm, torch.Tensor) else depth_mm.float()
     K = as_tensor(K, device=depth.device)
     H, W = depth.shape[-2:]
@@ -178,7 +198,13 @@ def project(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
 
 def fibonacci_sphere(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
     """n unit vectors (n, 3) of the Fibonacci lattice: z_i = 1 - 2 i / (n - 1),
-    azimuth_i = i * pi * (3 - sqrt 5), i = 0..n-1."""
+    azimuth_i = i * pi * (3 - sqrt 5), i = 0..n-1.
+
+    Example:
+        >>> d = fibonacci_sphere(20)
+        >>> d.shape, bool(torch.allclose(d.norm(dim=-1), torch.ones(20))), d[0].tolist()
+        (torch.Size([20, 3]), True, [0.0, 0.0, 1.0])
+    """
     if n < 1:
         raise ValueError(f"fibonacci_sphere: n must be >= 1, got {n}")
     i = torch.arange(n, dtype=torch.float64, device=device)
@@ -192,7 +218,13 @@ def look_at(eye: torch.Tensor, target: torch.Tensor | None = None, up: torch.Ten
     """Camera-to-world rotations (N, 3, 3) of cameras at ``eye`` (N, 3) looking at ``target``
     (default origin): columns = camera x (right), y (down), z (forward) axes in world
     coordinates (OpenCV). ``up`` (3,) defaults to world z; where the view is parallel to up,
-    world y is used instead."""
+    world y is used instead.
+
+    Example:
+        >>> C = look_at(torch.tensor([[0.0, 0.0, -500.0]]))[0]  # camera on -z looking at the origin
+        >>> C[:, 2].tolist()  # its optical axis is world +z
+        [0.0, 0.0, 1.0]
+    """
     eye = as_tensor(eye) if not isinstance(eye, torch.Tensor) else eye
     if target is None:
         target = torch.zeros_like(eye)

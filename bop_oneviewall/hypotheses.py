@@ -71,6 +71,13 @@ def guess_translation(
     along the viewing ray, from the visible surface toward the object's centre (the median
     depth lies on the front surface, about one radius in front of the centre).
     Raises BopInputError when the mask is empty or has no valid depth.
+
+    Example:
+        >>> depth = torch.full((40, 40), 800.0); mask = torch.zeros(40, 40, dtype=torch.bool)
+        >>> mask[10:21, 20:31] = True  # box centre (25, 15)
+        >>> K = torch.tensor([[400.0, 0, 20], [0, 400.0, 20], [0, 0, 1]])
+        >>> guess_translation(depth, mask, K).tolist()
+        [10.0, -10.0, 800.0]
     """
     depth_mm = as_tensor(depth_mm)
     mask = as_tensor(mask, dtype=torch.bool, device=depth_mm.device)

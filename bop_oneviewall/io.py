@@ -69,5 +69,12 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 1, **kw: Any) -> Path:
-    """Write ``obj`` as JSON (trailing newline) to ``path`` atomically."""
+    """Write ``obj`` as JSON (trailing newline) to ``path`` atomically.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = atomic_write_json(pathlib.Path(tempfile.mkdtemp()) / "run" / "summary.json", {"n": 3})
+        >>> p.read_text().splitlines()
+        ['{', ' "n": 3', '}']
+    """
     return atomic_write_text(path, json.dumps(obj, indent=indent, **kw) + "\n")

@@ -129,7 +129,8 @@ def _check_pair(A: torch.Tensor, B: torch.Tensor) -> None:
         raise ValueError(f"A and B must both be (N, {C_IN}, H, W); got {tuple(A.shape)} and {tuple(B.shape)}")
     n_tok = (A.shape[2] // 8) * (A.shape[3] // 8)
     if n_tok > MAX_TOKENS or A.shape[2] % 8 or A.shape[3] % 8:
-        raise ValueError(f"crops must be at most {CROP_SIZE} x {CROP_SIZE} and a multiple of 8; got {tuple(A.shape[2:])}")
+        raise ValueError(f"crops must be at most {CROP_SIZE} x {CROP_SIZE} and a multiple of 8; "
+                         f"got {tuple(A.shape[2:])}")
 
 
 def _pair_tokens(enc_single: nn.Module, enc_pair: nn.Module, pos: PositionalEmbedding,

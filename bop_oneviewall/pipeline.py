@@ -37,8 +37,8 @@ from .score import make_scorer
 class PoseEstimate:
     """R (3, 3) and t (3,) mm (numpy float64, object-to-camera), score (higher = better),
     timings {"projection", "refinement", "scoring"} in seconds ("projection" = hypothesis
-    generation and context building; "scoring" includes the polish of the best few), n_hypotheses, and optionally all refined hypotheses
-    (R_all (N,3,3), t_all (N,3), scores_all (N,)) when ``keep_all``."""
+    generation and context building; "scoring" includes the polish of the best few), n_hypotheses,
+    and optionally all refined hypotheses (R_all (N,3,3), t_all (N,3), scores_all (N,)) when ``keep_all``."""
 
     R: np.ndarray
     t: np.ndarray
@@ -61,7 +61,21 @@ def _sync(device):
 
 class OneViewAll:
     """The method. ``refiner`` / ``scorer`` override the ones named in the config (anything
-    following the Refiner / Scorer protocols)."""
+    following the Refiner / Scorer protocols, refine/base.py and score/base.py).
+
+    Example (a reference and a query of the same plate; lightweight: 14 hypotheses):
+        >>> import numpy as np
+        >>> from bop_oneviewall.reference import Reference
+        >>> K = np.array([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
+        >>> depth = np.zeros((64, 64), np.float32); depth[20:45, 20:45] = 500.0
+        >>> rgb = np.full((64, 64, 3), 128, np.uint8)
+        >>> ref = Reference.from_rgbd(rgb, depth, depth > 0, K, np.eye(3), [0.0, 0.0, 500.0])
+        >>> est = OneViewAll(PipelineConfig(mode="lightweight", device="cpu")).estimate(ref, rgb, depth, K, depth > 0)
+        >>> est.n_hypotheses, est.R.shape, bool(abs(np.linalg.det(est.R) - 1) < 1e-5)
+        (14, (3, 3), True)
+        >>> bool(abs(est.t[2] - 500.0) < 5.0)  # the plate's distance (mm)
+        True
+    """
 
     def __init__(self, config: PipelineConfig | None = None, refiner=None, scorer=None):
         self.config = config or PipelineConfig()
@@ -189,7 +203,8 @@ class OneViewAll:
         ref = reference.to(depth.device)
         pts, _, _ = ref.fused(self.config.mirror_fusion)
         cfg = self.config
-        out = splat(transform_points(pts, R, t), None, K, H, W, kernel_lambda=cfg.splat_lambda, near_mm=cfg.splat_near_mm)
+        out = splat(transform_points(pts, R, t), None, K, H, W, kernel_lambda=cfg.splat_lambda,
+                    near_mm=cfg.splat_near_mm)
         m = out.valid[0]
         if not bool(m.any()):
             raise BopInputError("tracking: the previous pose projects outside the image")

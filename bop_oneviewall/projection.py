@@ -199,7 +199,8 @@ def _float_zbuffer(points_cam: torch.Tensor, u0, v0, ok, height: int, width: int
     if sep is None:
         best = torch.full((N, height, width), float("inf"), dtype=torch.float32, device=points_cam.device)
         for (du, dv), add in adds.items():
-            best = torch.minimum(best, buf[:, 1 - dv: 1 - dv + height, 1 - du: 1 - du + width] + (add >> _IDX_BITS) / _Q)
+            src = buf[:, 1 - dv: 1 - dv + height, 1 - du: 1 - du + width]
+            best = torch.minimum(best, src + (add >> _IDX_BITS) / _Q)
         return best
     a, b = ({k: (v >> _IDX_BITS) / _Q for k, v in d.items()} for d in sep)
     tmp = buf[:, 1:1 + height] + a[0]
@@ -266,7 +267,8 @@ def splat(
     valid = best < _VALID_BELOW
     idx = torch.where(valid, best & _IDX_MASK, torch.zeros_like(best))  # point index in P
     flat_idx = torch.arange(N, device=device).repeat_interleave(height * width) * P + idx
-    xyz = torch.where(valid[:, None], points_cam.reshape(N * P, 3)[flat_idx], torch.zeros((), dtype=dtype, device=device))
+    zero = torch.zeros((), dtype=dtype, device=device)
+    xyz = torch.where(valid[:, None], points_cam.reshape(N * P, 3)[flat_idx], zero)
     if colors is None:
         rgb = torch.zeros_like(xyz)
     else:

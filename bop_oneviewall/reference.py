@@ -68,6 +68,17 @@ def clean_reference_mask(depth_mm: torch.Tensor, mask: torch.Tensor, K: torch.Te
 class Reference:
     """One RGB-D reference view of an object.
 
+    Example (a 25 x 25 mm square plate 500 mm in front of the camera; D = the norm of the 5-95 % spans):
+        >>> import numpy as np
+        >>> K = np.array([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
+        >>> depth = np.zeros((64, 64), np.float32); depth[20:45, 20:45] = 500.0
+        >>> rgb = np.full((64, 64, 3), 128, np.uint8)
+        >>> ref = Reference.from_rgbd(rgb, depth, depth > 0, K, np.eye(3), [0.0, 0.0, 500.0])
+        >>> ref.points_obj.shape, round(ref.size_mm)
+        (torch.Size([625, 3]), 31)
+        >>> ref.symmetry_plane  # a plate seen face-on is its own mirror image across x = 0 (and y = 0)
+        'x'
+
     points_obj (P, 3) mm: cleaned reference points in the object frame (p_obj = R^T (p_cam - t));
     colors (P, 3) float [0, 1]; R_m2c (3, 3), t_m2c (3,) mm: the reference pose; K (3, 3);
     depth_mm (H, W), valid (H, W) bool: the cleaned reference depth and its valid pixels;
@@ -140,7 +151,10 @@ class Reference:
         if tuple(rgb_t.shape[:2]) != (H, W):
             raise BopInputError(f"reference rgb shape {tuple(rgb_t.shape)} != depth shape {(H, W)}")
         if rgb_t.dtype != torch.uint8:
-            rgb_t = (rgb_t.float().clamp(0, 1) * 255).round().to(torch.uint8) if rgb_t.is_floating_point() and rgb_t.max() <= 1.0 else rgb_t.clamp(0, 255).to(torch.uint8)
+            if rgb_t.is_floating_point() and rgb_t.max() <= 1.0:
+                rgb_t = (rgb_t.float().clamp(0, 1) * 255).round().to(torch.uint8)
+            else:
+                rgb_t = rgb_t.clamp(0, 255).to(torch.uint8)
         K_t = as_tensor(K, device=dev).reshape(3, 3)
         R = as_tensor(R_m2c, device=dev).reshape(3, 3)
         t = as_tensor(t_m2c, device=dev).reshape(3)

@@ -28,7 +28,6 @@ from torch import nn
 from .crops import CROP_SIZE
 from .errors import BopInputError
 from .io import atomic_path
-
 from .networks import RefineNet, ScoreNet
 
 #: FoundationPose's run folders for its public checkpoints
@@ -82,7 +81,7 @@ def resolve_checkpoint(kind: str, weights: str | os.PathLike | None = None, widt
     if root.is_file():
         return root
     if not root.exists():
-        raise BopInputError(f"weights folder does not exist. " + OBTAIN_HINT, path=root)
+        raise BopInputError("weights folder does not exist. " + OBTAIN_HINT, path=root)
     candidates: list[Path] = [root / CHECKPOINT_NAME]
     if width is None or width == 1.0:
         candidates.append(root / FOUNDATIONPOSE_FOLDERS[kind] / CHECKPOINT_NAME)

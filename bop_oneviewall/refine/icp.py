@@ -3,15 +3,18 @@
 For all N hypotheses at once, each Gauss-Newton step
   1. transforms the (fused, subsampled) reference points by the current poses and z-buffers
      them into a crop of the query (3x3 weighted splat energies); a point is *visible* when it
-     lies within ``visibility`` of the z-buffer at its pixel;
+     lies within max(``icp_visibility_min_mm``, ``icp_visibility_frac`` D) of the z-buffer at its pixel;
   2. associates every visible point with the query point at its pixel (projective data
      association + local search: the nearest query point among the 3x3 pixels at stride s around
-     its pixel, s = 1 coarse / 2 fine, which also sees lateral offsets), keeping only query pixels with depth inside the (dilated)
-     detection mask and pairs closer than the current trimming radius (which shrinks
-     geometrically over the steps);
+     its pixel, s = 1 coarse / 2 fine, which also sees lateral offsets), keeping only query
+     pixels with depth inside the (dilated) detection mask and pairs closer than the current
+     trimming radius (which shrinks geometrically over the steps);
   3. solves one damped 6x6 Gauss-Newton system per hypothesis for a rigid update about the
      object's current centre: point-to-plane rows (query normals) plus down-weighted
-     point-to-point rows (robust at large misalignment), Tukey weights at the trimming radius;
+     point-to-point rows (weight ``icp_point_to_point_weight``, robust at large misalignment),
+     Tukey weights (1 - (d / r)^2)^2 at the trimming radius r; Marquardt damping
+     ``icp_damping_rel`` x diagonal + ``icp_damping_abs`` (1 + mean diagonal); a hypothesis with
+     fewer than ``icp_min_pairs`` pairs keeps its pose for that step;
   4. applies the update (rotation step clamped to ``icp_max_step_deg``, translation to
      ``icp_max_translation_frac`` D).
 
@@ -144,7 +147,8 @@ class ICPRefiner:
         cam = transform_points(pts, R, t)  # (N,P,3)
         # splat z-buffer read at each point's own pixel (no full (N,h,w) image needed)
         cfg = self.config
-        zpix, u, v, inb = zbuffer_at_points(cam, view.K, h, w, kernel_lambda=cfg.splat_lambda, near_mm=cfg.splat_near_mm)
+        zpix, u, v, inb = zbuffer_at_points(cam, view.K, h, w, kernel_lambda=cfg.splat_lambda,
+                                            near_mm=cfg.splat_near_mm)
         vis = inb & (cam[..., 2] <= zpix + max(cfg.icp_visibility_min_mm, self.visibility_frac * ctx.size_mm))
         u = u.clamp(-1, w)
         v = v.clamp(-1, h)

@@ -18,13 +18,12 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 from typing import Iterator, Optional
 
 import torch
 
-from ..crops import CROP_RATIO, CROP_SIZE, Z_MIN_REFINE_MM, make_pair_inputs, query_xyz_map
 from ..config import default_device
+from ..crops import CROP_RATIO, CROP_SIZE, Z_MIN_REFINE_MM, make_pair_inputs, query_xyz_map
 from ..geometry import as_tensor, so3_exp
 from ..weights import load_network
 

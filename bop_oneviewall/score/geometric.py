@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import torch
 
-from ..projection import splat_depth, transform_points
 from ..context import QueryContext
+from ..projection import splat_depth, transform_points
 from ..windows import dilate
 
 

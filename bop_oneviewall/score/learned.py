@@ -14,11 +14,18 @@ from typing import Optional
 
 import torch
 
+from ..config import default_device
 from ..crops import CROP_SIZE, Z_MIN_SCORE_MM, make_pair_inputs
 from ..geometry import as_tensor
-from ..config import default_device
-from ..refine.learned import (MEMORY_BUDGET_MB, LearnedModule, autocast_context, batch_size_for, chunks, context_arrays,
-                              to_centered)
+from ..refine.learned import (
+    MEMORY_BUDGET_MB,
+    LearnedModule,
+    autocast_context,
+    batch_size_for,
+    chunks,
+    context_arrays,
+    to_centered,
+)
 from ..weights import load_network
 
 #: groups larger than this get the top-half re-scoring pass

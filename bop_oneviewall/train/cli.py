@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import fields
-from pathlib import Path
 
 from ..errors import BopInputError
 from ..weights import write_fixture_weights
