@@ -65,9 +65,54 @@ def _small_weights(folder: Path) -> str:
     return str(folder)
 
 
+def _render_cases() -> dict[str, np.ndarray]:
+    """render_mesh on a small coloured mesh through every path of the rasteriser: batched and single
+    poses, per-pose windows, near-plane clipping, textures, float64, chunking of poses and pairs."""
+    import trimesh
+
+    from bop_oneviewall.render import render_mesh
+
+    sph = trimesh.creation.icosphere(subdivisions=3, radius=40.0)
+    box = trimesh.creation.box(extents=(60.0, 30.0, 90.0))
+    box.apply_translation((30.0, 10.0, -10.0))
+    m = trimesh.util.concatenate([sph, box])
+    V, F = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+    g = np.random.default_rng(0)
+    col = g.random((len(V), 3))
+    uv = g.random((len(V), 2))
+    tex = g.integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    K = np.array([[300.0, 0.0, 80.0], [0.0, 310.0, 60.0], [0.0, 0.0, 1.0]])
+    R = np.stack([cv for cv in (np.eye(3), _rot(0.3, -0.2, 0.5), _rot(-1.0, 0.4, 2.0))])
+    t = np.array([[0.0, 0.0, 400.0], [20.0, -10.0, 300.0], [-5.0, 5.0, 35.0]])  # the last crosses z = near
+    bbox = np.array([[10, 5, 150, 110], [0, 0, 160, 120], [40, 30, 100, 90]])
+    out = {}
+    cases = {
+        "batch": dict(vertex_colors=col.astype(np.float32)),
+        "bbox_faces": dict(vertex_colors=col.astype(np.float32), bbox=bbox, return_face_id=True, near=5.0),
+        "texture": dict(uv=uv.astype(np.float32), texture=tex, pixel_offset=0.0),
+        "chunked": dict(vertex_colors=col.astype(np.float32), max_pairs=4096, max_faces_per_chunk=3000),
+    }
+    for name, kw in cases.items():
+        r = render_mesh(V.astype(np.float32), F, K, R, t, 120, 160, **kw)
+        out[f"render/{name}/depth"] = r.depth.numpy()
+        out[f"render/{name}/rgb"] = r.rgb.numpy()
+        if r.face_id is not None:
+            out[f"render/{name}/face_id"] = r.face_id.numpy()
+    for b in range(3):  # single poses (their own code path), float64, with and without a window
+        r = render_mesh(V, F, K, R[b], t[b], 120, 160, vertex_colors=col, bbox=bbox[b] if b else None, near=5.0)
+        out[f"render/single{b}/depth"], out[f"render/single{b}/rgb"] = r.depth.numpy(), r.rgb.numpy()
+    return out
+
+
+def _rot(a: float, b: float, c: float) -> np.ndarray:
+    from bop_oneviewall.geometry import so3_exp
+
+    return so3_exp(torch.tensor([a, b, c], dtype=torch.float64)).numpy()
+
+
 def collect(n_mini: int = 3, n_lmo: int = 3) -> dict[str, np.ndarray]:
     torch.set_num_threads(1)
-    arrays: dict[str, np.ndarray] = {}
+    arrays: dict[str, np.ndarray] = _render_cases()
     weights = _small_weights(Path("/tmp/wt10-regress-weights"))
     configs = {mode: PipelineConfig(mode=mode, device="cpu") for mode in MODES}
     configs["learned"] = PipelineConfig(mode="lightweight", refiner="learned", scorer="learned", weights_dir=weights,
