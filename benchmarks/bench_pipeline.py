@@ -14,7 +14,7 @@ next to it) with the machine, torch version, thread count and the command.
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import os
 import platform
 import shlex
@@ -25,18 +25,24 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from bop_oneviewall.config import PipelineConfig  # noqa: E402
+from bop_oneviewall.io import atomic_write_json, atomic_write_text  # noqa: E402
+from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
+from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.detections import load_detections  # noqa: E402
+from bop_toolkit_adapter.references import ReferenceProvider  # noqa: E402
+from bop_toolkit_adapter.run import select_detections  # noqa: E402
+
 SHARED = Path(os.environ.get("BOP_ONEVIEWALL_SHARED", REPO.parent / "shared")).resolve()
 
 
 def load_inputs(data: str, n: int):
     """[(reference, rgb, depth_mm, K, mask, bbox, label)] for n detections, and a description."""
-    from bop_toolkit_adapter.dataset import BopDataset
-    from bop_toolkit_adapter.detections import load_detections
-    from bop_toolkit_adapter.references import ReferenceProvider
-    from bop_toolkit_adapter.run import select_detections
 
     if data == "lmo":
         bop = SHARED / "data" / "bop"
@@ -76,11 +82,6 @@ def load_inputs(data: str, n: int):
 
 
 def bench(items, modes, device=None, log=print):
-    import torch
-
-    from bop_oneviewall.config import PipelineConfig
-    from bop_oneviewall.pipeline import OneViewAll
-
     rows = {}
     for mode in modes:
         base, _, opt = mode.partition("+")  # "standard+pruned": the mode with upright pruning forced on
@@ -90,7 +91,7 @@ def bench(items, modes, device=None, log=print):
         est.estimate(*items[0][:5], bbox=items[0][5])  # warm-up
         t = defaultdict(list)
         nh = 0
-        for ref, rgb, depth, K, mask, bbox, label in items:
+        for ref, rgb, depth, K, mask, bbox, _label in items:
             torch.manual_seed(0)
             t0 = time.perf_counter()
             e = est.estimate(ref, rgb, depth, K, mask, bbox=bbox)
@@ -100,7 +101,8 @@ def bench(items, modes, device=None, log=print):
             nh = int(e.n_hypotheses)
         rows[mode] = {"n_hypotheses": nh, "n_detections": len(items),
                       **{f"median_{k}_ms": 1000 * float(np.median(v)) for k, v in t.items()},
-                      "p90_total_ms": 1000 * float(np.percentile(t["total"], 90))}
+                      "p90_total_ms": 1000 * float(np.percentile(t["total"], 90)),
+                      "config": dataclasses.asdict(est.config)}  # every constant of the method
         r = rows[mode]
         log(f"{mode}: N={nh} median {r['median_total_ms']:.0f} ms (projection {r['median_projection_ms']:.0f}, "
             f"refinement {r['median_refinement_ms']:.0f}, scoring {r['median_scoring_ms']:.0f}) over {len(items)}")
@@ -108,8 +110,6 @@ def bench(items, modes, device=None, log=print):
 
 
 def machine() -> str:
-    import torch
-
     cpu = platform.processor() or platform.machine()
     try:
         for line in open("/proc/cpuinfo"):
@@ -131,8 +131,6 @@ def main(argv=None) -> int:
     p.add_argument("--device", default=None)
     p.add_argument("--out", type=Path, default=REPO / "results" / "bench_pipeline.md")
     args = p.parse_args(argv)
-    import torch
-
     torch.set_num_threads(args.threads)
     data = args.data or ("lmo" if (SHARED / "data" / "bop" / "lmo").is_dir() else "mini")
     items, desc = load_inputs(data, args.n_detections)
@@ -154,11 +152,10 @@ def main(argv=None) -> int:
     for mode, r in rows.items():
         lines.append(f"| {mode} | {r['n_hypotheses']} | {r['median_total_ms']:.0f} | {r['median_projection_ms']:.0f} | "
                      f"{r['median_refinement_ms']:.0f} | {r['median_scoring_ms']:.0f} | {r['p90_total_ms']:.0f} |")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n")
-    args.out.with_suffix(".json").write_text(json.dumps(
-        {"data": desc, "machine": machine(), "device": dev, "command": command,
-         "detections": [i[6] for i in items], "modes": rows}, indent=1) + "\n")
+    atomic_write_text(args.out, "\n".join(lines) + "\n")
+    atomic_write_json(args.out.with_suffix(".json"),
+                      {"data": desc, "machine": machine(), "device": dev, "command": command,
+                       "detections": [i[6] for i in items], "modes": rows})
     print(f"wrote {args.out}")
     return 0
 
