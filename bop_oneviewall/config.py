@@ -54,7 +54,7 @@ SELF_CHECK_THRESHOLD = 0.3
 #: Candidate mirror planes (object frame): the coordinate that is negated.
 MIRROR_PLANES = ("x", "y", "z")
 
-def default_device(device=None) -> torch.device:
+def default_device(device: torch.device | str | None = None) -> torch.device:
     """``device`` as a torch.device; None / "" = CUDA when available, else CPU.
 
     Example:

@@ -12,7 +12,7 @@ import torch
 
 from .config import PipelineConfig
 from .errors import BopInputError
-from .geometry import as_tensor, backproject, crop_intrinsics, normals_from_xyz
+from .geometry import ArrayLike, DeviceLike, as_tensor, backproject, crop_intrinsics, normals_from_xyz
 from .projection import SplatOutput, splat, transform_points
 from .windows import crop_window, mask_bbox_xywh, sample_crop
 
@@ -98,7 +98,7 @@ class QueryContext:
             self.extras[key] = v
         return self.extras[key]
 
-    def subset(self, n: int | None):
+    def subset(self, n: int | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A seeded random subset of at most n fused reference points (the same for every call
         with this n): (points_obj (n, 3) mm, colors (n, 3), is_mirrored (n,))."""
         P = self.points_obj.shape[0]
@@ -128,7 +128,9 @@ class QueryContext:
         return splat(transform_points(self.points_obj, R, t), self.colors, K, height, width)
 
 
-def build_context(reference, rgb, depth_mm, K, mask, bbox=None, config=None, device=None) -> QueryContext:
+def build_context(reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, mask: ArrayLike,
+                  bbox: Optional[tuple] = None, config: Optional[PipelineConfig] = None,
+                  device: DeviceLike = None) -> QueryContext:
     """Validate a query and build its QueryContext (fused, seeded-subsampled reference points,
     back-projected query, working crop). Raises BopInputError on an empty mask, a mask without
     valid depth, or mismatched shapes."""

@@ -8,12 +8,18 @@ tensors on the input's device; numpy arrays are converted.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 
+#: what the core accepts for an array argument: a tensor (any device), a numpy array or nested lists
+ArrayLike = torch.Tensor | np.ndarray | Sequence
+#: a torch device, its name ("cpu", "cuda:0") or None (the default device)
+DeviceLike = torch.device | str | None
 
-def as_tensor(x, dtype=torch.float32, device=None) -> torch.Tensor:
+
+def as_tensor(x: ArrayLike, dtype: torch.dtype = torch.float32, device: DeviceLike = None) -> torch.Tensor:
     """numpy / list / tensor -> tensor of ``dtype`` (keeps the device of a tensor unless given)."""
     if isinstance(x, torch.Tensor):
         return x.to(dtype=dtype, device=device if device is not None else x.device)
@@ -35,7 +41,7 @@ def norm3(x: torch.Tensor) -> torch.Tensor:
 _SKEW_BASIS: dict = {}
 
 
-def skew_basis(dtype=torch.float32, device=None) -> torch.Tensor:
+def skew_basis(dtype: torch.dtype = torch.float32, device: DeviceLike = None) -> torch.Tensor:
     """(3, 9) matrix B with ``w @ B`` = [w]_x flattened row-major (entries 0 / +-1, so every
     product is exact); cached per dtype and device. ``x.reshape(-1, 9) @ B.T`` gives the
     vector of an antisymmetric part, e.g. the cross-product terms of a 3x3 sum."""
@@ -196,7 +202,7 @@ def project(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return torch.stack([u, v], -1)
 
 
-def fibonacci_sphere(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
+def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float32, device: DeviceLike = None) -> torch.Tensor:
     """n unit vectors (n, 3) of the Fibonacci lattice: z_i = 1 - 2 i / (n - 1),
     azimuth_i = i * pi * (3 - sqrt 5), i = 0..n-1.
 

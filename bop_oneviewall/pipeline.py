@@ -26,11 +26,12 @@ import torch
 from .config import PipelineConfig, default_device
 from .context import QueryContext, build_context
 from .errors import BopInputError
-from .geometry import as_tensor
+from .geometry import ArrayLike, DeviceLike, as_tensor
 from .hypotheses import guess_translation, mode_hypotheses
 from .projection import splat, transform_points
-from .refine import make_refiner
-from .score import make_scorer
+from .reference import Reference
+from .refine import Refiner, make_refiner
+from .score import Scorer, make_scorer
 
 
 @dataclass
@@ -77,17 +78,18 @@ class OneViewAll:
         True
     """
 
-    def __init__(self, config: PipelineConfig | None = None, refiner=None, scorer=None):
+    def __init__(self, config: PipelineConfig | None = None, refiner: Refiner | None = None,
+                 scorer: Scorer | None = None):
         self.config = config or PipelineConfig()
         self.refiner = refiner if refiner is not None else make_refiner(self.config)
         self.scorer = scorer if scorer is not None else make_scorer(self.config)
         self._rot_cache = {}
 
     @property
-    def device(self):
+    def device(self) -> torch.device:
         return default_device(self.config.device)
 
-    def hypotheses(self, device=None) -> torch.Tensor:
+    def hypotheses(self, device: DeviceLike = None) -> torch.Tensor:
         """The mode's rotation hypotheses (N, 3, 3), cached per device."""
         cfg = self.config
         key = (cfg.mode, cfg.prune, cfg.upright_tau, str(device))
@@ -95,7 +97,8 @@ class OneViewAll:
             self._rot_cache[key] = mode_hypotheses(cfg.mode, cfg.prune, tau=cfg.upright_tau).to(device)
         return self._rot_cache[key]
 
-    def context(self, reference, rgb, depth_mm, K, mask, bbox=None) -> QueryContext:
+    def context(self, reference: Reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, mask: ArrayLike,
+                bbox: Optional[tuple] = None) -> QueryContext:
         return build_context(reference, rgb, depth_mm, K, mask, bbox=bbox, config=self.config, device=self.device)
 
     def initial_poses(self, ctx: QueryContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -110,7 +113,7 @@ class OneViewAll:
     def _has_stage(self, *stages: str) -> bool:
         return all(s in self.refiner.stages for s in stages)
 
-    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor):
+    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Refine all hypotheses. A refiner with the stages "coarse" and "fine" (the ICP) runs its
         coarse stage on all N, the scorer (at ``coarse_size`` px, ``coarse_points`` points) keeps
         max(keep_min, ceil(keep_frac N)), and the fine stage refines those; a refiner without
@@ -127,7 +130,8 @@ class OneViewAll:
         return self.refiner.refine(ctx, R, t, stage="fine")
 
     @torch.no_grad()
-    def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None, keep_all: bool = False) -> PoseEstimate:
+    def estimate(self, reference: Reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, mask: ArrayLike,
+                 bbox: Optional[tuple] = None, keep_all: bool = False) -> PoseEstimate:
         """Pose of the reference's object in a query frame.
 
         rgb (H, W, 3) uint8, depth_mm (H, W) mm (0 = invalid), K (3, 3), mask (H, W) bool (the
@@ -166,7 +170,8 @@ class OneViewAll:
         return est
 
     @torch.no_grad()
-    def track(self, reference, rgb, depth_mm, K, R_prev, t_prev, mask=None) -> PoseEstimate:
+    def track(self, reference: Reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, R_prev: ArrayLike,
+              t_prev: ArrayLike, mask: Optional[ArrayLike] = None) -> PoseEstimate:
         """Refine a single hypothesis, the previous pose (R_prev (3,3), t_prev (3,) mm), on a new
         frame (the paper's tracking use). Without ``mask`` the region is the projection of the
         reference at the previous pose (dilated by the crop margin)."""

@@ -15,7 +15,7 @@ import torch
 
 from .config import PipelineConfig
 from .errors import BopInputError
-from .geometry import as_tensor, backproject
+from .geometry import ArrayLike, DeviceLike, as_tensor, backproject
 from .projection import mirror_fuse, self_check_distortions
 
 
@@ -110,17 +110,17 @@ class Reference:
     @classmethod
     def from_rgbd(
         cls,
-        rgb,
-        depth_mm,
-        mask,
-        K,
-        R_m2c,
-        t_m2c,
+        rgb: ArrayLike,
+        depth_mm: ArrayLike,
+        mask: ArrayLike,
+        K: ArrayLike,
+        R_m2c: ArrayLike,
+        t_m2c: ArrayLike,
         obj_id: int | None = None,
         *,
         symmetry_plane: str | None = "auto",
         self_check_threshold: float | None = None,
-        device=None,
+        device: DeviceLike = None,
         config: PipelineConfig | None = None,
     ) -> "Reference":
         """Build a reference from arrays (numpy or torch).
@@ -190,7 +190,8 @@ class Reference:
         return ref
 
     @classmethod
-    def from_files(cls, rgb_path, depth_path, mask_path, K, R_m2c, t_m2c, depth_scale: float = 1.0,
+    def from_files(cls, rgb_path: str | Path, depth_path: str | Path, mask_path: str | Path, K: ArrayLike,
+                   R_m2c: ArrayLike, t_m2c: ArrayLike, depth_scale: float = 1.0,
                    obj_id: int | None = None, **kw) -> "Reference":
         """Build a reference from image files: rgb (any format imageio reads), depth (16-bit PNG;
         value * depth_scale = mm), mask (nonzero = object)."""
@@ -212,13 +213,13 @@ class Reference:
             mask = mask[..., 0]
         return cls.from_rgbd(rgb, depth, mask > 0, K, R_m2c, t_m2c, obj_id=obj_id, **kw)
 
-    def fused(self, mirror: str = "auto"):
+    def fused(self, mirror: str = "auto") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Points used by the projection: (points_obj (P', 3) mm, colors (P', 3), is_mirrored (P',)).
         ``mirror``: "auto" = the self-checked plane, "on" = the best plane even if the check
         failed, "off" = no fusion."""
         plane = {"auto": self.symmetry_plane, "on": self.symmetry_plane or self.best_plane, "off": None}[mirror]
         return mirror_fuse(self.points_obj, self.colors, plane)
 
-    def to(self, device) -> "Reference":
+    def to(self, device: DeviceLike) -> "Reference":
         kw = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.__dict__.items()}
         return Reference(**kw)

@@ -30,7 +30,7 @@ def mask_bbox_xywh(mask: torch.Tensor) -> tuple[int, int, int, int]:
     return x0, y0, x1 - x0 + 1, y1 - y0 + 1
 
 
-def crop_window(bbox_xywh, image_hw, crop_scale: float = 1.3) -> tuple[float, float, float]:
+def crop_window(bbox_xywh: tuple, image_hw: tuple[int, int], crop_scale: float = 1.3) -> tuple[float, float, float]:
     """Square window (x0, y0, side) px centred on the box ``bbox_xywh`` (x, y, w, h), side = crop_scale *
     max(w, h) (at least 8 px). The window may extend past the image (those pixels are empty)."""
     x, y, w, h = bbox_xywh

@@ -61,7 +61,8 @@ class ICPRefiner:
         self.search_px = pick(search_px, "icp_search_stride_px")
 
     # -- the Refiner protocol -------------------------------------------------------------
-    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, stage: str | None = None):
+    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor,
+               stage: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Refine N poses. ``stage``: "coarse", "fine", "polish", "track" (fine, then
         track_polish_steps polish steps) or None / "full" (coarse then fine)."""
         cfg = self.config

@@ -79,14 +79,14 @@ def apply_update(R: torch.Tensor, t: torch.Tensor, trans: torch.Tensor, rot: tor
     return dR @ R, t + dt
 
 
-def to_centered(R, t, center_obj):
+def to_centered(R: torch.Tensor, t: torch.Tensor, center_obj: Optional[torch.Tensor]) -> torch.Tensor:
     """Poses of the object frame -> poses of the frame centred at center_obj (3,) mm: t_c = t + R c."""
     if center_obj is None:
         return t
     return t + (R @ center_obj.to(t.dtype)[:, None])[..., 0]
 
 
-def from_centered(R, t_c, center_obj):
+def from_centered(R: torch.Tensor, t_c: torch.Tensor, center_obj: Optional[torch.Tensor]) -> torch.Tensor:
     if center_obj is None:
         return t_c
     return t_c - (R @ center_obj.to(t_c.dtype)[:, None])[..., 0]
@@ -190,7 +190,8 @@ class LearnedRefiner(LearnedModule):
             R, t = R_new, t_new
         return R, from_centered(R, t, c)
 
-    def refine(self, ctx, R, t, stage: Optional[str] = None):
+    def refine(self, ctx, R: torch.Tensor, t: torch.Tensor,
+               stage: Optional[str] = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Refiner protocol: ``ctx`` is the pipeline's QueryContext (see :func:`context_arrays`);
         ``self.iterations`` network updates. This refiner has no stages (``stage`` must be None)."""
         if stage is not None:
