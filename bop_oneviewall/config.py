@@ -66,6 +66,17 @@ def default_device(device: torch.device | str | None = None) -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+def config_value(config, value, field_name: str):
+    """``value`` if given (not None), else ``config.<field_name>``: how the refiners and scorers let a
+    constructor argument override a PipelineConfig field.
+
+    Example:
+        >>> config_value(PipelineConfig(), None, "icp_min_pairs"), config_value(PipelineConfig(), 5, "icp_min_pairs")
+        (12, 5)
+    """
+    return getattr(config, field_name) if value is None else value
+
+
 REFINERS = ("icp", "learned")
 SCORERS = ("geometric", "learned")
 MIRROR_FUSION = ("auto", "on", "off")

@@ -36,6 +36,17 @@ def lmo_dataset(lmo_bop_path):
 
 
 @pytest.fixture(scope="session")
+def symmetric_reference():
+    """The method tests' shared reference view of the mirror-symmetric synthetic object
+    (synthetic_objects.symmetric_reference), built once per session."""
+    import torch
+    from synthetic_objects import symmetric_reference as build
+
+    torch.set_num_threads(1)
+    return build()
+
+
+@pytest.fixture(scope="session")
 def mini_split(tmp_path_factory):
     """The generated mini-split (seed 0), made once per test session: the test data on a fresh machine."""
     from bop_toolkit_adapter.mini import make_mini

@@ -63,3 +63,25 @@ def render_view(boxes, R, t, K=K_SYN, size=SIZE):
     mask = out.mask[0].numpy()
     rgb = (out.rgb[0].clamp(0, 1).numpy() * 255).round().astype(np.uint8)
     return rgb, depth.astype(np.float32), mask
+
+
+#: the query camera of the method's tests (QUERY_SIZE x QUERY_SIZE px)
+K_QUERY = np.array([[600.0, 0, 99.5], [0, 600.0, 99.5], [0, 0, 1]])
+QUERY_SIZE = 200
+
+
+def symmetric_reference():
+    """The Reference of SYMMETRIC_X seen from direction (0.5, -1, 0.8) at 450 mm with K_SYN (the
+    reference view the pipeline, refiner, scorer and config tests share; conftest caches it)."""
+    from bop_oneviewall.reference import Reference
+
+    Rr, tr = view_pose([0.5, -1.0, 0.8])
+    return Reference.from_rgbd(*render_view(SYMMETRIC_X, Rr, tr), K_SYN, Rr, tr)
+
+
+def symmetric_query(direction, distance, inplane_deg, shift_mm=(0.0, 0.0, 0.0)):
+    """((rgb, depth_mm, mask), R, t mm) of SYMMETRIC_X rendered with K_QUERY at the view pose of
+    ``direction`` / ``distance`` / ``inplane_deg``, translated by ``shift_mm``."""
+    R, t = view_pose(direction, distance=distance, inplane_deg=inplane_deg)
+    t = t + np.asarray(shift_mm, dtype=np.float64)
+    return render_view(SYMMETRIC_X, R, t, K=K_QUERY, size=QUERY_SIZE), R, t

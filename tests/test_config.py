@@ -2,7 +2,6 @@
 fields are live (changing one changes what the refiner / scorer / pipeline do)."""
 import dataclasses
 
-import numpy as np
 import pytest
 import torch
 
@@ -11,13 +10,11 @@ from bop_oneviewall.context import build_context
 from bop_oneviewall.errors import BopInputError
 from bop_oneviewall.geometry import so3_exp
 from bop_oneviewall.pipeline import OneViewAll
-from bop_oneviewall.reference import Reference
 from bop_oneviewall.refine.icp import ICPRefiner
 from bop_oneviewall.score.geometric import GeometricScorer
 
-from synthetic_objects import K_SYN, SYMMETRIC_X, render_view, view_pose
+from synthetic_objects import K_QUERY as K_Q, symmetric_query
 
-K_Q = np.array([[600.0, 0, 99.5], [0, 600.0, 99.5], [0, 0, 1]])
 
 #: the method's constants as published / as they were before they moved into the config
 DEFAULTS = {
@@ -50,13 +47,9 @@ def test_validation_names_the_field():
 
 
 @pytest.fixture(scope="module")
-def scene():
-    torch.set_num_threads(1)
-    Rr, tr = view_pose([0.5, -1.0, 0.8])
-    ref = Reference.from_rgbd(*render_view(SYMMETRIC_X, Rr, tr), K_SYN, Rr, tr)
-    Rq, tq = view_pose([0.3, -1.0, 0.7], distance=520.0, inplane_deg=-15.0)
-    q = render_view(SYMMETRIC_X, Rq, tq, K=K_Q, size=200)
-    return ref, q, torch.as_tensor(Rq, dtype=torch.float32), torch.as_tensor(tq, dtype=torch.float32)
+def scene(symmetric_reference):
+    q, Rq, tq = symmetric_query([0.3, -1.0, 0.7], 520.0, -15.0)
+    return symmetric_reference, q, torch.as_tensor(Rq, dtype=torch.float32), torch.as_tensor(tq, dtype=torch.float32)
 
 
 def test_icp_and_scorer_read_their_constants_from_the_config(scene):

@@ -7,23 +7,16 @@ import torch
 from bop_oneviewall.config import PipelineConfig
 from bop_oneviewall.geometry import rotation_angle_deg, so3_exp
 from bop_oneviewall.pipeline import OneViewAll, PoseEstimate
-from bop_oneviewall.reference import Reference
 from bop_oneviewall.errors import BopInputError
 
-from synthetic_objects import K_SYN, SYMMETRIC_X, render_view, view_pose
+from synthetic_objects import K_QUERY as K_Q, symmetric_query
 
-K_Q = np.array([[600.0, 0, 99.5], [0, 600.0, 99.5], [0, 0, 1]])
 
 
 @pytest.fixture(scope="module")
-def data():
-    torch.set_num_threads(1)
-    Rr, tr = view_pose([0.5, -1.0, 0.8])
-    ref = Reference.from_rgbd(*render_view(SYMMETRIC_X, Rr, tr), K_SYN, Rr, tr)
-    Rq, tq = view_pose([0.1, -1.0, 0.5], distance=520.0, inplane_deg=70.0)
-    tq = tq + np.array([-20.0, 10.0, 0.0])
-    q = render_view(SYMMETRIC_X, Rq, tq, K=K_Q, size=200)
-    return ref, q, Rq, tq
+def data(symmetric_reference):
+    q, Rq, tq = symmetric_query([0.1, -1.0, 0.5], 520.0, 70.0, shift_mm=(-20.0, 10.0, 0.0))
+    return symmetric_reference, q, Rq, tq
 
 
 def test_estimate_finds_the_pose(data):

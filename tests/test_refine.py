@@ -6,27 +6,19 @@ import torch
 
 from bop_oneviewall.config import PipelineConfig
 from bop_oneviewall.geometry import rotation_angle_deg, so3_exp
-from bop_oneviewall.reference import Reference
 from bop_oneviewall.context import build_context
 from bop_oneviewall.refine import Refiner, make_refiner
 from bop_oneviewall.refine.icp import ICPRefiner
 from bop_oneviewall.errors import BopInputError
 
-from synthetic_objects import ASYMMETRIC, K_SYN, SYMMETRIC_X, render_view, view_pose
+from synthetic_objects import K_QUERY as K_Q, symmetric_query
 
-K_Q = np.array([[600.0, 0, 99.5], [0, 600.0, 99.5], [0, 0, 1]])
 
 
 @pytest.fixture(scope="module")
-def scene():
-    torch.set_num_threads(1)
-    Rr, tr = view_pose([0.5, -1.0, 0.8])
-    rgb, depth, mask = render_view(SYMMETRIC_X, Rr, tr)
-    ref = Reference.from_rgbd(rgb, depth, mask, K_SYN, Rr, tr)
-    Rq, tq = view_pose([0.2, -1.0, 0.6], distance=500.0, inplane_deg=20.0)
-    tq = tq + np.array([15.0, -10.0, 0.0])
-    qrgb, qdepth, qmask = render_view(SYMMETRIC_X, Rq, tq, K=K_Q, size=200)
-    return ref, (qrgb, qdepth, qmask), (Rq, tq)
+def scene(symmetric_reference):
+    q, Rq, tq = symmetric_query([0.2, -1.0, 0.6], 500.0, 20.0, shift_mm=(15.0, -10.0, 0.0))
+    return symmetric_reference, q, (Rq, tq)
 
 
 def perturb(R, t, angle_deg, shift_mm, n, seed=0):

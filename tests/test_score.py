@@ -6,23 +6,18 @@ import torch
 
 from bop_oneviewall.config import PipelineConfig
 from bop_oneviewall.geometry import so3_exp
-from bop_oneviewall.reference import Reference
 from bop_oneviewall.context import build_context
 from bop_oneviewall.score import Scorer, make_scorer
 from bop_oneviewall.score.geometric import GeometricScorer
 
-from synthetic_objects import K_SYN, SYMMETRIC_X, render_view, view_pose
+from synthetic_objects import K_QUERY as K_Q, symmetric_query
 
-K_Q = np.array([[600.0, 0, 99.5], [0, 600.0, 99.5], [0, 0, 1]])
 
 
 @pytest.fixture(scope="module")
-def setup():
-    torch.set_num_threads(1)
-    Rr, tr = view_pose([0.5, -1.0, 0.8])
-    ref = Reference.from_rgbd(*render_view(SYMMETRIC_X, Rr, tr), K_SYN, Rr, tr)
-    Rq, tq = view_pose([0.3, -1.0, 0.7], distance=520.0, inplane_deg=-15.0)
-    q = render_view(SYMMETRIC_X, Rq, tq, K=K_Q, size=200)
+def setup(symmetric_reference):
+    ref = symmetric_reference
+    q, Rq, tq = symmetric_query([0.3, -1.0, 0.7], 520.0, -15.0)
     cfg = PipelineConfig(device="cpu")
     ctx = build_context(ref, q[0], q[1], K_Q, q[2], config=cfg)
     return ctx, torch.as_tensor(Rq, dtype=torch.float32), torch.as_tensor(tq, dtype=torch.float32), cfg

@@ -32,6 +32,7 @@ import math
 
 import torch
 
+from ..config import config_value
 from ..context import CropView, QueryContext
 from ..geometry import cross, norm3, skew, skew_basis, so3_exp
 from ..projection import transform_points, zbuffer_at_points
@@ -50,15 +51,11 @@ class ICPRefiner:
         """Constants from ``config`` (a PipelineConfig, fields ``icp_*``); an argument given here
         overrides its field."""
         self.config = config
-
-        def pick(value, field_name):
-            return getattr(config, field_name) if value is None else value
-
-        self.pt2pt = pick(point_to_point_weight, "icp_point_to_point_weight")
-        self.visibility_frac = pick(visibility_frac, "icp_visibility_frac")
-        self.max_step_deg = pick(max_step_deg, "icp_max_step_deg")
-        self.mask_dilation_px = pick(mask_dilation_px, "icp_mask_dilation_px")
-        self.search_px = pick(search_px, "icp_search_stride_px")
+        self.pt2pt = config_value(config, point_to_point_weight, "icp_point_to_point_weight")
+        self.visibility_frac = config_value(config, visibility_frac, "icp_visibility_frac")
+        self.max_step_deg = config_value(config, max_step_deg, "icp_max_step_deg")
+        self.mask_dilation_px = config_value(config, mask_dilation_px, "icp_mask_dilation_px")
+        self.search_px = config_value(config, search_px, "icp_search_stride_px")
 
     # -- the Refiner protocol -------------------------------------------------------------
     def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor,

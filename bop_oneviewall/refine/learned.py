@@ -123,6 +123,23 @@ class LearnedModule:
     def device(self) -> torch.device:
         return next(self.net.parameters()).device
 
+    def prepare_inputs(self, points_obj, colors, rgb, xyz_map, K, R, t, center_obj=None) -> tuple:
+        """The arrays of ``refine_arrays`` / ``score_arrays`` on the network's device, in the frame
+        centred at ``center_obj`` (points shifted, t -> t + R c): (points, colors, rgb, xyz_map, K, R,
+        t_centred, c or None). Raises ValueError unless R is (N,3,3) and t (N,3)."""
+        dev = self.device
+        R = as_tensor(R, device=dev)
+        t = as_tensor(t, device=dev)
+        if R.dim() != 3 or t.dim() != 2 or R.shape[0] != t.shape[0]:
+            raise ValueError(f"R must be (N,3,3) and t (N,3); got {tuple(R.shape)} and {tuple(t.shape)}")
+        pts = as_tensor(points_obj, device=dev)
+        col = as_tensor(colors, device=dev)
+        c = None if center_obj is None else as_tensor(center_obj, device=dev).reshape(3)
+        if c is not None:
+            pts = pts - c
+        rgb = rgb.to(dev) if isinstance(rgb, torch.Tensor) else as_tensor(rgb, dtype=torch.uint8, device=dev)
+        return pts, col, rgb, as_tensor(xyz_map, device=dev), as_tensor(K, device=dev), R, to_centered(R, t, c), c
+
 
 class LearnedRefiner(LearnedModule):
     """Refiner protocol implementation around a :class:`~bop_oneviewall.networks.RefineNet`.
@@ -160,19 +177,7 @@ class LearnedRefiner(LearnedModule):
         Inputs may be on any device: they are moved to the network's device; outputs are there too.
         """
         dev = self.device
-        R = as_tensor(R, device=dev)
-        t = as_tensor(t, device=dev)
-        if R.dim() != 3 or t.dim() != 2 or R.shape[0] != t.shape[0]:
-            raise ValueError(f"R must be (N,3,3) and t (N,3); got {tuple(R.shape)} and {tuple(t.shape)}")
-        pts = as_tensor(points_obj, device=dev)
-        col = as_tensor(colors, device=dev)
-        c = None if center_obj is None else as_tensor(center_obj, device=dev).reshape(3)
-        if c is not None:
-            pts = pts - c
-        rgb = rgb.to(dev) if isinstance(rgb, torch.Tensor) else as_tensor(rgb, dtype=torch.uint8, device=dev)
-        xyz_map = as_tensor(xyz_map, device=dev)
-        K = as_tensor(K, device=dev)
-        t = to_centered(R, t, c)
+        pts, col, rgb, xyz_map, K, R, t, c = self.prepare_inputs(points_obj, colors, rgb, xyz_map, K, R, t, center_obj)
         n = R.shape[0]
         width = float(getattr(self.net, "width", 1.0))
         bs = batch_size_for(n, dev, self.amp, width, self.memory_budget_mb, self.max_batch)

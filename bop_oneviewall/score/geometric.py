@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import torch
 
+from ..config import config_value
 from ..context import QueryContext
 from ..projection import splat_depth, transform_points
 from ..windows import dilate
@@ -33,15 +34,11 @@ class GeometricScorer:
                  mask_dilation_px: int | None = None):
         """Constants from ``config`` (fields ``score_*``); an argument given here overrides its field."""
         self.config = config
-
-        def pick(value, field_name):
-            return getattr(config, field_name) if value is None else value
-
-        self.w_violation = pick(w_violation, "score_w_violation")
-        self.w_outside = pick(w_outside, "score_w_outside")
-        self.w_color = pick(w_color, "score_w_color")
-        self.min_inlier_mm = pick(min_inlier_mm, "score_min_inlier_mm")
-        self.mask_dilation_px = pick(mask_dilation_px, "score_mask_dilation_px")
+        self.w_violation = config_value(config, w_violation, "score_w_violation")
+        self.w_outside = config_value(config, w_outside, "score_w_outside")
+        self.w_color = config_value(config, w_color, "score_w_color")
+        self.min_inlier_mm = config_value(config, min_inlier_mm, "score_min_inlier_mm")
+        self.mask_dilation_px = config_value(config, mask_dilation_px, "score_mask_dilation_px")
 
     def terms(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, size: int | None = None,
               n_points: int | None = None) -> dict:

@@ -16,7 +16,6 @@ import torch
 
 from ..config import default_device
 from ..crops import CROP_SIZE, Z_MIN_SCORE_MM, make_pair_inputs
-from ..geometry import as_tensor
 from ..refine.learned import (
     MEMORY_BUDGET_MB,
     LearnedModule,
@@ -24,7 +23,6 @@ from ..refine.learned import (
     batch_size_for,
     chunks,
     context_arrays,
-    to_centered,
 )
 from ..weights import load_network
 
@@ -73,18 +71,7 @@ class LearnedScorer(LearnedModule):
     def score_arrays(self, *, points_obj, colors, rgb, xyz_map, K, diameter_mm, R, t,
                      center_obj=None) -> torch.Tensor:
         """Scores (N,) of N poses against one query (arguments as LearnedRefiner.refine_arrays)."""
-        dev = self.device
-        R = as_tensor(R, device=dev)
-        t = as_tensor(t, device=dev)
-        pts = as_tensor(points_obj, device=dev)
-        col = as_tensor(colors, device=dev)
-        c = None if center_obj is None else as_tensor(center_obj, device=dev).reshape(3)
-        if c is not None:
-            pts = pts - c
-        rgb = rgb.to(dev) if isinstance(rgb, torch.Tensor) else as_tensor(rgb, dtype=torch.uint8, device=dev)
-        xyz_map = as_tensor(xyz_map, device=dev)
-        K = as_tensor(K, device=dev)
-        t = to_centered(R, t, c)
+        pts, col, rgb, xyz_map, K, R, t, _ = self.prepare_inputs(points_obj, colors, rgb, xyz_map, K, R, t, center_obj)
         feat = self._features(pts, col, rgb, xyz_map, K, diameter_mm, R, t)
         return rescore_top_half(feat, self._group, self.rescore_above)
 
