@@ -54,3 +54,14 @@ def test_the_checker_sees_an_upward_import(tmp_path):
                  "def f():\n    import bop_toolkit_adapter.cli\n")
     found = [(line, name, lazy) for line, name, lazy in _imports(p) if name.startswith(ADAPTER)]
     assert found == [(2, "bop_toolkit_adapter.errors", False), (4, "bop_toolkit_adapter.cli", True)]
+
+
+def test_python_m_bop_oneviewall_reaches_the_adapter_cli():
+    """The documented lazy hand-over works: ``python -m bop_oneviewall --help`` lists the sub-commands."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "bop_oneviewall", "--help"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "bop-oneviewall" in r.stdout and "run" in r.stdout and "train" in r.stdout
