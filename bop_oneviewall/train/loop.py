@@ -163,7 +163,7 @@ def _loss(net, cfg: TrainConfig, b) -> torch.Tensor:
 
 
 def _plot(history: list[dict], path: Path, title: str) -> None:
-    import matplotlib
+    import matplotlib  # lazy: heavy, and the backend must be chosen before pyplot
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -329,7 +329,7 @@ def evaluate_and_plot(weights, out_dir="results/training", meshes=None, n_meshes
     ``meshes`` / ``n_meshes`` / ``seed``): median/mean rotation (deg) and translation (mm) error at the
     start and after each iteration, the fraction of hypotheses whose error dropped, and the
     training-free ICP refiner on the same hypotheses. Writes refine_eval.json and refine_eval.png."""
-    import matplotlib
+    import matplotlib  # lazy: heavy, and the backend must be chosen before pyplot
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -87,7 +87,7 @@ def normalize_mesh(vertices, faces, colors=None, *, diameter_mm: Optional[float]
 
 def procedural_meshes(n: int, seed: int = 0, diameter_range=(80.0, 220.0)) -> list[Mesh]:
     """n coloured primitive meshes (box / cylinder / capsule / ellipsoid, random aspect ratios)."""
-    import trimesh
+    import trimesh  # lazy: a slow import, needed only to build or read meshes
 
     g = torch.Generator().manual_seed(seed)
     out = []
@@ -114,7 +114,7 @@ def load_mesh_folder(folder, limit: Optional[int] = None, seed: int = 0, diamete
     """Meshes below ``folder`` (sorted paths). Units: kept when the mesh looks like mm (diameter
     10..1000) or ``keep_scale``; otherwise rescaled to a random diameter in ``diameter_range`` mm.
     Raises BopInputError when the folder holds no readable mesh."""
-    import trimesh
+    import trimesh  # lazy: a slow import, needed only to build or read meshes
 
     folder = Path(folder)
     if not folder.is_dir():
