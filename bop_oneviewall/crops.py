@@ -22,9 +22,10 @@ from __future__ import annotations
 import torch
 
 from .geometry import as_tensor, backproject
+from .projection import splat, transform_points
 
 #: network crop side (pixels)
-CROP_SIZE = 160
+CROP_SIZE = 160  # 160 / 8 = 20 -> 400 network tokens
 #: default crop ratio (FoundationPose's default when the run config leaves it out)
 CROP_RATIO = 1.2
 #: camera z below which an XYZ pixel is invalid, mm (checkpoint training: refiner 0.001 m, scorer 0.1 m)
@@ -66,7 +67,7 @@ def crop_windows(K: torch.Tensor, t: torch.Tensor, diameter_mm: float | torch.Te
     return tf
 
 
-def crop_intrinsics(K: torch.Tensor, tf: torch.Tensor) -> torch.Tensor:
+def crop_transform_intrinsics(K: torch.Tensor, tf: torch.Tensor) -> torch.Tensor:
     """K_crop (N, 3, 3) = tf @ K for crop transforms tf (N, 3, 3) and K (3, 3)."""
     K = as_tensor(K, dtype=tf.dtype, device=tf.device)
     return tf @ K
@@ -154,7 +155,7 @@ class QueryCrops:
               out_size: int = CROP_SIZE) -> "QueryCrops":
         t = as_tensor(t)
         tf = crop_windows(K, t, diameter_mm, crop_ratio, out_size)
-        K_crop = crop_intrinsics(K, tf)
+        K_crop = crop_transform_intrinsics(K, tf)
         rgb_c = rgb_to_unit(warp_to_crops(as_tensor(rgb, device=t.device), tf, out_size, "bilinear"))
         xyz_c = warp_to_crops(as_tensor(xyz_map, device=t.device), tf, out_size, "nearest")
         return cls(tf, K_crop, rgb_c, xyz_c)
@@ -187,8 +188,6 @@ def make_pair_inputs(points_obj: torch.Tensor, colors: torch.Tensor, rgb: torch.
     K (3, 3); R (N, 3, 3), t (N, 3) mm. Returns A (projected reference, splatted with the
     per-hypothesis K_crop) and B (query crop), each (N, 6, S, S) float32.
     """
-    from .projection import splat, transform_points
-
     crops = QueryCrops.build(rgb, xyz_map, K, t, diameter_mm, crop_ratio, out_size)
     pts_cam = transform_points(points_obj.to(t.dtype), R, t)  # (N,P,3)
     sp = splat(pts_cam, colors, crops.K_crop, out_size, out_size)

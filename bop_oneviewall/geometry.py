@@ -8,12 +8,18 @@ tensors on the input's device; numpy arrays are converted.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 
+#: what the core accepts for an array argument: a tensor (any device), a numpy array or nested lists
+ArrayLike = torch.Tensor | np.ndarray | Sequence
+#: a torch device, its name ("cpu", "cuda:0") or None (the default device)
+DeviceLike = torch.device | str | None
 
-def as_tensor(x, dtype=torch.float32, device=None) -> torch.Tensor:
+
+def as_tensor(x: ArrayLike, dtype: torch.dtype = torch.float32, device: DeviceLike = None) -> torch.Tensor:
     """numpy / list / tensor -> tensor of ``dtype`` (keeps the device of a tensor unless given)."""
     if isinstance(x, torch.Tensor):
         return x.to(dtype=dtype, device=device if device is not None else x.device)
@@ -32,24 +38,53 @@ def norm3(x: torch.Tensor) -> torch.Tensor:
     return (x * x).sum(-1).sqrt()
 
 
+_SKEW_BASIS: dict = {}
+
+
+def skew_basis(dtype: torch.dtype = torch.float32, device: DeviceLike = None) -> torch.Tensor:
+    """(3, 9) matrix B with ``w @ B`` = [w]_x flattened row-major (entries 0 / +-1, so every
+    product is exact); cached per dtype and device. ``x.reshape(-1, 9) @ B.T`` gives the
+    vector of an antisymmetric part, e.g. the cross-product terms of a 3x3 sum."""
+    key = (dtype, str(device))
+    if key not in _SKEW_BASIS:
+        B = torch.zeros(3, 3, 3, dtype=dtype, device=device)
+        B[0, 2, 1], B[0, 1, 2] = 1, -1
+        B[1, 0, 2], B[1, 2, 0] = 1, -1
+        B[2, 1, 0], B[2, 0, 1] = 1, -1
+        _SKEW_BASIS[key] = B.reshape(3, 9)
+    return _SKEW_BASIS[key]
+
+
 def skew(w: torch.Tensor) -> torch.Tensor:
-    """(..., 3) -> (..., 3, 3) cross-product matrices [w]_x."""
-    z = torch.zeros_like(w[..., 0])
-    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
-    return torch.stack(
-        [torch.stack([z, -wz, wy], -1), torch.stack([wz, z, -wx], -1), torch.stack([-wy, wx, z], -1)],
-        -2,
-    )
+    """(..., 3) -> (..., 3, 3) cross-product matrices [w]_x (one product with :func:`skew_basis`).
+
+    Example:
+        >>> skew(torch.tensor([1.0, 2.0, 3.0]))
+        tensor([[ 0., -3.,  2.],
+                [ 3.,  0., -1.],
+                [-2.,  1.,  0.]])
+    """
+    return (w @ skew_basis(w.dtype, w.device)).reshape(*w.shape[:-1], 3, 3)
 
 
-def so3_exp(w: torch.Tensor) -> torch.Tensor:
-    """Rodrigues: axis-angle (..., 3) (radians) -> rotation matrices (..., 3, 3)."""
+def so3_exp(w: torch.Tensor, small_angle_rad: float = 1e-4) -> torch.Tensor:
+    """Rodrigues: axis-angle (..., 3) (radians) -> rotation matrices (..., 3, 3).
+
+    R = I + a [w]_x + b [w]_x^2 with a = sin(theta) / theta, b = (1 - cos(theta)) / theta^2;
+    below ``small_angle_rad`` the series a = 1 - theta^2 / 6, b = 1/2 - theta^2 / 24 is used.
+    The gradient is finite everywhere, also at w = 0 (no square root of 0 is differentiated);
+    the training loss uses ``small_angle_rad=1e-3`` (float32 1 - cos(theta) is inexact below).
+
+    Example:
+        >>> R = so3_exp(torch.tensor([0.0, 0.0, math.pi / 2]))
+        >>> torch.allclose(R @ torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 1.0, 0.0]), atol=1e-6)
+        True
+    """
     w = as_tensor(w) if not isinstance(w, torch.Tensor) else w
     theta2 = (w * w).sum(-1, keepdim=True).unsqueeze(-1)  # (...,1,1)
-    theta = theta2.clamp_min(0).sqrt()
-    small = theta < 1e-4
+    small = theta2.clamp_min(0).sqrt() < small_angle_rad
     # series for small angles, exact otherwise
-    th_safe = torch.where(small, torch.ones_like(theta), theta)
+    th_safe = torch.where(small, torch.ones_like(theta2), theta2).sqrt()
     a = torch.where(small, 1 - theta2 / 6, torch.sin(th_safe) / th_safe)
     b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(th_safe)) / (th_safe * th_safe))
     W = skew(w)
@@ -72,7 +107,8 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
     sin = torch.sin(theta)
     small = theta < 1e-4
     near_pi = theta > 2.5
-    scale = torch.where(small, 0.5 + theta**2 / 12, theta / (2 * torch.where(small, torch.ones_like(sin), sin).clamp_min(1e-12)))
+    sin_safe = torch.where(small, torch.ones_like(sin), sin).clamp_min(1e-12)
+    scale = torch.where(small, 0.5 + theta**2 / 12, theta / (2 * sin_safe))
     w = v * scale.unsqueeze(-1)
     if bool(near_pi.any()):
         # large angles: axis from the symmetric part, sym(R) - cos I = (1 - cos) a a^T
@@ -91,7 +127,14 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
 
 
 def rotation_angle_deg(R_a: torch.Tensor, R_b: torch.Tensor | None = None) -> torch.Tensor:
-    """Geodesic angle (degrees) of R_a, or between R_a and R_b: angle(R_a R_b^T). (...,3,3) -> (...)."""
+    """Geodesic angle (degrees) of R_a, or between R_a and R_b: angle(R_a R_b^T). (...,3,3) -> (...).
+
+    This is the BOP rotation error ``re`` (bop_toolkit_lib/pose_error.py: arccos((tr(R_e R_g^-1) - 1) / 2)).
+
+    Example:
+        >>> round(float(rotation_angle_deg(rot_z(torch.tensor(math.pi / 6)), torch.eye(3))), 4)
+        30.0
+    """
     R_a = as_tensor(R_a) if not isinstance(R_a, torch.Tensor) else R_a
     if R_b is not None:
         R_b = as_tensor(R_b, dtype=R_a.dtype, device=R_a.device) if not isinstance(R_b, torch.Tensor) else R_b
@@ -108,7 +151,13 @@ def rot_z(angle: torch.Tensor) -> torch.Tensor:
 
 
 def orthonormalize(R: torch.Tensor) -> torch.Tensor:
-    """Nearest rotation (SVD, det +1) of (..., 3, 3)."""
+    """Nearest rotation (SVD, det +1) of (..., 3, 3).
+
+    Example:
+        >>> R = orthonormalize(torch.eye(3) + 0.01 * torch.randn(3, 3, generator=torch.Generator().manual_seed(0)))
+        >>> bool(torch.allclose(R @ R.T, torch.eye(3), atol=1e-6)), round(float(torch.det(R)), 5)
+        (True, 1.0)
+    """
     U, _, Vh = torch.linalg.svd(R)
     d = torch.det(U @ Vh)
     D = torch.ones_like(R[..., 0])
@@ -118,7 +167,13 @@ def orthonormalize(R: torch.Tensor) -> torch.Tensor:
 
 def backproject(depth_mm: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Depth (H, W) mm (0 = invalid) and K (3, 3) -> camera-frame points (H, W, 3) mm
-    (x = (u - cx) z / fx, y = (v - cy) z / fy; invalid pixels give (0, 0, 0))."""
+    (x = (u - cx) z / fx, y = (v - cy) z / fy; invalid pixels give (0, 0, 0)).
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 1], [0, 100.0, 1], [0, 0, 1]])
+        >>> backproject(torch.full((3, 3), 500.0), K)[2, 1]  # pixel u = 1, v = 2
+        tensor([  0.,   5., 500.])
+    """
     depth = as_tensor(depth_mm) if not isinstance(depth_mm, torch.Tensor) else depth_mm.float()
     K = as_tensor(K, device=depth.device)
     H, W = depth.shape[-2:]
@@ -147,9 +202,15 @@ def project(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return torch.stack([u, v], -1)
 
 
-def fibonacci_sphere(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
+def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float32, device: DeviceLike = None) -> torch.Tensor:
     """n unit vectors (n, 3) of the Fibonacci lattice: z_i = 1 - 2 i / (n - 1),
-    azimuth_i = i * pi * (3 - sqrt 5), i = 0..n-1."""
+    azimuth_i = i * pi * (3 - sqrt 5), i = 0..n-1.
+
+    Example:
+        >>> d = fibonacci_sphere(20)
+        >>> d.shape, bool(torch.allclose(d.norm(dim=-1), torch.ones(20))), d[0].tolist()
+        (torch.Size([20, 3]), True, [0.0, 0.0, 1.0])
+    """
     if n < 1:
         raise ValueError(f"fibonacci_sphere: n must be >= 1, got {n}")
     i = torch.arange(n, dtype=torch.float64, device=device)
@@ -163,7 +224,13 @@ def look_at(eye: torch.Tensor, target: torch.Tensor | None = None, up: torch.Ten
     """Camera-to-world rotations (N, 3, 3) of cameras at ``eye`` (N, 3) looking at ``target``
     (default origin): columns = camera x (right), y (down), z (forward) axes in world
     coordinates (OpenCV). ``up`` (3,) defaults to world z; where the view is parallel to up,
-    world y is used instead."""
+    world y is used instead.
+
+    Example:
+        >>> C = look_at(torch.tensor([[0.0, 0.0, -500.0]]))[0]  # camera on -z looking at the origin
+        >>> C[:, 2].tolist()  # its optical axis is world +z
+        [0.0, 0.0, 1.0]
+    """
     eye = as_tensor(eye) if not isinstance(eye, torch.Tensor) else eye
     if target is None:
         target = torch.zeros_like(eye)

@@ -16,7 +16,6 @@ Units: mm everywhere; poses object(reference frame)-to-camera.
 """
 from __future__ import annotations
 
-import inspect
 import time
 from dataclasses import dataclass, field
 from typing import Optional
@@ -24,22 +23,23 @@ from typing import Optional
 import numpy as np
 import torch
 
-from bop_oneviewall.errors import BopInputError
-
-from .config import PipelineConfig
-from .geometry import as_tensor
+from .config import PipelineConfig, default_device
+from .context import QueryContext, build_context
+from .errors import BopInputError
+from .geometry import ArrayLike, DeviceLike, as_tensor
 from .hypotheses import guess_translation, mode_hypotheses
-from .refine import make_refiner
-from .refine.base import QueryContext, build_context
-from .score import make_scorer
+from .projection import splat, transform_points
+from .reference import Reference
+from .refine import Refiner, make_refiner
+from .score import Scorer, make_scorer
 
 
 @dataclass
 class PoseEstimate:
     """R (3, 3) and t (3,) mm (numpy float64, object-to-camera), score (higher = better),
     timings {"projection", "refinement", "scoring"} in seconds ("projection" = hypothesis
-    generation and context building; "scoring" includes the polish of the best few), n_hypotheses, and optionally all refined hypotheses
-    (R_all (N,3,3), t_all (N,3), scores_all (N,)) when ``keep_all``."""
+    generation and context building; "scoring" includes the polish of the best few), n_hypotheses,
+    and optionally all refined hypotheses (R_all (N,3,3), t_all (N,3), scores_all (N,)) when ``keep_all``."""
 
     R: np.ndarray
     t: np.ndarray
@@ -62,28 +62,43 @@ def _sync(device):
 
 class OneViewAll:
     """The method. ``refiner`` / ``scorer`` override the ones named in the config (anything
-    following the Refiner / Scorer protocols)."""
+    following the Refiner / Scorer protocols, refine/base.py and score/base.py).
 
-    def __init__(self, config: PipelineConfig | None = None, refiner=None, scorer=None):
+    Example (a reference and a query of the same plate; lightweight: 14 hypotheses):
+        >>> import numpy as np
+        >>> from bop_oneviewall.reference import Reference
+        >>> K = np.array([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
+        >>> depth = np.zeros((64, 64), np.float32); depth[20:45, 20:45] = 500.0
+        >>> rgb = np.full((64, 64, 3), 128, np.uint8)
+        >>> ref = Reference.from_rgbd(rgb, depth, depth > 0, K, np.eye(3), [0.0, 0.0, 500.0])
+        >>> est = OneViewAll(PipelineConfig(mode="lightweight", device="cpu")).estimate(ref, rgb, depth, K, depth > 0)
+        >>> est.n_hypotheses, est.R.shape, bool(abs(np.linalg.det(est.R) - 1) < 1e-5)
+        (14, (3, 3), True)
+        >>> bool(abs(est.t[2] - 500.0) < 5.0)  # the plate's distance (mm)
+        True
+    """
+
+    def __init__(self, config: PipelineConfig | None = None, refiner: Refiner | None = None,
+                 scorer: Scorer | None = None):
         self.config = config or PipelineConfig()
         self.refiner = refiner if refiner is not None else make_refiner(self.config)
         self.scorer = scorer if scorer is not None else make_scorer(self.config)
         self._rot_cache = {}
 
     @property
-    def device(self):
-        if self.config.device:
-            return torch.device(self.config.device)
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    def device(self) -> torch.device:
+        return default_device(self.config.device)
 
-    def hypotheses(self, device=None) -> torch.Tensor:
+    def hypotheses(self, device: DeviceLike = None) -> torch.Tensor:
         """The mode's rotation hypotheses (N, 3, 3), cached per device."""
-        key = (self.config.mode, self.config.prune, str(device))
+        cfg = self.config
+        key = (cfg.mode, cfg.prune, cfg.upright_tau, str(device))
         if key not in self._rot_cache:
-            self._rot_cache[key] = mode_hypotheses(self.config.mode, self.config.prune).to(device)
+            self._rot_cache[key] = mode_hypotheses(cfg.mode, cfg.prune, tau=cfg.upright_tau).to(device)
         return self._rot_cache[key]
 
-    def context(self, reference, rgb, depth_mm, K, mask, bbox=None) -> QueryContext:
+    def context(self, reference: Reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, mask: ArrayLike,
+                bbox: Optional[tuple] = None) -> QueryContext:
         return build_context(reference, rgb, depth_mm, K, mask, bbox=bbox, config=self.config, device=self.device)
 
     def initial_poses(self, ctx: QueryContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -95,26 +110,28 @@ class OneViewAll:
         t = c[None] - (R @ ctx.reference.center_obj.to(R.dtype))
         return R, t
 
-    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor):
-        """Refine all hypotheses. A staged refiner (``refiner.staged``, the ICP) runs its coarse
-        stage on all N, the scorer keeps max(keep_min, ceil(keep_frac N)), and the fine stage
-        refines those; any other refiner refines all N in one call."""
+    def _has_stage(self, *stages: str) -> bool:
+        return all(s in self.refiner.stages for s in stages)
+
+    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Refine all hypotheses. A refiner with the stages "coarse" and "fine" (the ICP) runs its
+        coarse stage on all N, the scorer (at ``coarse_size`` px, ``coarse_points`` points) keeps
+        max(keep_min, ceil(keep_frac N)), and the fine stage refines those; a refiner without
+        stages (the learned one) refines all N in one call."""
         cfg = self.config
-        if not getattr(self.refiner, "staged", False):
+        if not self._has_stage("coarse", "fine"):
             return self.refiner.refine(ctx, R, t)
         R, t = self.refiner.refine(ctx, R, t, stage="coarse")
         n_keep = max(cfg.keep_min, int(np.ceil(cfg.keep_frac * R.shape[0])))
         if n_keep < R.shape[0]:
-            if "size" in inspect.signature(self.scorer.score).parameters:
-                s = self.scorer.score(ctx, R, t, size=cfg.coarse_size, n_points=cfg.coarse_points)
-            else:  # a scorer without resolution options (the learned one)
-                s = self.scorer.score(ctx, R, t)
+            s = self.scorer.score(ctx, R, t, size=cfg.coarse_size, n_points=cfg.coarse_points)
             keep = torch.topk(s, n_keep).indices.sort().values
             R, t = R[keep], t[keep]
         return self.refiner.refine(ctx, R, t, stage="fine")
 
     @torch.no_grad()
-    def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None, keep_all: bool = False) -> PoseEstimate:
+    def estimate(self, reference: Reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, mask: ArrayLike,
+                 bbox: Optional[tuple] = None, keep_all: bool = False) -> PoseEstimate:
         """Pose of the reference's object in a query frame.
 
         rgb (H, W, 3) uint8, depth_mm (H, W) mm (0 = invalid), K (3, 3), mask (H, W) bool (the
@@ -128,12 +145,12 @@ class OneViewAll:
         n_hyp = int(R.shape[0])
         _sync(dev)
         t1 = time.perf_counter()
-        if self.config.iterations > 0:
+        if self.config.refine:
             R, t = self.refine(ctx, R, t)
         _sync(dev)
         t2 = time.perf_counter()
         s = self.scorer.score(ctx, R, t)
-        if self.config.iterations > 0 and getattr(self.refiner, "staged", False) and self.config.polish_k > 0:
+        if self.config.refine and self._has_stage("polish") and self.config.polish_k > 0:
             # polish the best few and re-score them
             top = torch.topk(s, min(self.config.polish_k, s.shape[0])).indices
             Rp, tp = self.refiner.refine(ctx, R[top], t[top], stage="polish")
@@ -153,7 +170,8 @@ class OneViewAll:
         return est
 
     @torch.no_grad()
-    def track(self, reference, rgb, depth_mm, K, R_prev, t_prev, mask=None) -> PoseEstimate:
+    def track(self, reference: Reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, R_prev: ArrayLike,
+              t_prev: ArrayLike, mask: Optional[ArrayLike] = None) -> PoseEstimate:
         """Refine a single hypothesis, the previous pose (R_prev (3,3), t_prev (3,) mm), on a new
         frame (the paper's tracking use). Without ``mask`` the region is the projection of the
         reference at the previous pose (dilated by the crop margin)."""
@@ -168,9 +186,9 @@ class OneViewAll:
         ctx = self.context(reference, rgb, depth, K_t, mask)
         _sync(dev)
         t1 = time.perf_counter()
-        if self.config.iterations <= 0:
+        if not self.config.refine:
             R, t = Rp, tp
-        elif getattr(self.refiner, "staged", False):
+        elif self._has_stage("track"):
             R, t = self.refiner.refine(ctx, Rp, tp, stage="track")
         else:
             R, t = self.refiner.refine(ctx, Rp, tp)
@@ -186,12 +204,12 @@ class OneViewAll:
 
     def _projected_mask(self, reference, R, t, K, depth) -> torch.Tensor:
         """(H, W) bool: the silhouette of the reference points at pose (R, t) in the full image."""
-        from .projection import splat, transform_points
-
         H, W = depth.shape
         ref = reference.to(depth.device)
         pts, _, _ = ref.fused(self.config.mirror_fusion)
-        out = splat(transform_points(pts, R, t), None, K, H, W)
+        cfg = self.config
+        out = splat(transform_points(pts, R, t), None, K, H, W, kernel_lambda=cfg.splat_lambda,
+                    near_mm=cfg.splat_near_mm)
         m = out.valid[0]
         if not bool(m.any()):
             raise BopInputError("tracking: the previous pose projects outside the image")

@@ -9,13 +9,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
+import imageio.v3 as iio
 import numpy as np
 import torch
 
-from bop_oneviewall.errors import BopInputError
-
-from .config import SELF_CHECK_THRESHOLD
-from .geometry import as_tensor, backproject
+from .config import PipelineConfig
+from .errors import BopInputError
+from .geometry import ArrayLike, DeviceLike, as_tensor, backproject
 from .projection import mirror_fuse, self_check_distortions
 
 
@@ -68,6 +68,17 @@ def clean_reference_mask(depth_mm: torch.Tensor, mask: torch.Tensor, K: torch.Te
 class Reference:
     """One RGB-D reference view of an object.
 
+    Example (a 25 x 25 mm square plate 500 mm in front of the camera; D = the norm of the 5-95 % spans):
+        >>> import numpy as np
+        >>> K = np.array([[500.0, 0, 32], [0, 500.0, 32], [0, 0, 1]])
+        >>> depth = np.zeros((64, 64), np.float32); depth[20:45, 20:45] = 500.0
+        >>> rgb = np.full((64, 64, 3), 128, np.uint8)
+        >>> ref = Reference.from_rgbd(rgb, depth, depth > 0, K, np.eye(3), [0.0, 0.0, 500.0])
+        >>> ref.points_obj.shape, round(ref.size_mm)
+        (torch.Size([625, 3]), 31)
+        >>> ref.symmetry_plane  # a plate seen face-on is its own mirror image across x = 0 (and y = 0)
+        'x'
+
     points_obj (P, 3) mm: cleaned reference points in the object frame (p_obj = R^T (p_cam - t));
     colors (P, 3) float [0, 1]; R_m2c (3, 3), t_m2c (3,) mm: the reference pose; K (3, 3);
     depth_mm (H, W), valid (H, W) bool: the cleaned reference depth and its valid pixels;
@@ -99,25 +110,31 @@ class Reference:
     @classmethod
     def from_rgbd(
         cls,
-        rgb,
-        depth_mm,
-        mask,
-        K,
-        R_m2c,
-        t_m2c,
+        rgb: ArrayLike,
+        depth_mm: ArrayLike,
+        mask: ArrayLike,
+        K: ArrayLike,
+        R_m2c: ArrayLike,
+        t_m2c: ArrayLike,
         obj_id: int | None = None,
         *,
         symmetry_plane: str | None = "auto",
-        self_check_threshold: float = SELF_CHECK_THRESHOLD,
-        device=None,
+        self_check_threshold: float | None = None,
+        device: DeviceLike = None,
+        config: PipelineConfig | None = None,
     ) -> "Reference":
         """Build a reference from arrays (numpy or torch).
 
         rgb (H, W, 3) uint8; depth_mm (H, W) float mm, 0 = invalid; mask (H, W) bool (may bleed
         onto the background); K (3, 3); R_m2c (3, 3), t_m2c (3,) mm: the object's pose in this
         frame (it defines the object frame). ``symmetry_plane``: "auto" = run the self-check,
-        or "x" / "y" / "z" / None to set it. Raises BopInputError on bad input.
+        or "x" / "y" / "z" / None to set it. ``config``: the PipelineConfig whose reference
+        constants (self_check_threshold, reference_*) are used (None = the defaults);
+        ``self_check_threshold`` given here overrides the config's. Raises BopInputError on bad input.
         """
+        cfg = config if config is not None else PipelineConfig()
+        if self_check_threshold is None:
+            self_check_threshold = cfg.self_check_threshold
         depth = as_tensor(depth_mm, device=device)
         dev = depth.device
         if depth.dim() != 2:
@@ -134,7 +151,10 @@ class Reference:
         if tuple(rgb_t.shape[:2]) != (H, W):
             raise BopInputError(f"reference rgb shape {tuple(rgb_t.shape)} != depth shape {(H, W)}")
         if rgb_t.dtype != torch.uint8:
-            rgb_t = (rgb_t.float().clamp(0, 1) * 255).round().to(torch.uint8) if rgb_t.is_floating_point() and rgb_t.max() <= 1.0 else rgb_t.clamp(0, 255).to(torch.uint8)
+            if rgb_t.is_floating_point() and rgb_t.max() <= 1.0:
+                rgb_t = (rgb_t.float().clamp(0, 1) * 255).round().to(torch.uint8)
+            else:
+                rgb_t = rgb_t.clamp(0, 255).to(torch.uint8)
         K_t = as_tensor(K, device=dev).reshape(3, 3)
         R = as_tensor(R_m2c, device=dev).reshape(3, 3)
         t = as_tensor(t_m2c, device=dev).reshape(3)
@@ -144,12 +164,13 @@ class Reference:
             raise BopInputError("reference has no valid depth inside the mask")
         if abs(float(torch.det(R)) - 1) > 1e-3:
             raise BopInputError(f"reference R_m2c is not a rotation (det {float(torch.det(R)):.4f})")
-        valid = clean_reference_mask(depth, m, K_t)
+        valid = clean_reference_mask(depth, m, K_t, jump_mm=cfg.reference_edge_jump_mm,
+                                     n_mad=cfg.reference_outlier_n_mad, min_points=cfg.reference_min_points)
         xyz = backproject(depth, K_t)
         pts_cam = xyz[valid]
         pts_obj = (pts_cam - t) @ R  # R^T (p - t)
         colors = rgb_t[valid].float() / 255.0
-        size = estimate_size_mm(pts_obj)
+        size = estimate_size_mm(pts_obj, n_sigma=cfg.reference_size_n_sigma)
         lo, hi = pts_obj.min(0).values, pts_obj.max(0).values
         ref = cls(
             points_obj=pts_obj, colors=colors, R_m2c=R, t_m2c=t, K=K_t,
@@ -169,12 +190,11 @@ class Reference:
         return ref
 
     @classmethod
-    def from_files(cls, rgb_path, depth_path, mask_path, K, R_m2c, t_m2c, depth_scale: float = 1.0,
+    def from_files(cls, rgb_path: str | Path, depth_path: str | Path, mask_path: str | Path, K: ArrayLike,
+                   R_m2c: ArrayLike, t_m2c: ArrayLike, depth_scale: float = 1.0,
                    obj_id: int | None = None, **kw) -> "Reference":
         """Build a reference from image files: rgb (any format imageio reads), depth (16-bit PNG;
         value * depth_scale = mm), mask (nonzero = object)."""
-        import imageio.v3 as iio
-
         def read(p):
             p = Path(p)
             if not p.exists():
@@ -193,13 +213,13 @@ class Reference:
             mask = mask[..., 0]
         return cls.from_rgbd(rgb, depth, mask > 0, K, R_m2c, t_m2c, obj_id=obj_id, **kw)
 
-    def fused(self, mirror: str = "auto"):
+    def fused(self, mirror: str = "auto") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Points used by the projection: (points_obj (P', 3) mm, colors (P', 3), is_mirrored (P',)).
         ``mirror``: "auto" = the self-checked plane, "on" = the best plane even if the check
         failed, "off" = no fusion."""
         plane = {"auto": self.symmetry_plane, "on": self.symmetry_plane or self.best_plane, "off": None}[mirror]
         return mirror_fuse(self.points_obj, self.colors, plane)
 
-    def to(self, device) -> "Reference":
+    def to(self, device: DeviceLike) -> "Reference":
         kw = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.__dict__.items()}
         return Reference(**kw)

@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 from typing import Iterator, Optional
 
 import torch
 
+from ..config import default_device
 from ..crops import CROP_RATIO, CROP_SIZE, Z_MIN_REFINE_MM, make_pair_inputs, query_xyz_map
 from ..geometry import as_tensor, so3_exp
+from ..weights import load_network
 
 #: rotation normaliser of the checkpoint, radians (20 degrees)
 ROT_NORMALIZER_RAD = math.radians(20.0)
@@ -78,14 +79,14 @@ def apply_update(R: torch.Tensor, t: torch.Tensor, trans: torch.Tensor, rot: tor
     return dR @ R, t + dt
 
 
-def to_centered(R, t, center_obj):
+def to_centered(R: torch.Tensor, t: torch.Tensor, center_obj: Optional[torch.Tensor]) -> torch.Tensor:
     """Poses of the object frame -> poses of the frame centred at center_obj (3,) mm: t_c = t + R c."""
     if center_obj is None:
         return t
     return t + (R @ center_obj.to(t.dtype)[:, None])[..., 0]
 
 
-def from_centered(R, t_c, center_obj):
+def from_centered(R: torch.Tensor, t_c: torch.Tensor, center_obj: Optional[torch.Tensor]) -> torch.Tensor:
     if center_obj is None:
         return t_c
     return t_c - (R @ center_obj.to(t_c.dtype)[:, None])[..., 0]
@@ -111,7 +112,7 @@ class LearnedModule:
     def from_weights(cls, weights_dir=None, device=None, **kw):
         """Load this kind's ``model_best.pth`` from ``weights_dir`` (FoundationPose layout, or a
         small-width trained one). Raises BopInputError naming the missing file and where to obtain it."""
-        return cls(_load(cls.kind, weights_dir, device), **kw)
+        return cls(load_network(cls.kind, weights_dir, device=default_device(device)), **kw)
 
     @classmethod
     def from_config(cls, config):
@@ -121,6 +122,23 @@ class LearnedModule:
     @property
     def device(self) -> torch.device:
         return next(self.net.parameters()).device
+
+    def prepare_inputs(self, points_obj, colors, rgb, xyz_map, K, R, t, center_obj=None) -> tuple:
+        """The arrays of ``refine_arrays`` / ``score_arrays`` on the network's device, in the frame
+        centred at ``center_obj`` (points shifted, t -> t + R c): (points, colors, rgb, xyz_map, K, R,
+        t_centred, c or None). Raises ValueError unless R is (N,3,3) and t (N,3)."""
+        dev = self.device
+        R = as_tensor(R, device=dev)
+        t = as_tensor(t, device=dev)
+        if R.dim() != 3 or t.dim() != 2 or R.shape[0] != t.shape[0]:
+            raise ValueError(f"R must be (N,3,3) and t (N,3); got {tuple(R.shape)} and {tuple(t.shape)}")
+        pts = as_tensor(points_obj, device=dev)
+        col = as_tensor(colors, device=dev)
+        c = None if center_obj is None else as_tensor(center_obj, device=dev).reshape(3)
+        if c is not None:
+            pts = pts - c
+        rgb = rgb.to(dev) if isinstance(rgb, torch.Tensor) else as_tensor(rgb, dtype=torch.uint8, device=dev)
+        return pts, col, rgb, as_tensor(xyz_map, device=dev), as_tensor(K, device=dev), R, to_centered(R, t, c), c
 
 
 class LearnedRefiner(LearnedModule):
@@ -132,6 +150,8 @@ class LearnedRefiner(LearnedModule):
     """
 
     kind = "refine"
+    #: one call refines everything (no coarse / fine stages; see refine.base.Refiner)
+    stages: tuple[str, ...] = ()
 
     def __init__(self, net, iterations: int = ITERATIONS, crop_ratio: Optional[float] = None,
                  amp: Optional[str] = "fp16", memory_budget_mb: float = MEMORY_BUDGET_MB,
@@ -141,7 +161,7 @@ class LearnedRefiner(LearnedModule):
         ``refine.make_refiner`` calls)."""
         if not isinstance(net, torch.nn.Module):  # a PipelineConfig
             config = net
-            net = _load("refine", config.weights_dir, config.device)
+            net = load_network("refine", config.weights_dir, device=default_device(config.device))
             iterations = config.iterations
         super().__init__(net, crop_ratio, amp, memory_budget_mb, max_batch)
         self.iterations = int(iterations)
@@ -157,19 +177,7 @@ class LearnedRefiner(LearnedModule):
         Inputs may be on any device: they are moved to the network's device; outputs are there too.
         """
         dev = self.device
-        R = as_tensor(R, device=dev)
-        t = as_tensor(t, device=dev)
-        if R.dim() != 3 or t.dim() != 2 or R.shape[0] != t.shape[0]:
-            raise ValueError(f"R must be (N,3,3) and t (N,3); got {tuple(R.shape)} and {tuple(t.shape)}")
-        pts = as_tensor(points_obj, device=dev)
-        col = as_tensor(colors, device=dev)
-        c = None if center_obj is None else as_tensor(center_obj, device=dev).reshape(3)
-        if c is not None:
-            pts = pts - c
-        rgb = rgb.to(dev) if isinstance(rgb, torch.Tensor) else as_tensor(rgb, dtype=torch.uint8, device=dev)
-        xyz_map = as_tensor(xyz_map, device=dev)
-        K = as_tensor(K, device=dev)
-        t = to_centered(R, t, c)
+        pts, col, rgb, xyz_map, K, R, t, c = self.prepare_inputs(points_obj, colors, rgb, xyz_map, K, R, t, center_obj)
         n = R.shape[0]
         width = float(getattr(self.net, "width", 1.0))
         bs = batch_size_for(n, dev, self.amp, width, self.memory_budget_mb, self.max_batch)
@@ -187,17 +195,14 @@ class LearnedRefiner(LearnedModule):
             R, t = R_new, t_new
         return R, from_centered(R, t, c)
 
-    def refine(self, ctx, R, t):
-        """Refiner protocol: ``ctx`` is the pipeline's QueryContext (see :func:`context_arrays`)."""
+    def refine(self, ctx, R: torch.Tensor, t: torch.Tensor,
+               stage: Optional[str] = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Refiner protocol: ``ctx`` is the pipeline's QueryContext (see :func:`context_arrays`);
+        ``self.iterations`` network updates. This refiner has no stages (``stage`` must be None)."""
+        if stage is not None:
+            raise ValueError(f"LearnedRefiner has no stages, got stage={stage!r}")
         a = context_arrays(ctx, self.device)
         return self.refine_arrays(R=R, t=t, **a)
-
-
-def _load(kind: str, weights_dir, device) -> torch.nn.Module:
-    from ..weights import load_network
-
-    dev = torch.device(device) if device else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return load_network(kind, weights_dir, device=dev)
 
 
 def context_arrays(ctx, device) -> dict:

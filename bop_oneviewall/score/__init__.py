@@ -1,15 +1,14 @@
 """Scorers: training-free geometric consistency (default) and the learned network scorer."""
-from .base import QueryContext, Scorer
+from ..config import PipelineConfig
+from .base import Scorer
+from .geometric import GeometricScorer
+from .learned import LearnedScorer
 
-__all__ = ["QueryContext", "Scorer", "make_scorer"]
+__all__ = ["GeometricScorer", "LearnedScorer", "Scorer", "make_scorer"]
 
 
-def make_scorer(config):
+def make_scorer(config: PipelineConfig) -> Scorer:
     """The scorer named by ``config.scorer`` ("geometric" or "learned")."""
     if config.scorer == "geometric":
-        from .geometric import GeometricScorer
-
         return GeometricScorer(config)
-    from .learned import LearnedScorer  # written by the networks engineer
-
     return LearnedScorer(config)

@@ -20,14 +20,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional
 
 import numpy as np
 import torch
 
-from bop_oneviewall.errors import BopInputError
-
-from ..geometry import backproject, so3_exp
+from ..errors import BopInputError
+from ..geometry import backproject, rotation_angle_deg, so3_exp
+from ..reference import Reference
+from ..render import render_mesh
 
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".glb", ".gltf")
 
@@ -86,7 +87,7 @@ def normalize_mesh(vertices, faces, colors=None, *, diameter_mm: Optional[float]
 
 def procedural_meshes(n: int, seed: int = 0, diameter_range=(80.0, 220.0)) -> list[Mesh]:
     """n coloured primitive meshes (box / cylinder / capsule / ellipsoid, random aspect ratios)."""
-    import trimesh
+    import trimesh  # lazy: a slow import, needed only to build or read meshes
 
     g = torch.Generator().manual_seed(seed)
     out = []
@@ -113,7 +114,7 @@ def load_mesh_folder(folder, limit: Optional[int] = None, seed: int = 0, diamete
     """Meshes below ``folder`` (sorted paths). Units: kept when the mesh looks like mm (diameter
     10..1000) or ``keep_scale``; otherwise rescaled to a random diameter in ``diameter_range`` mm.
     Raises BopInputError when the folder holds no readable mesh."""
-    import trimesh
+    import trimesh  # lazy: a slow import, needed only to build or read meshes
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -221,9 +222,6 @@ def _pose_in_view(g, cfg: SynthConfig, diameter: float, K: torch.Tensor):
 def make_sample(mesh: Mesh, n_hyp: int, seed: int, cfg: SynthConfig = SynthConfig(),
                 rot_deg: Optional[float] = None, trans_frac: Optional[float] = None) -> Sample:
     """Render reference + query of ``mesh`` and draw ``n_hyp`` hypotheses (deterministic in ``seed``)."""
-    from ..reference import Reference
-    from ..render import render_mesh
-
     g = torch.Generator().manual_seed(int(seed))
     H, W = cfg.height, cfg.width
     K = torch.tensor([[cfg.focal_px, 0, (W - 1) / 2], [0, cfg.focal_px, (H - 1) / 2], [0, 0, 1]], dtype=torch.float32)
@@ -262,6 +260,4 @@ def make_sample(mesh: Mesh, n_hyp: int, seed: int, cfg: SynthConfig = SynthConfi
 
 def pose_errors(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor):
     """(rotation error deg (N,), translation error mm (N,)) of poses (N,3,3)/(N,3) against one GT."""
-    from ..geometry import rotation_angle_deg
-
     return rotation_angle_deg(R_gt[None].expand_as(R).transpose(-1, -2) @ R), (t - t_gt[None]).norm(dim=-1)
