@@ -274,25 +274,67 @@ class Target:
 class Scene:
     """One ``<split>/<scene_id:06d>`` folder. JSON files are read lazily and cached."""
 
-    def __init__(self, split_dir: Path, scene_id: int):
+    def __init__(self, split_dir: Path, scene_id: int, default_depth_scale: float | None = None,
+                 camera_file: Path | None = None):
         self.scene_id = int(scene_id)
         self.dir = Path(split_dir) / f"{self.scene_id:06d}"
+        #: the dataset camera file's depth_scale, used for images whose scene_camera entry has none
+        self.default_depth_scale = default_depth_scale
+        self.camera_file = camera_file
         if not self.dir.is_dir():
             raise BopInputError("scene folder not found", self.dir)
 
     @cached_property
     def camera(self) -> dict[int, dict]:
+        """{im_id: {"K", "depth_scale"} | {"error": BopInputError}}: a bad entry (NaN in cam_K, a
+        missing field, a bad depth_scale) makes that image unusable, not the scene. A missing
+        ``depth_scale`` falls back to the dataset camera file's (camera[_TYPE].json, as the BOP
+        toolkit's load_cam_params reads it); without one the image is unusable, with a message
+        naming the file and image."""
         path = self.dir / "scene_camera.json"
         raw = _read_json(path)
+        if not isinstance(raw, dict):
+            raise BopInputError("expected an object {im_id: {cam_K, depth_scale, ...}}", path)
         out = {}
         for key, d in raw.items():
-            if "cam_K" not in d:
-                raise BopInputError(f"image {key}: missing field 'cam_K'", path)
-            out[int(key)] = {
-                "K": _mat(d["cam_K"], (3, 3), path, f"{key}.cam_K"),
-                "depth_scale": float(d.get("depth_scale", 1.0)),
-            }
+            try:
+                im_id = int(key)
+            except ValueError:
+                raise BopInputError(f"key '{key}' is not an image id", path) from None
+            try:
+                out[im_id] = self._camera_entry(key, d, path)
+            except BopInputError as exc:
+                out[im_id] = {"error": exc}
         return out
+
+    def _camera_entry(self, key: str, d, path: Path) -> dict:
+        if not isinstance(d, dict) or "cam_K" not in d:
+            raise BopInputError(f"image {key}: missing field 'cam_K'", path)
+        K = _mat(d["cam_K"], (3, 3), path, f"{key}.cam_K")
+        if "depth_scale" in d:
+            try:
+                scale = float(d["depth_scale"])
+            except (TypeError, ValueError):
+                raise BopInputError(f"image {key}: field 'depth_scale' must be a number", path) from None
+            where = f"{key}.depth_scale"
+        elif self.default_depth_scale is not None:
+            scale, where = float(self.default_depth_scale), f"depth_scale of {self.camera_file}"
+        else:
+            cam = f" or in {self.camera_file}" if self.camera_file is not None else ""
+            raise BopInputError(f"image {key}: no 'depth_scale' (mm per depth-image unit) in this file{cam}; "
+                                "BOP defines no default", path)
+        if not (np.isfinite(scale) and scale > 0):
+            raise BopInputError(f"image {key}: {where} must be a positive number, got {scale}", path)
+        return {"K": K, "depth_scale": scale}
+
+    def _camera_of(self, im_id: int) -> dict:
+        try:
+            cam = self.camera[int(im_id)]
+        except KeyError:
+            raise BopInputError(f"no camera for image {im_id}", self.dir / "scene_camera.json") from None
+        if "error" in cam:
+            raise cam["error"]
+        return cam
 
     @cached_property
     def gt(self) -> dict[int, list[GtInstance]]:
@@ -329,10 +371,7 @@ class Scene:
         return sorted(self.camera)
 
     def K(self, im_id: int) -> np.ndarray:
-        try:
-            return self.camera[int(im_id)]["K"]
-        except KeyError:
-            raise BopInputError(f"no camera for image {im_id}", self.dir / "scene_camera.json") from None
+        return self._camera_of(im_id)["K"]
 
     def _image_path(self, folder_names, im_id: int) -> Path | None:
         for folder in folder_names:
@@ -363,7 +402,7 @@ class Scene:
         d = read_image(p)
         if d.ndim != 2:
             raise BopInputError("depth image must have one channel", p)
-        scale = self.camera.get(int(im_id), {}).get("depth_scale", 1.0)
+        scale = self._camera_of(im_id)["depth_scale"]
         return d.astype(np.float32) * np.float32(scale)
 
     def mask_visib(self, im_id: int, gt_id: int) -> np.ndarray:
@@ -427,7 +466,25 @@ class BopDataset:
 
     @lru_cache(maxsize=None)
     def _scene_cached(self, scene_id: int) -> Scene:
-        return Scene(self.split_dir, scene_id)
+        cam_file, scale = self.camera_depth_scale
+        return Scene(self.split_dir, scene_id, scale, cam_file)
+
+    @cached_property
+    def camera_depth_scale(self) -> tuple[Path | None, float | None]:
+        """(camera file, its depth_scale) of the split: ``camera_{split_type}.json`` else
+        ``camera.json`` (the BOP toolkit's dataset_params.get_camera_params), depth_scale None when
+        absent; it is the default for scene_camera entries without one."""
+        names = ([f"camera_{self.split_type}.json"] if self.split_type else []) + ["camera.json"]
+        for name in names:
+            path = self.root / name
+            if path.is_file():
+                d = _read_json(path)
+                v = d.get("depth_scale") if isinstance(d, dict) else None
+                try:
+                    return path, (float(v) if v is not None else None)
+                except (TypeError, ValueError):
+                    raise BopInputError("field 'depth_scale' must be a number", path) from None
+        return None, None
 
     # --- targets ------------------------------------------------------------------------------
     def targets(self, filename: str = "test_targets_bop19.json") -> list[Target]:

@@ -25,6 +25,7 @@ entry is reported with the file, its index and its line at load time.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -35,11 +36,15 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from bop_oneviewall.io import atomic_write
+
 from .errors import BopInputError
 
 __all__ = [
     "Detection",
     "load_detections",
+    "read_detections_file",
+    "DetectionList",
     "parse_detections",
     "detections_by_image",
     "top_k_per_object",
@@ -427,14 +432,55 @@ def load_detections(path: str | os.PathLike) -> list[Detection]:
     return parse_detections(text, path)
 
 
+class DetectionList(list):
+    """The usable detections of a file (a list of Detection, file order), with ``rejected``: one
+    {index, line, scene_id, im_id, obj_id (each None when unreadable), reason} per refused entry,
+    and ``sha256`` of the file's bytes that were parsed."""
+
+    def __init__(self, items=(), rejected=(), sha256: str | None = None):
+        super().__init__(items)
+        self.rejected = list(rejected)
+        self.sha256 = sha256
+
+
+def _loose_id(entry, name: str):
+    for key in _ALIASES[name]:
+        v = entry.get(key) if isinstance(entry, dict) else None
+        if isinstance(v, int) and not isinstance(v, bool) and v >= 0:
+            return v
+    return None
+
+
+def read_detections_file(path: str | os.PathLike) -> DetectionList:
+    """Read a BOP detection file entry by entry: an entry that fails the checks of
+    :func:`parse_detections` (a box outside the image, a negative width, empty or inconsistent
+    counts, a NaN score, a missing field, ...) costs that entry only; it is listed in
+    ``.rejected`` with the file, its index and line, and the reason. A file that is not a JSON list
+    still raises BopInputError."""
+    path = Path(path)
+    if not path.is_file():
+        raise BopInputError("detection file not found", path)
+    try:
+        data = path.read_bytes()
+        text = data.decode("utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BopInputError(f"cannot read detection file ({exc})", path) from None
+    good, rejected = [], []
+    for index, line, entry in list(_iter_list_entries(text, path)):
+        where = f"{path}:{line}: entry {index}"
+        try:
+            good.append(_parse_entry(entry, where))
+        except BopInputError as exc:
+            rejected.append({"index": index, "line": line, "scene_id": _loose_id(entry, "scene_id"),
+                             "im_id": _loose_id(entry, "im_id"), "obj_id": _loose_id(entry, "obj_id"),
+                             "reason": str(exc)})
+    return DetectionList(good, rejected, hashlib.sha256(data).hexdigest())
+
+
 def write_detections(path: str | os.PathLike, detections: Iterable[Detection]) -> None:
     """Write detections as a BOP detection JSON list (atomic: a temp file renamed at the end)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump([d.to_json() for d in detections], f, separators=(",", ":"))
-    os.replace(tmp, path)
+    items = [d.to_json() for d in detections]
+    atomic_write(path, lambda f: json.dump(items, f, separators=(",", ":")))
 
 
 def detections_by_image(detections: Iterable[Detection]) -> dict[tuple[int, int], list[Detection]]:

@@ -40,6 +40,7 @@ import numpy as np
 
 from .dataset import BopDataset, read_image
 from .errors import BopInputError
+from .submission import ORTHONORMAL_TOL
 
 # --------------------------------------------------------------------------------------------
 # The frame
@@ -106,8 +107,13 @@ def _check_frame(frame: ReferenceFrame, where) -> ReferenceFrame:
         raise BopInputError("reference mask is empty", where)
     if frame.n_valid < 10:
         raise BopInputError(f"reference has {frame.n_valid} mask pixels with valid depth (needs >= 10)", where)
-    if abs(np.linalg.det(frame.R_m2c) - 1.0) > 0.05:
-        raise BopInputError("cam_R_m2c is not a rotation (det != 1)", where)
+    R = np.asarray(frame.R_m2c, np.float64)
+    dev = float(np.abs(R.T @ R - np.eye(3)).max())
+    if dev > ORTHONORMAL_TOL:  # the CSV checker's tolerance: a sheared matrix is refused, not projected
+        raise BopInputError(f"cam_R_m2c is not a rotation (max |R^T R - I| = {dev:.3g} > {ORTHONORMAL_TOL}, the "
+                            f"tolerance of the results check)", where)
+    if np.linalg.det(R) < 0:
+        raise BopInputError(f"cam_R_m2c is a reflection (det = {np.linalg.det(R):.3g}), not a rotation", where)
     if frame.t_m2c[2] <= 0:
         raise BopInputError("cam_t_m2c puts the object behind the camera (z <= 0)", where)
     return frame
@@ -150,11 +156,13 @@ def load_single_frame(folder: str | Path, obj_id: int | None = None) -> Referenc
     K = _floats(meta, "cam_K", 9, meta_path).reshape(3, 3)
     R = _floats(meta, "cam_R_m2c", 9, meta_path).reshape(3, 3)
     t = _floats(meta, "cam_t_m2c", 3, meta_path)
+    if "depth_scale" not in meta:  # no silent 1.0: BOP frames are often stored at 0.1 mm
+        raise BopInputError("missing field 'depth_scale' (mm per depth-image unit, e.g. 0.1 or 1.0)", meta_path)
     try:
-        scale = float(meta.get("depth_scale", 1.0))
+        scale = float(meta["depth_scale"])
     except (TypeError, ValueError):
         raise BopInputError("field 'depth_scale' must be a number", meta_path) from None
-    if not scale > 0:
+    if not (math.isfinite(scale) and scale > 0):
         raise BopInputError("field 'depth_scale' must be > 0", meta_path)
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise BopInputError("field 'cam_K' needs positive fx, fy", meta_path)
@@ -417,6 +425,7 @@ class ReferenceProvider:
         self.device = device
         self.missing: dict[int, str] = {}
         self._frames: dict[int, ReferenceFrame | None] = {}
+        self._errors: dict[int, BopInputError] = {}
         self._refs: dict[tuple, object] = {}
         self._auto_choice: dict[int, tuple[int, int, int]] | None = None
         self.entries: dict[int, dict] | None = None
@@ -493,8 +502,19 @@ class ReferenceProvider:
     # ---- public ------------------------------------------------------------------------------
     def get_frame(self, obj_id: int) -> ReferenceFrame | None:
         obj_id = int(obj_id)
+        if obj_id in self._errors:  # a bad reference costs its object, and is read once
+            raise self._errors[obj_id]
         if obj_id in self._frames:
             return self._frames[obj_id]
+        try:
+            frame = self._load_frame(obj_id)
+        except BopInputError as exc:
+            self._errors[obj_id] = exc
+            raise
+        self._frames[obj_id] = frame
+        return frame
+
+    def _load_frame(self, obj_id: int) -> ReferenceFrame | None:
         frame = None
         if self.kind == "rendered":
             frame = self._rendered(obj_id)
@@ -520,7 +540,6 @@ class ReferenceProvider:
                     raise BopInputError(f"object {obj_id}: reference image {e['scene_id']}/{e['im_id']} is one of the "
                                         f"evaluated images", self.spec)
                 frame = bop_frame(ds, e["scene_id"], e["im_id"], obj_id, e["gt_id"])
-        self._frames[obj_id] = frame
         return frame
 
     def get(self, obj_id: int, **kwargs):
@@ -530,7 +549,11 @@ class ReferenceProvider:
             frame = self.get_frame(obj_id)
             if frame is not None and self.device is not None:
                 kwargs = {"device": self.device, **kwargs}
-            self._refs[key] = None if frame is None else frame.to_reference(**kwargs)
+            try:
+                self._refs[key] = None if frame is None else frame.to_reference(**kwargs)
+            except BopInputError as exc:
+                self._errors[int(obj_id)] = BopInputError(f"{frame.source}: {exc}")
+                raise self._errors[int(obj_id)] from None
         return self._refs[key]
 
 

@@ -27,8 +27,8 @@ rank), so a resumed run gives the same CSV as an uninterrupted one.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
-import os
 import sys
 import time
 from collections import Counter, defaultdict
@@ -37,10 +37,14 @@ from pathlib import Path
 
 import numpy as np
 
+from bop_oneviewall.io import atomic_write_text
+
 from .dataset import BopDataset
 from .errors import BopInputError
-
-CACHE_VERSION = 1
+from .fingerprint import code_version, config_record, dataset_files, image_hashes, references_record, sha256_file
+from .outpath import check_output_path
+from .runcache import CACHE_VERSION, CacheWriter, cache_path, read_cache  # noqa: F401  (re-exported)
+from .runlock import RunLock, stale_message
 
 
 # --------------------------------------------------------------------------------------------
@@ -134,68 +138,8 @@ def gt_detections(dataset: BopDataset, scene_id: int, im_id: int, targets: dict[
 # --------------------------------------------------------------------------------------------
 
 
-def cache_path(out_csv: Path) -> Path:
-    out_csv = Path(out_csv)
-    return out_csv.with_name(out_csv.stem + ".jsonl")
-
-
-def read_cache(path: Path, fingerprint: dict) -> dict[tuple[int, int], dict]:
-    """Finished images of an earlier run with the same ``fingerprint``. A truncated last line (an
-    interrupted write) is ignored. Other settings -> BopInputError."""
-    path = Path(path)
-    if not path.is_file():
-        return {}
-    done = {}
-    with open(path) as f:
-        lines = f.read().split("\n")
-    if not lines or not lines[0].strip():
-        return {}
-    try:
-        head = json.loads(lines[0])
-    except json.JSONDecodeError:
-        raise BopInputError("run cache header is unreadable; delete the file or pass --no-resume", path, 1) from None
-    old = head.get("run", {})
-    if old != fingerprint:
-        diff = sorted(k for k in set(old) | set(fingerprint) if old.get(k) != fingerprint.get(k))
-        detail = "; ".join(f"{k}: {old.get(k)!r} -> {fingerprint.get(k)!r}" for k in diff)
-        raise BopInputError(f"run cache was made with other settings ({detail}); delete it, change --out, or pass "
-                            f"--no-resume", path)
-    for n, line in enumerate(lines[1:], start=2):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            if n == len(lines) or (n == len(lines) - 1 and not lines[-1].strip()):
-                break  # interrupted while writing the last line
-            raise BopInputError("run cache line is corrupt; delete the file or pass --no-resume", path, n) from None
-        done[(int(rec["scene_id"]), int(rec["im_id"]))] = rec
-    return done
-
-
-class _CacheWriter:
-    def __init__(self, path: Path, fingerprint: dict, fresh: bool):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if fresh or not self.path.is_file() or self.path.stat().st_size == 0:
-            with open(self.path, "w") as f:
-                f.write(json.dumps({"run": fingerprint, "version": CACHE_VERSION}) + "\n")
-        else:  # make sure a truncated last line does not glue to the next record
-            with open(self.path, "rb+") as f:
-                data = f.read()
-                if not data.endswith(b"\n"):
-                    cut = data.rfind(b"\n") + 1
-                    f.seek(cut)
-                    f.truncate()
-        self.f = open(self.path, "a")
-
-    def append(self, rec: dict):
-        self.f.write(json.dumps(rec) + "\n")
-        self.f.flush()
-        os.fsync(self.f.fileno())
-
-    def close(self):
-        self.f.close()
+# cache_path, read_cache, CacheWriter: bop_toolkit_adapter.runcache (tolerant reading, repair)
+_CacheWriter = CacheWriter
 
 
 # --------------------------------------------------------------------------------------------
@@ -212,6 +156,8 @@ class RunResult:
     no_detection: list[dict]
     records: dict
     summary_path: Path | None = None
+    problems: list = field(default_factory=list)  # validator errors of the written CSV
+    elapsed_s: float = 0.0
 
 
 def _np(x):
@@ -231,8 +177,9 @@ def process_image(dataset: BopDataset, scene_id: int, im_id: int, dets: list, re
     import torch
 
     rec = {"scene_id": scene_id, "im_id": im_id, "time": 0.0, "estimates": [], "skips": []}
-    scene = dataset.scene(scene_id)
     try:
+        scene = dataset.scene(scene_id)
+        rec["inputs"] = image_hashes(scene, im_id)  # sha256 of the image files: a resume redoes changed images
         rgb = scene.rgb(im_id)
         depth = scene.depth_mm(im_id)
         K = scene.K(im_id)
@@ -318,27 +265,42 @@ def records_to_estimates(records: dict) -> list:
     return out
 
 
-def _write_outputs(out_csv: Path, records: dict, no_detection: list[dict], fingerprint: dict, extra: dict) -> Path:
+def _write_outputs(out_csv: Path, records: dict, no_detection: list[dict], fingerprint: dict, extra: dict,
+                   rejected: list[dict] = ()) -> Path:
+    """The CSV, ``_skips.json``/``_skips.md`` (image and detection skips, then the detection-file
+    entries that were refused, ``rejected``) and ``_run.json``, each atomic. A failed write is a
+    BopInputError that says the finished images are kept in the cache."""
+    try:
+        return _write_outputs_unchecked(out_csv, records, no_detection, fingerprint, extra, list(rejected))
+    except OSError as exc:
+        raise BopInputError(f"cannot write the results ({exc.strerror or exc}); the finished images are kept in "
+                            f"{cache_path(out_csv)}: fix the output folder and run the same command again",
+                            getattr(exc, "filename", None) or out_csv) from None
+
+
+def _write_outputs_unchecked(out_csv: Path, records: dict, no_detection: list[dict], fingerprint: dict,
+                             extra: dict, rejected: list[dict]) -> Path:
     from .submission import write_csv
 
     out_csv = Path(out_csv)
     out_csv.parent.mkdir(parents=True, exist_ok=True)
     write_csv(out_csv, records_to_estimates(records))
     skips = [{"scene_id": r["scene_id"], "im_id": r["im_id"], **s} for k in sorted(records) for r in [records[k]]
-             for s in r["skips"]]
+             for s in r["skips"]] + rejected
     stem = out_csv.with_name(out_csv.stem)
     by_reason = Counter(_reason_class(s["reason"]) for s in skips)
-    _atomic_write(Path(f"{stem}_skips.json"), json.dumps(
+    atomic_write_text(Path(f"{stem}_skips.json"), json.dumps(
         {"skips": skips, "no_detection": no_detection, "counts": dict(by_reason)}, indent=1))
     lines = [f"# Skipped inputs of {out_csv.name}", "",
              f"{len(skips)} detections/images skipped, {len(no_detection)} target objects without a detection.", ""]
     if by_reason:
         lines += ["| reason | count |", "|---|---|"] + [f"| {r} | {c} |" for r, c in by_reason.most_common()] + [""]
     if skips:
+        dash = lambda v: v if v is not None else "-"  # noqa: E731
         lines += ["| scene | image | object | reason |", "|---|---|---|---|"]
-        lines += [f"| {s['scene_id']} | {s['im_id']} | {s['obj_id'] if s['obj_id'] is not None else '-'} | "
+        lines += [f"| {dash(s['scene_id'])} | {dash(s['im_id'])} | {dash(s['obj_id'])} | "
                   f"{s['reason'].replace('|', '/')} |" for s in skips]
-    _atomic_write(Path(f"{stem}_skips.md"), "\n".join(lines) + "\n")
+    atomic_write_text(Path(f"{stem}_skips.md"), "\n".join(lines) + "\n")
     timings = defaultdict(list)
     for r in records.values():
         for e in r["estimates"]:
@@ -351,24 +313,83 @@ def _write_outputs(out_csv: Path, records: dict, no_detection: list[dict], finge
                "median_s_per_detection": {k: float(np.median(v)) for k, v in timings.items()},
                **extra}
     path = Path(f"{stem}_run.json")
-    _atomic_write(path, json.dumps(summary, indent=1))
+    atomic_write_text(path, json.dumps(summary, indent=1))
     return path
 
 
 def _reason_class(reason: str) -> str:
-    for key in ("image unusable", "no reference", "reference unusable", "bad mask", "no mask", "empty mask",
-                "no valid depth", "estimation refused", "non-finite", "differ in size", "mask is"):
+    for key in ("bad detection entry", "image unusable", "no reference", "reference unusable", "bad mask", "no mask",
+                "empty mask", "no valid depth", "estimation refused", "non-finite", "differ in size", "mask is"):
         if key in reason:
             return key
     return reason[:40]
 
 
-def _atomic_write(path: Path, text: str):
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+# --------------------------------------------------------------------------------------------
+# Run integrity: exclusive output, resume checks, the final check of the CSV
+# --------------------------------------------------------------------------------------------
 
 
+def _resumable_records(cpath: Path, fingerprint: dict, dataset: BopDataset, keys, log) -> dict:
+    """The cache's finished images (same fingerprint), less those whose image files changed since
+    (their sha256 in the record differs from the file's now): those are recomputed, with a warning."""
+    records = read_cache(cpath, fingerprint, log=log)
+    wanted = set(keys)
+    for key in sorted(k for k in records if k in wanted and "inputs" in records[k]):
+        try:
+            now = image_hashes(dataset.scene(key[0]), key[1])
+        except BopInputError:
+            now = None
+        if now != records[key]["inputs"]:
+            log(f"warning: the image files of scene {key[0]} image {key[1]} changed since they were estimated; "
+                f"recomputing that image")
+            del records[key]
+    return records
+
+
+def _rejected_in(detections, keys) -> list[dict]:
+    """Entries of the detections file that were refused (``detections.rejected``), as skips, for
+    the images of this run (and entries whose image is unknown)."""
+    wanted = set(keys)
+    out = []
+    for r in getattr(detections, "rejected", None) or []:
+        key = (r.get("scene_id"), r.get("im_id"))
+        if None in key or key in wanted:
+            out.append({"scene_id": key[0], "im_id": key[1], "obj_id": r.get("obj_id"),
+                        "reason": f"bad detection entry: {r['reason']}"})
+    return out
+
+
+def check_run_csv(out_csv: Path, dataset: BopDataset) -> list:
+    """Errors of the validator (submission.validate_csv, as ``bop-oneviewall check``) on the CSV the
+    run wrote; an empty list = valid."""
+    from .submission import validate_csv
+
+    obj_ids = getattr(getattr(dataset, "params", None), "obj_ids", None)
+    return [p for p in validate_csv(out_csv, obj_ids=obj_ids) if p.severity == "error"]
+
+
+def _exclusive_output(fn):
+    """Wraps :func:`run`: ``--out`` checked before any work, the outputs locked for the run
+    (runlock.RunLock; a stale lock of a dead run is taken over and logged), and the CSV checked by
+    the validator at the end (``RunResult.problems``); ``RunResult.elapsed_s`` = wall time."""
+
+    @functools.wraps(fn)
+    def wrapper(dataset, detections, references, estimator, out_csv, *args, log=print, **kwargs):
+        t0 = time.perf_counter()
+        out_csv = check_output_path(out_csv)
+        with RunLock(out_csv) as lock:
+            if lock.stale:
+                log(stale_message(lock.stale, lock.path))
+            res = fn(dataset, detections, references, estimator, out_csv, *args, log=log, **kwargs)
+        res.problems = check_run_csv(res.out_csv, dataset)
+        res.elapsed_s = time.perf_counter() - t0
+        return res
+
+    return wrapper
+
+
+@_exclusive_output
 def run(dataset: BopDataset, detections, references, estimator, out_csv, *, images=None,
         max_images: int | None = None, resume: bool = True, progress: bool = True, seed: int = 0,
         fingerprint: dict | None = None, log=print) -> RunResult:
@@ -388,7 +409,8 @@ def run(dataset: BopDataset, detections, references, estimator, out_csv, *, imag
             dets_by_image[(int(d.scene_id), int(d.im_id))].append(d)
 
     cpath = cache_path(out_csv)
-    records = read_cache(cpath, fingerprint) if resume else {}
+    records = _resumable_records(cpath, fingerprint, dataset, keys, log) if resume else {}
+    rejected = _rejected_in(detections, keys)
     todo = [k for k in keys if k not in records]
     if records and resume:
         log(f"resuming: {len(keys) - len(todo)} of {len(keys)} images already done ({cpath})")
@@ -424,15 +446,16 @@ def run(dataset: BopDataset, detections, references, estimator, out_csv, *, imag
         writer.close()
         done = {k: records[k] for k in keys if k in records}
         _write_outputs(out_csv, done, [n for n in no_detection if (n["scene_id"], n["im_id"]) in done],
-                       fingerprint, {**extra, "interrupted": True})
+                       fingerprint, {**extra, "interrupted": True}, rejected)
         log(f"interrupted: {len(done)} of {len(keys)} images written to {out_csv}; run again to resume")
         raise
     writer.close()
     done = {k: records[k] for k in keys}
     extra["references_used"] = {str(o): f.source for o, f in sorted(getattr(references, "_frames", {}).items())
                                 if f is not None}
-    summary_path = _write_outputs(out_csv, done, no_detection, fingerprint, extra)
+    summary_path = _write_outputs(out_csv, done, no_detection, fingerprint, extra, rejected)
     skips = [{"scene_id": r["scene_id"], "im_id": r["im_id"], **s} for r in done.values() for s in r["skips"]]
+    skips += rejected
     return RunResult(out_csv, len(done), sum(len(r["estimates"]) for r in done.values()), skips, no_detection, done,
                      summary_path)
 
@@ -471,15 +494,16 @@ def make_estimator(config):
 
 
 def load_detections_arg(spec: str):
-    """``--detections FILE|gt``."""
+    """``--detections FILE|gt``. A file is read entry by entry (detections.read_detections_file): a
+    bad entry is dropped and reported (``.rejected``, listed in ``_skips.md``), not the whole file."""
     if spec == "gt":
         return "gt"
-    from .detections import load_detections
+    from .detections import read_detections_file
 
     p = Path(spec)
     if not p.is_file():
         raise BopInputError("detections file not found (pass --detections FILE, or 'gt' for GT masks)", p)
-    return load_detections(p)
+    return read_detections_file(p)
 
 
 def bbox_sizes_by_object(detections, dataset: BopDataset, keys=None) -> dict[int, list[float]]:
@@ -496,8 +520,31 @@ def bbox_sizes_by_object(detections, dataset: BopDataset, keys=None) -> dict[int
     return out
 
 
+def run_provenance(args, dataset: BopDataset, detections, references, config, keys) -> dict:
+    """The fingerprint fields beyond the CLI settings (bop_toolkit_adapter.fingerprint): code version,
+    the full effective configuration, and content hashes of the detections, references and dataset
+    files read."""
+    if detections == "gt":
+        det = "gt"
+    else:
+        det = {"sha256": getattr(detections, "sha256", None) or sha256_file(args.detections),
+               "n_entries": len(detections) + len(getattr(detections, "rejected", []) or [])}
+    return {"code": code_version(), "config": config_record(config),
+            "inputs": {"detections": det, "references": references_record(args.references, references, dataset),
+                       "dataset": dataset_files(dataset, keys)}}
+
+
 def run_from_args(args, log=print) -> RunResult:
-    """Everything ``bop-oneviewall run`` does, from parsed arguments (also used by eval_driver)."""
+    """Everything ``bop-oneviewall run`` does, from parsed arguments (also used by eval_driver).
+    ``--out`` is checked and locked before anything is loaded."""
+    check_output_path(args.out)
+    with RunLock(args.out) as lock:
+        if lock.stale:
+            log(stale_message(lock.stale, lock.path))
+        return _run_from_args(args, log)
+
+
+def _run_from_args(args, log=print) -> RunResult:
     from .references import ReferenceProvider
 
     if getattr(args, "threads", None):
@@ -527,6 +574,7 @@ def run_from_args(args, log=print) -> RunResult:
         "mode": args.mode, "refiner": args.refiner, "scorer": args.scorer, "mirror_fusion": args.mirror_fusion,
         "upright_pruning": pruning,
         "weights": str(args.weights) if args.weights else None, "seed": args.seed,
+        **run_provenance(args, dataset, detections, references, config, keys),
     }
     log(f"references: {references.describe()}; {len(keys)} images; mode {args.mode}")
     return run(dataset, detections, references, estimator, args.out, images=images, max_images=args.max_images,
@@ -572,11 +620,36 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return add_arguments(p)
 
 
+def summary_line(res: RunResult) -> str:
+    """One line: estimates, images, skips by reason, time, and where the outputs are."""
+    counts = Counter(_reason_class(s["reason"]) for s in res.skips)
+    if res.no_detection:
+        counts["no detection"] += len(res.no_detection)
+    skips = ", ".join(f"{r} {c}" for r, c in counts.most_common()) or "none"
+    stem = Path(res.out_csv).with_name(Path(res.out_csv).stem)
+    return (f"run: {res.n_estimates} estimates on {res.n_images} images in {res.elapsed_s:.1f} s; skipped: {skips} "
+            f"(see {stem}_skips.md); wrote {res.out_csv}")
+
+
 def main(args) -> int:
-    res = run_from_args(args)
-    print(f"wrote {res.out_csv}: {res.n_estimates} estimates on {res.n_images} images; {len(res.skips)} skipped "
-          f"(see {Path(res.out_csv).with_name(Path(res.out_csv).stem)}_skips.md), "
-          f"{len(res.no_detection)} target objects without detection")
+    """``bop-oneviewall run``: 0 = a valid CSV with estimates; 1 = nothing estimated, or the CSV fails
+    the validator; 2 = bad input or unusable/locked ``--out`` (raised to the CLI); 130 = interrupted."""
+    try:
+        res = run_from_args(args)
+    except OSError as exc:  # an output or input the checks could not foresee (disk full, ...)
+        raise BopInputError(f"{exc.strerror or exc}; finished images are kept in the run cache, run the same "
+                            f"command again to resume", getattr(exc, "filename", None)) from None
+    print(summary_line(res))
+    if res.n_estimates == 0:
+        print(f"error: nothing was estimated ({res.n_images} images); the reasons are in "
+              f"{Path(res.out_csv).with_name(Path(res.out_csv).stem)}_skips.md", file=sys.stderr)
+        return 1
+    if res.problems:
+        for p in res.problems[:20]:
+            print(p.format(res.out_csv), file=sys.stderr)
+        print(f"error: {res.out_csv} fails the BOP19 check ({len(res.problems)} error(s)); it must not be submitted",
+              file=sys.stderr)
+        return 1
     return 0
 
 
