@@ -270,6 +270,12 @@ def _main(args, command: str) -> int:
         res = run_from_args(run_args)
         print(f"run: {res.n_estimates} estimates on {res.n_images} images, {len(res.skips)} skipped, "
               f"{len(res.no_detection)} targets without detection -> {csv_path}")
+        if res.n_estimates == 0 or res.problems:  # nothing to score, or a CSV the scorer must not see
+            why = "nothing was estimated" if res.n_estimates == 0 else f"{csv_path} fails the BOP19 check"
+            for p in res.problems[:20]:
+                print(p.format(csv_path), file=sys.stderr)
+            print(f"error: {why}; see {csv_path.with_name(csv_path.stem)}_skips.md; not scored", file=sys.stderr)
+            return 1
         if res.summary_path:
             run_summary = json.loads(Path(res.summary_path).read_text())
     targets_file = write_targets_subset(dataset, args.images, args.max_images, out_dir / "targets_evaluated.json")

@@ -29,7 +29,9 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import signal
 import sys
+import threading
 import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
@@ -233,6 +235,9 @@ def process_image(dataset: BopDataset, scene_id: int, im_id: int, dets: list, re
         except BopInputError as exc:
             skip(f"estimation refused the input: {exc}")
             continue
+        except (RuntimeError, ValueError, FloatingPointError, IndexError) as exc:  # costs this detection only
+            skip(f"estimation failed: {type(exc).__name__}: {str(exc)[:300]}")
+            continue
         dt = time.perf_counter() - t0
         est_time += dt
         R, t = _np(est.R).reshape(3, 3), _np(est.t).reshape(3)
@@ -319,7 +324,7 @@ def _write_outputs_unchecked(out_csv: Path, records: dict, no_detection: list[di
 
 def _reason_class(reason: str) -> str:
     for key in ("bad detection entry", "image unusable", "no reference", "reference unusable", "bad mask", "no mask",
-                "empty mask", "no valid depth", "estimation refused", "non-finite", "differ in size", "mask is"):
+                "empty mask", "no valid depth", "estimation refused", "estimation failed", "non-finite", "differ in size", "mask is"):
         if key in reason:
             return key
     return reason[:40]
@@ -444,6 +449,7 @@ def run(dataset: BopDataset, detections, references, estimator, out_csv, *, imag
                 bar.set_postfix(est=n_est, skipped=n_skip, refresh=False)
     except KeyboardInterrupt:
         writer.close()
+        records.update(writer.appended)  # an image written to the cache counts, even if Ctrl-C came right after
         done = {k: records[k] for k in keys if k in records}
         _write_outputs(out_csv, done, [n for n in no_detection if (n["scene_id"], n["im_id"]) in done],
                        fingerprint, {**extra, "interrupted": True}, rejected)
@@ -631,14 +637,31 @@ def summary_line(res: RunResult) -> str:
             f"(see {stem}_skips.md); wrote {res.out_csv}")
 
 
+def _sigterm_as_interrupt():
+    """SIGTERM (``kill``, a batch system's time limit) ends the run as Ctrl-C does: the CSV of the
+    finished images is written and the lock released. Returns the previous handler (None when not
+    in the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
 def main(args) -> int:
     """``bop-oneviewall run``: 0 = a valid CSV with estimates; 1 = nothing estimated, or the CSV fails
     the validator; 2 = bad input or unusable/locked ``--out`` (raised to the CLI); 130 = interrupted."""
+    previous = _sigterm_as_interrupt()
     try:
         res = run_from_args(args)
     except OSError as exc:  # an output or input the checks could not foresee (disk full, ...)
         raise BopInputError(f"{exc.strerror or exc}; finished images are kept in the run cache, run the same "
                             f"command again to resume", getattr(exc, "filename", None)) from None
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     print(summary_line(res))
     if res.n_estimates == 0:
         print(f"error: nothing was estimated ({res.n_images} images); the reasons are in "

@@ -169,11 +169,29 @@ class CacheWriter:
         elif scan.needs_repair:
             atomic_write_text(self.path, "\n".join([json.dumps(scan.header)] + scan.lines) + "\n")
         self.f = open(self.path, "a")
+        self.start = self.path.stat().st_size  # this writer's lines begin here
 
     def append(self, rec: dict) -> None:
         self.f.write(json.dumps(rec) + "\n")
         self.f.flush()
         os.fsync(self.f.fileno())
+
+    @property
+    def appended(self) -> dict:
+        """The complete records this writer put in the file, read back from it: on an interrupt
+        that lands between an append and the caller's bookkeeping, what is on disk still counts."""
+        with open(self.path, "rb") as f:
+            f.seek(self.start)
+            data = f.read()
+        out = {}
+        for line in data.decode("utf-8", errors="replace").split("\n")[:-1]:
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            if record_problem(rec) is None:
+                out[(rec["scene_id"], rec["im_id"])] = rec
+        return out
 
     def close(self) -> None:
         self.f.close()

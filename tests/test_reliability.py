@@ -438,6 +438,45 @@ def test_unreadable_cache_header_is_refused_and_kept(mini, capsys):
     assert cache_path(mini.out).read_text() == broken and mini.out.read_bytes() == full
 
 
+def _start_and_stop(args, cache, sig, after_records=2):
+    """Start ``bop-oneviewall run`` in a subprocess; send ``sig`` once ``after_records`` images are in
+    its cache. Returns the exit status."""
+    p = subprocess.Popen([sys.executable, "-m", "bop_toolkit_adapter.cli", *args], cwd=REPO,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while p.poll() is None and time.time() < deadline:
+        if cache.is_file() and cache.read_bytes().count(b"\n") >= 1 + after_records:
+            os.kill(p.pid, sig)
+            break
+        time.sleep(0.02)
+    p.wait(timeout=120)
+    return p.returncode, p.stderr.read()
+
+
+def test_sigterm_and_kill9_mid_run_then_resume_equals_uninterrupted(mini_split, tmp_path, capsys):
+    """The real method: SIGTERM ends a run like Ctrl-C (exit 130, a valid CSV of the finished images,
+    lock released); kill -9 leaves a stale lock that the resume takes over; the resumed CSV has the
+    poses of an uninterrupted run."""
+    def args(out):
+        return ["run", "--dataset", "mini", "--bop-path", str(mini_split.bop_path), "--detections",
+                str(mini_split.detections), "--mode", "lightweight", "--threads", "1", "--max-images", "4",
+                "--out", str(out), "--quiet"]
+
+    full = tmp_path / "a" / "oneviewall_mini-test.csv"
+    assert main(args(full)) == 0
+    out = tmp_path / "b" / "oneviewall_mini-test.csv"
+    rc, err = _start_and_stop(args(out), cache_path(out), signal.SIGTERM, after_records=1)
+    assert rc == 130 and "finished work is kept" in err
+    assert 1 <= len(images_in(out)) < 4 and not lock_path(out).exists()
+    rc, err = _start_and_stop(args(out), cache_path(out), signal.SIGKILL, after_records=2)
+    assert rc == -signal.SIGKILL and lock_path(out).exists()
+    capsys.readouterr()
+    assert main(args(out)) == 0
+    printed = capsys.readouterr().out
+    assert "took over a stale lock" in printed and "resuming: " in printed
+    assert poses(out.read_bytes()) == poses(full.read_bytes())
+
+
 # --------------------------------------------------------------------------------------------
 # 8. a long run: 200 images, memory flat
 # --------------------------------------------------------------------------------------------
@@ -490,4 +529,5 @@ def test_long_run_200_images_memory_does_not_grow(tmp_path):
     end = [r for n, r in samples if n >= 180]
     assert len(start) >= 3 and len(end) >= 3
     growth = np.median(end) - np.median(start)
+    print(f"RSS {np.median(start) / 2 ** 20:.1f} MiB at 20-40 images, {np.median(end) / 2 ** 20:.1f} MiB at 180-200")
     assert growth < 16 * 2 ** 20, f"RSS grew by {growth / 2 ** 20:.1f} MiB over 160 images"
