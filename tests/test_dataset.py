@@ -65,3 +65,43 @@ def test_read_real_lmo(lmo_dataset):
     # model extent matches models_info (mm)
     ext = m.vertices.max(0) - m.vertices.min(0)
     assert np.allclose(ext, info[1].extent, atol=0.01)
+
+
+def _one_scene(tmp_path, cams: dict, camera_json: dict | None):
+    root = tmp_path / "bop" / "syn"
+    d = root / "test" / "000001" / "depth"
+    d.mkdir(parents=True)
+    (root / "dataset_params.json").write_text(json.dumps({"obj_ids": [1], "im_size": [4, 3]}))
+    if camera_json is not None:
+        (root / "camera.json").write_text(json.dumps(camera_json))
+    (root / "test" / "000001" / "scene_camera.json").write_text(json.dumps(cams))
+    import imageio.v3 as iio
+
+    for im_id in cams:
+        iio.imwrite(d / f"{int(im_id):06d}.png", np.full((3, 4), 1000, np.uint16))
+    return BopDataset("syn", tmp_path / "bop").scene(1)
+
+
+def test_bad_camera_entry_costs_that_image_only(tmp_path):
+    K = [100.0, 0, 2, 0, 100.0, 1.5, 0, 0, 1]
+    scene = _one_scene(tmp_path, {"0": {"cam_K": K, "depth_scale": 1.0},
+                                  "1": {"cam_K": [float("nan")] + K[1:], "depth_scale": 1.0},
+                                  "2": {"depth_scale": 1.0}}, None)
+    assert scene.K(0)[0, 0] == 100.0 and scene.im_ids == [0, 1, 2]
+    with pytest.raises(BopInputError, match="1.cam_K' has NaN") as exc:
+        scene.K(1)
+    assert "scene_camera.json" in str(exc.value)
+    with pytest.raises(BopInputError, match="image 2: missing field 'cam_K'"):
+        scene.depth_mm(2)
+
+
+def test_depth_scale_default_is_the_camera_file_else_an_error(tmp_path):
+    K = [100.0, 0, 2, 0, 100.0, 1.5, 0, 0, 1]
+    scene = _one_scene(tmp_path, {"0": {"cam_K": K}, "1": {"cam_K": K, "depth_scale": 1.0}},
+                       {"fx": 100.0, "fy": 100.0, "cx": 2, "cy": 1.5, "depth_scale": 0.1})
+    np.testing.assert_allclose(scene.depth_mm(0), 100.0)  # 1000 x camera.json's 0.1 mm
+    np.testing.assert_allclose(scene.depth_mm(1), 1000.0)  # its own depth_scale wins
+    scene = _one_scene(tmp_path / "b", {"0": {"cam_K": K}}, {"fx": 100.0, "fy": 100.0, "cx": 2, "cy": 1.5})
+    with pytest.raises(BopInputError, match="image 0: no 'depth_scale'") as exc:
+        scene.depth_mm(0)
+    assert "scene_camera.json" in str(exc.value) and "camera.json" in str(exc.value)

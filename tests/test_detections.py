@@ -274,3 +274,27 @@ def test_simulated_cnos_file(shared_dir, lmo_dataset):
     assert (top.mask & visib).sum() / (top.mask | visib).sum() > 0.6
     x, y, w, h = top.bbox
     assert (x, y, w, h) == tuple(float(v) for v in mask_bbox(top.mask))
+
+
+def test_read_detections_file_drops_bad_entries_only(tmp_path):
+    """Each refused entry is listed with its index, line, ids and the reason; the others are kept."""
+    from bop_toolkit_adapter.detections import read_detections_file
+
+    entries = [_entry(), _entry(bbox=[6, 4, 5, 5]), _entry(bbox=[1, 2, -3, 2]),
+               _entry(segmentation={"counts": [], "size": [6, 8]}), _entry(score=float("nan")),
+               {k: v for k, v in _entry().items() if k != "scene_id"}, _entry(score=0.1)]
+    p = _write(tmp_path, entries, indent=1)
+    got = read_detections_file(p)
+    assert [d.score for d in got] == [_entry()["score"], 0.1]
+    assert [r["index"] for r in got.rejected] == [1, 2, 3, 4, 5]
+    reasons = [r["reason"] for r in got.rejected]
+    for needle, reason in zip(["outside the 8 x 6 image", "negative width", "sum to 0", "finite number",
+                               "missing field 'scene_id'"], reasons):
+        assert needle in reason and f"{p}:" in reason
+    assert got.rejected[0]["im_id"] == _entry()["image_id"] and got.rejected[4]["scene_id"] is None
+    import hashlib
+
+    assert got.sha256 == hashlib.sha256(p.read_bytes()).hexdigest()
+    p.write_text("[{] ")
+    with pytest.raises(BopInputError, match="invalid JSON"):  # a file that is not a list still fails
+        read_detections_file(p)

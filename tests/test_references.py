@@ -276,3 +276,44 @@ def test_lmo_auto_never_uses_evaluated_image(lmo_dataset):
     assert select_bop_frames(lmo_dataset, [5])[5][:2] == (2, 342)  # the most visible can otherwise
     f = bop_frame(lmo_dataset, *choice[5][:2], 5, choice[5][2])
     assert f.info["visib_fract"] > 0.9 and f.n_valid > 3000
+
+
+def test_reference_rotation_held_to_the_checker_tolerance(tmp_path):
+    """A sheared cam_R_m2c (det 1) is refused with the measured deviation and the CSV checker's
+    tolerance; a GT-like rotation inside the tolerance is accepted; a reflection is refused."""
+    from bop_toolkit_adapter.submission import ORTHONORMAL_TOL
+
+    shear = np.array([[1, 0.44, 0], [0, 1, 0], [0, 0, 1.0]])
+    folder = write_single_frame(tmp_path / "a" / "obj_000003", cam_R_m2c=shear.ravel().tolist())
+    with pytest.raises(BopInputError, match=r"max \|R\^T R - I\| = 0.44 > 0.02") as exc:
+        load_single_frame(folder, 3)
+    assert "obj_000003" in str(exc.value) and ORTHONORMAL_TOL == 0.02
+    near = np.eye(3) + np.diag([0.004, -0.003, 0.002])  # like LM-O GT (deviation < 0.01)
+    assert load_single_frame(write_single_frame(tmp_path / "b" / "obj_000003", cam_R_m2c=near.ravel().tolist()), 3)
+    flip = np.diag([1.0, 1.0, -1.0])
+    with pytest.raises(BopInputError, match="reflection"):
+        load_single_frame(write_single_frame(tmp_path / "c" / "obj_000003", cam_R_m2c=flip.ravel().tolist()), 3)
+
+
+def test_single_frame_needs_depth_scale(tmp_path):
+    folder = write_single_frame(tmp_path / "obj_000003")
+    meta = json.loads((folder / "frame.json").read_text())
+    del meta["depth_scale"]
+    (folder / "frame.json").write_text(json.dumps(meta))
+    with pytest.raises(BopInputError, match="missing field 'depth_scale'") as exc:
+        load_single_frame(folder, 3)
+    assert "frame.json" in str(exc.value)
+
+
+def test_provider_reads_a_bad_reference_once(syn_bop, tmp_path, monkeypatch):
+    from bop_toolkit_adapter import references as refmod
+
+    write_single_frame(tmp_path / "refs" / "obj_000003", cam_R_m2c=[1, 0.5, 0, 0, 1, 0, 0, 0, 1])
+    prov = ReferenceProvider(str(tmp_path / "refs"), BopDataset("syn", syn_bop))
+    calls = []
+    real = refmod.load_single_frame
+    monkeypatch.setattr(refmod, "load_single_frame", lambda *a: calls.append(1) or real(*a))
+    for _ in range(3):
+        with pytest.raises(BopInputError, match="not a rotation"):
+            prov.get(3)
+    assert len(calls) == 1

@@ -531,3 +531,22 @@ def test_long_run_200_images_memory_does_not_grow(tmp_path):
     growth = np.median(end) - np.median(start)
     print(f"RSS {np.median(start) / 2 ** 20:.1f} MiB at 20-40 images, {np.median(end) / 2 ** 20:.1f} MiB at 180-200")
     assert growth < 16 * 2 ** 20, f"RSS grew by {growth / 2 ** 20:.1f} MiB over 160 images"
+
+
+def test_fingerprint_diff_names_nested_fields_and_lock_is_reentrant(tmp_path):
+    from bop_toolkit_adapter.fingerprint import diff_fingerprints
+    from bop_toolkit_adapter.runlock import RunLock
+
+    old = {"mode": "a", "config": {"coarse_steps": 5, "keep_min": 6}, "inputs": {"detections": {"sha256": "x"}}}
+    new = {"mode": "a", "config": {"coarse_steps": 4, "keep_min": 6}, "inputs": {"detections": {"sha256": "y"}},
+           "seed": 1}
+    assert diff_fingerprints(old, new) == ["config.coarse_steps: 5 -> 4", "inputs.detections.sha256: 'x' -> 'y'",
+                                           "seed: (absent) -> 1"]
+    out = tmp_path / "m_d-test.csv"
+    with RunLock(out) as outer:
+        with RunLock(out) as inner:  # run_from_args -> run in one process: no self-deadlock
+            assert inner._nested and lock_path(out).exists()
+        assert lock_path(out).exists() and outer.fd is not None  # the inner release keeps it
+        holder = json.loads(lock_path(out).read_text())
+        assert holder["pid"] == os.getpid() and holder["host"]
+    assert not lock_path(out).exists()
