@@ -101,12 +101,23 @@ def dataset_files(dataset, keys: Iterable[tuple[int, int]]) -> dict:
     return _hash_files(files, root)
 
 
+def _frame_files(ds, scene_id: int, im_id: int, gt_id: int | None) -> list[Path]:
+    """The files a BOP reference frame is read from: the scene's JSON files, rgb, depth, mask_visib."""
+    d = Path(ds.split_dir) / f"{int(scene_id):06d}"
+    files = [d / n for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json")]
+    if d.is_dir():
+        scene = ds.scene(scene_id)
+        files += [p for p in (scene._image_path(("rgb", "gray"), im_id), scene._image_path(("depth",), im_id)) if p]
+    pattern = f"{int(im_id):06d}_{int(gt_id):06d}.png" if gt_id is not None else f"{int(im_id):06d}_*.png"
+    return files + sorted((d / "mask_visib").glob(pattern))
+
+
 def references_record(spec: str, references, dataset, args=None) -> dict:
     """What decides the references: their kind and description, and hashes of the files read:
-    a folder's ``obj_*/`` files; a references file (and its folders / splits); for ``auto`` the
-    reference split's scene JSON files (they decide the choice; the chosen frame's images are
-    hashed too when the frames are known); for ``rendered`` the models and camera files."""
-    from .references import RENDER_AZIMUTH_DEG, RENDER_ELEVATION_DEG
+    a folder's ``obj_*/`` files; a references file (and its folders and frames); for ``auto`` the
+    chosen frame of every object (computed now, as the provider would) and its files; for
+    ``rendered`` the models and camera files and the fixed viewpoint."""
+    from .references import RENDER_AZIMUTH_DEG, RENDER_ELEVATION_DEG, select_bop_frames
 
     kind = getattr(references, "kind", None)
     rec = {"spec": str(spec), "kind": kind,
@@ -114,7 +125,6 @@ def references_record(spec: str, references, dataset, args=None) -> dict:
     root = Path(dataset.root)
     files: list[Path] = []
     rendered = kind == "rendered"
-    splits: set[str] = set()
     if kind == "folder":
         for folder in (references.folders or {}).values():
             files += [p for p in Path(folder).iterdir() if p.is_file()]
@@ -126,14 +136,16 @@ def references_record(spec: str, references, dataset, args=None) -> dict:
             elif e["kind"] == "rendered":
                 rendered = True
             elif e["kind"] == "bop":
-                splits.add(e["split"])
+                ds = references._split_dataset(e["split"])
+                files += _frame_files(ds, e["scene_id"], e["im_id"], e["gt_id"])
     elif kind == "auto":
-        splits.add(references.auto_split())
-    for split in sorted(splits):
-        sd = root / split
-        if sd.is_dir():
-            for scene in sorted(p for p in sd.iterdir() if p.is_dir() and p.name.isdigit()):
-                files += [scene / n for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json")]
+        ds = references._split_dataset(references.auto_split())
+        if references._auto_choice is None:  # the provider's own choice, made once
+            excl = references.exclude if ds is references.dataset else set()
+            references._auto_choice = select_bop_frames(ds, ds.params.obj_ids, excl)
+        rec["choice"] = {str(o): list(c) for o, c in sorted(references._auto_choice.items())}
+        for s_id, im_id, gt_id in references._auto_choice.values():
+            files += _frame_files(ds, s_id, im_id, gt_id)
     if rendered:
         files += [root / "camera.json", dataset.models_dir(True) / "models_info.json"]
         files += sorted(Path(dataset.models_dir(False)).glob("obj_*.ply"))

@@ -88,7 +88,10 @@ def measure(suite: Suite, work_dir: Path, log=print) -> dict:
     if suite.max_images:
         argv += ["--max-images", str(suite.max_images)]
     args = add_arguments(argparse.ArgumentParser()).parse_args(argv)
-    run_from_args(args, log=lambda *a: None)
+    res = run_from_args(args, log=lambda *a: None)
+    if res.n_estimates == 0 or res.problems:  # an empty or invalid CSV is no measurement
+        raise BopInputError(f"suite {suite.name}: the run " + ("estimated nothing" if res.n_estimates == 0 else
+                            f"wrote a CSV that fails the check ({res.problems[0].message})"), out)
     ds = BopDataset(suite.dataset, suite.bop_path)
     images = None
     if suite.max_images:

@@ -5,15 +5,28 @@ For every image of ``test_targets_bop19.json`` (optionally restricted by ``--ima
 that object are estimated (``--detections gt`` = the GT visible masks of its ``inst_count`` most
 visible instances, an oracle for debugging). Results are written as a BOP19 CSV.
 
-Resume: each finished image is appended (and flushed) to ``<out>.jsonl`` next to the output; a
-second run with the same settings skips those images. The CSV is written atomically from that cache
-at the end and on interruption (Ctrl-C), so an interrupted run leaves a valid CSV of its finished
-images. A cache made with other settings (mode, references, detections, ...) is refused.
+Resume: each finished image is appended (and fsync'ed) to ``<out>.jsonl`` next to the output; a
+second run with the same fingerprint skips those images. The CSV is written atomically from that
+cache at the end and on interruption (Ctrl-C, SIGTERM), so an interrupted run leaves a valid CSV of
+its finished images. The fingerprint (bop_toolkit_adapter.fingerprint) holds the settings, the code
+version (commit, dirty flag), the full PipelineConfig, and sha256 hashes of the detections file, the
+references and the dataset files read; any difference refuses the resume, field by field, with how
+to start fresh (``--no-resume``) or write elsewhere (``--out``). Each image record holds the hashes
+of its image files: a changed image is recomputed. A cut last cache line is redone, a corrupt line
+is skipped with a warning and its image redone (bop_toolkit_adapter.runcache).
 
-Skips: images or detections that cannot be used (image files missing or unreadable, no mask,
-empty mask, no valid depth in the mask, an object without a usable reference) are reported, not
-fatal: ``<out stem>_skips.json`` / ``_skips.md`` list (scene, image, object, reason); target objects
-without any detection are listed there too (as ``no detection``).
+Integrity: ``--out`` is checked before any work (bop_toolkit_adapter.outpath) and locked for the
+run (``<out stem>.lock``, bop_toolkit_adapter.runlock): a second run on the same outputs is refused
+naming the first; the lock of a killed run is taken over. The CSV is checked with the validator of
+``bop-oneviewall check`` at the end. Exit status: 0 = a valid CSV with estimates, 1 = nothing was
+estimated or the CSV fails the check, 2 = bad input or an unusable or locked ``--out``, 130 =
+interrupted (finished images kept).
+
+Skips: images or detections that cannot be used (image files missing or unreadable, a bad
+scene_camera entry, no mask, empty mask, no valid depth in the mask, an object without a usable
+reference, an entry of the detections file that fails its checks) are reported, not fatal, and cost
+that entry, image or object only: ``<out stem>_skips.json`` / ``_skips.md`` list (scene, image,
+object, reason); target objects without any detection are listed there too (as ``no detection``).
 
 Time column: per image, the sum of the wall-clock times of ``OneViewAll.estimate`` of its
 detections (reference preparation and image loading excluded), plus the detector's time for that
@@ -529,7 +542,8 @@ def bbox_sizes_by_object(detections, dataset: BopDataset, keys=None) -> dict[int
 def run_provenance(args, dataset: BopDataset, detections, references, config, keys) -> dict:
     """The fingerprint fields beyond the CLI settings (bop_toolkit_adapter.fingerprint): code version,
     the full effective configuration, and content hashes of the detections, references and dataset
-    files read."""
+    files read (for the scenes of ``keys``: all target images, so that a run over a subset resumes
+    into the full run)."""
     if detections == "gt":
         det = "gt"
     else:
@@ -580,7 +594,7 @@ def _run_from_args(args, log=print) -> RunResult:
         "mode": args.mode, "refiner": args.refiner, "scorer": args.scorer, "mirror_fusion": args.mirror_fusion,
         "upright_pruning": pruning,
         "weights": str(args.weights) if args.weights else None, "seed": args.seed,
-        **run_provenance(args, dataset, detections, references, config, keys),
+        **run_provenance(args, dataset, detections, references, config, sorted(targets_by_image)),
     }
     log(f"references: {references.describe()}; {len(keys)} images; mode {args.mode}")
     return run(dataset, detections, references, estimator, args.out, images=images, max_images=args.max_images,

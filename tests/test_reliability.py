@@ -178,6 +178,17 @@ def test_other_config_refuses_resume_field_by_field(mini, capsys):
     assert fp["inputs"]["references"]["kind"] == "auto" and fp["inputs"]["references"]["files"]
 
 
+def test_subset_run_resumes_into_the_full_run(mini, capsys):
+    assert cli(argv(mini, None, "--max-images", "3"), capsys)[0] == 0
+    est = FakeEstimator()
+    mini.use(est)
+    rc, out, err = cli(argv(mini), capsys)
+    assert rc == 0 and "resuming: 3 of 8 images already done" in out
+    assert est.calls == 5 * 4 and len(images_in(mini.out)) == 8
+    fp = json.loads(mini.out.with_name("fake_mini-test_run.json").read_text())["run"]
+    assert set(fp["inputs"]["references"]["choice"]) == {"1", "2", "3", "4"}  # the auto frames, recorded
+
+
 def test_changed_image_file_is_recomputed(mini, capsys):
     assert cli(argv(mini), capsys)[0] == 0
     full = mini.out.read_bytes()
