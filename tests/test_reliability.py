@@ -3,8 +3,9 @@ exit code, keeps finished work and mixes nothing.
 
 The driver is exercised through the CLI (``main(["run", ...])``, in-process, or a subprocess where
 two processes are the point) on a copy of the generated mini-split. The estimator is replaced by a
-deterministic fake (t = centre of the mask's back-projected points, R = I) except in the long-run
-test, which runs the real method: what is checked here is the driver, not the method.
+deterministic fake (t = centre of the mask's back-projected points, R = I; it receives the checked
+reference frame instead of a method Reference) except in the SIGTERM / kill -9 test and the
+long-run test, which run the real method: what is checked here is the driver, not the method.
 """
 from __future__ import annotations
 
@@ -64,6 +65,11 @@ def mini(mini_split, tmp_path, monkeypatch):
 
     ns.use = use
     monkeypatch.setattr(runmod, "make_estimator", lambda config: ns.est)
+    # the fake needs no method Reference: hand it the frame (loaded and checked as usual), which
+    # saves building four References per run
+    from bop_toolkit_adapter.references import ReferenceProvider
+
+    monkeypatch.setattr(ReferenceProvider, "get", lambda self, obj_id, **kw: self.get_frame(obj_id))
     return ns
 
 
