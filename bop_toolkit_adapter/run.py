@@ -549,7 +549,11 @@ def run_provenance(args, dataset: BopDataset, detections, references, config, ke
     else:
         det = {"sha256": getattr(detections, "sha256", None) or sha256_file(args.detections),
                "n_entries": len(detections) + len(getattr(detections, "rejected", []) or [])}
-    return {"code": code_version(), "config": config_record(config),
+    import torch
+
+    device = getattr(config, "device", None) or ("cuda" if torch.cuda.is_available() else "cpu")
+    return {"code": {**code_version(), "torch": torch.__version__, "numpy": np.__version__, "device": str(device)},
+            "config": config_record(config),
             "inputs": {"detections": det, "references": references_record(args.references, references, dataset),
                        "dataset": dataset_files(dataset, keys)}}
 
