@@ -498,6 +498,8 @@ class BopDataset:
                 out.append(Target(int(d["scene_id"]), int(d["im_id"]), int(d["obj_id"]), int(d["inst_count"])))
             except (KeyError, TypeError, ValueError):
                 raise BopInputError(f"entry {i}: needs integer scene_id, im_id, obj_id, inst_count", path) from None
+            if out[-1].inst_count < 1:
+                raise BopInputError(f"entry {i}: inst_count must be >= 1, got {out[-1].inst_count}", path)
         return out
 
     def __repr__(self) -> str:

@@ -18,16 +18,20 @@ def output_files(out_csv: str | os.PathLike) -> list[Path]:
     return [out_csv] + [out_csv.with_name(out_csv.stem + s) for s in SIBLINGS]
 
 
-def check_output_path(out_csv: str | os.PathLike) -> Path:
+def check_output_path(out_csv: str | os.PathLike, dataset: str | None = None) -> Path:
     """Raise BopInputError when the run could not write ``out_csv`` (and its cache, lock and
-    reports): a bad BOP file name, an existing directory of that name, a parent that is a file,
-    a folder that cannot be created or written. Creates the folder. Returns the path."""
+    reports): a bad BOP file name (or one naming another dataset than ``dataset``: the scorer
+    takes the dataset from the name), an existing directory of that name, a parent that is a
+    file, a folder that cannot be created or written. Creates the folder. Returns the path."""
     from .submission import parse_result_filename
 
-    out_csv = Path(out_csv)
-    if out_csv.name in ("", ".", "..") or str(out_csv).endswith(os.sep):
+    if str(out_csv).endswith(os.sep) or Path(out_csv).name in ("", ".", ".."):
         raise BopInputError("--out must name a results file METHOD_DATASET-SPLIT.csv, not a folder", out_csv)
-    parse_result_filename(out_csv)  # the name the CSV writer will insist on, checked now
+    out_csv = Path(out_csv)
+    parts = parse_result_filename(out_csv)  # the name the CSV writer will insist on, checked now
+    if dataset is not None and parts["dataset"] != dataset:
+        raise BopInputError(f"--out names dataset '{parts['dataset']}' but the run is on '{dataset}'; the BOP scorer "
+                            f"reads the dataset from the file name (use e.g. oneviewall_{dataset}-test.csv)", out_csv)
     for p in output_files(out_csv):
         if p.is_dir():
             raise BopInputError("--out: this output path is an existing directory; name a .csv file "

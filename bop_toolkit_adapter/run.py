@@ -520,6 +520,8 @@ def load_detections_arg(spec: str):
     from .detections import read_detections_file
 
     p = Path(spec)
+    if p.is_dir():
+        raise BopInputError("--detections names a folder; pass the detection JSON file in it (or 'gt')", p)
     if not p.is_file():
         raise BopInputError("detections file not found (pass --detections FILE, or 'gt' for GT masks)", p)
     return read_detections_file(p)
@@ -561,21 +563,33 @@ def run_provenance(args, dataset: BopDataset, detections, references, config, ke
 def run_from_args(args, log=print) -> RunResult:
     """Everything ``bop-oneviewall run`` does, from parsed arguments (also used by eval_driver).
     ``--out`` is checked and locked before anything is loaded."""
-    check_output_path(args.out)
+    check_output_path(args.out, args.dataset)
     with RunLock(args.out) as lock:
         if lock.stale:
             log(stale_message(lock.stale, lock.path))
         return _run_from_args(args, log)
 
 
+def check_numeric_args(args) -> None:
+    """Options that must be positive, refused before any work (not a traceback from torch later)."""
+    for name, flag in (("threads", "--threads"), ("ref_distance_mm", "--ref-distance-mm")):
+        v = getattr(args, name, None)
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise BopInputError(f"{flag} must be a positive number, got {v}")
+
+
 def _run_from_args(args, log=print) -> RunResult:
     from .references import ReferenceProvider
 
+    check_numeric_args(args)
     if getattr(args, "threads", None):
         import torch
 
         torch.set_num_threads(int(args.threads))
     dataset = BopDataset(args.dataset, args.bop_path, split=args.split)
+    if not dataset.split_dir.is_dir():
+        raise BopInputError(f"split '{dataset.split_name}' not found (pass --split; the evaluated images live "
+                            f"in <dataset>/<split>/)", dataset.split_dir)
     detections = load_detections_arg(args.detections)
     targets_by_image = defaultdict(dict)
     for tg in dataset.targets():

@@ -372,9 +372,10 @@ def test_invalid_csv_exits_1_and_summary_line(mini, capsys):
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("case", ["directory", "under_file", "bad_name", "read_only"])
+@pytest.mark.parametrize("case", ["directory", "under_file", "bad_name", "read_only", "other_dataset",
+                                  "trailing_slash", "bad_threads", "bad_split"])
 def test_unusable_out_is_refused_before_any_work(mini, capsys, case, monkeypatch):
-    made = []
+    made, extra = [], []
     monkeypatch.setattr(runmod, "make_estimator", lambda config: made.append(1) or FakeEstimator())
     if case == "directory":
         out, expect = mini.tmp / "x" / "fake_mini-test.csv", "existing directory"
@@ -384,6 +385,14 @@ def test_unusable_out_is_refused_before_any_work(mini, capsys, case, monkeypatch
         out, expect = mini.tmp / "afile" / "sub" / "fake_mini-test.csv", "is a file"
     elif case == "bad_name":
         out, expect = mini.tmp / "results.csv", "METHOD_DATASET-SPLIT"
+    elif case == "other_dataset":
+        out, expect = mini.tmp / "fake_lmo-test.csv", "names dataset 'lmo' but the run is on 'mini'"
+    elif case == "trailing_slash":
+        out, expect = str(mini.tmp / "res") + "/", "not a folder"
+    elif case == "bad_threads":
+        out, expect, extra = mini.out, "--threads must be a positive number", ["--threads", "0"]
+    elif case == "bad_split":
+        out, expect, extra = mini.out, "split 'val' not found", ["--split", "val"]
     else:
         (mini.tmp / "ro").mkdir()
         os.chmod(mini.tmp / "ro", 0o555)
@@ -397,9 +406,10 @@ def test_unusable_out_is_refused_before_any_work(mini, capsys, case, monkeypatch
                 raise OSError(errno.EROFS, "Read-only file system")
 
             monkeypatch.setattr(outpath.tempfile, "mkstemp", refuse)
-    rc, _, err = cli(argv(mini, out), capsys)
+    rc, _, err = cli(argv(mini, out, *extra), capsys)
     assert rc == 2 and expect in err and "Traceback" not in err
     assert not made  # refused before the method was even built
+    assert not cache_path(mini.out).exists()
 
 
 def _done_run(mini, capsys):
