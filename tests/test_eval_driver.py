@@ -48,3 +48,21 @@ def test_targets_subset_and_errors_of_gt_poses(lmo_dataset, lmo_bop_path, tmp_pa
     assert errs[8]["te_mm"] == pytest.approx(20.0) and errs[8]["add_mm"] == pytest.approx(20.0, abs=0.5)
     md = eval_driver.errors_markdown(errs, "t")
     assert md.count("| yes |") == 8 + (errs[8]["correct_0.1d"])
+
+
+def test_eval_does_not_score_a_run_that_estimated_nothing(mini_split, tmp_path, capsys):
+    """Every image unusable (NaN in cam_K): the run's CSV is empty, so eval exits 1 and scores nothing."""
+    import shutil
+
+    bop = tmp_path / "bop"
+    shutil.copytree(mini_split.root, bop / "mini")
+    path = bop / "mini" / "test" / "000001" / "scene_camera.json"
+    cam = json.loads(path.read_text())
+    for v in cam.values():
+        v["cam_K"][0] = float("nan")
+    path.write_text(json.dumps(cam))
+    rc = eval_driver.main(["--dataset", "mini", "--bop-path", str(bop), "--detections", str(mini_split.detections),
+                           "--mode", "lightweight", "--quiet", "--out", str(tmp_path / "ev")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "nothing was estimated" in err and "not scored" in err
+    assert not (tmp_path / "ev" / "eval.md").exists()
