@@ -112,7 +112,7 @@ def _frame_files(ds, scene_id: int, im_id: int, gt_id: int | None) -> list[Path]
     return files + sorted((d / "mask_visib").glob(pattern))
 
 
-def references_record(spec: str, references, dataset, args=None) -> dict:
+def references_record(spec: str, references, dataset) -> dict:
     """What decides the references: their kind and description, and hashes of the files read:
     a folder's ``obj_*/`` files; a references file (and its folders and frames); for ``auto`` the
     chosen frame of every object (computed now, as the provider would) and its files; for

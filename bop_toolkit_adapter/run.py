@@ -245,11 +245,8 @@ def process_image(dataset: BopDataset, scene_id: int, im_id: int, dets: list, re
         t0 = time.perf_counter()
         try:
             est = estimator.estimate(ref, rgb, depth, K, mask, bbox=tuple(det.bbox) if det.bbox is not None else None)
-        except BopInputError as exc:
-            skip(f"estimation refused the input: {exc}")
-            continue
-        except (RuntimeError, ValueError, FloatingPointError, IndexError) as exc:  # costs this detection only
-            skip(f"estimation failed: {type(exc).__name__}: {str(exc)[:300]}")
+        except (BopInputError, RuntimeError, ValueError, FloatingPointError, IndexError) as exc:
+            skip(_estimation_skip(exc))  # costs this detection only
             continue
         dt = time.perf_counter() - t0
         est_time += dt
@@ -267,6 +264,13 @@ def process_image(dataset: BopDataset, scene_id: int, im_id: int, dets: list, re
     det_time = max([float(getattr(d, "time", 0.0) or 0.0) for d in dets] + [0.0])
     rec["time"] = est_time + det_time
     return rec
+
+
+def _estimation_skip(exc: Exception) -> str:
+    """The skip reason of a detection the estimator refused (BopInputError) or failed on."""
+    if isinstance(exc, BopInputError):
+        return f"estimation refused the input: {exc}"
+    return f"estimation failed: {type(exc).__name__}: {str(exc)[:300]}"
 
 
 def records_to_estimates(records: dict) -> list:

@@ -268,6 +268,20 @@ def test_unreadable_image_costs_that_image_only(mini, capsys):
     assert "cannot read image" in skips_md(mini.out) and "000005.png" in skips_md(mini.out)
 
 
+def test_estimator_failure_costs_that_detection_only(mini, capsys):
+    class Failing(FakeEstimator):
+        def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None):
+            if self.calls == 5:
+                self.calls += 1
+                raise RuntimeError("CUDA out of memory (simulated)")
+            return super().estimate(reference, rgb, depth_mm, K, mask, bbox)
+
+    mini.use(Failing())
+    rc, out, err = cli(argv(mini), capsys)
+    assert rc == 0 and len(csv_rows(mini.out)) == 31 and "estimation failed 1" in out
+    assert "estimation failed: RuntimeError: CUDA out of memory (simulated)" in skips_md(mini.out)
+
+
 def _export_references(m) -> Path:
     """The automatic reference frames of the mini-split as a folder of obj_XXXXXX/ single frames."""
     import imageio.v3 as iio
