@@ -154,6 +154,16 @@ def references_record(spec: str, references, dataset) -> dict:
     return rec
 
 
+def folder_hashes(path: str | os.PathLike) -> dict:
+    """{relative name: sha256} of the files under ``path`` (a weights folder), or of the file itself."""
+    path = Path(path)
+    if path.is_file():
+        return {path.name: sha256_file(path)}
+    if not path.is_dir():
+        return {}
+    return _hash_files([p for p in path.rglob("*") if p.is_file()], path)
+
+
 def image_hashes(scene, im_id: int) -> dict:
     """{"rgb": sha256, "depth": sha256} of the image files of one image (None when absent)."""
     out = {}

@@ -56,7 +56,8 @@ from bop_oneviewall.io import atomic_write_text
 
 from .dataset import BopDataset
 from .errors import BopInputError
-from .fingerprint import code_version, config_record, dataset_files, image_hashes, references_record, sha256_file
+from .fingerprint import (code_version, config_record, dataset_files, folder_hashes, image_hashes, references_record,
+                          sha256_file)
 from .outpath import check_output_path
 from .runcache import CACHE_VERSION, CacheWriter, cache_path, read_cache  # noqa: F401  (re-exported)
 from .runlock import RunLock, stale_message
@@ -550,18 +551,20 @@ def run_provenance(args, dataset: BopDataset, detections, references, config, ke
     the full effective configuration, and content hashes of the detections, references and dataset
     files read (for the scenes of ``keys``: all target images, so that a run over a subset resumes
     into the full run)."""
+    import torch
+
     if detections == "gt":
         det = "gt"
     else:
         det = {"sha256": getattr(detections, "sha256", None) or sha256_file(args.detections),
                "n_entries": len(detections) + len(getattr(detections, "rejected", []) or [])}
-    import torch
-
     device = getattr(config, "device", None) or ("cuda" if torch.cuda.is_available() else "cpu")
+    inputs = {"detections": det, "references": references_record(args.references, references, dataset),
+              "dataset": dataset_files(dataset, keys)}
+    if getattr(args, "weights", None):
+        inputs["weights"] = folder_hashes(args.weights)
     return {"code": {**code_version(), "torch": torch.__version__, "numpy": np.__version__, "device": str(device)},
-            "config": config_record(config),
-            "inputs": {"detections": det, "references": references_record(args.references, references, dataset),
-                       "dataset": dataset_files(dataset, keys)}}
+            "config": config_record(config), "inputs": inputs}
 
 
 def run_from_args(args, log=print) -> RunResult:

@@ -182,6 +182,16 @@ def test_other_config_refuses_resume_field_by_field(mini, capsys):
     assert fp["inputs"]["references"]["kind"] == "auto" and fp["inputs"]["references"]["files"]
 
 
+def test_replaced_weights_refuse_resume(mini, capsys):
+    w = mini.tmp / "weights"
+    w.mkdir()
+    (w / "refiner.pt").write_bytes(b"first")
+    assert cli(argv(mini, None, "--weights", str(w)), capsys)[0] == 0
+    (w / "refiner.pt").write_bytes(b"second")
+    rc, out, err = cli(argv(mini, None, "--weights", str(w)), capsys)
+    assert rc == 2 and "inputs.weights.refiner.pt" in err
+
+
 def test_subset_run_resumes_into_the_full_run(mini, capsys):
     assert cli(argv(mini, None, "--max-images", "3"), capsys)[0] == 0
     est = FakeEstimator()
