@@ -32,12 +32,15 @@ import os
 import sys
 import time
 from collections import Counter, defaultdict
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .dataset import BopDataset
+from .engine import EstimatorFactory, InProcessEngine, WorkerSpec, make_engine
+from .engine import add_arguments as add_engine_arguments
 from .errors import BopInputError
 
 CACHE_VERSION = 1
@@ -371,11 +374,13 @@ def _atomic_write(path: Path, text: str):
 
 def run(dataset: BopDataset, detections, references, estimator, out_csv, *, images=None,
         max_images: int | None = None, resume: bool = True, progress: bool = True, seed: int = 0,
-        fingerprint: dict | None = None, log=print) -> RunResult:
+        fingerprint: dict | None = None, log=print, engine=None) -> RunResult:
     """Run ``estimator`` (``.estimate(reference, rgb, depth_mm, K, mask, bbox=)`` -> PoseEstimate) over the
     BOP19 targets of ``dataset``. ``detections``: list of detections.Detection, or "gt". ``references``:
     a references.ReferenceProvider (``.get(obj_id)`` -> Reference | None). Writes ``out_csv``, its
-    ``.jsonl`` cache, ``_skips.json/.md`` and ``_run.json``; returns a RunResult."""
+    ``.jsonl`` cache, ``_skips.json/.md`` and ``_run.json``; returns a RunResult. ``engine``: where the
+    images are estimated (bop_toolkit_adapter.engine; default: in this process); records come back as
+    images finish and only this process writes the cache and outputs."""
     out_csv = Path(out_csv)
     fingerprint = dict(fingerprint or {})
     targets_by_image: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
@@ -403,23 +408,28 @@ def run(dataset: BopDataset, detections, references, estimator, out_csv, *, imag
         no_detection += [{"scene_id": key[0], "im_id": key[1], "obj_id": o, "reason": "no detection"} for o in missing]
     extra = {"references": references.describe() if hasattr(references, "describe") else str(references),
              "images": [list(k) for k in keys]}
+    engine = engine or InProcessEngine(threads=None, log=log)
+    extra["engine"] = engine.summary  # filled in as the run goes
+    spec = WorkerSpec(dataset, references, estimator, process_image, seed, threads=engine.threads)
     try:
-        it = todo
         bar = None
         if progress and todo:
             from tqdm import tqdm
 
-            bar = tqdm(todo, desc=f"run {out_csv.name}", unit="img", file=sys.stderr, dynamic_ncols=True)
-            it = bar
+            bar = tqdm(total=len(todo), desc=f"run {out_csv.name}", unit="img", file=sys.stderr, dynamic_ncols=True)
         n_est = n_skip = 0
-        for key in it:
-            rec = process_image(dataset, key[0], key[1], selected_all[key], references, estimator, seed)
-            writer.append(rec)
-            records[key] = rec
-            n_est += len(rec["estimates"])
-            n_skip += len(rec["skips"])
-            if bar is not None:
-                bar.set_postfix(est=n_est, skipped=n_skip, refresh=False)
+        with closing(engine.imap(spec, [(key, selected_all[key]) for key in todo])) as results:
+            for key, rec in results:
+                if not rec.get("failed"):  # an image that failed on every try is reported, not cached
+                    writer.append(rec)
+                records[key] = rec
+                n_est += len(rec["estimates"])
+                n_skip += len(rec["skips"])
+                if bar is not None:
+                    bar.set_postfix(est=n_est, skipped=n_skip, **engine.summary.postfix(), refresh=False)
+                    bar.update(1)
+        if bar is not None:
+            bar.close()
     except KeyboardInterrupt:
         writer.close()
         done = {k: records[k] for k in keys if k in records}
@@ -500,10 +510,9 @@ def run_from_args(args, log=print) -> RunResult:
     """Everything ``bop-oneviewall run`` does, from parsed arguments (also used by eval_driver)."""
     from .references import ReferenceProvider
 
-    if getattr(args, "threads", None):
-        import torch
+    import torch
 
-        torch.set_num_threads(int(args.threads))
+    torch.set_num_threads(int(getattr(args, "threads", None) or 1))  # the workers' count too: same result any width
     dataset = BopDataset(args.dataset, args.bop_path, split=args.split)
     detections = load_detections_arg(args.detections)
     targets_by_image = defaultdict(dict)
@@ -518,7 +527,8 @@ def run_from_args(args, log=print) -> RunResult:
     references = ReferenceProvider(args.references, dataset, exclude_images=keys, ref_split=args.ref_split,
                                    bbox_sizes_px=bbox_sizes_by_object(detections, dataset, keys),
                                    render_distance_mm=args.ref_distance_mm, device=args.device)
-    estimator = make_estimator(config)
+    estimator = EstimatorFactory(make_estimator, (config,))  # built where the images are estimated
+    engine = make_engine(args, log=log, n_images=len(keys))
     fingerprint = {
         "dataset": args.dataset, "split": dataset.split_name, "bop_path": str(Path(dataset.bop_path).resolve()),
         "detections": args.detections if args.detections == "gt" else str(Path(args.detections).resolve()),
@@ -530,7 +540,8 @@ def run_from_args(args, log=print) -> RunResult:
     }
     log(f"references: {references.describe()}; {len(keys)} images; mode {args.mode}")
     return run(dataset, detections, references, estimator, args.out, images=images, max_images=args.max_images,
-               resume=not args.no_resume, progress=not args.quiet, seed=args.seed, fingerprint=fingerprint, log=log)
+               resume=not args.no_resume, progress=not args.quiet, seed=args.seed, fingerprint=fingerprint, log=log,
+               engine=engine)
 
 
 def add_arguments(p: argparse.ArgumentParser):
@@ -557,7 +568,9 @@ def add_arguments(p: argparse.ArgumentParser):
     p.add_argument("--device", default=None, help="torch device (default: the method's default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None,
-                   help="torch CPU threads (default: torch's; 1 is much faster on a busy shared machine)")
+                   help="torch CPU threads per worker (default 1 in every engine: parallelism is across images, "
+                        "and results do not depend on the width)")
+    add_engine_arguments(p)
     p.add_argument("--max-images", type=int, default=None, help="only the first N target images (sorted)")
     p.add_argument("--images", default=None, help="comma-separated image ids or scene/image, e.g. 3,2/5")
     p.add_argument("--out", required=True, help="results CSV (BOP name METHOD_DATASET-SPLIT.csv)")

@@ -1,0 +1,157 @@
+"""What one worker holds and does, the same in every engine (in-process, local processes, Ray actors).
+
+A :class:`WorkerSpec` is the picklable recipe of a worker: the dataset (paths, no pixels), the
+reference provider with its frames already loaded by the driver (small: one RGB-D frame per object),
+the estimator or an :class:`EstimatorFactory` that builds it (and loads its weights) where the worker
+runs, the per-image function (``run.process_image``), the run's seed and the torch thread count.
+It is sent to each worker once; :class:`ImageWorker` builds the method once from it and then estimates
+one image per call, returning the cache record the driver writes.
+
+Same result at any width: every detection's torch RNG is reseeded from (seed, scene, image, object,
+rank) by ``process_image``, and every worker, whatever the engine, runs with the same number of torch
+intra-op threads (``threads``, default 1), so which worker gets an image changes nothing.
+"""
+from __future__ import annotations
+
+import os
+import resource
+import socket
+import traceback
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+from ..errors import BopInputError
+
+# the first 40 characters of a skip reason name its class in _skips.json (run._reason_class)
+FAILED_PREFIX = "worker failure (failed on every try): "
+
+
+@dataclass
+class EstimatorFactory:
+    """Builds the estimator where the worker runs (weights loaded there, on its device):
+    ``fn(*args)``; ``fn`` must be a module-level function (picklable by name)."""
+
+    fn: Callable[..., Any]
+    args: tuple = ()
+
+    def build(self):
+        return self.fn(*self.args)
+
+
+@dataclass
+class WorkerSpec:
+    """Recipe of a worker (picklable). ``estimator``: a built estimator (pickled with the spec) or an
+    EstimatorFactory. ``process``: ``process_image(dataset, scene_id, im_id, dets, references,
+    estimator, seed) -> record``. ``threads``: torch intra-op threads in the worker (None: leave)."""
+
+    dataset: Any
+    references: Any
+    estimator: Any
+    process: Callable[..., dict]
+    seed: int = 0
+    threads: int | None = 1
+    paths: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        if not self.paths:
+            self.paths = input_paths(self.dataset, self.references)
+
+
+def input_paths(dataset, references) -> list[str]:
+    """The folders/files a worker reads: the evaluated split folder and a references folder/file."""
+    out = []
+    split_dir = getattr(dataset, "split_dir", None)
+    if split_dir is not None:
+        out.append(str(split_dir))
+    spec = getattr(references, "spec", None)
+    if getattr(references, "kind", None) in ("folder", "file") and spec:
+        out.append(str(Path(spec).resolve()))
+    return out
+
+
+def check_paths(paths: list[str]) -> None:
+    """Raise BopInputError naming the first missing path and this node, for workers on other machines:
+    the dataset must be at the same path on every node (shared storage)."""
+    for p in paths:
+        if not Path(p).exists():
+            raise BopInputError(f"not found on node {socket.gethostname()}: every node must see the dataset and "
+                                f"references at the same path (shared storage, e.g. BOP_PATH on NFS)", p)
+
+
+def prefetch_references(references, tasks) -> None:
+    """Load the reference frame of every object the tasks need, in the driver, so that workers get
+    them with the spec (once) instead of reading them again. Errors are left for the per-image
+    skip reporting (the worker meets the same error)."""
+    get_frame = getattr(references, "get_frame", None)
+    if get_frame is None:
+        return
+    for obj_id in sorted({int(d.obj_id) for _, dets in tasks for d in dets}):
+        try:
+            get_frame(obj_id)
+        except BopInputError:
+            pass
+
+
+def strip_task(key, dets) -> tuple:
+    """A task to send: oracle GT detections drop their Scene object (rebound in the worker)."""
+    return key, [replace(d, _scene=None) if hasattr(d, "_scene") else d for d in dets]
+
+
+def memory_mb() -> dict[str, float]:
+    """This process's resident memory now and its peak (MiB; Linux /proc and getrusage)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    try:
+        with open("/proc/self/statm") as f:
+            rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+    except (OSError, ValueError, IndexError):
+        rss = float("nan")
+    return {"rss_mb": rss, "peak_rss_mb": peak}
+
+
+def failed_record(key, tries: int, why: str) -> dict:
+    """The record of an image that failed on every try: no estimate, one image-level skip. The
+    driver reports it but does not cache it (a resumed run tries it again)."""
+    return {"scene_id": int(key[0]), "im_id": int(key[1]), "time": 0.0, "estimates": [], "failed": True,
+            "skips": [{"obj_id": None, "reason": f"{FAILED_PREFIX}{tries} tries; last: {why}"}]}
+
+
+def set_threads(threads: int | None) -> int:
+    """Set torch's intra-op threads (None: unchanged); returns the previous value."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(int(threads))
+    return before
+
+
+class ImageWorker:
+    """One worker: the method built once from a WorkerSpec, then one image per call."""
+
+    def __init__(self, spec: WorkerSpec, check: bool = True):
+        if check:
+            check_paths(spec.paths)
+        set_threads(spec.threads)
+        self.spec = spec
+        est = spec.estimator
+        self.estimator = est.build() if isinstance(est, EstimatorFactory) else est
+        self.node = socket.gethostname()
+        self.pid = os.getpid()
+
+    def __call__(self, key, dets) -> dict:
+        ds = self.spec.dataset
+        for d in dets:
+            if hasattr(d, "_scene") and d._scene is None:
+                d._scene = ds.scene(d.scene_id)
+        return self.spec.process(ds, int(key[0]), int(key[1]), dets, self.spec.references, self.estimator,
+                                 self.spec.seed)
+
+    def safe_call(self, key, dets) -> tuple:
+        """("done", record, memory) or ("error", "Type: message", traceback text); never raises an
+        Exception (KeyboardInterrupt and SystemExit pass)."""
+        try:
+            rec = self(key, dets)
+        except Exception as exc:  # a failing image must not take the run down: retried, then reported
+            return "error", f"{type(exc).__name__}: {exc}", traceback.format_exc()
+        return "done", rec, memory_mb()
