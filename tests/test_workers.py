@@ -1,0 +1,260 @@
+"""Local workers (``--workers N``): same CSV at any width, a killed worker loses nothing, an image
+failing on every try is a skip, Ctrl-C keeps the finished images; engine choice and flags."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+import pytest
+
+from bop_toolkit_adapter import run as runmod
+from bop_toolkit_adapter.cli import main
+from bop_toolkit_adapter.dataset import BopDataset
+from bop_toolkit_adapter.engine import (EstimatorFactory, InProcessEngine, LocalEngine, available_cores, make_engine)
+from bop_toolkit_adapter.engine.book import SceneQueue
+from bop_toolkit_adapter.engine.worker import FAILED_PREFIX, check_paths
+from bop_toolkit_adapter.errors import BopInputError
+from bop_toolkit_adapter.references import ReferenceProvider
+
+REPO = Path(__file__).resolve().parents[1]
+N_IMAGES = 6  # of the mini-split's 8: enough for both workers to get several images
+
+
+def csv_rows(path) -> list[str]:
+    """The CSV lines without the time column (the only one that may differ between runs)."""
+    lines = Path(path).read_text().splitlines()
+    assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time"
+    return [ln.rsplit(",", 1)[0] for ln in lines[1:]]
+
+
+def cli_run(mini, out: Path, *extra) -> Path:
+    rc = main(["run", "--dataset", "mini", "--bop-path", str(mini.bop_path), "--detections", str(mini.detections),
+               "--references", "auto", "--mode", "lightweight", "--max-images", str(N_IMAGES), "--out", str(out),
+               "--quiet", *extra])
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def clean_run(mini_split, tmp_path_factory):
+    """The reference: ``--workers 1`` (in the driver process)."""
+    out = cli_run(mini_split, tmp_path_factory.mktemp("w1") / "oneviewall_mini-test.csv", "--workers", "1")
+    rows = csv_rows(out)
+    assert len(rows) >= 4 * N_IMAGES - 4  # the mini-split has 4 targets per image
+    return out
+
+
+def test_same_csv_with_one_and_two_workers(mini_split, clean_run, tmp_path):
+    out = cli_run(mini_split, tmp_path / "oneviewall_mini-test.csv", "--workers", "2")
+    assert csv_rows(out) == csv_rows(clean_run)
+    summary = json.loads(out.with_name("oneviewall_mini-test_run.json").read_text())
+    eng = summary["engine"]
+    assert eng["name"] == "local" and eng["workers"] == 2 and eng["threads"] == 1 and eng["worker_deaths"] == 0
+    mem = eng["memory_mb"]
+    assert len(mem) == 2 and sum(m["images"] for m in mem.values()) == N_IMAGES
+    assert all(50 < m["peak_rss_mb"] < 4000 for m in mem.values())  # a torch process: 100s of MiB
+    # the cache holds every image once
+    keys = [tuple(json.loads(ln)[k] for k in ("scene_id", "im_id"))
+            for ln in runmod.cache_path(out).read_text().splitlines()[1:]]
+    assert len(keys) == len(set(keys)) == N_IMAGES
+
+
+class KillOnce:
+    """Wraps the real estimator (built in the worker); on ``im_id`` the first worker to get it is
+    SIGKILLed (the marker file says it happened once), as the OOM killer would."""
+
+    def __init__(self, factory, marker: str, im_id: int, always: bool = False):
+        self.factory, self.marker, self.im_id, self.always = factory, marker, im_id, always
+        self.inner = None
+
+    def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None):
+        if self.inner is None:
+            self.inner = self.factory.build()
+        if self._hit(rgb):
+            if self.always or not os.path.exists(self.marker):
+                Path(self.marker).write_text(str(os.getpid()))
+                os.kill(os.getpid(), signal.SIGKILL)
+        return self.inner.estimate(reference, rgb, depth_mm, K, mask, bbox=bbox)
+
+    def _hit(self, rgb) -> bool:
+        return int(rgb[0, 0, 0]) == self.im_id  # the test marks the image by a pixel (see _mark)
+
+
+def _api_run(mini, out, estimator, engine, dataset=None):
+    """run.run as run_from_args does it for the CLI defaults (lightweight mode, seed 0)."""
+    ds = dataset or BopDataset("mini", mini.bop_path)
+    dets = runmod.load_detections_arg(str(mini.detections))
+    tb = {}
+    for t in ds.targets():
+        tb.setdefault((t.scene_id, t.im_id), {})[t.obj_id] = t.inst_count
+    keys = runmod.select_images(tb, None, N_IMAGES)
+    refs = ReferenceProvider("auto", ds, exclude_images=keys, bbox_sizes_px=runmod.bbox_sizes_by_object(dets, ds, keys))
+    return runmod.run(ds, dets, refs, estimator, out, max_images=N_IMAGES, progress=False, seed=0,
+                      fingerprint={"mode": "lightweight"}, log=lambda *a: None, engine=engine)
+
+
+class MarkedDataset(BopDataset):
+    """The mini-split, with pixel (0, 0) of each RGB image's red channel tagging its im_id for KillOnce
+    (the estimator never sees the key). The pixel is outside every mask, so results do not change."""
+
+    def scene(self, scene_id):
+        sc = super().scene(scene_id)
+        if not getattr(sc, "_marked", False):
+            rgb = sc.rgb
+
+            def marked(im_id, _rgb=rgb):
+                im = _rgb(im_id).copy()
+                im[0, 0, 0] = im_id
+                return im
+            sc.rgb, sc._marked = marked, True
+        return sc
+
+
+def _config():
+    return runmod.make_config(mode="lightweight", seed=0)
+
+
+def test_killed_worker_loses_nothing(mini_split, clean_run, tmp_path):
+    marker = tmp_path / "killed"
+    est = KillOnce(EstimatorFactory(runmod.make_estimator, (_config(),)), str(marker), im_id=2)
+    engine = LocalEngine(2, threads=1, log=lambda *a: None)
+    out = tmp_path / "k" / "oneviewall_mini-test.csv"
+    res = _api_run(mini_split, out, est, engine, MarkedDataset("mini", mini_split.bop_path))
+    assert marker.is_file() and int(marker.read_text()) in engine.pids  # a worker really was killed
+    assert len(engine.pids) == 3  # two workers + the replacement
+    assert csv_rows(out) == csv_rows(clean_run)
+    s = engine.summary
+    assert s["worker_deaths"] == 1 and s["retried"] == 1 and s["failed"] == 0
+    assert any("killed by SIGKILL" in e and "image 1/2" in e for e in s["events"])
+    keys = [tuple(json.loads(ln)[k] for k in ("scene_id", "im_id"))
+            for ln in runmod.cache_path(out).read_text().splitlines()[1:]]
+    assert len(keys) == len(set(keys)) == N_IMAGES  # nothing lost, nothing duplicated
+    assert res.n_images == N_IMAGES and not res.skips
+
+
+def test_image_failing_every_try_is_reported_not_fatal(mini_split, clean_run, tmp_path):
+    marker = tmp_path / "killed"
+    est = KillOnce(EstimatorFactory(runmod.make_estimator, (_config(),)), str(marker), im_id=1, always=True)
+    engine = LocalEngine(2, threads=1, max_tries=2, log=lambda *a: None)
+    out = tmp_path / "f" / "oneviewall_mini-test.csv"
+    res = _api_run(mini_split, out, est, engine, MarkedDataset("mini", mini_split.bop_path))
+    assert engine.summary["worker_deaths"] == 2 and engine.summary["failed"] == 1
+    # every other image as in the clean run; image 1 has no row and is in _skips.md
+    assert csv_rows(out) == [r for r in csv_rows(clean_run) if not r.startswith("1,1,")]
+    failed = [s for s in res.skips if s["im_id"] == 1]
+    assert len(failed) == 1 and failed[0]["reason"].startswith(FAILED_PREFIX) and "SIGKILL" in failed[0]["reason"]
+    md = out.with_name("oneviewall_mini-test_skips.md").read_text()
+    assert "| 1 | 1 | - | worker failure" in md
+    # not cached: a resumed run tries it again (and now it works)
+    cached = {json.loads(ln)["im_id"] for ln in runmod.cache_path(out).read_text().splitlines()[1:]}
+    assert 1 not in cached and len(cached) == N_IMAGES - 1
+    est2 = EstimatorFactory(runmod.make_estimator, (_config(),))
+    _api_run(mini_split, out, est2, InProcessEngine(threads=1, log=lambda *a: None))
+    assert csv_rows(out) == csv_rows(clean_run)
+
+
+class FailOn:
+    """Raises on one image (an exception, not a crash)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None):
+        if int(rgb[0, 0, 0]) == 3:
+            raise RuntimeError("broken on purpose")
+        return self.inner.estimate(reference, rgb, depth_mm, K, mask, bbox=bbox)
+
+
+def test_in_process_exception_is_retried_then_a_skip(mini_split, clean_run, tmp_path):
+    import torch
+
+    torch.set_num_threads(1)
+    est = FailOn(runmod.make_estimator(_config()))
+    engine = InProcessEngine(threads=1, max_tries=2, log=lambda *a: None)
+    out = tmp_path / "oneviewall_mini-test.csv"
+    res = _api_run(mini_split, out, est, engine, MarkedDataset("mini", mini_split.bop_path))
+    assert csv_rows(out) == [r for r in csv_rows(clean_run) if not r.startswith("1,3,")]
+    (s,) = [s for s in res.skips if s["im_id"] == 3]
+    assert "RuntimeError: broken on purpose" in s["reason"] and engine.summary["retried"] == 1
+
+
+def test_ctrl_c_stops_workers_and_keeps_finished_images(mini_split, clean_run, tmp_path):
+    """The CLI in its own process group, SIGINT to the group (what a terminal's Ctrl-C does) once
+    two images are cached; then the same command resumes to the clean run's CSV."""
+    out = tmp_path / "oneviewall_mini-test.csv"
+    cmd = [sys.executable, "-m", "bop_toolkit_adapter.cli", "run", "--dataset", "mini", "--bop-path",
+           str(mini_split.bop_path), "--detections", str(mini_split.detections), "--references", "auto", "--mode",
+           "lightweight", "--max-images", str(N_IMAGES), "--out", str(out), "--quiet", "--workers", "2"]
+    proc = subprocess.Popen(cmd, cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    cache = runmod.cache_path(out)
+    t0 = time.monotonic()
+    while (not cache.is_file() or len(cache.read_text().splitlines()) < 3) and time.monotonic() - t0 < 120:
+        assert proc.poll() is None, proc.stdout.read()
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    text = proc.communicate(timeout=60)[0]
+    assert proc.returncode == 130, text
+    part = csv_rows(out)  # the images finished before Ctrl-C, as in the clean run
+    assert len(part) >= 8 and set(part) < set(csv_rows(clean_run))
+    assert json.loads(out.with_name("oneviewall_mini-test_run.json").read_text())["interrupted"] is True
+    t0 = time.monotonic()  # no worker left behind (the group may take a moment to empty after the driver exits)
+    while (left := _group(proc.pid)) and time.monotonic() - t0 < 10:
+        time.sleep(0.1)
+    assert left == []
+    assert subprocess.run(cmd, cwd=REPO, capture_output=True, timeout=300).returncode == 0
+    assert csv_rows(out) == csv_rows(clean_run)
+
+
+def _group(pgid: int) -> list[str]:
+    """Command lines of the live processes of process group ``pgid``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and os.getpgid(int(d.name)) == pgid and "Z" not in (d / "stat").read_text().split()[2]:
+                out.append((d / "cmdline").read_text().replace("\0", " "))
+        except (OSError, IndexError):
+            pass
+    return out
+
+
+def test_make_engine_defaults_and_errors(monkeypatch):
+    args = types.SimpleNamespace(workers=None, threads=None, engine="local")
+    eng = make_engine(args, n_images=100)
+    if available_cores() > 1:
+        assert isinstance(eng, LocalEngine) and eng.workers == available_cores() and eng.threads == 1
+    assert isinstance(make_engine(args, n_images=1), InProcessEngine)  # one image: no pool
+    args.workers, args.threads = 3, 2
+    eng = make_engine(args, n_images=2)
+    assert isinstance(eng, LocalEngine) and eng.workers == 2 and eng.threads == 2
+    args.workers = 0
+    with pytest.raises(BopInputError, match="--workers must be >= 1"):
+        make_engine(args)
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    with pytest.raises(BopInputError, match=r"pip install -e '\.\[ray\]'"):
+        make_engine(types.SimpleNamespace(engine="ray", workers=None, threads=None))
+
+
+def test_missing_path_names_the_node(tmp_path):
+    import socket
+
+    with pytest.raises(BopInputError, match=f"not found on node {socket.gethostname()}.*shared storage") as e:
+        check_paths([str(tmp_path), str(tmp_path / "nowhere" / "lmo" / "test")])
+    assert "nowhere" in str(e.value)
+
+
+def test_scene_queue_keeps_workers_on_their_scene():
+    tasks = [((s, i), []) for s in (1, 2, 3) for i in range(3)]
+    q = SceneQueue(tasks)
+    assert q.take(None, set())[0] == (1, 0)
+    assert q.take(None, {1})[0] == (2, 0)  # a second worker starts on a scene nobody is on
+    assert q.take(1, {1, 2})[0] == (1, 1)  # the first stays on its scene
+    q.push_front(((2, 0), []))  # a retried image comes first
+    assert q.take(2, {1, 2})[0] == (2, 0)
+    assert len(q) == 6
