@@ -23,7 +23,7 @@ OUT ?= results/$(DATASET)
 RESULTS ?=
 PYTEST_ARGS ?=
 
-.PHONY: setup test eval demo regress bench bench-eval bench-render bench-gpu mini clean help
+.PHONY: setup test eval demo regress bench bench-eval bench-render bench-gpu bench-scale mini clean help
 
 help:
 	@echo "make setup            virtual env + torch 2.13.0 (CPU wheel) + this package"
@@ -35,6 +35,8 @@ help:
 	@echo "make bench-eval       BOP19 scoring speed on the LM-O dev split"
 	@echo "make bench-render     renderer speed (640x480 LM-O models)"
 	@echo "make bench-gpu        learned pipeline latency / peak memory on CUDA (N = 14, 78, 240)"
+	@echo "make bench-scale      images/s of the run: 1 vs 2 workers, Ray vs local, default vs --threads 1, idle and loaded"
+	@echo "                      (make eval ... WORKERS=N ENGINE=local|ray ADDRESS=host:port THREADS=N)"
 
 $(PYTHON):
 	$(PY) -m venv $(VENV)
@@ -42,7 +44,7 @@ $(PYTHON):
 
 setup: $(PYTHON)
 	$(BIN)/pip install "torch==2.13.0"
-	$(BIN)/pip install -e ".[test]"
+	$(BIN)/pip install -e ".[test,ray]"
 	@echo "setup done: activate with 'source $(VENV)/bin/activate'"
 
 test:
@@ -52,7 +54,9 @@ eval:
 	@$(PYTHON) -m bop_toolkit_adapter.eval_driver --dataset $(DATASET) --split $(SPLIT) \
 	  --bop-path "$(BOP_PATH)" --detections "$(DETECTIONS)" --references "$(REFERENCES)" \
 	  --mode $(MODE) --method $(METHOD) --out "$(OUT)" $(if $(RESULTS),--results "$(RESULTS)",) \
-  $(if $(IMAGES),--images $(IMAGES),) $(if $(MAX_IMAGES),--max-images $(MAX_IMAGES),) $(if $(THREADS),--threads $(THREADS),)
+  $(if $(IMAGES),--images $(IMAGES),) $(if $(MAX_IMAGES),--max-images $(MAX_IMAGES),) $(if $(THREADS),--threads $(THREADS),) \
+  $(if $(WORKERS),--workers $(WORKERS),) $(if $(ENGINE),--engine $(ENGINE),) $(if $(ADDRESS),--address $(ADDRESS),) \
+  $(if $(NUM_WORKERS),--num-workers $(NUM_WORKERS),) $(if $(GPUS_PER_WORKER),--gpus-per-worker $(GPUS_PER_WORKER),)
 
 mini:
 	$(CLI) make-mini --out work_dirs/mini --seed 0
@@ -78,6 +82,9 @@ bench-render:
 
 bench-gpu:
 	$(PYTHON) benchmarks/bench_gpu.py --device cuda
+
+bench-scale:
+	$(PYTHON) benchmarks/bench_scale.py $(if $(MAX_IMAGES),--max-images $(MAX_IMAGES),)
 
 clean:
 	rm -rf work_dirs .pytest_cache

@@ -44,7 +44,10 @@ class RayImageWorker:
     """The actor's body: an ImageWorker built once; never raises (errors are returned)."""
 
     def __init__(self, spec: WorkerSpec):
+        import ray
+
         self.node, self.pid = socket.gethostname(), os.getpid()
+        self.node_id = ray.get_runtime_context().get_node_id()
         self.error = None
         try:
             self.worker = ImageWorker(spec)
@@ -52,7 +55,7 @@ class RayImageWorker:
             self.error = f"worker on node {self.node} could not start: {type(exc).__name__}: {exc}"
 
     def info(self) -> dict:
-        return {"node": self.node, "pid": self.pid, "error": self.error}
+        return {"node": self.node, "node_id": self.node_id, "pid": self.pid, "error": self.error}
 
     def run(self, key, dets) -> tuple:
         return self.worker.safe_call(key, dets)
@@ -159,7 +162,7 @@ class RayEngine:
                     if out["error"]:
                         raise BopInputError(out["error"])
                     a["ready"] = True
-                    a["name"] = f"actor {aid} ({out['node']} pid {out['pid']})"
+                    a["name"] = f"actor {aid} (node {out['node']} {out['node_id'][:8]}, pid {out['pid']})"
                     continue
                 key, dets = a["task"]
                 a["task"] = None
