@@ -2,6 +2,7 @@
 what is done (each image is yielded once), and the summary the run reports (``_run.json``)."""
 from __future__ import annotations
 
+import time
 from collections import OrderedDict, deque
 
 from .worker import failed_record
@@ -11,11 +12,25 @@ MAX_TRIES = 3
 
 class EngineSummary(dict):
     """What the engine did, for the progress bar, the log and ``_run.json``: name, workers, threads,
-    retried images, failed images, worker deaths, events (text), per-worker memory (MiB)."""
+    retried images, failed images, worker deaths, events (text), per-worker memory (MiB), and the
+    wall time of the images (``wall_s``, from the engine's start) and of its start-up (``startup_s``:
+    until the first worker could take an image)."""
 
     def __init__(self, name: str, workers: int, threads, **kw):
         super().__init__(name=name, workers=workers, threads=threads, retried=0, failed=0, worker_deaths=0,
-                         events=[], memory_mb={}, **kw)
+                         events=[], memory_mb={}, startup_s=None, wall_s=None, **kw)
+        self._t0 = None
+
+    def start(self):
+        self._t0 = time.perf_counter()
+
+    def ready(self):
+        if self["startup_s"] is None and self._t0 is not None:
+            self["startup_s"] = round(time.perf_counter() - self._t0, 3)
+
+    def stop(self):
+        if self._t0 is not None:
+            self["wall_s"] = round(time.perf_counter() - self._t0, 3)
 
     def event(self, text: str, log=None):
         self["events"].append(text)

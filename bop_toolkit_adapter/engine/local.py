@@ -46,8 +46,10 @@ class InProcessEngine:
 
     def imap(self, spec: WorkerSpec, tasks) -> Iterator[tuple]:
         before = set_threads(self.threads)
+        self.summary.start()
         try:
             worker = ImageWorker(spec, check=False)
+            self.summary.ready()
             for key, dets in tasks:
                 for attempt in range(1, self.max_tries + 1):
                     out = worker.safe_call(key, dets)
@@ -63,6 +65,7 @@ class InProcessEngine:
                     self.summary["failed"] += 1
                     yield key, failed_record(key, self.max_tries, out[1])
         finally:
+            self.summary.stop()
             set_threads(before)
 
 
@@ -146,6 +149,7 @@ class LocalEngine:
         tasks = [strip_task(k, d) for k, d in tasks]
         if not tasks:
             return
+        self.summary.start()
         prefetch_references(spec.references, tasks)
         spec_bytes = pickle.dumps(spec)
         n = min(self.workers, len(tasks))
@@ -172,6 +176,7 @@ class LocalEngine:
                     slots.append(self._start(spec_bytes))
         finally:
             self._stop(slots)
+            self.summary.stop()
 
     def _feed(self, slots, queue):
         for slot in slots:
@@ -197,6 +202,7 @@ class LocalEngine:
                 break
             if msg[0] == "ready":
                 slot.ready = True
+                self.summary.ready()
             elif msg[0] == "init_error":
                 raise BopInputError(f"{slot.name} could not start: {msg[1]}")
             else:

@@ -100,6 +100,7 @@ class RayEngine:
         if not tasks:
             return
         ray = import_ray()
+        self.summary.start()
         prefetch_references(spec.references, tasks)
         owns = self._connect(ray)
         try:
@@ -109,6 +110,7 @@ class RayEngine:
                      f"{len(ray.nodes())} node(s) at {self.address or 'a local instance'}")
             yield from self._loop(ray, ray.put(spec), n, Book(tasks, self.summary, self.max_tries, self.log))
         finally:
+            self.summary.stop()
             if owns:
                 ray.shutdown()
 
@@ -162,6 +164,7 @@ class RayEngine:
                     if out["error"]:
                         raise BopInputError(out["error"])
                     a["ready"] = True
+                    self.summary.ready()
                     a["name"] = f"actor {aid} (node {out['node']} {out['node_id'][:8]}, pid {out['pid']})"
                     continue
                 key, dets = a["task"]
