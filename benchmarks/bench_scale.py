@@ -21,6 +21,7 @@ and whether all CSVs are identical but for the time column. Speed claims need a 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import subprocess
@@ -135,13 +136,11 @@ def main(argv=None) -> int:
         scale = [run_once(inp, args, "--workers 1", ["--workers", "1"]),
                  run_once(inp, args, "--workers 2", ["--workers", "2"])]
         if not args.no_ray:
-            try:
-                import ray  # noqa: F401
-
+            if importlib.util.find_spec("ray") is None:
+                print("ray not installed: no Ray row (pip install -e '.[ray]')")
+            else:
                 scale.append(run_once(inp, args, "--engine ray 2 workers", ["--engine", "ray", "--num-workers", "2"],
                                       env={k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}))
-            except ImportError:
-                print("ray not installed: no Ray row (pip install -e '.[ray]')")
         idle = threading_rows(inp, args, cores, "idle")
         busy = []
         if not args.no_busy:

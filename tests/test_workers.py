@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -239,6 +241,20 @@ def test_make_engine_defaults_and_errors(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
     with pytest.raises(BopInputError, match=r"pip install -e '\.\[ray\]'"):
         make_engine(types.SimpleNamespace(engine="ray", workers=None, threads=None))
+
+
+def test_make_eval_passes_the_engine_flags_on():
+    from bop_toolkit_adapter import eval_driver
+
+    if shutil.which("make") is None:
+        pytest.skip("make is not installed")
+    r = subprocess.run(["make", "-n", "eval", "DATASET=mini", "BOP_PATH=x", "DETECTIONS=gt", "WORKERS=2", "ENGINE=ray",
+                        "ADDRESS=10.0.0.1:6379", "THREADS=1"], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    cmd = r.stdout.replace("\\\n", " ")
+    assert "--threads 1" in cmd and "--workers 2 --engine ray --address 10.0.0.1:6379" in cmd
+    args = eval_driver.build_parser().parse_args(shlex.split(cmd.split("eval_driver", 1)[1].replace('"', "")))
+    assert (args.workers, args.engine, args.address, args.threads) == (2, "ray", "10.0.0.1:6379", 1)
 
 
 def test_missing_path_names_the_node(tmp_path):
