@@ -66,6 +66,16 @@ def _stop_node(proc: subprocess.Popen):
         pass
 
 
+def _wait_for_nodes(address: str, env: dict, n: int, timeout_s: float = 120.0):
+    """Until the cluster has ``n`` live nodes (a node's ``ray start`` returns before it registers)."""
+    code = ("import sys, time, ray\nray.init(address=sys.argv[1], log_to_driver=False)\nt0 = time.time()\n"
+            "while sum(x['Alive'] for x in ray.nodes()) < int(sys.argv[2]) and time.time() - t0 < float(sys.argv[3]):\n"
+            "    time.sleep(0.2)\nsys.exit(0 if sum(x['Alive'] for x in ray.nodes()) >= int(sys.argv[2]) else 1)\n")
+    r = subprocess.run([sys.executable, "-c", code, address, str(n), str(timeout_s)], env=env, capture_output=True,
+                       text=True, timeout=timeout_s + 60)
+    assert r.returncode == 0, f"the Ray cluster did not reach {n} nodes:\n{r.stderr[-2000:]}"
+
+
 @pytest.fixture(scope="module")
 def ray_cluster():
     """(address, env): a head and a worker node on this machine, token-authenticated (Ray's default)."""
@@ -79,6 +89,7 @@ def ray_cluster():
         nodes.append(_start_node(["--head", "--port", str(port), "--include-dashboard", "false",
                                   "--temp-dir", str(tmp)], env, tmp / "head.log"))
         nodes.append(_start_node(["--address", address], env, tmp / "worker.log"))
+        _wait_for_nodes(address, env, 2)
         yield address, env
     finally:
         for proc in reversed(nodes):
