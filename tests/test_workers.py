@@ -265,6 +265,17 @@ def test_missing_path_names_the_node(tmp_path):
     assert "nowhere" in str(e.value)
 
 
+def test_local_workers_spread_over_the_visible_gpus(monkeypatch):
+    from bop_toolkit_adapter.engine.local import worker_gpus
+
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "2,5")
+    assert worker_gpus() == ["2", "5"]
+    eng = LocalEngine(3, log=lambda *a: None)
+    assert eng.gpus == ["2", "5"]
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0")
+    assert worker_gpus() == []  # one GPU: shared by all workers, nothing to set
+
+
 def test_scene_queue_keeps_workers_on_their_scene():
     tasks = [((s, i), []) for s in (1, 2, 3) for i in range(3)]
     q = SceneQueue(tasks)

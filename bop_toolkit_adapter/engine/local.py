@@ -45,6 +45,8 @@ class InProcessEngine:
         self.summary = EngineSummary(self.name, 1, threads)
 
     def imap(self, spec: WorkerSpec, tasks) -> Iterator[tuple]:
+        if not tasks:  # a fully resumed run: no method to build
+            return
         before = set_threads(self.threads)
         self.summary.start()
         try:
@@ -67,6 +69,19 @@ class InProcessEngine:
         finally:
             self.summary.stop()
             set_threads(before)
+
+
+def worker_gpus() -> list[str]:
+    """The GPUs the local workers are spread over, round-robin (``CUDA_VISIBLE_DEVICES`` of each
+    worker): the visible ones when there are two or more, else none (all workers see the same)."""
+    env = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if env is not None:
+        ids = [x.strip() for x in env.split(",") if x.strip()]
+    else:
+        import torch
+
+        ids = [str(i) for i in range(torch.cuda.device_count())] if torch.cuda.is_available() else []
+    return ids if len(ids) > 1 else []
 
 
 def _worker_main(conn, spec_bytes: bytes) -> None:
@@ -126,6 +141,7 @@ class LocalEngine:
         self.summary = EngineSummary(self.name, self.workers, threads)
         self._next_wid = 0
         self.pids: list[int] = []  # every worker process started (for tests and the log)
+        self.gpus = worker_gpus()
 
     def _start(self, spec_bytes: bytes) -> _Slot:
         parent, child = self.ctx.Pipe()
@@ -135,11 +151,19 @@ class LocalEngine:
             old = signal.signal(signal.SIGINT, signal.SIG_IGN)
         except ValueError:  # not the main thread
             old = None
+        env_before = os.environ.get("CUDA_VISIBLE_DEVICES")
+        if self.gpus:  # several GPUs: worker i on GPU i mod n (its environment at exec)
+            os.environ["CUDA_VISIBLE_DEVICES"] = self.gpus[self._next_wid % len(self.gpus)]
         try:
             proc.start()
         finally:
             if old is not None:
                 signal.signal(signal.SIGINT, old)
+            if self.gpus:
+                if env_before is None:
+                    os.environ.pop("CUDA_VISIBLE_DEVICES", None)
+                else:
+                    os.environ["CUDA_VISIBLE_DEVICES"] = env_before
         child.close()
         self._next_wid += 1
         self.pids.append(proc.pid)
