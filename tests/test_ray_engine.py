@@ -161,3 +161,25 @@ def test_killed_actor_loses_nothing(ray_cluster, mini_split, clean_csv, tmp_path
     keys = [tuple(json.loads(ln)[k] for k in ("scene_id", "im_id"))
             for ln in runmod.cache_path(out).read_text().splitlines()[1:]]
     assert len(keys) == len(set(keys)) == N_IMAGES
+
+
+def test_path_missing_on_a_node_is_a_clear_error(ray_cluster, mini_split, monkeypatch):
+    """A worker that cannot see the dataset stops the run with the path and its node named."""
+    from bop_toolkit_adapter.dataset import BopDataset
+    from bop_toolkit_adapter.engine import EstimatorFactory, WorkerSpec
+    from bop_toolkit_adapter.engine.ray_engine import RayEngine
+    from bop_toolkit_adapter.errors import BopInputError
+    from bop_toolkit_adapter.references import ReferenceProvider
+
+    address, env = ray_cluster
+    monkeypatch.setenv("RAY_AUTH_TOKEN", env["RAY_AUTH_TOKEN"])
+    ds = BopDataset("mini", mini_split.bop_path)
+    spec = WorkerSpec(ds, ReferenceProvider("auto", ds), EstimatorFactory(runmod.make_estimator, ()),
+                      runmod.process_image, paths=[str(ds.split_dir), "/nonexistent/bop/mini/test"])
+    engine = RayEngine(address, num_workers=1, log=lambda *a: None)
+    try:
+        with pytest.raises(BopInputError, match=f"on node {socket.gethostname()}.*/nonexistent/bop/mini/test"):
+            list(engine.imap(spec, [((1, 0), [])]))
+    finally:
+        ray.shutdown()
+    assert not ray.is_initialized()
