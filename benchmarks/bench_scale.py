@@ -69,25 +69,27 @@ def run_once(inp: dict, args, label: str, flags: list[str], env=None) -> dict:
     rows = [ln.rsplit(",", 1)[0] for ln in out.read_text().splitlines()[1:]]
     n = int(summary["n_images"])
     eng = summary.get("engine", {})
-    steady = n / max(1e-9, eng["wall_s"] - eng["startup_s"]) if eng.get("wall_s") and eng.get("startup_s") is not None \
-        else float("nan")
+    timed = eng.get("wall_s") and eng.get("startup_s") is not None
+    steady = n / max(1e-9, eng["wall_s"] - eng["startup_s"]) if timed else float("nan")
     print(f"{label:<48} {wall:7.1f} s  {n / wall:6.3f} img/s  ({steady:6.3f} after start-up)", flush=True)
     return {"label": label, "flags": " ".join(flags) or "(none)", "wall_s": wall, "images": n, "img_s": n / wall,
             "steady_img_s": steady, "startup_s": eng.get("startup_s"), "engine": eng, "rows": rows}
 
 
 def threading_rows(inp, args, cores: int, tag: str) -> list[dict]:
-    cfgs = [("default", []), ("--threads 1", ["--threads", "1"]), ("--workers 1 --threads 1", ["--workers", "1",
-            "--threads", "1"]), (f"--workers 1 --threads {cores} (old default)", ["--workers", "1", "--threads", str(cores)])]
+    cfgs = [("default", []), ("--threads 1", ["--threads", "1"]),
+            ("--workers 1 --threads 1", ["--workers", "1", "--threads", "1"]),
+            (f"--workers 1 --threads {cores} (old default)", ["--workers", "1", "--threads", str(cores)])]
     return [run_once(inp, args, f"{tag}: {name}", flags) for name, flags in cfgs]
 
 
 def memory_lines(results: list[dict]) -> list[str]:
-    lines = ["| run | worker | images | first image RSS (MiB) | last RSS (MiB) | peak RSS (MiB) |", "|---|---|---|---|---|---|"]
+    lines = ["| run | worker | images | first image RSS (MiB) | last RSS (MiB) | peak RSS (MiB) |",
+             "|---|---|---|---|---|---|"]
     for r in results:
         for w, m in sorted(r["engine"].get("memory_mb", {}).items()):
-            lines.append(f"| {r['label']} | {w} | {m.get('images')} | {m.get('first_rss_mb')} | {m.get('last_rss_mb')} | "
-                         f"{m.get('peak_rss_mb')} |")
+            lines.append(f"| {r['label']} | {w} | {m.get('images')} | {m.get('first_rss_mb')} | "
+                         f"{m.get('last_rss_mb')} | {m.get('peak_rss_mb')} |")
     return lines
 
 
@@ -107,7 +109,7 @@ def report(inp, args, scale: list[dict], idle: list[dict], busy: list[dict], cor
     lines += ["", "Goals:", "",
               f"- `--workers 2` / `--workers 1`: {w2['img_s'] / w1['img_s']:.2f}x (goal >= 1.7x)"]
     if ray2:
-        lines.append(f"- Ray 2 workers / local 2 workers: {ray2['img_s'] / w2['img_s']:.2f} (goal within 15 %: >= 0.85)")
+        lines.append(f"- Ray 2 workers / local 2 workers: {ray2['img_s'] / w2['img_s']:.2f} (goal: >= 0.85)")
     for tag, rs in (("idle", idle), ("beside a 2-thread job", busy)):
         if rs:
             best = max(r["img_s"] for r in rs)

@@ -46,9 +46,9 @@ def make_engine(args, log=print, n_images: int | None = None):
     if getattr(args, "engine", "local") == "ray":
         from .ray_engine import RayEngine
 
-        return RayEngine(getattr(args, "address", None), getattr(args, "num_workers", None) or getattr(args, "workers", None),
-                         getattr(args, "cpus_per_worker", 1.0), getattr(args, "gpus_per_worker", 0.0), threads, tries,
-                         log)
+        n = getattr(args, "num_workers", None) or getattr(args, "workers", None)
+        return RayEngine(getattr(args, "address", None), n, getattr(args, "cpus_per_worker", 1.0),
+                         getattr(args, "gpus_per_worker", 0.0), threads, tries, log)
     workers = getattr(args, "workers", None)
     if workers is not None and workers < 1:
         raise BopInputError(f"--workers must be >= 1 (got {workers})")

@@ -61,7 +61,8 @@ class InProcessEngine:
                                        f"{out[1]}", self.log)
                     self.summary["retried"] += attempt < self.max_tries
                 if out[0] == "done":
-                    self.summary.memory("driver", out[2], self.summary["memory_mb"].get("driver", {}).get("images", 0) + 1)
+                    n_done = self.summary["memory_mb"].get("driver", {}).get("images", 0) + 1
+                    self.summary.memory("driver", out[2], n_done)
                     yield key, out[1]
                 else:
                     self.summary["failed"] += 1

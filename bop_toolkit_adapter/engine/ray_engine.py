@@ -138,7 +138,8 @@ class RayEngine:
                 self._feed(actors, refs, book)
                 ready, _ = ray.wait(list(refs), num_returns=1, timeout=1.0)
                 if not ready:
-                    if not any(a["ready"] for a in actors.values()) and time.monotonic() - t_start > self.start_timeout_s:
+                    waited = time.monotonic() - t_start
+                    if not any(a["ready"] for a in actors.values()) and waited > self.start_timeout_s:
                         raise BopInputError(f"no Ray worker started in {self.start_timeout_s:.0f} s: the cluster "
                                             f"lacks {self.cpus:g} CPU / {self.gpus:g} GPU per worker free")
                     continue
