@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from bop_toolkit_adapter import mini
+from bop_toolkit_adapter.detection_sim import dataset_gt_masks, measure
+from bop_toolkit_adapter.mini import generate as mini_generate
 from bop_toolkit_adapter.dataset import BopDataset
 from bop_toolkit_adapter.detections import detections_by_image, load_detections, top_k_per_object
 from bop_toolkit_adapter.errors import BopInputError
@@ -55,6 +57,54 @@ def test_deterministic_and_seed_dependent(generated, tmp_path):
     assert other.n_test_images == 2
     # nothing temporary is left behind
     assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["detections", "mini"]
+
+
+GOLDEN = Path(__file__).parent / "data" / "mini_seed0_sha256.json"
+
+
+def _versions() -> dict[str, str]:
+    import cv2
+    import scipy
+    import torch
+    import trimesh
+
+    return {"numpy": np.__version__, "torch": torch.__version__.split("+")[0], "opencv": cv2.__version__,
+            "trimesh": trimesh.__version__, "scipy": scipy.__version__}
+
+
+def test_byte_identical_to_the_recorded_output(generated):
+    """The seed-0 output is byte for byte the one recorded before the mini.py -> mini/ split. The
+    rendered files depend on float64 arithmetic of the libraries, so the comparison holds for the
+    library versions it was recorded with; elsewhere only the seed-independent model files are
+    compared (and the test says so)."""
+    golden = json.loads(GOLDEN.read_text())
+    got = _hashes(generated)
+    assert sorted(got) == sorted(golden["sha256"])  # the same files
+    if _versions() != golden["versions"]:
+        models = [k for k in golden["sha256"] if k.startswith("mini/models")]
+        assert {k: got[k] for k in models} == {k: golden["sha256"][k] for k in models}
+        pytest.skip(f"rendered files recorded with {golden['versions']}, this machine has {_versions()}: "
+                    "only the model files were compared")
+    differ = sorted(k for k in got if got[k] != golden["sha256"][k])
+    assert not differ, f"{len(differ)} files differ from the recorded output, e.g. {differ[:5]}"
+
+
+def test_hard_detections_option_changes_nothing_else(generated, tmp_path):
+    res = mini.make_mini(tmp_path, seed=0, hard_detections=True)
+    assert res.hard_detections == tmp_path / "detections" / mini.HARD_DETECTIONS_NAME
+    h = _hashes(tmp_path)
+    hard_key = f"detections/{mini.HARD_DETECTIONS_NAME}"
+    assert h.pop(hard_key) and h == _hashes(generated)  # the default files are untouched
+    ds = BopDataset("mini", tmp_path)
+    gts = dataset_gt_masks(ds)
+    easy = measure(gts, load_detections(res.detections))
+    hard = measure(gts, load_detections(res.hard_detections))
+    assert easy["outscored"] == 0.0 and hard["outscored"] > 0.0
+    assert hard["fp_per_image"] > 2 * easy["fp_per_image"]
+    assert np.median(hard["ious"]) < np.median(easy["ious"]) - 0.05
+    # seeded: the same seed gives the same file
+    again = mini.make_mini(tmp_path / "again", seed=0, n_test=8, hard_detections=True)
+    assert again.hard_detections.read_bytes() == res.hard_detections.read_bytes()
 
 
 def test_loads_as_bop_dataset(ds):
@@ -266,7 +316,7 @@ def test_partial_output_never_looks_complete(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr(mini, "_write_scene", boom)
+    monkeypatch.setattr(mini_generate, "_write_scene", boom)
     with pytest.raises(OSError, match="disk full"):
         mini.make_mini(tmp_path, seed=5, n_test=1, n_train=1)
     # the previous complete dataset is untouched, and no temporary folder is left
