@@ -1,0 +1,113 @@
+"""The BOP-H3 (model-free) mini-split variant and the onboarding reference picker, end to end:
+onboarding folders -> picked reference frames -> run -> BOP19 and BOP24 scores."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bop_toolkit_adapter import onboarding as ob
+from bop_toolkit_adapter.dataset import BopDataset
+from bop_toolkit_adapter.errors import BopInputError
+from bop_toolkit_adapter.mini.h3 import H3_DATASET_NAME, make_mini_h3
+from bop_toolkit_adapter.references import load_single_frame
+
+
+@pytest.fixture(scope="module")
+def h3(tmp_path_factory):
+    out = tmp_path_factory.mktemp("minih3")
+    return make_mini_h3(out, seed=0, n_frames=5)
+
+
+@pytest.fixture(scope="module")
+def ds(h3):
+    return BopDataset(H3_DATASET_NAME, h3.bop_path)
+
+
+def test_layout_is_bop_h3(h3, ds, mini_split):
+    root = h3.root
+    assert sorted(p.name for p in (root / "onboarding_static").iterdir()) == [
+        f"obj_{o:06d}_{s}" for o in (1, 2, 3, 4) for s in ("down", "up")]
+    assert not (root / "train").exists()
+    folders = ob.onboarding_folders(ds)
+    assert sorted(folders) == [1, 2, 3, 4] and all(len(v) == 2 for v in folders.values())
+    f = ob.OnboardingFolder(folders[3][1], 3)
+    assert f.dir.name == "obj_000003_up" and sorted(f.gt) == [0, 1, 2, 3, 4]
+    for im_id, gts in f.gt.items():  # the object alone, fully visible, with its pose
+        assert [g.obj_id for g in gts] == [3] and gts[0].visib_fract == 1.0
+        R = gts[0].R
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert f.mask_visib(im_id, 0).sum() > 500 and f.depth_mm(im_id).max() > 300
+    # the up and down sides rest differently: the object's up axis differs in the two folders
+    up, down = (ob.OnboardingFolder(p, 3) for p in folders[3][::-1])
+    cam_up = np.array(json.loads((up.dir / "scene_camera.json").read_text())["0"]["cam_R_w2c"]).reshape(3, 3)
+    cam_dn = np.array(json.loads((down.dir / "scene_camera.json").read_text())["0"]["cam_R_w2c"]).reshape(3, 3)
+    z_up = (cam_up.T @ up.gt[0][0].R)[2]  # world z of the model axes
+    z_dn = (cam_dn.T @ down.gt[0][0].R)[2]
+    assert float(z_up @ z_dn) < 0.5
+    # the test scene and its detections are the mini-split's
+    for name in ("scene_gt.json", "scene_gt_info.json", "rgb/000003.png"):
+        assert (root / "test" / "000001" / name).read_bytes() == (mini_split.root / "test" / "000001" / name).read_bytes()
+    assert h3.detections.read_bytes() == mini_split.detections.read_bytes()
+    targets = json.loads((root / "test_targets_bop24.json").read_text())
+    assert targets == [{"im_id": i, "scene_id": 1} for i in range(8)]
+
+
+def test_picker_prefers_visible_sharp_frames_with_depth(ds):
+    f = ob.OnboardingFolder(ob.onboarding_folders(ds)[2][0], 2)
+    cands = ob.measure_frames(f)
+    assert len(cands) == 5 and all(q.depth_valid > 0.9 and q.visible == 1.0 for q in cands)
+    ranked = ob.rank_frames(cands)
+    assert ranked[0].quality == max(q.quality for q in ranked) > 0
+    # a frame without depth, a blurred frame and a cut-off frame lose
+    best = ranked[0]
+    bad = [ob.FrameQuality("x", 99, 0, best.mask_px, 1.0, 0.1, best.sharpness, False),
+           ob.FrameQuality("x", 98, 0, best.mask_px, 1.0, best.depth_valid, best.sharpness / 100, False),
+           ob.FrameQuality("x", 97, 0, best.mask_px, 1.0, best.depth_valid, best.sharpness, True),
+           ob.FrameQuality("x", 96, 0, 50, 1.0, 1.0, best.sharpness, False)]
+    reranked = ob.rank_frames(cands + bad)
+    assert reranked[0].folder == best.folder and reranked[0].im_id == best.im_id
+    assert {q.im_id for q in reranked}.isdisjoint({99, 96})  # no depth / too small: not candidates
+    frame = ob.pick_frame(ds, 2)
+    assert frame.obj_id == 2 and frame.n_valid > 500 and frame.info["quality"] > 0
+
+
+def test_named_frame_and_errors(ds):
+    fr = ob.pick_frame(ds, 1, "obj_000001_down:3")
+    assert fr.info["folder"] == "obj_000001_down" and fr.info["im_id"] == 3
+    assert ob.pick_frame(ds, 1, 2).info["folder"] == "obj_000001_down"  # the first folder by name
+    with pytest.raises(BopInputError, match="FOLDER:IM_ID"):
+        ob.pick_frame(ds, 1, "obj_000001_sideways:1")
+    with pytest.raises(BopInputError, match="no GT pose"):
+        ob.pick_frame(ds, 1, "obj_000001_up:77")
+    with pytest.raises(BopInputError, match="no onboarding folder of object 9"):
+        ob.pick_frame(ds, 9)
+
+
+def test_end_to_end_from_onboarding_to_scores(h3, ds, tmp_path):
+    import torch
+
+    from bop_toolkit_adapter.cli import main
+    from bop_toolkit_adapter.eval_bop24 import evaluate_bop24
+    from bop_toolkit_adapter.evaluate import evaluate
+
+    refs = tmp_path / "refs"
+    assert ob.main(["--dataset", H3_DATASET_NAME, "--bop-path", str(h3.bop_path), "--out", str(refs)]) == 0
+    picks = json.loads((refs / "picks.json").read_text())
+    assert sorted(picks) == ["1", "2", "3", "4"]
+    frame = load_single_frame(refs / "obj_000004", 4)  # the exported folder reads back as the picked frame
+    src = ob.pick_frame(ds, 4)
+    np.testing.assert_array_equal(frame.rgb, src.rgb)
+    np.testing.assert_array_equal(frame.mask, src.mask)
+    np.testing.assert_allclose(frame.t_m2c, src.t_m2c)
+    torch.set_num_threads(1)
+    csv = tmp_path / f"oneviewall_{H3_DATASET_NAME}-test.csv"
+    rc = main(["run", "--dataset", H3_DATASET_NAME, "--bop-path", str(h3.bop_path), "--detections", str(h3.detections),
+               "--references", str(refs), "--mode", "lightweight", "--out", str(csv), "--quiet"])
+    assert rc == 0
+    s19 = evaluate(ds, csv, errors=("mssd", "mspd"), progress=False)
+    s24 = evaluate_bop24(ds, csv)
+    # onboarding references of the right objects: most poses are right (a wrong reference gives ~0)
+    assert s19["bop19_average_recall_mssd"] > 0.5 and s19["bop19_average_recall_mspd"] > 0.5
+    assert s24["bop24_mAP"] > 0.4
