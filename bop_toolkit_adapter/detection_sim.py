@@ -29,6 +29,14 @@ U(fp_score)), on another instance's mask, on the background, or a fragment of an
 object, with probabilities ``fp_kinds``. Background blobs are ellipses of about the size of the
 object's masks that overlap the GT objects by at most 10 %. One time per image, U(0.15, 0.45) s.
 
+Calibration (LM-O dev, the 20 images of results/lmo-dev's "-on20" configs, standard mode, LINEMOD
+real references, one detection per target as the run of today): AR 0.701 with the mild
+sim-cnos detections, 0.547 with hard-cnos at p_confuser 0.2 (the default; 0.468 at 0.3); the
+issue's harder detections took the same method from 0.751 to 0.562 on other LM-O images. Measured
+on all 100 dev images (:func:`measure`, seed 0): 7.4 % of the instances with visib >= 0.1 missed
+(sim-cnos 2.9 %), 18.7 % of the found ones outscored by a false positive (sim-cnos 0), median mask
+IoU 0.78 (0.88), 6.2 false positives per image (1.1).
+
 Every image draws from ``numpy.random.default_rng([seed, scene_id, im_id])``: the output is a
 function of the seed and the image only (byte-identical per seed, in any order).
 """
@@ -62,7 +70,7 @@ class HardCnosParams:
     p_partial: float = 0.25
     partial_iou: tuple[float, float] = (0.5, 0.75)
     boundary_iou: tuple[float, float] = (0.7, 0.95)
-    p_confuser: float = 0.3
+    p_confuser: float = 0.2
     confuser_margin: tuple[float, float] = (0.02, 0.25)
     confuser_kinds: tuple[float, float, float] = (0.4, 0.3, 0.3)  # other instance, blob, fragment
     fragment_iou: tuple[float, float] = (0.1, 0.4)

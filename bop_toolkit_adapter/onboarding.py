@@ -26,7 +26,6 @@ FOLDER`` reads today: ``python -m bop_toolkit_adapter.onboarding --dataset minih
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from dataclasses import dataclass

@@ -73,7 +73,7 @@ def test_false_positives_outscore_the_truth_as_designed(synthetic):
     expected = float(np.mean([p.p_confuser + (1 - p.p_confuser) * (1 - math.exp(-p.fp_rate * x)) for x in q]))
     sd = math.sqrt(expected * (1 - expected) / len(truths))
     assert abs(m["outscored"] - expected) < 3.5 * sd + 0.01, (m["outscored"], expected)
-    assert m["outscored"] > 0.25
+    assert m["outscored"] > 0.17
     # confusers score above their truth, by design
     for d in sims:
         if d.kind.startswith("confuser"):
@@ -157,5 +157,5 @@ def test_lmo_statistics(lmo_dataset):
     vis = [g.visib_fract for lst in gts.values() for g in lst if g.visib_fract >= 0.1]
     assert m["n_instances"] == len(vis) > 250
     assert abs(m["miss_rate"] - np.mean([p.miss_prob(v) for v in vis])) < 0.05
-    assert 0.22 < m["outscored"] < 0.38
+    assert 0.12 < m["outscored"] < 0.3
     assert abs(float(np.median(m["ious"])) - 0.783) < 0.04
