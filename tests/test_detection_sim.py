@@ -2,6 +2,7 @@
 the truth, mask IoU distribution) measured from masks alone, determinism, the file and the CLI."""
 from __future__ import annotations
 
+import doctest
 import hashlib
 import json
 import math
@@ -10,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from bop_toolkit_adapter import detection_sim
 from bop_toolkit_adapter.dataset import BopDataset
 from bop_toolkit_adapter.detection_sim import (KINDS, GtMask, HardCnosParams, _parse_set, dataset_gt_masks,
                                                half_plane_part, main, mask_iou, mask_with_iou, measure,
@@ -159,3 +161,8 @@ def test_lmo_statistics(lmo_dataset):
     assert abs(m["miss_rate"] - np.mean([p.miss_prob(v) for v in vis])) < 0.05
     assert 0.12 < m["outscored"] < 0.3
     assert abs(float(np.median(m["ious"])) - 0.783) < 0.04
+
+
+def test_docstring_examples():
+    res = doctest.testmod(detection_sim)
+    assert res.attempted >= 2 and res.failed == 0

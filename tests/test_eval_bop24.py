@@ -2,6 +2,7 @@
 the data is there), and hand-derived values on the generated mini-split (a fresh machine)."""
 from __future__ import annotations
 
+import doctest
 import json
 import shutil
 
@@ -11,6 +12,7 @@ import pytest
 from bop_toolkit_adapter.dataset import BopDataset
 from bop_toolkit_adapter.eval_bop24 import SCORE_KEYS, add_arguments, evaluate_bop24, main_bop24
 from bop_toolkit_adapter.errors import BopInputError
+from bop_toolkit_adapter.metrics import detection as detection_metrics
 from bop_toolkit_adapter.metrics.detection import average_precision, cap_per_image, detection_ap
 from bop_toolkit_adapter.submission import Estimate, write_csv
 
@@ -239,3 +241,8 @@ def test_cli_and_bad_input(mini, tmp_path, capsys):
         evaluate_bop24(mini, ests)
     with pytest.raises(BopInputError, match="targets file not found"):
         evaluate_bop24(mini, _gt_estimates(mini), targets_filename="nope.json")
+
+
+def test_docstring_examples():
+    res = doctest.testmod(detection_metrics)
+    assert res.attempted >= 5 and res.failed == 0

@@ -49,7 +49,7 @@ def greedy_match_estimates(errors: np.ndarray, thresholds: np.ndarray) -> np.nda
     :param thresholds: (T,) thresholds; correct = error < threshold (strictly).
     :return: (G, T, E) int64: the GT column each estimate is matched to, -1 when none.
 
-    >>> e = np.array([[[1.0, 3.0], [0.5, 9.0]]])  # two estimates, two GTs
+    >>> e = np.array([[[1.0, 3.0], [0.5, 3.5]]])  # two estimates (best first), two GTs
     >>> greedy_match_estimates(e, np.array([2.0, 4.0]))[0].tolist()
     [[0, -1], [0, 1]]
     """
@@ -80,7 +80,7 @@ def average_precision(recall: np.ndarray, precision: np.ndarray) -> float:
     >>> average_precision(np.array([0.5, 1.0]), np.array([1.0, 1.0]))
     1.0
     >>> round(average_precision(np.array([0.5]), np.array([1.0])), 6)  # 51 levels <= 0.5 of 101
-    0.504950
+    0.50495
     """
     mrec = np.concatenate(([0.0], np.asarray(recall, dtype=np.float64), [1.0]))
     mpre = np.concatenate(([0.0], np.asarray(precision, dtype=np.float64), [0.0]))
