@@ -282,10 +282,16 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def main_bop24(args) -> int:
-    """Validate the CSV (as ``check``), score it, print the toolkit's keys; exit code 0."""
+    """Validate the CSV (as ``check``), score it, print the toolkit's keys; exit code 0.
+
+    ``args``: the namespace of :func:`add_arguments`, or of ``bop-oneviewall eval`` (a ``--targets``
+    left at the BOP19 default means ``test_targets_bop24.json``; a missing ``device`` means CPU)."""
     from .submission import validate_csv
 
-    ds = BopDataset(args.dataset, args.bop_path, split=args.split)
+    targets = getattr(args, "targets", None)
+    if not targets or targets == "test_targets_bop19.json":
+        targets = "test_targets_bop24.json"
+    ds = BopDataset(args.dataset, args.bop_path, split=getattr(args, "split", "test"))
     problems = [p for p in validate_csv(args.results, obj_ids=ds.params.obj_ids, check_name=False)
                 if p.severity == "error"]
     if problems:
@@ -293,7 +299,7 @@ def main_bop24(args) -> int:
             print(p.format(args.results))
         raise BopInputError(f"{len(problems)} problem(s) in the results file; run 'bop-oneviewall check'",
                             args.results)
-    scores = evaluate_bop24(ds, args.results, args.out, targets_filename=args.targets, device=args.device)
+    scores = evaluate_bop24(ds, args.results, args.out, targets_filename=targets, device=getattr(args, "device", None))
     for k in SCORE_KEYS:
         print(f"{k}: {scores[k]:.6f}")
     print(f"wrote {Path(args.out) / 'scores_bop24.json'}")

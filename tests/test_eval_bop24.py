@@ -234,6 +234,10 @@ def test_cli_and_bad_input(mini, tmp_path, capsys):
         ["--dataset", "mini", "--bop-path", str(mini.bop_path), "--results", str(csv), "--out", str(tmp_path / "o")])
     assert main_bop24(args) == 0
     assert "bop24_mAP: 1.000000" in capsys.readouterr().out
+    # the hook for ``bop-oneviewall eval --task bop24``: eval's namespace, its BOP19 targets default
+    hook = argparse.Namespace(dataset="mini", bop_path=str(mini.bop_path), results=str(csv), out=str(tmp_path / "h"),
+                              split="test", targets="test_targets_bop19.json", device=None)
+    assert main_bop24(hook) == 0 and (tmp_path / "h" / "scores_bop24.json").is_file()
     ests = _gt_estimates(mini)
     ests[1].time = ests[0].time + 0.5
     ests[1].scene_id, ests[1].im_id = ests[0].scene_id, ests[0].im_id
