@@ -115,6 +115,40 @@ def _scored_entries(dataset: BopDataset, ests: list[Estimate], targets: dict[int
     return entries, gts_of
 
 
+def mssd_pointwise(R_e, t_e, R_g, t_g, pts, sym_R, sym_t) -> torch.Tensor:
+    """(N,) MSSD in mm computed in the toolkit's order (pose_error.mssd): both posed point sets
+    first, then max over vertices of the distance, min over symmetries (R_gs = R_g R_s,
+    t_gs = R_g t_s + t_g). The same value as :func:`.metrics.errors.mssd` up to rounding, but
+    rounded like the toolkit, which decides estimates whose error sits exactly on a threshold
+    (e.g. a pure 6 mm shift against the 6 mm threshold)."""
+    dev = pts.device
+    sR = torch.as_tensor(sym_R, dtype=torch.float64, device=dev)
+    st = torch.as_tensor(sym_t, dtype=torch.float64, device=dev)
+    out = torch.empty(R_e.shape[0], dtype=torch.float64, device=dev)
+    step = max(1, perr.CHUNK_ELEMS // max(sR.shape[0] * pts.shape[0], 1))
+    for s in range(0, R_e.shape[0], step):
+        sl = slice(s, s + step)
+        pe = pts @ R_e[sl].transpose(1, 2) + t_e[sl][:, None]  # (n, V, 3)
+        Rgs = R_g[sl][:, None] @ sR[None]  # (n, S, 3, 3)
+        tgs = (R_g[sl][:, None] @ st[None, :, :, None]).squeeze(-1) + t_g[sl][:, None]
+        pg = pts @ Rgs.transpose(-1, -2) + tgs[:, :, None]  # (n, S, V, 3)
+        d = torch.linalg.norm(pe[:, None] - pg, dim=-1)
+        out[sl] = d.amax(dim=-1).amin(dim=-1)
+    return out
+
+
+def _mssd_like_toolkit(R_e, t_e, R_g, t_g, pts, sym_R, sym_t, diameter: float) -> torch.Tensor:
+    """MSSD (mm) by the fast formula, recomputed with :func:`mssd_pointwise` where it lies within
+    1e-9 relative of a threshold (mm, or a fraction x ``diameter``): only there can rounding decide."""
+    v = perr.mssd(R_e, t_e, R_g, t_g, pts, sym_R, sym_t)
+    th = torch.as_tensor(np.concatenate([MSSD_MM_THRESHOLDS, MSSD_THRESHOLDS * float(diameter)]),
+                         dtype=torch.float64, device=v.device)
+    near = ((v[:, None] - th[None]).abs() <= 1e-9 * th[None]).any(dim=1).nonzero().squeeze(1)
+    if near.numel():
+        v[near] = mssd_pointwise(R_e[near], t_e[near], R_g[near], t_g[near], pts, sym_R, sym_t)
+    return v
+
+
 def _pair_errors(dataset: BopDataset, ests, entries, gts_of, device) -> tuple[dict, list]:
     """MSSD (mm, inf rule) and MSPD (px, x 640 / width) of every (entry, GT of its object) pair.
     Returns {"mssd": (P,), "mspd": (P,)} and the pairs [(entry index, gt index in image)]."""
@@ -144,7 +178,7 @@ def _pair_errors(dataset: BopDataset, ests, entries, gts_of, device) -> tuple[di
         ov = perr.spheres_overlap(te, tg, info.diameter).nonzero().squeeze(1)
         v = torch.full((len(sel),), math.inf, dtype=torch.float64, device=device)
         if ov.numel():
-            v[ov] = perr.mssd(Re[ov], te[ov], Rg[ov], tg[ov], pts, sR, st)
+            v[ov] = _mssd_like_toolkit(Re[ov], te[ov], Rg[ov], tg[ov], pts, sR, st, info.diameter)
         err["mssd"][sel] = v.cpu().numpy()
         err["mspd"][sel] = (640.0 / width) * perr.mspd(Re, te, Rg, tg, K, pts, sR, st).cpu().numpy()
     return err, pairs

@@ -5,6 +5,7 @@ from __future__ import annotations
 import doctest
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -40,6 +41,21 @@ def test_matches_the_official_toolkit(shared_dir):
         got = evaluate_bop24(ds, bop / "results" / name)
         for k in SCORE_KEYS:
             assert got[k] == pytest.approx(d["scores"][k], abs=1e-6), (name, k)
+
+
+def test_matches_the_official_toolkit_on_adversarial_csvs(shared_dir, tmp_path):
+    """The 100 cap through ties, GTs under 10 % visible, errors exactly on the mm thresholds, estimates
+    of absent objects and of non-target images (tests/bop24_fuzz.py; the toolkit's scores recorded)."""
+    from bop24_fuzz import write_all
+
+    expected = json.loads((Path(__file__).parent / "data" / "bop24_fuzz_toolkit_scores.json").read_text())["results"]
+    ds = BopDataset("lmo", shared_dir / "data" / "bop")
+    paths = write_all(ds, tmp_path)
+    assert sorted(p.name for p in paths) == sorted(expected)
+    for p in paths:
+        got = evaluate_bop24(ds, p)
+        for k in SCORE_KEYS:
+            assert got[k] == pytest.approx(expected[p.name][k], abs=1e-6), (p.name, k)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -250,3 +266,28 @@ def test_cli_and_bad_input(mini, tmp_path, capsys):
 def test_docstring_examples():
     res = doctest.testmod(detection_metrics)
     assert res.attempted >= 5 and res.failed == 0
+
+
+def test_pointwise_mssd_is_mssd(mini):
+    """The toolkit-order MSSD equals the fast one up to rounding (symmetric objects included)."""
+    import torch
+
+    from bop_toolkit_adapter.eval_bop24 import mssd_pointwise
+    from bop_toolkit_adapter.metrics import errors as perr
+    from bop_toolkit_adapter.metrics.symmetries import symmetry_transformations
+
+    rng = np.random.default_rng(0)
+    for obj_id in (1, 2, 3):
+        pts = torch.as_tensor(mini.model(obj_id, eval_models=True).vertices, dtype=torch.float64)
+        sR, st = symmetry_transformations(mini.models_info[obj_id], 0.01)
+        q = torch.as_tensor(rng.normal(size=(6, 4)))
+        q = q / q.norm(dim=1, keepdim=True)
+        w, x, y, z = q.T
+        R = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], 1).reshape(6, 3, 3)
+        t = torch.as_tensor(rng.normal(0, 20, (6, 3))) + torch.tensor([0.0, 0.0, 600.0])
+        Rg, tg = R.roll(1, 0), t.roll(1, 0)
+        a = mssd_pointwise(R, t, Rg, tg, pts, sR, st)
+        b = perr.mssd(R, t, Rg, tg, pts, sR, st)
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-9) and (a > 0).all()
