@@ -96,7 +96,7 @@ def test_long_run_200_images_memory_does_not_grow(tmp_path):
     dets = runmod.load_detections_arg(str(m.detections))
     keys = sorted({(t.scene_id, t.im_id) for t in ds.targets()})
     refs = ReferenceProvider("auto", ds, exclude_images=keys)
-    est = runmod.make_estimator(runmod.make_config(mode="lightweight", iterations=0))
+    est = runmod.make_estimator(runmod.make_config(mode="lightweight", refine=False))
     out = tmp_path / "r" / "oneviewall_mini-test.csv"
     samples, stop = [], threading.Event()
 
