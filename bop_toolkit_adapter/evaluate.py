@@ -35,7 +35,7 @@ from .metrics import errors as perr
 from .metrics.matching import greedy_match, top_estimates, valid_gt_ids
 from .metrics.recall import auc_recall_curve, recalls
 from .metrics.symmetries import symmetry_transformations
-from .metrics.vsd import crop_windows, hull_points, projected_bboxes, union_boxes, vsd_from_distances
+from .metrics.vsd import aabb_corners, renders_empty, crop_windows, hull_points, local_window, projected_bboxes, union_boxes, vsd_from_distances
 from bop_oneviewall.io import atomic_path, atomic_write_text
 
 from .submission import Estimate, average_time_per_image, read_csv
@@ -359,12 +359,7 @@ def _hopeless_pairs(gt_crops, gt_boxes, first_gt, gt_inv, depth_t, K_t, im_of, h
     be = projected_bboxes(hull, R, t, K_t[torch.as_tensor(im_of, device=device)], H, W)
     u = torch.as_tensor(gt_inv, device=device)
     bg = gt_boxes[u]
-    hg, wg = bg[:, 3] - bg[:, 1], bg[:, 2] - bg[:, 0]
-    x0 = (torch.maximum(be[:, 0], bg[:, 0]) - bg[:, 0]).clamp(0)
-    x1 = torch.minimum(be[:, 2] - bg[:, 0], wg).clamp(0)
-    y0 = (torch.maximum(be[:, 1], bg[:, 1]) - bg[:, 1]).clamp(0)
-    y1 = torch.minimum(be[:, 3] - bg[:, 1], hg).clamp(0)
-    x1, y1 = torch.maximum(x1, x0), torch.maximum(y1, y0)
+    x0, y0, x1, y1 = local_window(be, bg).unbind(1)
     inside = S[u, y1, x1] - S[u, y0, x1] - S[u, y1, x0] + S[u, y0, x0]
     total = S[u, -1, -1]
     return ((total == 0) | (inside.to(torch.float64) < 0.45 * total.to(torch.float64))).cpu().numpy()
@@ -469,6 +464,10 @@ def evaluate(dataset: BopDataset, estimates_or_csv, out_dir=None, *, targets_fil
         # the toolkit's early-out: projected bounding spheres (radius = diameter / 2) must overlap
         radius = np.array([0.5 * dataset.models_info[int(o)].diameter for o in pairs.obj])
         ov = perr.sphere_projections_overlap(pairs.t_e, pairs.t_g, radius).numpy() if P else np.zeros(0, bool)
+        for obj_id in objs:  # estimates the toolkit's renderer cannot draw: VSD 1
+            so = np.nonzero(pairs.obj == obj_id)[0]
+            corners = aabb_corners(dataset.model(int(obj_id), eval_models=True).vertices)
+            ov[so] &= ~renders_empty(corners, pairs.R_e[so], pairs.t_e[so])
         v = np.ones((P, len(VSD_TAUS)))
         sel = np.nonzero(ov)[0]
         v[sel] = _vsd_errors(dataset, pairs, sel, dev, timings, progress)

@@ -157,3 +157,38 @@ def vsd_from_distances(dist_test: torch.Tensor, dist_est: torch.Tensor, dist_gt:
     cost = hist.flip(1).cumsum(1).flip(1)[:, 1:].to(torch.float64)  # (B, n_tau)
     err = (cost + (n_union - n_inter)[:, None]) / n_union.clamp_min(1.0)[:, None]
     return torch.where((n_union > 0)[:, None], err, torch.ones_like(err))
+
+
+def local_window(win: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+    """(B, 4) the part of window ``win`` inside ``box`` (both (B, 4) half-open, image pixels), in the
+    box's own coordinates (origin at its corner): every coordinate clamped to 0..box width / height
+    and x1 >= x0, y1 >= y0, so an empty or disjoint window gives an empty (never out-of-range) one."""
+    w = (box[:, 2] - box[:, 0]).clamp_min(0)
+    h = (box[:, 3] - box[:, 1]).clamp_min(0)
+    x0 = torch.minimum((win[:, 0] - box[:, 0]).clamp_min(0), w)
+    y0 = torch.minimum((win[:, 1] - box[:, 1]).clamp_min(0), h)
+    x1 = torch.maximum(torch.minimum((win[:, 2] - box[:, 0]).clamp_min(0), w), x0)
+    y1 = torch.maximum(torch.minimum((win[:, 3] - box[:, 1]).clamp_min(0), h), y0)
+    return torch.stack([x0, y0, x1, y1], 1)
+
+
+def aabb_corners(vertices) -> np.ndarray:
+    """(8, 3) corners of the model's axis-aligned bounding box in model space (mm)."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    lo, hi = v.min(0), v.max(0)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def renders_empty(corners, R, t) -> np.ndarray:
+    """(N,) bool: poses the toolkit's OpenGL renderer draws nothing for.
+
+    renderer_vispy.render_object sets the near / far clipping planes to the smallest / largest
+    camera z of the model's bounding-box corners. When the nearest corner is at z <= 0 (the box
+    touches or crosses the camera plane, or lies behind the camera) the clip volume keeps only
+    depths >= the far plane, i.e. nothing of the model: the estimate's depth render is empty and
+    its VSD is 1 (the union is the GT's visible mask, the intersection empty)."""
+    c = np.asarray(corners, dtype=np.float64)
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
+    z = np.einsum("nj,cj->nc", R[:, 2, :], c) + t[:, 2:3]
+    return z.min(1) <= 0
