@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 # number of float64 3-vectors one chunk may hold (bounds the memory of vertices x symmetries x pairs)
 CHUNK_ELEMS = 2_000_000
@@ -138,30 +139,49 @@ def add(R_e, t_e, R_g, t_g, pts, device=None) -> torch.Tensor:
     return out
 
 
-def adi(R_e, t_e, R_g, t_g, pts, device=None) -> torch.Tensor:
-    """(N,) ADI / ADD-S in mm: mean over GT-posed vertices of the nearest estimate-posed vertex.
+def adi(R_e, t_e, R_g, t_g, pts, device=None, max_error_mm: float | None = None) -> torch.Tensor:
+    """(N,) ADI / ADD-S in mm: mean over GT-posed vertices of the nearest estimate-posed vertex
+    (the toolkit's ``pose_error.adi``).
 
-    CPU: an exact k-d tree per pair (scipy), as the toolkit; CUDA: chunked exact brute force."""
+    CPU: one exact k-d tree of the model per call, queried with the GT-posed vertices taken into each
+    estimate's model frame (q = Re^T (Rg p + tg - te): the same distances, the tree built once
+    instead of once per pair). CUDA: chunked exact brute force. With ``max_error_mm``, errors proven
+    to be >= it (by a bounding-sphere lower bound) are returned as +inf:
+    every threshold below ``max_error_mm`` classifies them as the exact value would."""
     R_e, t_e, R_g, t_g, pts = _prep(R_e, t_e, R_g, t_g, pts, device)
     n, V = R_e.shape[0], pts.shape[0]
     out = torch.empty(n, dtype=torch.float64, device=pts.device)
     if n == 0:
         return out
+    if pts.device.type == "cpu":
+        out[:] = torch.as_tensor(_adi_tree(R_e.numpy(), t_e.numpy(), R_g.numpy(), t_g.numpy(), pts.numpy(),
+                                           max_error_mm))
+        return out
     est = pts @ R_e.transpose(1, 2) + t_e[:, None]  # (n, V, 3)
     gt = pts @ R_g.transpose(1, 2) + t_g[:, None]
-    if pts.device.type == "cpu":
-        from scipy.spatial import cKDTree
-
-        e_np, g_np = est.numpy(), gt.numpy()
-        vals = [cKDTree(e_np[i], balanced_tree=False, compact_nodes=False).query(g_np[i], k=1)[0].mean()
-                for i in range(n)]
-        out[:] = torch.as_tensor(vals, dtype=torch.float64)
-        return out
     block = max(1, CHUNK_ELEMS // V)
     for i in range(n):  # per pair: a (block x V) distance tile at a time
         mins = torch.cat([torch.cdist(gt[i, s:s + block], est[i]).amin(dim=-1) for s in range(0, V, block)])
         out[i] = mins.mean()
     return out
+
+
+def _adi_tree(R_e, t_e, R_g, t_g, pts, cap) -> np.ndarray:
+    """ADI of n pairs on the CPU with one k-d tree of ``pts`` (model frame); see :func:`adi`."""
+    tree = cKDTree(pts)
+    center = pts.mean(0)
+    radius = float(np.linalg.norm(pts - center, axis=1).max())
+    vals = np.empty(len(R_e))
+    for i in range(len(R_e)):
+        q = (pts @ R_g[i].T + (t_g[i] - t_e[i])) @ R_e[i]  # GT-posed vertices in the estimate's model frame
+        if cap is not None:
+            lower = np.maximum(np.linalg.norm(q - center, axis=1) - radius, 0.0).mean()
+            if lower >= cap:
+                vals[i] = math.inf
+                continue
+        d = tree.query(q, k=1)[0]
+        vals[i] = d.mean()
+    return vals
 
 
 def re(R_e, R_g) -> torch.Tensor:

@@ -1,0 +1,70 @@
+"""The error stage split by image over worker processes (``eval --workers N``).
+
+The pairs are cut into at most N parts of whole images (:func:`~.selection.split_by_image`); each
+worker (a forked process, one torch thread) computes the raw errors of its part with
+:func:`~.pose_errors.compute_errors` and sends them back; the parent scatters them into the full
+arrays and does the matching alone. A pair's errors depend on that pair only, so the scores are the
+same for every N. Without ``fork`` (not Linux / macOS) or for N = 1 everything runs in-process.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import resource
+from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from ..dataset import BopDataset
+from .pose_errors import compute_errors
+from .selection import Pairs, split_by_image, subset
+
+_STATE: dict = {}  # what the forked workers read: dataset, pairs, errors, device
+
+
+def default_workers() -> int:
+    """The number of CPU cores this process may use (os.sched_getaffinity, else os.cpu_count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover (not Linux)
+        return max(1, os.cpu_count() or 1)
+
+
+def _worker(idx: np.ndarray):
+    torch.set_num_threads(1)
+    st = _STATE
+    err, timings = compute_errors(st["dataset"], subset(st["pairs"], idx), st["errors"], st["device"])
+    return idx, err, dict(timings), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def parallel_errors(dataset: BopDataset, pairs: Pairs, errors: Sequence[str], device=None, workers: int = 1,
+                    progress: bool = False, timings: dict | None = None):
+    """Raw errors of all pairs ({name: (P,) / (P, n_tau)}), computed by ``workers`` processes split by
+    image; returns (errors, timings summed over the workers, peak RSS in bytes of the largest worker
+    or 0 when run in-process)."""
+    timings = timings if timings is not None else defaultdict(float)
+    parts = split_by_image(pairs, workers)
+    cuda = device is not None and torch.device(device).type == "cuda"
+    if len(parts) <= 1 or cuda or "fork" not in mp.get_all_start_methods():
+        err, _ = compute_errors(dataset, pairs, errors, device, progress, timings)
+        return err, timings, 0
+    _STATE.update(dataset=dataset, pairs=pairs, errors=tuple(errors), device=device)
+    P = len(pairs)
+    err: dict[str, np.ndarray] = {}
+    peak = 0
+    try:
+        with ProcessPoolExecutor(len(parts), mp_context=mp.get_context("fork")) as pool:
+            for idx, part, tm, rss in pool.map(_worker, parts):
+                for name, v in part.items():
+                    if name not in err:
+                        err[name] = np.empty((P,) + v.shape[1:], dtype=v.dtype)
+                    err[name][idx] = v
+                for k, v in tm.items():
+                    timings[k] += v
+                peak = max(peak, rss)
+    finally:
+        _STATE.clear()
+    return err, timings, peak

@@ -1,0 +1,88 @@
+"""Outputs of a scoring run: ``scores_bop19.json`` (the toolkit's keys plus ours), ``summary.md``
+(headline scores, per object, per scene) and ``per_object_recall.png``, all written atomically
+through :mod:`bop_oneviewall.io`."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from bop_oneviewall.io import atomic_path, atomic_write_text
+
+
+def _f(x, digits=4):
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def summary_markdown(scores: dict) -> str:
+    """A readable Markdown summary: headline scores, then one row per object."""
+    lines = [f"# BOP19 scores: {scores.get('method') or 'results'} on {scores.get('dataset')} ({scores.get('split')})",
+             "", f"Results file: `{scores.get('results_file')}`; {scores.get('n_estimates')} estimates, "
+                 f"{scores.get('n_estimates_scored')} scored against {scores.get('n_targets')} targets.", "",
+             "| AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S)-0.1d | ADD(-S) AUC 0-10 cm | time / image (s) |",
+             "|---|---|---|---|---|---|---|",
+             "| " + " | ".join(_f(scores.get(k)) for k in (
+                 "bop19_average_recall_vsd", "bop19_average_recall_mssd", "bop19_average_recall_mspd",
+                 "bop19_average_recall", "add_s_0.1d", "add_s_auc")) +
+             f" | {_f(scores.get('bop19_average_time_per_image'), 3)} |", "",
+             "## Per object", "",
+             "| obj_id | name | targets | AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S)-0.1d | ADD(-S) AUC |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for o, d in scores.get("per_object", {}).items():
+        lines.append(f"| {o} | {d.get('name') or ''} | {d.get('n_targets')} | " + " | ".join(
+            _f(d.get(k)) for k in ("AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "add_s_0.1d", "add_s_auc")) + " |")
+    if len(scores.get("per_scene", {})) > 1:
+        lines += ["", "## Per scene", "", "| scene | AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S)-0.1d |",
+                  "|---|---|---|---|---|---|"]
+        for s, d in scores["per_scene"].items():
+            lines.append(f"| {s} | " + " | ".join(_f(d.get(k)) for k in ("AR_VSD", "AR_MSSD", "AR_MSPD", "AR",
+                                                                            "add_s_0.1d")) + " |")
+    t = scores.get("timings_s", {})
+    if t:
+        lines += ["", "Scoring time (s): " + ", ".join(f"{k} {v:.2f}" for k, v in t.items())]
+    return "\n".join(lines) + "\n"
+
+
+def plot_per_object(scores: dict, path) -> None:
+    """Grouped bar chart of the per-object recalls (PNG, matplotlib Agg), written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # lazy: matplotlib is heavy and only needed for the plot
+
+    per = scores.get("per_object", {})
+    keys = [k for k in ("AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "add_s_0.1d") if any(k in d for d in per.values())]
+    labels = [f"{o}\n{d.get('name') or ''}" for o, d in per.items()]
+    x = np.arange(len(per))
+    w = 0.8 / max(len(keys), 1)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(per) + 2), 4.0), dpi=100)
+    for j, k in enumerate(keys):
+        ax.bar(x + (j - (len(keys) - 1) / 2) * w, [d.get(k, 0.0) or 0.0 for d in per.values()], w,
+               label=k.replace("add_s_0.1d", "ADD(-S)-0.1d"))
+    ax.set_xticks(x)
+    ax.set_xticklabels(labels, fontsize=8)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("recall")
+    ax.set_title(f"{scores.get('method') or 'results'} on {scores.get('dataset')}: AR "
+                 f"{_f(scores.get('bop19_average_recall'), 3)}")
+    ax.legend(fontsize=7, ncol=len(keys), loc="upper center", bbox_to_anchor=(0.5, -0.15))
+    fig.tight_layout()
+    try:
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, format="png")
+    finally:
+        plt.close(fig)
+
+
+def write_outputs(scores: dict, out_dir) -> dict[str, Path]:
+    """Write ``scores_bop19.json``, ``summary.md`` and ``per_object_recall.png`` into ``out_dir``
+    (each atomically, through bop_oneviewall.io); returns their paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"scores": out / "scores_bop19.json", "summary": out / "summary.md",
+             "plot": out / "per_object_recall.png"}
+    atomic_write_text(paths["scores"], json.dumps(scores, indent=2) + "\n")
+    atomic_write_text(paths["summary"], summary_markdown(scores))
+    plot_per_object(scores, paths["plot"])
+    return paths
