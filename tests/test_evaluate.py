@@ -145,54 +145,74 @@ def test_eval_command(synth, tmp_path, capsys):
                      "--out", str(out)]) == 2
 
 
+def test_eval_warns_when_the_file_name_breaks_the_contract(synth, tmp_path, capsys):
+    """The leaderboard parses METHOD_DATASET-SPLIT.csv: a name that is not of that form, or names
+    another dataset or split than the one scored, is warned about on stderr (and still scored)."""
+    rows = [_gt_est(0, 0), _gt_est(0, 1), _gt_est(1, 0)]
+    cases = {"gtcopy_synth-test.csv": [], "my_method_synth-test.csv": ["is not METHOD_DATASET-SPLIT.csv"],
+             "results.csv": ["is not METHOD_DATASET-SPLIT.csv"], "gtcopy_lmo-test.csv": ["names dataset 'lmo'"],
+             "gtcopy_synth-val.csv": ["names split 'val'"], "gtcopy_lmo-val.csv": ["dataset 'lmo'", "split 'val'"]}
+    for name, want in cases.items():
+        csv = write_csv(tmp_path / name, rows, check_name=False)
+        capsys.readouterr()
+        rc = cli_main(["eval", "--dataset", "synth", "--bop-path", str(synth.bop_path), "--results", str(csv),
+                       "--out", str(tmp_path / "o"), "--no-progress", "--workers", "1", "--errors", "mssd"])
+        err = capsys.readouterr().err
+        assert rc == 0
+        assert [w for w in want if w not in err] == [], (name, err)
+        assert ("warning:" in err) == bool(want), (name, err)
+
+
 # ---------------------------------------------------------------------------------------------
 # The official toolkit's scores on the real LM-O split (../shared).
 # ---------------------------------------------------------------------------------------------
 
 KEYS = {"bop19_average_recall_vsd": "AR_VSD", "bop19_average_recall_mssd": "AR_MSSD",
-        "bop19_average_recall_mspd": "AR_MSPD", "bop19_average_recall": "AR", "add_s_0.1d": "ADD(-S)_0.1d_recall"}
-# To keep the suite fast on 2 cores: VSD (renders) for the GT and the MegaPose CSVs, ADD(-S) (k-d trees)
-# also for the small-noise and symmetric CSVs, MSSD / MSPD for all six.
-# BOP_ONEVIEWALL_FULL_EVAL_TEST=1 scores all six fully.
+        "bop19_average_recall_mspd": "AR_MSPD", "bop19_average_recall": "AR", "add_s_0.1d": "ADD(-S)_0.1d_recall",
+        "add_0.1d": "ADD_0.1d_recall", "adi_0.1d": "ADI_0.1d_recall"}
+PER_OBJECT = {"AR_VSD": "AR_VSD", "AR_MSSD": "AR_MSSD", "AR_MSPD": "AR_MSPD", "AR": "AR",
+              "add_s_0.1d": "ADD(-S)_0.1d", "add_0.1d": "ADD_0.1d", "adi_0.1d": "ADI_0.1d"}
+AR_TOL = 2e-4  # AR terms (VSD: single pixels where our rasteriser and the toolkit's OpenGL disagree)
+RECALL_TOL = 1e-6  # the 0.1d recalls (exact formulas): any disagreement is a wrong pair
+FULL = ("vsd", "mssd", "mspd", "ad", "add", "adi")
+# The suite must stay fast on 2 cores: every CSV is scored in MSSD and MSPD (cheap); VSD (renders) on
+# the GT, MegaPose and the three fuzz CSVs; the ADD family where its k-d trees are cheap (ADI on
+# random rotations of the 18k-vertex eggbox costs about a minute for fuzz-rot). benchmarks/
+# scorer_agreement.py scores all nine fully (results/scorer_agreement.md), as does
+# BOP_ONEVIEWALL_FULL_EVAL_TEST=1 here.
 ERRORS = {"test-gt_lmo-test.csv": ("vsd", "mssd", "mspd", "ad"), "test-megapose_lmo-test.csv": ("vsd", "mssd", "mspd", "ad"),
-          "test-small_lmo-test.csv": ("mssd", "mspd", "ad"), "test-sym_lmo-test.csv": ("mssd", "mspd", "ad"),
-          "test-large_lmo-test.csv": ("mssd", "mspd"), "test-mix_lmo-test.csv": ("mssd", "mspd")}
+          "test-small_lmo-test.csv": ("mssd", "mspd", "ad"), "test-sym_lmo-test.csv": ("mssd", "mspd", "ad", "add"),
+          "test-large_lmo-test.csv": ("mssd", "mspd", "add"), "test-mix_lmo-test.csv": ("mssd", "mspd", "add"),
+          "fuzz-edge_lmo-test.csv": FULL, "fuzz-dense_lmo-test.csv": FULL,
+          "fuzz-rot_lmo-test.csv": ("vsd", "mssd", "mspd", "add")}
 ALL = list(ERRORS)
-
-
-@pytest.fixture
-def one_thread():
-    """The renders dominate; on the shared 2-core machine one torch thread is faster than two."""
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ALL)
-def test_matches_the_official_toolkit(lmo_dataset, lmo_bop_path, name, one_thread):
-    expected = json.loads((lmo_bop_path / "results" / "expected_bop_toolkit_scores.json").read_text())["results"][name]
-    full = os.environ.get("BOP_ONEVIEWALL_FULL_EVAL_TEST") == "1"
-    errors = ("vsd", "mssd", "mspd", "ad") if full else ERRORS[name]
-    s = evaluate(lmo_dataset, lmo_bop_path / "results" / name, None, errors=errors, progress=False)
+def test_matches_the_official_toolkit(lmo_dataset, lmo_bop_path, name):
+    """Ours against the toolkit's scores in ../shared (fails, never skips, when ../shared is there):
+    AR terms to 2e-4, 0.1d recalls to 1e-6, pooled and per object; run with 2 workers (the split by
+    image is part of what is checked)."""
+    expected = json.loads((lmo_bop_path / "results" / "expected_bop_toolkit_scores.json").read_text())["results"]
+    assert set(expected) == set(ALL)  # a new reference CSV must be added here
+    expected = expected[name]
+    errors = FULL if os.environ.get("BOP_ONEVIEWALL_FULL_EVAL_TEST") == "1" else ERRORS[name]
+    s = evaluate(lmo_dataset, lmo_bop_path / "results" / name, None, errors=errors, progress=False, workers=2)
     checked = 0
     for ours, theirs in KEYS.items():
         if ours in s:
-            assert abs(s[ours] - expected[theirs]) < 1e-3, (ours, s[ours], expected[theirs])
+            tol = AR_TOL if ours.startswith("bop19") else RECALL_TOL
+            assert abs(s[ours] - expected[theirs]) <= tol, (ours, s[ours], expected[theirs])
             checked += 1
-    assert checked >= 2
+    assert checked >= 3
     assert s["bop19_average_time_per_image"] == pytest.approx(expected["average_time_per_image"], rel=1e-12)
     per = expected["per_object"]
-    for o in per["AR_MSSD"]:
-        assert abs(s["per_object"][o]["AR_MSSD"] - per["AR_MSSD"][o]) < 1e-3
-        assert abs(s["per_object"][o]["AR_MSPD"] - per["AR_MSPD"][o]) < 1e-3
-        if "ad" in errors:
-            assert abs(s["per_object"][o]["add_s_0.1d"] - per["ADD(-S)_0.1d"][o]) < 1e-3
-        if "vsd" in errors:
-            assert abs(s["per_object"][o]["AR_VSD"] - per["AR_VSD"][o]) < 2e-3
+    for ours, theirs in PER_OBJECT.items():
+        for o, want in per[theirs].items():
+            if ours in s["per_object"][o]:
+                tol = AR_TOL if ours.startswith("AR") else RECALL_TOL
+                assert abs(s["per_object"][o][ours] - want) <= tol, (o, ours, s["per_object"][o][ours], want)
     if name == "test-gt_lmo-test.csv":
         assert all(s[k] == 1.0 for k in KEYS if k in s) and s["add_s_auc"] == 1.0
         assert "bop19_average_recall" in s

@@ -5,8 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from bop_toolkit_adapter.metrics.vsd import (crop_windows, depth_to_dist, distance_factor, hull_points,
-                                             projected_bboxes, union_boxes, vsd_from_distances)
+import trimesh
+
+from bop_oneviewall.render import render_mesh
+from bop_toolkit_adapter.metrics.vsd import (aabb_corners, crop_windows, depth_to_dist, distance_factor, hull_points,
+                                             local_window, projected_bboxes, renders_empty, union_boxes,
+                                             vsd_from_distances)
 
 TAUS = np.arange(0.05, 0.51, 0.05)
 
@@ -84,9 +88,6 @@ def test_distance_factor_and_windows():
 
 
 def test_projected_boxes_contain_the_rendered_pixels():
-    render = pytest.importorskip("bop_oneviewall.render")
-    import trimesh
-
     mesh = trimesh.creation.icosphere(subdivisions=2, radius=40.0)
     v = np.asarray(mesh.vertices, np.float32)
     f = np.asarray(mesh.faces, np.int64)
@@ -94,12 +95,43 @@ def test_projected_boxes_contain_the_rendered_pixels():
     R = torch.eye(3, dtype=torch.float64).expand(3, 3, 3)
     t = torch.tensor([[0.0, 0, 600], [250, -180, 700], [-400, 0, 500]], dtype=torch.float64)  # the last one off-image
     boxes = projected_bboxes(torch.as_tensor(hull_points(v)), R, t, K, 480, 640)
-    out = render.render_mesh(v, f, K, R.float(), t.float(), 480, 640, pixel_offset=0.5)
-    for b in range(3):
+    out = render_mesh(v, f, K, R.float(), t.float(), 480, 640, pixel_offset=0.5)
+    # a sphere of radius 40 mm at 600 / 700 mm covers about pi (572 * 40 / z)^2 pixels
+    for b, z in ((0, 600.0), (1, 700.0)):
         ys, xs = np.nonzero(out.depth[b].numpy() > 0)
+        assert len(xs) == pytest.approx(np.pi * (572.4 * 40.0 / z) ** 2, rel=0.1)
         x0, y0, x1, y1 = boxes[b].tolist()
-        if len(xs):
-            assert x0 <= xs.min() and xs.max() < x1 and y0 <= ys.min() and ys.max() < y1
+        assert x0 <= xs.min() and xs.max() < x1 and y0 <= ys.min() and ys.max() < y1
+    assert not (out.depth[2] > 0).any() and boxes[2, 2] == boxes[2, 0]  # off-image: nothing, empty box
     assert boxes[0].tolist()[0] > 200 and boxes[0].tolist()[2] < 450
-    clipped = render.render_mesh(v, f, K, R.float(), t.float(), 480, 640, pixel_offset=0.5, bbox=boxes).depth
+    clipped = render_mesh(v, f, K, R.float(), t.float(), 480, 640, pixel_offset=0.5, bbox=boxes).depth
     assert torch.equal(clipped, out.depth)  # the box is a pure speed hint
+
+
+def test_local_window_is_inside_the_box_whatever_the_windows():
+    """Windows anywhere (inside, overlapping, disjoint on any side, empty) come back inside the box,
+    in its coordinates, never out of range: the class of issue 7's IndexError."""
+    rng = np.random.default_rng(0)
+    x0y0 = rng.integers(0, 50, (500, 2))
+    box = torch.as_tensor(np.concatenate([x0y0, x0y0 + rng.integers(0, 30, (500, 2))], 1))
+    lo = torch.as_tensor(rng.integers(-100, 150, (500, 2)))
+    win = torch.cat([lo, lo + torch.as_tensor(rng.integers(-5, 60, (500, 2)))], 1)
+    loc = local_window(win, box)
+    w, h = box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]
+    assert (loc >= 0).all() and (loc[:, 2] <= w).all() and (loc[:, 3] <= h).all()
+    assert (loc[:, 2] >= loc[:, 0]).all() and (loc[:, 3] >= loc[:, 1]).all()
+    # the same pixels as a brute-force intersection
+    for i in range(0, 500, 7):
+        ix = max(0, min(int(win[i, 2]), int(box[i, 2])) - max(int(win[i, 0]), int(box[i, 0])))
+        iy = max(0, min(int(win[i, 3]), int(box[i, 3])) - max(int(win[i, 1]), int(box[i, 1])))
+        assert int((loc[i, 2] - loc[i, 0]) * (loc[i, 3] - loc[i, 1])) == ix * iy
+
+
+def test_the_toolkit_renderer_draws_nothing_once_the_model_box_reaches_the_camera_plane():
+    """renderer_vispy clips to [min, max] camera z of the model's box corners: nothing is drawn when
+    the nearest corner is at z <= 0, everything when it is in front (however close)."""
+    corners = aabb_corners(np.array([[-20.0, -15, -10], [20, 15, 10], [0, 0, 0]]))
+    assert corners.shape == (8, 3) and corners[:, 2].min() == -10 and corners[:, 0].max() == 20
+    R = np.stack([np.eye(3)] * 5)
+    t = np.array([[0, 0, 400.0], [0, 0, 10.0], [0, 0, 10.001], [0, 0, -400.0], [0, 0, 5.0]])
+    assert renders_empty(corners, R, t).tolist() == [False, True, False, True, True]
