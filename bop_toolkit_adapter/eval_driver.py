@@ -77,10 +77,10 @@ def evaluate_csv(dataset, csv_path, out_dir, targets_file: Path | None = None) -
     """The scorer engineer's evaluate(dataset, csv, out_dir) -> dict with bop19_* keys. With
     ``targets_file`` (a subset of test_targets_bop19.json: the images that were run) only those
     targets count."""
-    from .evaluate import evaluate
+    from .evaluate import default_workers, evaluate
 
     kw = {"targets_filename": str(Path(targets_file).resolve())} if targets_file else {}
-    return evaluate(dataset, csv_path, out_dir, progress=False, **kw)
+    return evaluate(dataset, csv_path, out_dir, progress=False, workers=default_workers(), **kw)
 
 
 def write_targets_subset(dataset, images=None, max_images=None, path: Path | None = None) -> Path | None:

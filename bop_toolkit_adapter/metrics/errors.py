@@ -52,15 +52,15 @@ def _chunks(n: int, per_item: int):
 
 
 def spheres_overlap(t_e, t_g, diameter: float) -> torch.Tensor:
-    """(N,) bool: ||te - tg|| < diameter (the toolkit's ``spheres_overlap``); False means MSSD, ADD and
-    ADI are infinite."""
+    """(N,) bool: ||te - tg|| < diameter (``spheres_overlap`` in the toolkit's scripts/eval_calc_errors.py);
+    False means MSSD, ADD and ADI are infinite."""
     dev = _device(t_e, t_g)
     d = torch.linalg.norm(_t(t_e, dev).reshape(-1, 3) - _t(t_g, dev).reshape(-1, 3), dim=-1)
     return d < float(diameter)
 
 
 def sphere_projections_overlap(t_e, t_g, radius) -> torch.Tensor:
-    """(N,) bool, the toolkit's ``overlapping_sphere_projections`` (VSD early-out): the normalised
+    """(N,) bool, the toolkit's ``misc.overlapping_sphere_projections`` (VSD early-out): the normalised
     image-plane distance of the two centres is below radius (1/ze + 1/zg); False when a z is 0.
     ``radius`` (mm): a float or (N,)."""
     dev = _device(t_e, t_g)
@@ -82,7 +82,8 @@ def _sym_poses(Rg, tg, sR, st):
 
 
 def mssd(R_e, t_e, R_g, t_g, pts, sym_R, sym_t, device=None) -> torch.Tensor:
-    """(N,) Maximum Symmetry-aware Surface Distance in mm (no infinity rule applied here).
+    """(N,) Maximum Symmetry-aware Surface Distance in mm (no infinity rule applied here); the toolkit's
+    ``pose_error.mssd`` (bop_toolkit_lib/pose_error.py).
 
     Computed as max_p ||(Re - Rg Rs) p + (te - Rg ts - tg)|| (one matmul per pair and symmetry)."""
     R_e, t_e, R_g, t_g, pts = _prep(R_e, t_e, R_g, t_g, pts, device)
@@ -108,7 +109,8 @@ def _project_h(pts, P, q):
 
 
 def mspd(R_e, t_e, R_g, t_g, K, pts, sym_R, sym_t, device=None) -> torch.Tensor:
-    """(N,) Maximum Symmetry-aware Projection Distance in px (before the 640/width factor);
+    """(N,) Maximum Symmetry-aware Projection Distance in px (before the 640/width factor), the
+    toolkit's ``pose_error.mspd`` with ``misc.project_pts`` (bop_toolkit_lib/pose_error.py, misc.py);
     ``K`` (3, 3) or (N, 3, 3)."""
     R_e, t_e, R_g, t_g, pts = _prep(R_e, t_e, R_g, t_g, pts, device)
     dev = pts.device
@@ -128,7 +130,7 @@ def mspd(R_e, t_e, R_g, t_g, K, pts, sym_R, sym_t, device=None) -> torch.Tensor:
 
 
 def add(R_e, t_e, R_g, t_g, pts, device=None) -> torch.Tensor:
-    """(N,) ADD in mm: mean distance of corresponding vertices."""
+    """(N,) ADD in mm: mean distance of corresponding vertices (the toolkit's ``pose_error.add``)."""
     R_e, t_e, R_g, t_g, pts = _prep(R_e, t_e, R_g, t_g, pts, device)
     n, V = R_e.shape[0], pts.shape[0]
     out = torch.empty(n, dtype=torch.float64, device=pts.device)
@@ -185,7 +187,8 @@ def _adi_tree(R_e, t_e, R_g, t_g, pts, cap) -> np.ndarray:
 
 
 def re(R_e, R_g) -> torch.Tensor:
-    """(N,) rotation error in degrees, arccos((tr(Re Rg^-1) - 1) / 2) clipped to [-1, 1]."""
+    """(N,) rotation error in degrees, arccos((tr(Re Rg^-1) - 1) / 2) clipped to [-1, 1] (the toolkit's
+    ``pose_error.re``)."""
     dev = _device(R_e, R_g)
     R_e, R_g = _t(R_e, dev).reshape(-1, 3, 3), _t(R_g, dev).reshape(-1, 3, 3)
     c = 0.5 * (torch.diagonal(R_e @ torch.linalg.inv(R_g), dim1=-2, dim2=-1).sum(-1) - 1.0)
@@ -193,7 +196,7 @@ def re(R_e, R_g) -> torch.Tensor:
 
 
 def te(t_e, t_g) -> torch.Tensor:
-    """(N,) translation error in mm, ||tg - te||."""
+    """(N,) translation error in mm, ||tg - te|| (the toolkit's ``pose_error.te``)."""
     dev = _device(t_e, t_g)
     return torch.linalg.norm(_t(t_g, dev).reshape(-1, 3) - _t(t_e, dev).reshape(-1, 3), dim=-1)
 

@@ -5,7 +5,8 @@ A *group* is one target (scene, image, object). Its estimates are the ``inst_cou
 estimates of that object in that image (descending score, ties in file order: Python's stable
 sort, as the toolkit); its valid GTs are the ``inst_count`` instances of that object with the
 largest visib_fract (ties in gt_id order). Matching: estimates in that order each take the
-still-unmatched valid GT with the smallest error strictly below the threshold (ties: lowest gt_id).
+still-unmatched valid GT with the smallest error strictly below the threshold (ties: the first
+GT column, which :mod:`..eval.selection` orders as the toolkit visits them).
 """
 from __future__ import annotations
 
@@ -48,7 +49,9 @@ def valid_gt_ids(gt_obj_ids: list[int], visib_fracts: list[float], inst_counts: 
 
 
 def greedy_match(errors: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
-    """Greedy matching of all groups at all thresholds at once.
+    """Greedy matching of all groups at all thresholds at once: the toolkit's
+    ``pose_matching.match_poses`` (estimates by descending score; each takes the still-unmatched GT
+    with the smallest error strictly below the threshold, the first of equal ones in column order).
 
     :param errors: (G, E, M) float errors of estimate e (best first) against valid GT m of group g;
         +inf (or NaN) where there is no estimate or GT (padding). Already normalised as the

@@ -10,7 +10,7 @@ from .matching import greedy_match
 
 
 def recalls(matched: np.ndarray, n_valid: np.ndarray, keys: np.ndarray | None = None):
-    """Recall per threshold.
+    """Recall per threshold, as the toolkit's ``score.calc_localization_scores`` (bop_toolkit_lib/score.py).
 
     :param matched: (G, T, M) bool from :func:`~.matching.greedy_match`.
     :param n_valid: (G,) number of valid GTs of each group.

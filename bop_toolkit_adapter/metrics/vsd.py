@@ -19,13 +19,15 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.spatial import ConvexHull, QhullError
 
 # pixels of one batch of windows (pairs x window height x window width x taus bounded by this)
 BATCH_PIXELS = 6_000_000
 
 
 def distance_factor(K, height: int, width: int, device=None) -> torch.Tensor:
-    """(H, W) float64 factor f with dist = depth * f; pixel x at u = x (toolkit convention)."""
+    """(H, W) float64 factor f with dist = depth * f; pixel x at u = x (the toolkit's
+    ``misc.depth_im_to_dist_im_fast``)."""
     K = torch.as_tensor(np.asarray(K), dtype=torch.float64, device=device)
     xs = torch.arange(width, dtype=torch.float64, device=device)
     ys = torch.arange(height, dtype=torch.float64, device=device)
@@ -47,10 +49,8 @@ def hull_points(pts) -> np.ndarray:
     if len(p) < 8:
         return p
     try:
-        from scipy.spatial import ConvexHull
-
         return p[np.unique(ConvexHull(p).vertices)]
-    except Exception:  # degenerate (flat) point sets: keep them all
+    except QhullError:  # degenerate (flat) point sets: keep them all
         return p
 
 
@@ -125,7 +125,8 @@ def crop_windows(images: torch.Tensor, index: torch.Tensor, win: torch.Tensor, o
 
 def vsd_from_distances(dist_test: torch.Tensor, dist_est: torch.Tensor, dist_gt: torch.Tensor, delta: float,
                        taus, diameters) -> torch.Tensor:
-    """VSD for B pairs from windows of the three distance maps.
+    """VSD for B pairs from windows of the three distance maps: the toolkit's ``pose_error.vsd`` with
+    ``visibility.estimate_visib_mask_gt`` / ``estimate_visib_mask_est`` (bop19 mode) and the step cost.
 
     :param dist_test, dist_est, dist_gt: (B, h, w) distances in mm (0 = no data / not rendered).
     :param delta: visibility tolerance (mm). :param taus: (n_tau,) misalignment tolerances as a
