@@ -91,9 +91,8 @@ def report(args, csv, runs, scores, tk_runs, load) -> str:
     lines += ["", f"**Speed-up in wall time: {tk_wall / med:.1f}x** (toolkit {tk_wall:.1f} s: {src}; ours: median "
                   f"of {len(runs)} runs {med:.1f} s, best {best['wall']:.1f} s, {args.workers} workers).", "",
               f"Peak memory (last run): main process {peak.get('main', 0):.0f} MB, largest worker "
-              f"{peak.get('largest_worker', 0):.0f} MB; their sum, an upper bound of the total (pages shared "
-              f"after fork count twice), {peak.get('main', 0) + peak.get('largest_worker', 0) * args.workers:.0f} MB "
-              f"for {args.workers} workers.", "",
+              f"{peak.get('largest_worker', 0):.0f} MB; total {peak.get('total_estimate', 0):.0f} MB (main + each "
+              f"worker's growth above the pages it shares with the main process after the fork).", "",
               "Scores: " + ", ".join(f"{k} {scores[k]:.4f}" for k in (
                   "bop19_average_recall_vsd", "bop19_average_recall_mssd", "bop19_average_recall_mspd",
                   "bop19_average_recall", "add_s_0.1d") if k in scores), "",

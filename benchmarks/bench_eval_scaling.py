@@ -88,11 +88,11 @@ def main(argv=None) -> int:
              f"Command: `python benchmarks/bench_eval_scaling.py {' '.join(argv if argv is not None else sys.argv[1:])}`  ",
              f"{args.dataset}, errors {','.join(errors)}, {args.workers} workers, in-process (no start-up), GT render "
              f"cache cleared before each run; load average {load0:.1f} at start, {os.getloadavg()[0]:.1f} at the end.",
-             "", "| setting | rows | estimates scored | wall (s) | ms per scored estimate | peak RSS main / worker (MB) |",
+             "", "| setting | rows | estimates scored | wall (s) | ms per scored estimate | peak RSS main / largest worker / total (MB) |",
              "|---|---|---|---|---|---|"]
     for setting, n, scored, wall, peak in rows:
         lines.append(f"| {setting} | {n} | {scored} | {wall:.1f} | {1000 * wall / max(scored, 1):.1f} | "
-                     f"{peak['main']:.0f} / {peak['largest_worker']:.0f} |")
+                     f"{peak['main']:.0f} / {peak['largest_worker']:.0f} / {peak['total_estimate']:.0f} |")
     lines += ["", "bop19: only the inst_count best estimates per target are scored (the work is capped); all: "
               "every estimate is scored against the valid GTs. Linear or better: the ms per scored estimate "
               "does not grow with the rows.", ""]

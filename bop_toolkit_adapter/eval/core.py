@@ -25,8 +25,12 @@ from .scoring import score_errors
 from .selection import build_groups, load_estimates
 
 
-def _peak_rss_bytes() -> int:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux reports KiB
+def _memory_mb(workers_mem: dict) -> dict:
+    """Peak memory in MB: the main process, the largest worker, and the total estimate = main + each
+    worker's growth above the pages it shares with the main process after the fork."""
+    main = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux reports KiB
+    return {"main": round(main, 1), "largest_worker": round(workers_mem["largest_worker"] / 2**20, 1),
+            "total_estimate": round(main + workers_mem["workers_growth"] / 2**20, 1)}
 
 
 def evaluate(dataset: BopDataset, estimates_or_csv, out_dir=None, *, targets_filename: str = "test_targets_bop19.json",
@@ -47,7 +51,7 @@ def evaluate(dataset: BopDataset, estimates_or_csv, out_dir=None, *, targets_fil
     ests, csv_path = load_estimates(estimates_or_csv)
     groups, pairs = build_groups(dataset, ests, dataset.targets(targets_filename))
     timings["loading"] += time.perf_counter() - t_all
-    err, timings, worker_peak = parallel_errors(dataset, pairs, errors, device, max(1, int(workers)), progress,
+    err, timings, mem = parallel_errors(dataset, pairs, errors, device, max(1, int(workers)), progress,
                                                 timings)
     t0 = time.perf_counter()
     sc = score_errors(dataset, groups, pairs, err, errors)
@@ -74,7 +78,7 @@ def evaluate(dataset: BopDataset, estimates_or_csv, out_dir=None, *, targets_fil
         "per_scene": sc["per_scene"],
         "recalls": {k: [float(x) for x in v] for k, v in sc["recalls"].items()},
         "timings_s": {k: round(float(v), 4) for k, v in timings.items()},
-        "peak_rss_mb": {"main": round(_peak_rss_bytes() / 2**20, 1), "largest_worker": round(worker_peak / 2**20, 1)},
+        "peak_rss_mb": _memory_mb(mem),
     })
     if out_dir is not None:
         write_outputs(scores, out_dir)

@@ -33,38 +33,51 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _rss_bytes() -> int:
+    """Current resident set size of this process (Linux /proc; 0 elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError):  # pragma: no cover
+        return 0
+
+
 def _worker(idx: np.ndarray):
+    start = _rss_bytes()  # right after fork: the pages shared with the parent
     torch.set_num_threads(1)
     st = _STATE
     err, timings = compute_errors(st["dataset"], subset(st["pairs"], idx), st["errors"], st["device"])
-    return idx, err, dict(timings), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return idx, err, dict(timings), peak, max(0, peak - start)
 
 
 def parallel_errors(dataset: BopDataset, pairs: Pairs, errors: Sequence[str], device=None, workers: int = 1,
                     progress: bool = False, timings: dict | None = None):
     """Raw errors of all pairs ({name: (P,) / (P, n_tau)}), computed by ``workers`` processes split by
-    image; returns (errors, timings summed over the workers, peak RSS in bytes of the largest worker
-    or 0 when run in-process)."""
+    image; returns (errors, timings summed over the workers, {"largest_worker": peak RSS in bytes of
+    the largest worker, "workers_growth": the sum over the workers of their peak RSS above what they
+    shared with the parent at the fork}; zeros when run in-process)."""
     timings = timings if timings is not None else defaultdict(float)
     parts = split_by_image(pairs, workers)
     cuda = device is not None and torch.device(device).type == "cuda"
     if len(parts) <= 1 or cuda or "fork" not in mp.get_all_start_methods():
         err, _ = compute_errors(dataset, pairs, errors, device, progress, timings)
-        return err, timings, 0
+        return err, timings, {"largest_worker": 0, "workers_growth": 0}
     _STATE.update(dataset=dataset, pairs=pairs, errors=tuple(errors), device=device)
     P = len(pairs)
     err: dict[str, np.ndarray] = {}
-    peak = 0
+    mem = {"largest_worker": 0, "workers_growth": 0}
     try:
         with ProcessPoolExecutor(len(parts), mp_context=mp.get_context("fork")) as pool:
-            for idx, part, tm, rss in pool.map(_worker, parts):
+            for idx, part, tm, peak, growth in pool.map(_worker, parts):
                 for name, v in part.items():
                     if name not in err:
                         err[name] = np.empty((P,) + v.shape[1:], dtype=v.dtype)
                     err[name][idx] = v
                 for k, v in tm.items():
                     timings[k] += v
-                peak = max(peak, rss)
+                mem["largest_worker"] = max(mem["largest_worker"], peak)
+                mem["workers_growth"] += growth
     finally:
         _STATE.clear()
-    return err, timings, peak
+    return err, timings, mem

@@ -30,8 +30,8 @@ from .selection import Pairs
 
 RENDER_BBOX = True  # render only inside each pose's projected box (a speed hint: the result is the same)
 SKIP_HOPELESS = True  # skip the renders of estimates whose VSD provably exceeds every threshold
-RENDER_CHUNK = 32  # poses per render call (bounds the (B, H, W) render buffer)
-PAIR_BATCH_PIXELS = 2_000_000  # pixels of one batch of pair windows
+RENDER_CHUNK = 16  # poses per render call (bounds the (B, H, W) render buffer)
+PAIR_BATCH_PIXELS = 1_000_000  # pixels of one batch of pair windows
 
 
 class RenderCache:

@@ -21,7 +21,7 @@ import torch
 from scipy.spatial import cKDTree
 
 # number of float64 3-vectors one chunk may hold (bounds the memory of vertices x symmetries x pairs)
-CHUNK_ELEMS = 2_000_000
+CHUNK_ELEMS = 1_000_000
 
 
 def _t(x, device=None) -> torch.Tensor:
