@@ -147,7 +147,7 @@ def adi(R_e, t_e, R_g, t_g, pts, device=None, max_error_mm: float | None = None)
 
     CPU: one exact k-d tree of the model per call, queried with the GT-posed vertices taken into each
     estimate's model frame (q = Re^T (Rg p + tg - te): the same distances, the tree built once
-    instead of once per pair). CUDA: chunked exact brute force. With ``max_error_mm``, errors proven
+    instead of once per pair; the search is bounded by each point's distance to its own vertex). CUDA: chunked exact brute force. With ``max_error_mm``, errors proven
     to be >= it (by a bounding-sphere lower bound) are returned as +inf:
     every threshold below ``max_error_mm`` classifies them as the exact value would."""
     R_e, t_e, R_g, t_g, pts = _prep(R_e, t_e, R_g, t_g, pts, device)
@@ -181,7 +181,13 @@ def _adi_tree(R_e, t_e, R_g, t_g, pts, cap) -> np.ndarray:
             if lower >= cap:
                 vals[i] = math.inf
                 continue
-        d = tree.query(q, k=1)[0]
+        # each query's own vertex bounds its nearest distance: a bounded search, exact and much faster
+        # for estimates near the GT
+        ub = float(np.sqrt(((q - pts) ** 2).sum(1)).max()) * (1.0 + 1e-9) + 1e-9
+        d = tree.query(q, k=1, distance_upper_bound=ub)[0]
+        far = ~np.isfinite(d)
+        if far.any():  # only through rounding at the bound
+            d[far] = tree.query(q[far], k=1)[0]
         vals[i] = d.mean()
     return vals
 
