@@ -18,9 +18,10 @@ import math
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 # number of float64 3-vectors one chunk may hold (bounds the memory of vertices x symmetries x pairs)
-CHUNK_ELEMS = 2_000_000
+CHUNK_ELEMS = 1_000_000
 
 
 def _t(x, device=None) -> torch.Tensor:
@@ -51,15 +52,15 @@ def _chunks(n: int, per_item: int):
 
 
 def spheres_overlap(t_e, t_g, diameter: float) -> torch.Tensor:
-    """(N,) bool: ||te - tg|| < diameter (the toolkit's ``spheres_overlap``); False means MSSD, ADD and
-    ADI are infinite."""
+    """(N,) bool: ||te - tg|| < diameter (``spheres_overlap`` in the toolkit's scripts/eval_calc_errors.py);
+    False means MSSD, ADD and ADI are infinite."""
     dev = _device(t_e, t_g)
     d = torch.linalg.norm(_t(t_e, dev).reshape(-1, 3) - _t(t_g, dev).reshape(-1, 3), dim=-1)
     return d < float(diameter)
 
 
 def sphere_projections_overlap(t_e, t_g, radius) -> torch.Tensor:
-    """(N,) bool, the toolkit's ``overlapping_sphere_projections`` (VSD early-out): the normalised
+    """(N,) bool, the toolkit's ``misc.overlapping_sphere_projections`` (VSD early-out): the normalised
     image-plane distance of the two centres is below radius (1/ze + 1/zg); False when a z is 0.
     ``radius`` (mm): a float or (N,)."""
     dev = _device(t_e, t_g)
@@ -81,7 +82,8 @@ def _sym_poses(Rg, tg, sR, st):
 
 
 def mssd(R_e, t_e, R_g, t_g, pts, sym_R, sym_t, device=None) -> torch.Tensor:
-    """(N,) Maximum Symmetry-aware Surface Distance in mm (no infinity rule applied here).
+    """(N,) Maximum Symmetry-aware Surface Distance in mm (no infinity rule applied here); the toolkit's
+    ``pose_error.mssd`` (bop_toolkit_lib/pose_error.py).
 
     Computed as max_p ||(Re - Rg Rs) p + (te - Rg ts - tg)|| (one matmul per pair and symmetry)."""
     R_e, t_e, R_g, t_g, pts = _prep(R_e, t_e, R_g, t_g, pts, device)
@@ -107,7 +109,8 @@ def _project_h(pts, P, q):
 
 
 def mspd(R_e, t_e, R_g, t_g, K, pts, sym_R, sym_t, device=None) -> torch.Tensor:
-    """(N,) Maximum Symmetry-aware Projection Distance in px (before the 640/width factor);
+    """(N,) Maximum Symmetry-aware Projection Distance in px (before the 640/width factor), the
+    toolkit's ``pose_error.mspd`` with ``misc.project_pts`` (bop_toolkit_lib/pose_error.py, misc.py);
     ``K`` (3, 3) or (N, 3, 3)."""
     R_e, t_e, R_g, t_g, pts = _prep(R_e, t_e, R_g, t_g, pts, device)
     dev = pts.device
@@ -127,7 +130,7 @@ def mspd(R_e, t_e, R_g, t_g, K, pts, sym_R, sym_t, device=None) -> torch.Tensor:
 
 
 def add(R_e, t_e, R_g, t_g, pts, device=None) -> torch.Tensor:
-    """(N,) ADD in mm: mean distance of corresponding vertices."""
+    """(N,) ADD in mm: mean distance of corresponding vertices (the toolkit's ``pose_error.add``)."""
     R_e, t_e, R_g, t_g, pts = _prep(R_e, t_e, R_g, t_g, pts, device)
     n, V = R_e.shape[0], pts.shape[0]
     out = torch.empty(n, dtype=torch.float64, device=pts.device)
@@ -138,25 +141,26 @@ def add(R_e, t_e, R_g, t_g, pts, device=None) -> torch.Tensor:
     return out
 
 
-def adi(R_e, t_e, R_g, t_g, pts, device=None) -> torch.Tensor:
-    """(N,) ADI / ADD-S in mm: mean over GT-posed vertices of the nearest estimate-posed vertex.
+def adi(R_e, t_e, R_g, t_g, pts, device=None, max_error_mm: float | None = None) -> torch.Tensor:
+    """(N,) ADI / ADD-S in mm: mean over GT-posed vertices of the nearest estimate-posed vertex
+    (the toolkit's ``pose_error.adi``).
 
-    CPU: an exact k-d tree per pair (scipy), as the toolkit; CUDA: chunked exact brute force."""
+    CPU: one exact k-d tree of the model per call, queried with the GT-posed vertices taken into each
+    estimate's model frame (q = Re^T (Rg p + tg - te): the same distances, the tree built once
+    instead of once per pair; the search is bounded by each point's distance to its own vertex). CUDA: chunked exact brute force. With ``max_error_mm``, errors proven
+    to be >= it (by a bounding-sphere lower bound) are returned as +inf:
+    every threshold below ``max_error_mm`` classifies them as the exact value would."""
     R_e, t_e, R_g, t_g, pts = _prep(R_e, t_e, R_g, t_g, pts, device)
     n, V = R_e.shape[0], pts.shape[0]
     out = torch.empty(n, dtype=torch.float64, device=pts.device)
     if n == 0:
         return out
+    if pts.device.type == "cpu":
+        out[:] = torch.as_tensor(_adi_tree(R_e.numpy(), t_e.numpy(), R_g.numpy(), t_g.numpy(), pts.numpy(),
+                                           max_error_mm))
+        return out
     est = pts @ R_e.transpose(1, 2) + t_e[:, None]  # (n, V, 3)
     gt = pts @ R_g.transpose(1, 2) + t_g[:, None]
-    if pts.device.type == "cpu":
-        from scipy.spatial import cKDTree
-
-        e_np, g_np = est.numpy(), gt.numpy()
-        vals = [cKDTree(e_np[i], balanced_tree=False, compact_nodes=False).query(g_np[i], k=1)[0].mean()
-                for i in range(n)]
-        out[:] = torch.as_tensor(vals, dtype=torch.float64)
-        return out
     block = max(1, CHUNK_ELEMS // V)
     for i in range(n):  # per pair: a (block x V) distance tile at a time
         mins = torch.cat([torch.cdist(gt[i, s:s + block], est[i]).amin(dim=-1) for s in range(0, V, block)])
@@ -164,8 +168,33 @@ def adi(R_e, t_e, R_g, t_g, pts, device=None) -> torch.Tensor:
     return out
 
 
+def _adi_tree(R_e, t_e, R_g, t_g, pts, cap) -> np.ndarray:
+    """ADI of n pairs on the CPU with one k-d tree of ``pts`` (model frame); see :func:`adi`."""
+    tree = cKDTree(pts)
+    center = pts.mean(0)
+    radius = float(np.linalg.norm(pts - center, axis=1).max())
+    vals = np.empty(len(R_e))
+    for i in range(len(R_e)):
+        q = (pts @ R_g[i].T + (t_g[i] - t_e[i])) @ R_e[i]  # GT-posed vertices in the estimate's model frame
+        if cap is not None:
+            lower = np.maximum(np.linalg.norm(q - center, axis=1) - radius, 0.0).mean()
+            if lower >= cap:
+                vals[i] = math.inf
+                continue
+        # each query's own vertex bounds its nearest distance: a bounded search, exact and much faster
+        # for estimates near the GT
+        ub = float(np.sqrt(((q - pts) ** 2).sum(1)).max()) * (1.0 + 1e-9) + 1e-9
+        d = tree.query(q, k=1, distance_upper_bound=ub)[0]
+        far = ~np.isfinite(d)
+        if far.any():  # only through rounding at the bound
+            d[far] = tree.query(q[far], k=1)[0]
+        vals[i] = d.mean()
+    return vals
+
+
 def re(R_e, R_g) -> torch.Tensor:
-    """(N,) rotation error in degrees, arccos((tr(Re Rg^-1) - 1) / 2) clipped to [-1, 1]."""
+    """(N,) rotation error in degrees, arccos((tr(Re Rg^-1) - 1) / 2) clipped to [-1, 1] (the toolkit's
+    ``pose_error.re``)."""
     dev = _device(R_e, R_g)
     R_e, R_g = _t(R_e, dev).reshape(-1, 3, 3), _t(R_g, dev).reshape(-1, 3, 3)
     c = 0.5 * (torch.diagonal(R_e @ torch.linalg.inv(R_g), dim1=-2, dim2=-1).sum(-1) - 1.0)
@@ -173,7 +202,7 @@ def re(R_e, R_g) -> torch.Tensor:
 
 
 def te(t_e, t_g) -> torch.Tensor:
-    """(N,) translation error in mm, ||tg - te||."""
+    """(N,) translation error in mm, ||tg - te|| (the toolkit's ``pose_error.te``)."""
     dev = _device(t_e, t_g)
     return torch.linalg.norm(_t(t_g, dev).reshape(-1, 3) - _t(t_e, dev).reshape(-1, 3), dim=-1)
 
