@@ -263,6 +263,22 @@ def test_cli_and_bad_input(mini, tmp_path, capsys):
         evaluate_bop24(mini, _gt_estimates(mini), targets_filename="nope.json")
 
 
+def test_eval_cli_task_bop24(mini, tmp_path, capsys):
+    """``bop-oneviewall eval --task bop24`` scores the detection task and writes scores_bop24.json."""
+    from bop_toolkit_adapter.cli import main as cli_main
+
+    ests = _gt_estimates(mini, keep=lambda s, i, g: g.visib_fract >= 0.1 and g.obj_id != 1)
+    csv = write_csv(tmp_path / "gt_mini-test.csv", ests)
+    rc = cli_main(["eval", "--task", "bop24", "--dataset", "mini", "--bop-path", str(mini.bop_path),
+                   "--results", str(csv), "--out", str(tmp_path / "o")])
+    assert rc == 0
+    written = json.loads((tmp_path / "o" / "scores_bop24.json").read_text())
+    n_obj = len(_positives(mini))
+    # object 1 has no estimate (AP 0), every other object is found exactly (AP 1)
+    assert written["bop24_mAP"] == pytest.approx((n_obj - 1) / n_obj, abs=1e-12)
+    assert not (tmp_path / "o" / "scores_bop19.json").exists()
+
+
 def test_docstring_examples():
     res = doctest.testmod(detection_metrics)
     assert res.attempted >= 5 and res.failed == 0

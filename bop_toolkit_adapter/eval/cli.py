@@ -10,6 +10,7 @@ import torch
 
 from ..dataset import BopDataset
 from ..errors import BopInputError
+from ..eval_bop24 import main_bop24
 from ..submission import parse_result_filename, validate_csv
 from .constants import ALL_ERRORS, DEFAULT_ERRORS
 from .core import evaluate
@@ -53,11 +54,16 @@ def add_parser(subparsers):
     p.add_argument("--device", default=None, help="torch device (default cpu)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's; 1 is faster on a busy shared machine)")
+    p.add_argument("--task", choices=("bop19", "bop24"), default="bop19",
+                   help="bop19: the BOP19 pose-estimation scores (default); bop24: the BOP 2024 6D-detection "
+                        "mAP (scores_bop24.json; --targets defaults to test_targets_bop24.json)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
 def main(args) -> int:
+    if getattr(args, "task", "bop19") == "bop24":
+        return main_bop24(args)
     if getattr(args, "threads", None):
         torch.set_num_threads(int(args.threads))
     for w in name_warnings(args.results, args.dataset, args.split):
