@@ -23,10 +23,11 @@ OUT ?= results/$(DATASET)
 RESULTS ?=
 PYTEST_ARGS ?=
 
-.PHONY: setup test eval demo regress bench bench-eval bench-render bench-gpu bench-scale mini clean help
+.PHONY: setup test eval demo regress bench bench-eval bench-render bench-gpu bench-scale mini clean help \
+        results scorer-agreement bench-eval-scaling
 
 help:
-	@echo "make setup            virtual env + torch 2.13.0 (CPU wheel) + this package"
+	@echo "make setup            virtual env + torch 2.13.0 (pip's default wheel for this platform) + this package [test,ray]"
 	@echo "make test             the test suite (what CI runs)"
 	@echo "make eval DATASET=lmo run the method on a BOP dataset and score it (RESULTS=FILE.csv: score that CSV only)"
 	@echo "make demo             generate the mini-split, run + eval on it (no downloads)"
@@ -36,6 +37,7 @@ help:
 	@echo "make bench-render     renderer speed (640x480 LM-O models)"
 	@echo "make bench-gpu        learned pipeline latency / peak memory on CUDA (N = 14, 78, 240)"
 	@echo "make bench-scale      images/s of the run: 1 vs 2 workers, Ray vs local, default vs --threads 1, idle and loaded"
+	@echo "make results          regenerate every table and figure the README quotes (clean commit; STEPS=..., ALLOW_DIRTY=1)"
 	@echo "                      (make eval ... WORKERS=N ENGINE=local|ray ADDRESS=host:port THREADS=N)"
 
 $(PYTHON):
@@ -85,6 +87,17 @@ bench-gpu:
 
 bench-scale:
 	$(PYTHON) benchmarks/bench_scale.py $(if $(MAX_IMAGES),--max-images $(MAX_IMAGES),)
+
+# every table and figure the README quotes, from a clean commit (STEPS=lmo-dev,agreement,bench; ALLOW_DIRTY=1)
+STEPS ?= lmo-dev,agreement,bench
+results:
+	$(PYTHON) results/make_results.py --steps $(STEPS) $(if $(WORKERS),--workers $(WORKERS),) $(if $(ALLOW_DIRTY),--allow-dirty,)
+
+scorer-agreement:
+	$(PYTHON) benchmarks/scorer_agreement.py --out results/scorer_agreement.md
+
+bench-eval-scaling:
+	$(PYTHON) benchmarks/bench_eval_scaling.py
 
 clean:
 	rm -rf work_dirs .pytest_cache

@@ -107,9 +107,40 @@ def agreement() -> str:
     return "\n".join(body).strip() + "\n"
 
 
+def excerpt(name: str, n_tables: int = 1, what: str = "") -> str:
+    """The metadata lines and the first ``n_tables`` tables of ``results/NAME`` (a benchmark's output),
+    with a link to the whole file; says how to make it when it is missing."""
+    p = RESULTS / name
+    if not p.is_file():
+        return f"Not measured yet: `make results` writes `results/{name}`{what}.\n"
+    out, tables, in_table = [], 0, False
+    for ln in p.read_text().splitlines():
+        if ln.startswith("# "):
+            continue
+        if ln.startswith("|"):
+            in_table = True
+        elif in_table:
+            tables, in_table = tables + 1, False
+            if tables == n_tables:
+                break
+        out.append(ln)
+    return "\n".join(out).strip() + f"\n\nWhole table: [`results/{name}`](results/{name}).\n"
+
+
+SNIPPET_SOURCES = {
+    "lmo-dev": lmo_dev_table,
+    "scorer-agreement": agreement,
+    "speed-pipeline": lambda: excerpt("bench_pipeline.md", what=" (`make bench`)"),
+    "speed-eval": lambda: excerpt("bench_eval.md", what=" (`make bench-eval`)"),
+    "speed-eval-scaling": lambda: excerpt("bench_eval_scaling.md"),
+    "speed-scale": lambda: excerpt("bench_scale.md", n_tables=2, what=" (`make bench-scale`)"),
+}
+
+
 def main() -> None:
     OUT.mkdir(exist_ok=True)
-    for name, text in {"lmo-dev": lmo_dev_table(), "scorer-agreement": agreement()}.items():
+    for name, make in SNIPPET_SOURCES.items():
+        text = make()
         (OUT / f"{name}.md").write_text(text)
         print(f"wrote {OUT / name}.md")
 

@@ -4,7 +4,9 @@
 #   bash results/lmo-dev/run_matrix.sh [CONFIG ...]      (no argument: every config, in order)
 # Each config = one eval_driver call (run + BOP19 scoring + per-estimate errors + 2 overlays) into
 # results/lmo-dev/<config>/. "*-on20" / "*-on10" configs re-score an existing CSV on an image subset
-# (no new run). Single-threaded torch and nice: the machine is shared.
+# (no new run). One torch thread per worker, WORKERS processes (default: all cores). Each config's
+# folder is made anew; only real-standard keeps two overlays (the figures in git stay small).
+# Run by `make results` (results/make_results.py), which refuses a dirty tree.
 set -euo pipefail
 PY=${PY:-.venv/bin/python}
 BOP=../shared/data/bop
@@ -12,14 +14,18 @@ DETS=$BOP/detections/sim-cnos_lmo-test.json
 REAL=../shared/data/references/linemod_real
 IMAGES10=3,102,224,368,494,615,750,808,909,1069      # every 10th dev image (72 targets, all 4 scene groups)
 IMAGES20=3,61,102,162,224,283,368,438,494,543,615,691,750,770,808,867,909,972,1069,1144  # every 5th dev image
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+WORKERS=${WORKERS:-$(nproc)}
 D=results/lmo-dev
 
 run() {  # name, then eval_driver arguments
   local name=$1; shift
+  local overlays=0
+  [ "$name" = real-standard ] && overlays=2
   echo "== $name $(date -u +%H:%M:%S)"
-  nice -n 10 $PY -m bop_toolkit_adapter.eval_driver --dataset lmo --split test --bop-path $BOP \
-    --method oneviewall --out $D/$name --errors-table --overlays 2 --quiet --no-resume "$@"
+  rm -rf "${D:?}/$name"
+  $PY -m bop_toolkit_adapter.eval_driver --dataset lmo --split test --bop-path $BOP \
+    --method oneviewall --out $D/$name --errors-table --overlays $overlays --quiet --no-resume \
+    --workers "$WORKERS" "$@"
 }
 
 config() {
