@@ -20,6 +20,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from bop_oneviewall.geometry import rotation_angle_deg
+
 # number of float64 3-vectors one chunk may hold (bounds the memory of vertices x symmetries x pairs)
 CHUNK_ELEMS = 1_000_000
 
@@ -197,8 +199,8 @@ def re(R_e, R_g) -> torch.Tensor:
     ``pose_error.re``)."""
     dev = _device(R_e, R_g)
     R_e, R_g = _t(R_e, dev).reshape(-1, 3, 3), _t(R_g, dev).reshape(-1, 3, 3)
-    c = 0.5 * (torch.diagonal(R_e @ torch.linalg.inv(R_g), dim1=-2, dim2=-1).sum(-1) - 1.0)
-    return torch.rad2deg(torch.arccos(c.clamp(-1.0, 1.0)))
+    # the toolkit inverts R_g (not a transpose: CSV rotations are orthonormal only to ~1e-2)
+    return rotation_angle_deg(R_e @ torch.linalg.inv(R_g))
 
 
 def te(t_e, t_g) -> torch.Tensor:
