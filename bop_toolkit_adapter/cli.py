@@ -25,12 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     for name, module_name in SUBCOMMANDS.items():
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:  # a sub-command not built yet must not break the others
-            if exc.name and exc.name.startswith(module_name.split(".")[0]):
-                continue
-            raise
+        module = importlib.import_module(module_name)  # a broken sub-command fails loudly, never vanishes
         p = module.add_parser(sub)
         p.set_defaults(_handler=module.main)
     return parser
