@@ -43,11 +43,11 @@ def test_regress_update_then_check(tmp_path, monkeypatch, capsys):
     csv_lines = (work / "mini" / "oneviewall_mini-test.csv").read_text().splitlines()
     assert len(csv_lines) > 20  # 32 targets, a few may be skipped or missed
 
-    # the CI guard: the mini suite must not fall below the repository's recorded baseline
-    if regress.DEFAULT_BASELINE.is_file():
-        repo = json.loads(regress.DEFAULT_BASELINE.read_text())
-        fails = regress.compare({"mini": rec}, repo, float(repo.get("tolerance", regress.DEFAULT_TOLERANCE)))
-        assert fails == [], "\n".join(fails) + "\n(if deliberate: python -m bop_toolkit_adapter.regress --update)"
+    # the CI guard: the mini suite must not fall below the repository's recorded baseline (which is committed)
+    assert regress.DEFAULT_BASELINE.is_file(), f"{regress.DEFAULT_BASELINE} is missing: the CI guard has no baseline"
+    repo = json.loads(regress.DEFAULT_BASELINE.read_text())
+    fails = regress.compare({"mini": rec}, repo, float(repo.get("tolerance", regress.DEFAULT_TOLERANCE)))
+    assert fails == [], "\n".join(fails) + "\n(if deliberate: python -m bop_toolkit_adapter.regress --update)"
 
     # the check path of main, on the recorded result (the pipeline's determinism is tested in test_run)
     recorded = json.loads(json.dumps(rec))
@@ -67,8 +67,7 @@ def test_regress_update_then_check(tmp_path, monkeypatch, capsys):
 
 def test_repository_baseline_is_well_formed():
     """results/regression_baseline.json (what make regress compares with) names its suites and tolerance."""
-    if not regress.DEFAULT_BASELINE.is_file():
-        pytest.skip("no results/regression_baseline.json recorded yet")
+    assert regress.DEFAULT_BASELINE.is_file(), f"{regress.DEFAULT_BASELINE} is missing (make regress has nothing to guard)"
     data = json.loads(regress.DEFAULT_BASELINE.read_text())
     assert 0 < data["tolerance"] < 0.2 and "mini" in data["suites"]
     for s in data["suites"].values():
