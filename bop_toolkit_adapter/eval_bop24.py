@@ -37,6 +37,8 @@ from bop_oneviewall.io import atomic_write_text
 
 from .dataset import BopDataset
 from .errors import BopInputError
+from .eval.args import add_scoring_inputs
+from .eval.selection import image_gts
 from .metrics import errors as perr
 from .metrics.detection import cap_per_image, detection_ap, greedy_match_estimates
 from .metrics.symmetries import symmetry_transformations
@@ -100,15 +102,8 @@ def _scored_entries(dataset: BopDataset, ests: list[Estimate], targets: dict[int
         by_key.setdefault((e.scene_id, e.im_id, e.obj_id), []).append(i)
     entries, gts_of = [], {}
     for scene_id, im_ids in targets.items():
-        scene = dataset.scene(scene_id)
         for im_id in im_ids:
-            gts = scene.gt.get(im_id)
-            if gts is None:
-                raise BopInputError(f"image {im_id} is a target but has no ground truth", scene.dir / "scene_gt.json")
-            for g in gts:
-                if g.visib_fract is None:
-                    raise BopInputError(f"image {im_id}, instance {g.gt_id}: missing 'visib_fract'",
-                                        scene.dir / "scene_gt_info.json")
+            gts = image_gts(dataset, scene_id, im_id)
             gts_of[(scene_id, im_id)] = gts
             for obj_id in dict.fromkeys(g.obj_id for g in gts):
                 entries += [(scene_id, im_id, obj_id, i) for i in by_key.get((scene_id, im_id, obj_id), [])]
@@ -304,15 +299,7 @@ def evaluate_bop24(dataset: BopDataset, csv_or_estimates, out_dir=None, *,
 
 def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The arguments of the BOP24 scorer (the same names as ``bop-oneviewall eval``)."""
-    p.add_argument("--dataset", required=True)
-    p.add_argument("--bop-path", default=None, help="folder holding <dataset>/ (default: $BOP_PATH)")
-    p.add_argument("--results", required=True, metavar="FILE.csv")
-    p.add_argument("--out", required=True, metavar="DIR")
-    p.add_argument("--split", default="test")
-    p.add_argument("--targets", default="test_targets_bop24.json", metavar="FILE",
-                   help="BOP24 targets file name inside the dataset folder")
-    p.add_argument("--device", default=None, help="torch device (default cpu)")
-    return p
+    return add_scoring_inputs(p, "test_targets_bop24.json")
 
 
 def main_bop24(args) -> int:

@@ -12,6 +12,7 @@ from ..dataset import BopDataset
 from ..errors import BopInputError
 from ..eval_bop24 import main_bop24
 from ..submission import parse_result_filename, validate_csv
+from .args import add_scoring_inputs
 from .constants import ALL_ERRORS, DEFAULT_ERRORS
 from .core import evaluate
 from .parallel import default_workers
@@ -39,19 +40,12 @@ def name_warnings(path, dataset: str, split: str) -> list[str]:
 def add_parser(subparsers):
     p = subparsers.add_parser("eval", help="score a BOP19 results CSV with the bundled scorers",
                               description="BOP19 scoring (VSD, MSSD, MSPD, AR) plus ADD(-S)-0.1d and AUC.")
-    p.add_argument("--dataset", required=True)
-    p.add_argument("--bop-path", default=None, help="folder holding <dataset>/ (default: $BOP_PATH)")
-    p.add_argument("--results", required=True, metavar="FILE.csv")
-    p.add_argument("--out", required=True, metavar="DIR")
-    p.add_argument("--split", default="test")
-    p.add_argument("--targets", default="test_targets_bop19.json", metavar="FILE",
-                   help="targets file name inside the dataset folder")
+    add_scoring_inputs(p, "test_targets_bop19.json")
     p.add_argument("--errors", default=",".join(DEFAULT_ERRORS),
                    help=f"comma-separated error types (of {','.join(ALL_ERRORS)})")
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes, images split between them (default: the cores available; "
                         "the scores are the same for any number)")
-    p.add_argument("--device", default=None, help="torch device (default cpu)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's; 1 is faster on a busy shared machine)")
     p.add_argument("--task", choices=("bop19", "bop24"), default="bop19",

@@ -62,7 +62,8 @@ def load_estimates(estimates_or_csv) -> tuple[list[Estimate], Path | None]:
     return [e if isinstance(e, Estimate) else Estimate(**e) for e in estimates_or_csv], None
 
 
-def _image_gts(dataset: BopDataset, scene_id: int, im_id: int):
+def image_gts(dataset: BopDataset, scene_id: int, im_id: int):
+    """The GT instances of a target image, each with its visib_fract (BopInputError naming the file)."""
     scene = dataset.scene(scene_id)
     gts = scene.gt.get(im_id)
     if gts is None:
@@ -85,7 +86,7 @@ def build_groups(dataset: BopDataset, ests: list[Estimate], targets) -> tuple[li
     groups: list[Group] = []
     rows = []
     for (scene_id, im_id), inst in by_image.items():
-        gts = _image_gts(dataset, scene_id, im_id)
+        gts = image_gts(dataset, scene_id, im_id)
         valid = valid_gt_ids([g.obj_id for g in gts], [g.visib_fract for g in gts], inst)
         for obj_id, count in inst.items():
             gt_ids = sorted((g for g in valid if gts[g].obj_id == obj_id), key=str)

@@ -86,20 +86,26 @@ def _targets(test_imgs, scene_id: int) -> list[dict]:
     return targets
 
 
-def _write_dataset(root: Path, objects, test_imgs, train_imgs, seed: int, scene_id: int) -> list[dict]:
-    """All files of the dataset folder ``root``; returns the targets."""
+def write_dataset_files(root: Path, objects, seed: int, extra_params: dict) -> None:
+    """The dataset-level files of a mini layout: camera.json, dataset_params.json (``extra_params``
+    last), models/ and models_eval/ (PLY + models_info.json)."""
     K, W, H = MINI_K, IM_WIDTH, IM_HEIGHT
     _write_json(root / "camera.json", {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": 1.0,
                                        "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": H, "width": W})
     _write_json(root / "dataset_params.json", {
         "obj_ids": [o.obj_id for o in objects], "im_size": [W, H], "vsd_delta_mm": 15.0,
         "symmetric_obj_ids": [o.obj_id for o in objects if o.symmetries_discrete or o.symmetries_continuous],
-        "seed": int(seed), "generator_version": GENERATOR_VERSION})
+        "seed": int(seed), **extra_params})
     minfo = _models_info(objects)
     for folder in ("models", "models_eval"):
         for o in objects:
             write_ply(root / folder / f"obj_{o.obj_id:06d}.ply", o)
         _write_json(root / folder / "models_info.json", minfo)
+
+
+def _write_dataset(root: Path, objects, test_imgs, train_imgs, seed: int, scene_id: int) -> list[dict]:
+    """All files of the dataset folder ``root``; returns the targets."""
+    write_dataset_files(root, objects, seed, {"generator_version": GENERATOR_VERSION})
     _write_scene(root / "test" / f"{scene_id:06d}", test_imgs)
     _write_scene(root / "train" / f"{scene_id:06d}", train_imgs)
     targets = _targets(test_imgs, scene_id)

@@ -28,8 +28,8 @@ import torch
 
 from ..detections import write_detections
 from .constants import DETECTIONS_NAME, IM_HEIGHT, IM_WIDTH, MINI_K
-from .files import _models_info, _write_json, _write_scene, write_ply
-from .generate import MiniSplit, _check_out_dir, _generate, _targets
+from .files import _write_json, _write_scene
+from .generate import MiniSplit, _check_out_dir, _generate, _targets, write_dataset_files
 from .meshes import make_objects
 from .render import _render_scene
 from .scene import _Placement, _rest_pose, _sample_cameras
@@ -74,18 +74,7 @@ def make_mini_h3(out_dir, seed: int = 0, *, n_test: int = 8, n_frames: int = 6) 
         shutil.rmtree(tmp)
     root = tmp / H3_DATASET_NAME
     try:
-        K, W, H = MINI_K, IM_WIDTH, IM_HEIGHT
-        _write_json(root / "camera.json", {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": 1.0,
-                                           "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": H, "width": W})
-        _write_json(root / "dataset_params.json", {
-            "obj_ids": [o.obj_id for o in objects], "im_size": [W, H], "vsd_delta_mm": 15.0,
-            "symmetric_obj_ids": [o.obj_id for o in objects if o.symmetries_discrete or o.symmetries_continuous],
-            "seed": int(seed), "layout": "bop-h3 (model-free: onboarding_static)"})
-        minfo = _models_info(objects)
-        for folder in ("models", "models_eval"):
-            for o in objects:
-                write_ply(root / folder / f"obj_{o.obj_id:06d}.ply", o)
-            _write_json(root / folder / "models_info.json", minfo)
+        write_dataset_files(root, objects, seed, {"layout": "bop-h3 (model-free: onboarding_static)"})
         _write_scene(root / "test" / f"{scene_id:06d}", test_imgs)
         for (obj_id, side), imgs in onboarding.items():
             _write_scene(root / "onboarding_static" / onboarding_folder_name(obj_id, side), imgs)
