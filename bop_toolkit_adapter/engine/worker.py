@@ -99,13 +99,21 @@ def strip_task(key, dets) -> tuple:
 
 
 def memory_mb() -> dict[str, float]:
-    """This process's resident memory now and its peak (MiB; Linux /proc and getrusage)."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    """This process's resident memory now and its peak (MiB), from /proc/self/status (VmRSS, VmHWM).
+
+    Not ``getrusage``'s ``ru_maxrss``: on Linux it survives the fork + exec of a spawned worker, so a
+    worker would report its parent's peak (a large pytest or driver process) instead of its own."""
+    fields = {}
     try:
-        with open("/proc/self/statm") as f:
-            rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+        with open("/proc/self/status") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key in ("VmRSS", "VmHWM"):
+                    fields[key] = int(value.split()[0]) / 1024.0  # kB -> MiB
     except (OSError, ValueError, IndexError):
-        rss = float("nan")
+        pass
+    rss = fields.get("VmRSS", float("nan"))
+    peak = fields.get("VmHWM", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
     return {"rss_mb": rss, "peak_rss_mb": peak}
 
 
