@@ -99,6 +99,44 @@ def cited_rows() -> list[str]:
     return rows
 
 
+# (detections, K, config): the same 20 images, standard mode with pruning, real LINEMOD references
+K_ROWS = [("sim-cnos (../shared)", "1", "sim-k1-standard-on20"), ("sim-cnos (../shared)", "3 (default)", "real-standard-on20"),
+          ("hard-cnos (detection_sim, seed 0)", "1", "hard-k1-standard-on20"),
+          ("hard-cnos (detection_sim, seed 0)", "3 (default)", "hard-standard-on20")]
+BOP24_KEYS = ("bop24_mAP", "bop24_mAP_mssd", "bop24_mAP_mssd_mm", "bop24_mAP_mspd")
+
+
+def detections_k() -> str:
+    """AR with one detection per target object vs the default K, on the mild and the hard detections,
+    and the 6D-detection task (bop24 mAP) on the same images."""
+    lines = ["| detections | K | images | AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S)-0.1d | estimates |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for dets, k, config in K_ROWS:
+        s = scores(config)
+        if s is None:
+            lines.append(f"| {dets} | {k} | not run | | | | | | |")
+            continue
+        lines.append(f"| {dets} | {k} | {n_images(config)} | **{pct(s[KEYS[0]])}** | "
+                     + " | ".join(pct(s.get(x)) for x in KEYS[1:]) + f" | {s.get('n_estimates')} |")
+    lines += ["", "6D detection task (`--task detection`: every detection above the score floor, at most 100 "
+              "estimates per image; bop24 mAP, %):", "",
+              "| detections | images | bop24_mAP | MSSD | MSSD (mm) | MSPD | estimates |", "|---|---|---|---|---|---|---|"]
+    for dets, config in (("sim-cnos (../shared)", "task-detection-sim-on20"),
+                         ("hard-cnos (detection_sim, seed 0)", "task-detection-hard-on20")):
+        p = LMO / config / "scores_bop24.json"
+        if not p.is_file():
+            lines.append(f"| {dets} | not run | | | | | |")
+            continue
+        b = json.loads(p.read_text())
+        d = LMO / config / "scores_bop24_details.json"
+        n_est = json.loads(d.read_text()).get("n_estimates", "") if d.is_file() else ""
+        lines.append(f"| {dets} | 20 | **{pct(b.get(BOP24_KEYS[0]))}** | "
+                     + " | ".join(pct(b.get(x)) for x in BOP24_KEYS[1:]) + f" | {n_est} |")
+    lines += ["", f"{STAMP} Commands: `results/lmo-dev/run_matrix.sh` (configs {', '.join(c for _, _, c in K_ROWS)}, "
+              "task-detection-sim-on20, task-detection-hard-on20)."]
+    return "\n".join(lines) + "\n"
+
+
 def agreement() -> str:
     p = RESULTS / "scorer_agreement.md"
     if not p.is_file():
@@ -130,6 +168,7 @@ def excerpt(name: str, n_tables: int = 1, what: str = "") -> str:
 SNIPPET_SOURCES = {
     "lmo-dev": lmo_dev_table,
     "scorer-agreement": agreement,
+    "detections-k": detections_k,
     "speed-pipeline": lambda: excerpt("bench_pipeline.md", what=" (`make bench`)"),
     "speed-eval": lambda: excerpt("bench_eval.md", what=" (`make bench-eval`)"),
     "speed-eval-scaling": lambda: excerpt("bench_eval_scaling.md"),

@@ -11,6 +11,7 @@ set -euo pipefail
 PY=${PY:-.venv/bin/python}
 BOP=../shared/data/bop
 DETS=$BOP/detections/sim-cnos_lmo-test.json
+HARD=work_dirs/hard-cnos_lmo-test.json    # harder CNOS-like detections, generated (deterministic, seed 0)
 REAL=../shared/data/references/linemod_real
 IMAGES10=3,102,224,368,494,615,750,808,909,1069      # every 10th dev image (72 targets, all 4 scene groups)
 IMAGES20=3,61,102,162,224,283,368,438,494,543,615,691,750,770,808,867,909,972,1069,1144  # every 5th dev image
@@ -26,6 +27,10 @@ run() {  # name, then eval_driver arguments
   $PY -m bop_toolkit_adapter.eval_driver --dataset lmo --split test --bop-path $BOP \
     --method oneviewall --out $D/$name --errors-table --overlays $overlays --quiet --no-resume \
     --workers "$WORKERS" "$@"
+}
+
+hard() {  # the hard-cnos detections of the LM-O split (made once; a few seconds)
+  [ -f $HARD ] || $PY -m bop_toolkit_adapter.detection_sim --dataset lmo --bop-path $BOP --out $HARD --seed 0
 }
 
 config() {
@@ -49,10 +54,15 @@ config() {
     lightweight-on20)       run $1 --detections $DETS --results $D/real-lightweight/oneviewall_lmo-test.csv --images $IMAGES20 ;;
     lightweight-on10)       run $1 --detections $DETS --results $D/real-lightweight/oneviewall_lmo-test.csv --images $IMAGES10 ;;
     gt-masks-lightweight)   run $1 --detections gt --references $REAL --mode lightweight ;;
+    sim-k1-standard-on20)   run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --detections-per-object 1 ;;
+    hard-standard-on20)     hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 ;;
+    hard-k1-standard-on20)  hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --detections-per-object 1 ;;
+    task-detection-sim-on20)  run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --task detection ;;
+    task-detection-hard-on20) hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --task detection ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac
 }
 
-ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight real-standard-on20 rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 modes-on10-lightweight modes-on10-standard full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight"
+ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight real-standard-on20 rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 modes-on10-lightweight modes-on10-standard full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight sim-k1-standard-on20 hard-standard-on20 hard-k1-standard-on20 task-detection-sim-on20 task-detection-hard-on20"
 for c in ${@:-$ALL}; do config $c; done
 $PY $D/summarize.py
