@@ -35,8 +35,10 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
+import torch
 
 from bop_oneviewall.io import atomic_write
+from bop_oneviewall.windows import mask_bbox_xywh
 
 from .errors import BopInputError
 
@@ -203,13 +205,13 @@ def rle_decode(segmentation: dict) -> np.ndarray:
 
 
 def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
-    """[x, y, w, h] of a mask with w = x_max - x_min + 1 (the convention of the detection files),
-    None for an empty mask."""
-    ys, xs = np.nonzero(np.asarray(mask))
-    if len(xs) == 0:
+    """[x, y, w, h] of a mask with w = x_max - x_min + 1 (the convention of the detection files):
+    bop_oneviewall.windows.mask_bbox_xywh, except that an empty mask gives None here (the core
+    raises), so a reader can report it as a skip."""
+    m = torch.from_numpy(np.ascontiguousarray(np.asarray(mask), dtype=bool))
+    if not bool(m.any()):
         return None
-    x0, y0 = int(xs.min()), int(ys.min())
-    return (x0, y0, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1)
+    return mask_bbox_xywh(m)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -38,7 +38,7 @@ from bop_oneviewall.io import atomic_write_bytes, atomic_write_json
 
 from .dataset import BopDataset, Scene
 from .errors import BopInputError
-from .references import ReferenceFrame, orthonormalize
+from .reference_frames import ReferenceFrame, orthonormalize
 
 KINDS = ("onboarding_static", "onboarding_dynamic")
 MIN_MASK_PX = 100

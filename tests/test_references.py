@@ -228,7 +228,6 @@ def test_provider_file_and_folder(syn_bop, tmp_path):
 
 def test_rendered_reference_lies_on_model(tmp_path):
     """A rendered reference of a box: its points are on the box surface, in the model frame."""
-    pytest.importorskip("bop_oneviewall.render")
     import trimesh
 
     from bop_toolkit_adapter.dataset import ObjectModel

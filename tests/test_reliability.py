@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bop_toolkit_adapter import engine as engine_mod
 from bop_toolkit_adapter import run as runmod
 from bop_toolkit_adapter.cli import main
 from bop_toolkit_adapter.runcache import cache_path
@@ -63,6 +64,9 @@ def mini(mini_split, tmp_path, monkeypatch):
 
     ns.use = use
     monkeypatch.setattr(runmod, "make_estimator", lambda config: ns.est)
+    # the fake estimator lives in this process: the default engine must not fork workers (the
+    # default width is the cores of this process, 2 or more on most machines)
+    monkeypatch.setattr(engine_mod, "available_cores", lambda: 1)
     # the fake needs no method Reference: hand it the frame (loaded and checked as usual), which
     # saves building four References per run
     from bop_toolkit_adapter.references import ReferenceProvider

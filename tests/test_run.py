@@ -219,7 +219,6 @@ def test_select_detections_and_images():
 
 def test_cli_end_to_end_with_the_method(syn):
     """The real pipeline (lightweight mode) through the CLI on the synthetic split; run twice -> same CSV."""
-    pytest.importorskip("bop_oneviewall.pipeline")
     from bop_toolkit_adapter.cli import main
 
     torch.set_num_threads(1)

@@ -161,6 +161,11 @@ def test_image_failing_every_try_is_reported_not_fatal(mini_split, clean_run, tm
     assert csv_rows(out) == csv_rows(clean_run)
 
 
+class Broken(Exception):
+    """Not one of the estimator errors that process_image turns into a per-detection skip
+    (BopInputError, RuntimeError, ...): it escapes the image, so the engine retries the image."""
+
+
 class FailOn:
     """Raises on one image (an exception, not a crash)."""
 
@@ -169,7 +174,7 @@ class FailOn:
 
     def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None):
         if int(rgb[0, 0, 0]) == 3:
-            raise RuntimeError("broken on purpose")
+            raise Broken("broken on purpose")
         return self.inner.estimate(reference, rgb, depth_mm, K, mask, bbox=bbox)
 
 
@@ -183,7 +188,7 @@ def test_in_process_exception_is_retried_then_a_skip(mini_split, clean_run, tmp_
     res = _api_run(mini_split, out, est, engine, MarkedDataset("mini", mini_split.bop_path))
     assert csv_rows(out) == [r for r in csv_rows(clean_run) if not r.startswith("1,3,")]
     (s,) = [s for s in res.skips if s["im_id"] == 3]
-    assert "RuntimeError: broken on purpose" in s["reason"] and engine.summary["retried"] == 1
+    assert "Broken: broken on purpose" in s["reason"] and engine.summary["retried"] == 1
 
 
 def test_ctrl_c_stops_workers_and_keeps_finished_images(mini_split, clean_run, tmp_path):

@@ -1,0 +1,73 @@
+"""``bop-oneviewall run``: OneViewAll over the BOP19 targets of a dataset.
+
+For every image of ``test_targets_bop19.json`` (optionally restricted by ``--images`` /
+``--max-images``), and every target object of it, the ``inst_count`` highest-scored detections of
+that object are estimated (``--detections gt`` = the GT visible masks of its ``inst_count`` most
+visible instances, an oracle for debugging). Results are written as a BOP19 CSV.
+
+Resume: each finished image is appended (and fsync'ed) to ``<out>.jsonl`` next to the output; a
+second run with the same fingerprint skips those images. The CSV is written atomically from that
+cache at the end and on interruption (Ctrl-C, SIGTERM), so an interrupted run leaves a valid CSV of
+its finished images. The fingerprint (bop_toolkit_adapter.fingerprint) holds the settings, the code
+version (commit, dirty flag), the full PipelineConfig, and sha256 hashes of the detections file, the
+references and the dataset files read; any difference refuses the resume, field by field, with how
+to start fresh (``--no-resume``) or write elsewhere (``--out``). Each image record holds the hashes
+of its image files: a changed image is recomputed. A cut last cache line is redone, a corrupt line
+is skipped with a warning and its image redone (bop_toolkit_adapter.runcache).
+
+Integrity: ``--out`` is checked before any work (bop_toolkit_adapter.outpath) and locked for the
+run (``<out stem>.lock``, bop_toolkit_adapter.runlock): a second run on the same outputs is refused
+naming the first; the lock of a killed run is taken over. The CSV is checked with the validator of
+``bop-oneviewall check`` at the end. Exit status: 0 = a valid CSV with estimates, 1 = nothing was
+estimated or the CSV fails the check, 2 = bad input or an unusable or locked ``--out``, 130 =
+interrupted (finished images kept).
+
+Skips: images or detections that cannot be used (image files missing or unreadable, a bad
+scene_camera entry, no mask, empty mask, no valid depth in the mask, an object without a usable
+reference, an entry of the detections file that fails its checks) are reported, not fatal, and cost
+that entry, image or object only: ``<out stem>_skips.json`` / ``_skips.md`` list (scene, image,
+object, reason); target objects without any detection are listed there too (as ``no detection``).
+
+Time column: per image, the sum of the wall-clock times of ``OneViewAll.estimate`` of its
+detections (reference preparation and image loading excluded), plus the detector's time for that
+image (``time`` of the detection file, the same for all its detections; 0 for ``gt``). Every row
+of an image carries the same time. The score column is the detection score (``gt``: visib_fract);
+the method's own pose score is kept in the cache.
+
+Determinism: the torch RNG is reseeded before each detection from (seed, scene, image, object,
+rank), so a resumed run gives the same CSV as an uninterrupted one.
+"""
+from __future__ import annotations
+
+from ..runcache import CACHE_VERSION, CacheWriter, cache_path, read_cache  # noqa: F401  (re-exported)
+from .cli import (  # noqa: F401
+                  _sigterm_as_interrupt,
+                  add_arguments,
+                  add_parser,
+                  check_numeric_args,
+                  main,
+                  run_from_args,
+                  run_provenance,
+                  summary_line,
+)
+from .config import make_config, make_estimator  # noqa: F401
+from .driver import _CacheWriter, _exclusive_output, run  # noqa: F401
+from .process import _estimation_skip, _seed_for, process_image  # noqa: F401
+from .records import (  # noqa: F401
+                  RunResult,
+                  _reason_class,
+                  _rejected_in,
+                  _resumable_records,
+                  _write_outputs,
+                  check_run_csv,
+                  records_to_estimates,
+)
+from .selection import (  # noqa: F401
+                  GtDetection,
+                  bbox_sizes_by_object,
+                  gt_detections,
+                  load_detections_arg,
+                  parse_images,
+                  select_detections,
+                  select_images,
+)

@@ -1,0 +1,121 @@
+"""The run over the targets of a dataset (:func:`run`): images and detections selected, the run
+cache resumed, the images estimated by an engine as they finish, the outputs written; wrapped by
+the output checks and the lock (:func:`_exclusive_output`)."""
+from __future__ import annotations
+
+import functools
+import sys
+import time
+from collections import defaultdict
+from contextlib import closing
+from pathlib import Path
+
+from tqdm import tqdm
+
+from ..dataset import BopDataset
+from ..engine import InProcessEngine, WorkerSpec
+from ..outpath import check_output_path
+from ..runcache import CacheWriter, cache_path
+from ..runlock import RunLock, stale_message
+from .process import process_image
+from .records import RunResult, _rejected_in, _resumable_records, _write_outputs, check_run_csv
+from .selection import gt_detections, select_detections, select_images
+
+_CacheWriter = CacheWriter
+
+
+def _exclusive_output(fn):
+    """Wraps :func:`run`: ``--out`` checked before any work, the outputs locked for the run
+    (runlock.RunLock; a stale lock of a dead run is taken over and logged), and the CSV checked by
+    the validator at the end (``RunResult.problems``); ``RunResult.elapsed_s`` = wall time."""
+
+    @functools.wraps(fn)
+    def wrapper(dataset, detections, references, estimator, out_csv, *args, log=print, **kwargs):
+        t0 = time.perf_counter()
+        out_csv = check_output_path(out_csv)
+        with RunLock(out_csv) as lock:
+            if lock.stale:
+                log(stale_message(lock.stale, lock.path))
+            res = fn(dataset, detections, references, estimator, out_csv, *args, log=log, **kwargs)
+        res.problems = check_run_csv(res.out_csv, dataset)
+        res.elapsed_s = time.perf_counter() - t0
+        return res
+
+    return wrapper
+
+
+@_exclusive_output
+def run(dataset: BopDataset, detections, references, estimator, out_csv, *, images=None,
+        max_images: int | None = None, resume: bool = True, progress: bool = True, seed: int = 0,
+        fingerprint: dict | None = None, log=print, engine=None, per_object: int | None = None) -> RunResult:
+    """Run ``estimator`` (``.estimate(reference, rgb, depth_mm, K, mask, bbox=)`` -> PoseEstimate) over the
+    BOP19 targets of ``dataset``. ``detections``: list of detections.Detection, or "gt". ``references``:
+    a references.ReferenceProvider (``.get(obj_id)`` -> Reference | None). Writes ``out_csv``, its
+    ``.jsonl`` cache, ``_skips.json/.md`` and ``_run.json``; returns a RunResult. ``engine``: where the
+    images are estimated (bop_toolkit_adapter.engine; default: in this process); records come back as
+    images finish and only this process writes the cache and outputs."""
+    out_csv = Path(out_csv)
+    fingerprint = dict(fingerprint or {})
+    targets_by_image: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
+    for tg in dataset.targets():
+        targets_by_image[(tg.scene_id, tg.im_id)][tg.obj_id] = tg.inst_count
+    keys = select_images(targets_by_image, images, max_images)
+    dets_by_image = defaultdict(list)
+    if detections != "gt":
+        for d in detections:
+            dets_by_image[(int(d.scene_id), int(d.im_id))].append(d)
+
+    cpath = cache_path(out_csv)
+    records = _resumable_records(cpath, fingerprint, dataset, keys, log) if resume else {}
+    rejected = _rejected_in(detections, keys)
+    todo = [k for k in keys if k not in records]
+    if records and resume:
+        log(f"resuming: {len(keys) - len(todo)} of {len(keys)} images already done ({cpath})")
+    writer = _CacheWriter(cpath, fingerprint, fresh=not resume or not records)
+    no_detection: list[dict] = []
+    selected_all = {}
+    for key in keys:
+        tg = targets_by_image[key]
+        dets = gt_detections(dataset, *key, tg) if detections == "gt" else dets_by_image.get(key, [])
+        sel, missing = select_detections(dets, tg, per_object)
+        selected_all[key] = sel
+        no_detection += [{"scene_id": key[0], "im_id": key[1], "obj_id": o, "reason": "no detection"} for o in missing]
+    extra = {"references": references.describe() if hasattr(references, "describe") else str(references),
+             "images": [list(k) for k in keys]}
+    engine = engine or InProcessEngine(threads=None, log=log)
+    extra["engine"] = engine.summary  # filled in as the run goes
+    spec = WorkerSpec(dataset, references, estimator, process_image, seed, threads=engine.threads)
+    try:
+        bar = None
+        if progress and todo:
+            bar = tqdm(total=len(todo), desc=f"run {out_csv.name}", unit="img", file=sys.stderr, dynamic_ncols=True)
+        n_est = n_skip = 0
+        with closing(engine.imap(spec, [(key, selected_all[key]) for key in todo])) as results:
+            for key, rec in results:
+                if not rec.get("failed"):  # an image that failed on every try is reported, not cached
+                    writer.append(rec)
+                records[key] = rec
+                n_est += len(rec["estimates"])
+                n_skip += len(rec["skips"])
+                if bar is not None:
+                    bar.set_postfix(est=n_est, skipped=n_skip, **engine.summary.postfix(), refresh=False)
+                    bar.update(1)
+        if bar is not None:
+            bar.close()
+    except KeyboardInterrupt:
+        writer.close()
+        records.update(writer.appended)  # an image written to the cache counts, even if Ctrl-C came right after
+        done = {k: records[k] for k in keys if k in records}
+        _write_outputs(out_csv, done, [n for n in no_detection if (n["scene_id"], n["im_id"]) in done],
+                       fingerprint, {**extra, "interrupted": True}, rejected)
+        log(f"interrupted: {len(done)} of {len(keys)} images written to {out_csv}; run again to resume")
+        raise
+    writer.close()
+    done = {k: records[k] for k in keys}
+    extra["references_used"] = {str(o): f.source for o, f in sorted(getattr(references, "_frames", {}).items())
+                                if f is not None}
+    summary_path = _write_outputs(out_csv, done, no_detection, fingerprint, extra, rejected)
+    skips = [{"scene_id": r["scene_id"], "im_id": r["im_id"], **s} for r in done.values() for s in r["skips"]]
+    skips += rejected
+    return RunResult(out_csv, len(done), sum(len(r["estimates"]) for r in done.values()), skips, no_detection, done,
+                     summary_path)

@@ -1,0 +1,141 @@
+"""The records of a run and what is written from them: cache records -> CSV estimates, the
+``_skips.json`` / ``_skips.md`` / ``_run.json`` files (each atomic, bop_oneviewall.io), the resumable
+records of a cache, the refused detection entries as skips, and the final check of the CSV."""
+from __future__ import annotations
+
+import json
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bop_oneviewall.io import atomic_write_text
+
+from ..dataset import BopDataset
+from ..errors import BopInputError
+from ..fingerprint import image_hashes
+from ..runcache import cache_path, read_cache
+from ..submission import Estimate, validate_csv, write_csv
+
+
+@dataclass
+class RunResult:
+    out_csv: Path
+    n_images: int
+    n_estimates: int
+    skips: list[dict]
+    no_detection: list[dict]
+    records: dict
+    summary_path: Path | None = None
+    problems: list = field(default_factory=list)  # validator errors of the written CSV
+    elapsed_s: float = 0.0
+
+
+def records_to_estimates(records: dict) -> list:
+    """Cache records -> submission.Estimate list, sorted by (scene, image, object, rank)."""
+    out = []
+    for key in sorted(records):
+        rec = records[key]
+        for e in sorted(rec["estimates"], key=lambda e: (e["obj_id"], e["rank"])):
+            out.append(Estimate(rec["scene_id"], rec["im_id"], e["obj_id"], e["score"],
+                                np.asarray(e["R"], np.float64).reshape(3, 3), np.asarray(e["t"], np.float64),
+                                float(rec["time"])))
+    return out
+
+
+def _write_outputs(out_csv: Path, records: dict, no_detection: list[dict], fingerprint: dict, extra: dict,
+                   rejected: list[dict] = ()) -> Path:
+    """The CSV, ``_skips.json``/``_skips.md`` (image and detection skips, then the detection-file
+    entries that were refused, ``rejected``) and ``_run.json``, each atomic. A failed write is a
+    BopInputError that says the finished images are kept in the cache."""
+    try:
+        return _write_outputs_unchecked(out_csv, records, no_detection, fingerprint, extra, list(rejected))
+    except OSError as exc:
+        raise BopInputError(f"cannot write the results ({exc.strerror or exc}); the finished images are kept in "
+                            f"{cache_path(out_csv)}: fix the output folder and run the same command again",
+                            getattr(exc, "filename", None) or out_csv) from None
+
+
+def _write_outputs_unchecked(out_csv: Path, records: dict, no_detection: list[dict], fingerprint: dict,
+                             extra: dict, rejected: list[dict]) -> Path:
+    out_csv = Path(out_csv)
+    out_csv.parent.mkdir(parents=True, exist_ok=True)
+    write_csv(out_csv, records_to_estimates(records))
+    skips = [{"scene_id": r["scene_id"], "im_id": r["im_id"], **s} for k in sorted(records) for r in [records[k]]
+             for s in r["skips"]] + rejected
+    stem = out_csv.with_name(out_csv.stem)
+    by_reason = Counter(_reason_class(s["reason"]) for s in skips)
+    atomic_write_text(Path(f"{stem}_skips.json"), json.dumps(
+        {"skips": skips, "no_detection": no_detection, "counts": dict(by_reason)}, indent=1))
+    lines = [f"# Skipped inputs of {out_csv.name}", "",
+             f"{len(skips)} detections/images skipped, {len(no_detection)} target objects without a detection.", ""]
+    if by_reason:
+        lines += ["| reason | count |", "|---|---|"] + [f"| {r} | {c} |" for r, c in by_reason.most_common()] + [""]
+    if skips:
+        dash = lambda v: v if v is not None else "-"  # noqa: E731
+        lines += ["| scene | image | object | reason |", "|---|---|---|---|"]
+        lines += [f"| {dash(s['scene_id'])} | {dash(s['im_id'])} | {dash(s['obj_id'])} | "
+                  f"{s['reason'].replace('|', '/')} |" for s in skips]
+    atomic_write_text(Path(f"{stem}_skips.md"), "\n".join(lines) + "\n")
+    timings = defaultdict(list)
+    for r in records.values():
+        for e in r["estimates"]:
+            timings["total"].append(e["wall_s"])
+            for k, v in e["timings"].items():
+                timings[k].append(v)
+    summary = {"run": fingerprint, "n_images": len(records),
+               "n_estimates": sum(len(r["estimates"]) for r in records.values()),
+               "n_skipped": len(skips), "n_targets_without_detection": len(no_detection),
+               "median_s_per_detection": {k: float(np.median(v)) for k, v in timings.items()},
+               **extra}
+    path = Path(f"{stem}_run.json")
+    atomic_write_text(path, json.dumps(summary, indent=1))
+    return path
+
+
+def _reason_class(reason: str) -> str:
+    """The class of a skip reason (the counts of ``_skips.json`` / the summary line)."""
+    for key in ("bad detection entry", "image unusable", "no reference", "reference unusable", "bad mask", "no mask",
+                "empty mask", "no valid depth", "estimation refused", "estimation failed", "non-finite",
+                "differ in size", "mask is"):
+        if key in reason:
+            return key
+    return reason[:40]
+
+
+def _resumable_records(cpath: Path, fingerprint: dict, dataset: BopDataset, keys, log) -> dict:
+    """The cache's finished images (same fingerprint), less those whose image files changed since
+    (their sha256 in the record differs from the file's now): those are recomputed, with a warning."""
+    records = read_cache(cpath, fingerprint, log=log)
+    wanted = set(keys)
+    for key in sorted(k for k in records if k in wanted and "inputs" in records[k]):
+        try:
+            now = image_hashes(dataset.scene(key[0]), key[1])
+        except BopInputError:
+            now = None
+        if now != records[key]["inputs"]:
+            log(f"warning: the image files of scene {key[0]} image {key[1]} changed since they were estimated; "
+                f"recomputing that image")
+            del records[key]
+    return records
+
+
+def _rejected_in(detections, keys) -> list[dict]:
+    """Entries of the detections file that were refused (``detections.rejected``), as skips, for
+    the images of this run (and entries whose image is unknown)."""
+    wanted = set(keys)
+    out = []
+    for r in getattr(detections, "rejected", None) or []:
+        key = (r.get("scene_id"), r.get("im_id"))
+        if None in key or key in wanted:
+            out.append({"scene_id": key[0], "im_id": key[1], "obj_id": r.get("obj_id"),
+                        "reason": f"bad detection entry: {r['reason']}"})
+    return out
+
+
+def check_run_csv(out_csv: Path, dataset: BopDataset) -> list:
+    """Errors of the validator (submission.validate_csv, as ``bop-oneviewall check``) on the CSV the
+    run wrote; an empty list = valid."""
+    obj_ids = getattr(getattr(dataset, "params", None), "obj_ids", None)
+    return [p for p in validate_csv(out_csv, obj_ids=obj_ids) if p.severity == "error"]
