@@ -56,7 +56,8 @@ eval:
 	  --mode $(MODE) --method $(METHOD) --out "$(OUT)" $(if $(RESULTS),--results "$(RESULTS)",) \
   $(if $(IMAGES),--images $(IMAGES),) $(if $(MAX_IMAGES),--max-images $(MAX_IMAGES),) $(if $(THREADS),--threads $(THREADS),) \
   $(if $(WORKERS),--workers $(WORKERS),) $(if $(ENGINE),--engine $(ENGINE),) $(if $(ADDRESS),--address $(ADDRESS),) \
-  $(if $(NUM_WORKERS),--num-workers $(NUM_WORKERS),) $(if $(GPUS_PER_WORKER),--gpus-per-worker $(GPUS_PER_WORKER),)
+  $(if $(NUM_WORKERS),--num-workers $(NUM_WORKERS),) $(if $(GPUS_PER_WORKER),--gpus-per-worker $(GPUS_PER_WORKER),) \
+  $(if $(TASK),--task $(TASK),)
 
 mini:
 	$(CLI) make-mini --out work_dirs/mini --seed 0

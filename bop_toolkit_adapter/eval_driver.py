@@ -18,6 +18,9 @@ import sys
 from pathlib import Path
 
 from .errors import BopInputError
+from .eval_bop24 import SCORE_KEYS, evaluate_bop24
+from .run import parse_images, select_images
+from .run.selection import BOP24_TARGETS, image_keys
 
 BOP_DATASETS_URL = "https://bop.felk.cvut.cz/datasets/"
 BOP23_DETECTIONS_URL = "https://bop.felk.cvut.cz/challenges/bop-challenge-2023/#task-4"
@@ -90,8 +93,6 @@ def write_targets_subset(dataset, images=None, max_images=None, path: Path | Non
         return None
     from collections import defaultdict
 
-    from .run import parse_images, select_images
-
     tb = defaultdict(dict)
     for t in dataset.targets():
         tb[(t.scene_id, t.im_id)][t.obj_id] = t.inst_count
@@ -101,6 +102,50 @@ def write_targets_subset(dataset, images=None, max_images=None, path: Path | Non
     path = Path(path)
     path.write_text(json.dumps(sub))
     return path
+
+
+def write_bop24_targets(dataset, images=None, max_images=None, path: Path | None = None) -> Path | None:
+    """The 6D detection task's images of a run when they differ from the dataset's
+    ``test_targets_bop24.json`` (a run restricted by --images / --max-images, or a dataset without
+    that file: then every image of the split), written to ``path`` as a BOP24 targets file
+    ([{scene_id, im_id}]) and returned; else None (the dataset's file is used)."""
+    if (dataset.root / BOP24_TARGETS).is_file() and images is None and max_images is None:
+        return None
+    keys = select_images(image_keys(dataset, "detection"), parse_images(images) if isinstance(images, str) else images,
+                         max_images)
+    path = Path(path)
+    path.write_text(json.dumps([{"scene_id": s, "im_id": i} for s, i in keys]))
+    return path
+
+
+def bop24_score_line(scores: dict) -> str:
+    """The toolkit's BOP24 keys, one line."""
+    return ", ".join(f"{k} {float(scores[k]):.4f}" for k in SCORE_KEYS if k in scores)
+
+
+def _score_detection_task(args, dataset, csv_path: Path, out_dir: Path, command: str, run_summary: dict | None,
+                          code_version: str) -> int:
+    """``make eval TASK=detection``: the CSV scored on the BOP 2024 6D detection task
+    (eval_bop24.evaluate_bop24: scores_bop24.json, scores_bop24_details.json), and eval.md."""
+    targets_file = write_bop24_targets(dataset, args.images, args.max_images, out_dir / "targets_evaluated_bop24.json")
+    if targets_file:
+        print(f"scoring the images that were run only ({targets_file})")
+    kw = {"targets_filename": str(Path(targets_file).resolve())} if targets_file else {}
+    scores = evaluate_bop24(dataset, csv_path, out_dir, device=getattr(args, "device", None),
+                            max_estimates_per_image=getattr(args, "max_per_image", None), **kw)
+    print(f"scores ({csv_path.name}): {bop24_score_line(scores)}")
+    lines = [f"# {csv_path.name} (6D detection task, BOP 2024)", "", "Command:", "", "```", command, "```", "",
+             "| " + " | ".join(SCORE_KEYS) + " |", "|---" * len(SCORE_KEYS) + "|",
+             "| " + " | ".join(_fmt(scores.get(k)) for k in SCORE_KEYS) + " |", "",
+             f"Estimates: {scores['n_estimates']} ({scores['n_estimates_kept']} within the per-image cap, "
+             f"{scores['n_estimates_scored']} scored).", "",
+             f"Code (at the start of this command): {code_version}.", ""]
+    if run_summary:
+        lines += [f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
+                  f"{run_summary.get('n_skipped')} skipped; references: {run_summary.get('references')}.", ""]
+    (out_dir / "eval.md").write_text("\n".join(lines))
+    print(f"summary: {out_dir / 'eval.md'}")
+    return 0
 
 
 def per_estimate_errors(dataset, csv_path) -> list[dict]:
@@ -278,6 +323,8 @@ def _main(args, command: str) -> int:
             return 1
         if res.summary_path:
             run_summary = json.loads(Path(res.summary_path).read_text())
+    if getattr(args, "task", "target") == "detection":
+        return _score_detection_task(args, dataset, csv_path, out_dir, command, run_summary, code_version)
     targets_file = write_targets_subset(dataset, args.images, args.max_images, out_dir / "targets_evaluated.json")
     if targets_file:
         print(f"scoring the targets of the images that were run only ({targets_file})")

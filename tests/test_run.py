@@ -118,6 +118,7 @@ def _run(syn, out, estimator=None, detections=None, **kw):
     dets = runmod.load_detections_arg(str(syn.dets) if detections is None else detections)
     keys = sorted({(t.scene_id, t.im_id) for t in ds.targets()})
     refs = FrameProvider("auto", ds, exclude_images=keys)
+    kw.setdefault("per_object", 1)  # these tests pin the inst_count selection (K = 1); test_detection_task: K > 1
     return runmod.run(ds, dets, refs, estimator or FakeEstimator(), out, progress=False, seed=3,
                       fingerprint={"mode": "fake"}, log=lambda *a: None, **kw)
 
@@ -133,7 +134,11 @@ def test_selection_and_reported_skips(syn):
     # image 0: objects 1, 2 (the duplicate of obj 1 with score 0.2 is not taken); image 1: obj 2's top
     # detection is empty -> skipped, obj 1 had none; image 2 unusable; image 3: obj 1 no depth, obj 2 ok
     assert [(r[1], r[2]) for r in rows] == [(0, 1), (0, 2), (3, 2)]
-    assert [r[3] for r in rows] == pytest.approx([0.9, 0.8, 0.8])
+    # the CSV score: det_score ** 3 * clip(pose_score, 0, 1) (run.scoring); both parts in the cache
+    cached = sorted((r["im_id"], e["obj_id"], e["det_score"], e["pose_score"]) for r in res.records.values()
+                    for e in r["estimates"])
+    assert [c[2] for c in cached] == pytest.approx([0.9, 0.8, 0.8])
+    assert [r[3] for r in rows] == pytest.approx([d ** 3 * min(max(p, 0.0), 1.0) for *_, d, p in cached], abs=1e-6)
     t0 = np.array(rows[0][5])
     np.testing.assert_allclose(t0, [(11.5 - 31.5) * 4.0, (8.5 - 23.5) * 4.0, 400.0])  # mask centre at 400 mm
     reasons = {(s["im_id"], s["obj_id"]): s["reason"] for s in res.skips}
@@ -199,7 +204,9 @@ def test_gt_detections_oracle(syn):
     res = _run(syn, syn.tmp / "gt" / "fake_syn-test.csv", detections="gt")
     rows = _rows(res.out_csv)
     assert len(rows) == 7  # every target except object 3 (no reference)
-    assert rows[0][3] == pytest.approx(0.9)  # score = visib_fract
+    first = min(res.records.items())[1]["estimates"][0]
+    assert first["det_score"] == pytest.approx(0.9)  # detection score = visib_fract
+    assert rows[0][3] == pytest.approx(0.9 ** 3 * min(first["pose_score"], 1.0), abs=1e-6)
 
 
 def test_select_detections_and_images():
@@ -226,7 +233,8 @@ def test_cli_end_to_end_with_the_method(syn):
     for name in ("x", "y"):
         out = syn.tmp / name / "oneviewall_syn-test.csv"
         rc = main(["run", "--dataset", "syn", "--bop-path", str(syn.bop), "--detections", str(syn.dets),
-                   "--references", "auto", "--mode", "lightweight", "--out", str(out), "--quiet"])
+                   "--references", "auto", "--mode", "lightweight", "--out", str(out), "--quiet",
+                   "--detections-per-object", "1"])
         assert rc == 0
         outs.append(_rows(out))
     assert outs[0] == outs[1] and [(r[1], r[2]) for r in outs[0]] == [(0, 1), (0, 2), (2, 1), (3, 2)]

@@ -1,9 +1,17 @@
-"""``bop-oneviewall run``: OneViewAll over the BOP19 targets of a dataset.
+"""``bop-oneviewall run``: OneViewAll over the BOP19 targets (or the BOP 2024 6D detection task) of a dataset.
 
-For every image of ``test_targets_bop19.json`` (optionally restricted by ``--images`` /
-``--max-images``), and every target object of it, the ``inst_count`` highest-scored detections of
-that object are estimated (``--detections gt`` = the GT visible masks of its ``inst_count`` most
-visible instances, an oracle for debugging). Results are written as a BOP19 CSV.
+``--task target`` (default): for every image of ``test_targets_bop19.json`` (optionally restricted
+by ``--images`` / ``--max-images``), and every target object of it, the max(inst_count, K)
+highest-scored detections of that object are estimated (K = ``--detections-per-object``, default
+3; ``--detections gt`` = the GT visible masks of its most visible instances, an oracle for
+debugging); all of them are written, and the toolkit keeps the ``inst_count`` best by the CSV
+score. ``--task detection``: no target list; the images of ``test_targets_bop24.json`` (else every
+image of the split), every detection of every object with score >= ``--score-floor``, at most
+``--max-per-image`` (100) rows per image, the best by the CSV score. Results: a BOP CSV.
+
+Package rooms: ``selection`` (images, detections), ``process`` (one image -> its record),
+``scoring`` (the CSV score), ``records`` (records -> CSV, skips, summary), ``driver`` (:func:`run`),
+``config`` (PipelineConfig, estimator), ``cli`` (options, provenance, exit status).
 
 Resume: each finished image is appended (and fsync'ed) to ``<out>.jsonl`` next to the output; a
 second run with the same fingerprint skips those images. The CSV is written atomically from that
@@ -31,8 +39,9 @@ object, reason); target objects without any detection are listed there too (as `
 Time column: per image, the sum of the wall-clock times of ``OneViewAll.estimate`` of its
 detections (reference preparation and image loading excluded), plus the detector's time for that
 image (``time`` of the detection file, the same for all its detections; 0 for ``gt``). Every row
-of an image carries the same time. The score column is the detection score (``gt``: visib_fract);
-the method's own pose score is kept in the cache.
+of an image carries the same time. The score column combines the detection score (``gt``:
+visib_fract) with the method's pose score, det_score ** 3 * clip(pose_score, 0, 1)
+(bop_toolkit_adapter.run.scoring); both parts are kept in the cache (``det_score``, ``pose_score``).
 
 Determinism: the torch RNG is reseeded before each detection from (seed, scene, image, object,
 rank), so a resumed run gives the same CSV as an uninterrupted one.
@@ -51,7 +60,7 @@ from .cli import (  # noqa: F401
                   summary_line,
 )
 from .config import make_config, make_estimator  # noqa: F401
-from .driver import _CacheWriter, _exclusive_output, run  # noqa: F401
+from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE, _CacheWriter, _exclusive_output, run  # noqa: F401
 from .process import _estimation_skip, _seed_for, process_image  # noqa: F401
 from .records import (  # noqa: F401
                   RunResult,
@@ -62,12 +71,16 @@ from .records import (  # noqa: F401
                   check_run_csv,
                   records_to_estimates,
 )
+from .scoring import DEFAULT_DETECTIONS_PER_OBJECT, calibrated_pose_score, combined_score  # noqa: F401
 from .selection import (  # noqa: F401
+                  TASKS,
                   GtDetection,
                   bbox_sizes_by_object,
                   gt_detections,
+                  image_keys,
                   load_detections_arg,
                   parse_images,
+                  select_all_detections,
                   select_detections,
                   select_images,
 )

@@ -7,7 +7,7 @@ import argparse
 import signal
 import sys
 import threading
-from collections import Counter, defaultdict
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +22,10 @@ from ..outpath import check_output_path
 from ..references import ReferenceProvider
 from ..runlock import RunLock, stale_message
 from .config import MIRROR_FUSION_CHOICES, MODE_CHOICES, ON_OFF, REFINER_CHOICES, SCORER_CHOICES, make_config
+from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE
 from .records import RunResult, _reason_class
-from .selection import bbox_sizes_by_object, load_detections_arg, parse_images, select_images
+from .scoring import DEFAULT_DETECTIONS_PER_OBJECT, SCORE_FORMULA
+from .selection import TASKS, bbox_sizes_by_object, image_keys, load_detections_arg, parse_images, select_images
 
 
 def _package():
@@ -64,7 +66,8 @@ def run_from_args(args, log=print) -> RunResult:
 
 def check_numeric_args(args) -> None:
     """Options that must be positive, refused before any work (not a traceback from torch later)."""
-    for name, flag in (("threads", "--threads"), ("ref_distance_mm", "--ref-distance-mm")):
+    for name, flag in (("threads", "--threads"), ("ref_distance_mm", "--ref-distance-mm"),
+                       ("detections_per_object", "--detections-per-object"), ("max_per_image", "--max-per-image")):
         v = getattr(args, name, None)
         if v is not None and not (np.isfinite(v) and v > 0):
             raise BopInputError(f"{flag} must be a positive number, got {v}")
@@ -78,9 +81,8 @@ def _run_from_args(args, log=print) -> RunResult:
         raise BopInputError(f"split '{dataset.split_name}' not found (pass --split; the evaluated images live "
                             f"in <dataset>/<split>/)", dataset.split_dir)
     detections = load_detections_arg(args.detections)
-    targets_by_image = defaultdict(dict)
-    for tg in dataset.targets():
-        targets_by_image[(tg.scene_id, tg.im_id)][tg.obj_id] = tg.inst_count
+    task = getattr(args, "task", "target")
+    targets_by_image = image_keys(dataset, task)
     images = parse_images(args.images)
     keys = select_images(targets_by_image, images, args.max_images)
     pruning = getattr(args, "upright_pruning", "auto")
@@ -99,7 +101,7 @@ def _run_from_args(args, log=print) -> RunResult:
         "references": args.references if not Path(args.references).exists() else str(Path(args.references).resolve()),
         "ref_split": args.ref_split, "ref_distance_mm": args.ref_distance_mm,
         "mode": args.mode, "refiner": args.refiner, "scorer": args.scorer, "mirror_fusion": args.mirror_fusion,
-        "upright_pruning": pruning,
+        "upright_pruning": pruning, **_selection_settings(args),
         "weights": str(args.weights) if args.weights else None, "seed": args.seed,
         # intra-op threads change float reductions, so they are part of the result's identity (workers are not)
         "threads": int(getattr(args, "threads", None) or 1),
@@ -109,7 +111,24 @@ def _run_from_args(args, log=print) -> RunResult:
     return _package().run(dataset, detections, references, estimator, args.out, images=images,
                           max_images=args.max_images, resume=not args.no_resume, progress=not args.quiet,
                           seed=args.seed, fingerprint=fingerprint, log=log, engine=engine,
-                          per_object=getattr(args, "detections_per_object", None))
+                          **_selection_kwargs(args))
+
+
+def _selection_kwargs(args) -> dict:
+    """run()'s task and detection-selection arguments from parsed arguments (defaults for an
+    ``args`` made by an older caller)."""
+    return {"task": getattr(args, "task", "target"),
+            "per_object": getattr(args, "detections_per_object", DEFAULT_DETECTIONS_PER_OBJECT),
+            "score_floor": getattr(args, "score_floor", DEFAULT_SCORE_FLOOR),
+            "max_per_image": getattr(args, "max_per_image", MAX_PER_IMAGE)}
+
+
+def _selection_settings(args) -> dict:
+    """The fingerprint fields of the selection and of the CSV score (a change refuses a resume)."""
+    kw = _selection_kwargs(args)
+    return {"task": kw["task"], "detections_per_object": kw["per_object"], "score_formula": SCORE_FORMULA,
+            **({"score_floor": kw["score_floor"], "max_per_image": kw["max_per_image"]}
+               if kw["task"] == "detection" else {})}
 
 
 def add_arguments(p: argparse.ArgumentParser):
@@ -121,8 +140,9 @@ def add_arguments(p: argparse.ArgumentParser):
     p.add_argument("--references", default="auto",
                    help="folder of obj_XXXXXX/ single frames | 'rendered' | references JSON file | 'auto' "
                         "(most visible instance in --ref-split, never an evaluated image) | auto:SPLIT")
-    p.add_argument("--ref-split", default=None, help="split for --references auto (default: train, train_pbr, "
-                                                     "train_real, val, else the evaluated split minus its evaluated images)")
+    p.add_argument("--ref-split", default=None,
+                   help="split for --references auto (default: train, train_pbr, train_real, val, else the "
+                        "evaluated split minus its evaluated images)")
     p.add_argument("--ref-distance-mm", type=float, default=None,
                    help="camera distance of rendered references (default: from the detections' box size)")
     p.add_argument("--mode", default="standard", choices=MODE_CHOICES)
@@ -140,7 +160,18 @@ def add_arguments(p: argparse.ArgumentParser):
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads per worker (default 1 in every engine: parallelism is across images, "
                         "and results do not depend on the width)")
-    p.add_argument("--detections-per-object", type=int, default=None)
+    p.add_argument("--task", default="target", choices=TASKS,
+                   help="target = the BOP19 targets (per target object its best detections); detection = the "
+                        "BOP 2024 6D detection task (every detection above --score-floor, images of "
+                        "test_targets_bop24.json or all images of the split, at most --max-per-image rows)")
+    p.add_argument("--detections-per-object", type=int, default=DEFAULT_DETECTIONS_PER_OBJECT, metavar="K",
+                   help="target task: estimate the K best-scored detections of each target object (at least its "
+                        f"inst_count); the CSV score ranks them (default {DEFAULT_DETECTIONS_PER_OBJECT})")
+    p.add_argument("--score-floor", type=float, default=DEFAULT_SCORE_FLOOR,
+                   help=f"detection task: skip detections scored below (default {DEFAULT_SCORE_FLOOR})")
+    p.add_argument("--max-per-image", type=int, default=MAX_PER_IMAGE,
+                   help=f"detection task: estimates kept per image, best combined score first "
+                        f"(default {MAX_PER_IMAGE})")
     add_engine_arguments(p)
     p.add_argument("--max-images", type=int, default=None, help="only the first N target images (sorted)")
     p.add_argument("--images", default=None, help="comma-separated image ids or scene/image, e.g. 3,2/5")

@@ -14,14 +14,41 @@ from tqdm import tqdm
 
 from ..dataset import BopDataset
 from ..engine import InProcessEngine, WorkerSpec
+from ..errors import BopInputError
 from ..outpath import check_output_path
 from ..runcache import CacheWriter, cache_path
 from ..runlock import RunLock, stale_message
 from .process import process_image
 from .records import RunResult, _rejected_in, _resumable_records, _write_outputs, check_run_csv
-from .selection import gt_detections, select_detections, select_images
+from .scoring import DEFAULT_DETECTIONS_PER_OBJECT
+from .selection import TASKS, gt_detections, image_keys, select_all_detections, select_detections, select_images
 
 _CacheWriter = CacheWriter
+#: the 6D detection task's cap of estimates per image (BOP 2024; the toolkit scores the 100 best)
+MAX_PER_IMAGE = 100
+#: ``--score-floor`` default: detections scored below it are not estimated in the detection task
+#: (a low-ranked estimate cannot lower an interpolated AP; the floor only saves time)
+DEFAULT_SCORE_FLOOR = 0.1
+
+
+def _plan(dataset: BopDataset, detections, keys, targets_by_image: dict, task: str, per_object, score_floor: float):
+    """Per image the detections to estimate, and the target objects without any detection
+    (target task only): ({key: [detection, ...]}, [{scene_id, im_id, obj_id, reason}])."""
+    dets_by_image = defaultdict(list)
+    if detections != "gt":
+        for d in detections:
+            dets_by_image[(int(d.scene_id), int(d.im_id))].append(d)
+    selected, no_detection = {}, []
+    for key in keys:
+        if task == "detection":
+            dets = gt_detections(dataset, *key, None) if detections == "gt" else dets_by_image.get(key, [])
+            selected[key] = select_all_detections(dets, score_floor)
+            continue
+        tg = targets_by_image[key]
+        dets = gt_detections(dataset, *key, tg) if detections == "gt" else dets_by_image.get(key, [])
+        selected[key], missing = select_detections(dets, tg, per_object)
+        no_detection += [{"scene_id": key[0], "im_id": key[1], "obj_id": o, "reason": "no detection"} for o in missing]
+    return selected, no_detection
 
 
 def _exclusive_output(fn):
@@ -47,23 +74,24 @@ def _exclusive_output(fn):
 @_exclusive_output
 def run(dataset: BopDataset, detections, references, estimator, out_csv, *, images=None,
         max_images: int | None = None, resume: bool = True, progress: bool = True, seed: int = 0,
-        fingerprint: dict | None = None, log=print, engine=None, per_object: int | None = None) -> RunResult:
+        fingerprint: dict | None = None, log=print, engine=None,
+        per_object: int | None = DEFAULT_DETECTIONS_PER_OBJECT, task: str = "target",
+        score_floor: float = DEFAULT_SCORE_FLOOR, max_per_image: int = MAX_PER_IMAGE) -> RunResult:
     """Run ``estimator`` (``.estimate(reference, rgb, depth_mm, K, mask, bbox=)`` -> PoseEstimate) over the
-    BOP19 targets of ``dataset``. ``detections``: list of detections.Detection, or "gt". ``references``:
+    BOP19 targets of ``dataset`` (``task`` "target": per target object its ``per_object`` best
+    detections, at least inst_count) or the 6D detection task's images (``task`` "detection": every
+    detection with score >= ``score_floor``, the CSV keeps the ``max_per_image`` best by the
+    combined score, run.scoring). ``detections``: list of detections.Detection, or "gt". ``references``:
     a references.ReferenceProvider (``.get(obj_id)`` -> Reference | None). Writes ``out_csv``, its
     ``.jsonl`` cache, ``_skips.json/.md`` and ``_run.json``; returns a RunResult. ``engine``: where the
     images are estimated (bop_toolkit_adapter.engine; default: in this process); records come back as
     images finish and only this process writes the cache and outputs."""
     out_csv = Path(out_csv)
     fingerprint = dict(fingerprint or {})
-    targets_by_image: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
-    for tg in dataset.targets():
-        targets_by_image[(tg.scene_id, tg.im_id)][tg.obj_id] = tg.inst_count
+    if task not in TASKS:
+        raise BopInputError(f"--task: expected one of {', '.join(TASKS)}, got {task!r}")
+    targets_by_image = image_keys(dataset, task)
     keys = select_images(targets_by_image, images, max_images)
-    dets_by_image = defaultdict(list)
-    if detections != "gt":
-        for d in detections:
-            dets_by_image[(int(d.scene_id), int(d.im_id))].append(d)
 
     cpath = cache_path(out_csv)
     records = _resumable_records(cpath, fingerprint, dataset, keys, log) if resume else {}
@@ -72,14 +100,8 @@ def run(dataset: BopDataset, detections, references, estimator, out_csv, *, imag
     if records and resume:
         log(f"resuming: {len(keys) - len(todo)} of {len(keys)} images already done ({cpath})")
     writer = _CacheWriter(cpath, fingerprint, fresh=not resume or not records)
-    no_detection: list[dict] = []
-    selected_all = {}
-    for key in keys:
-        tg = targets_by_image[key]
-        dets = gt_detections(dataset, *key, tg) if detections == "gt" else dets_by_image.get(key, [])
-        sel, missing = select_detections(dets, tg, per_object)
-        selected_all[key] = sel
-        no_detection += [{"scene_id": key[0], "im_id": key[1], "obj_id": o, "reason": "no detection"} for o in missing]
+    selected_all, no_detection = _plan(dataset, detections, keys, targets_by_image, task, per_object, score_floor)
+    cap = max_per_image if task == "detection" else None
     extra = {"references": references.describe() if hasattr(references, "describe") else str(references),
              "images": [list(k) for k in keys]}
     engine = engine or InProcessEngine(threads=None, log=log)
@@ -107,14 +129,14 @@ def run(dataset: BopDataset, detections, references, estimator, out_csv, *, imag
         records.update(writer.appended)  # an image written to the cache counts, even if Ctrl-C came right after
         done = {k: records[k] for k in keys if k in records}
         _write_outputs(out_csv, done, [n for n in no_detection if (n["scene_id"], n["im_id"]) in done],
-                       fingerprint, {**extra, "interrupted": True}, rejected)
+                       fingerprint, {**extra, "interrupted": True}, rejected, cap)
         log(f"interrupted: {len(done)} of {len(keys)} images written to {out_csv}; run again to resume")
         raise
     writer.close()
     done = {k: records[k] for k in keys}
     extra["references_used"] = {str(o): f.source for o, f in sorted(getattr(references, "_frames", {}).items())
                                 if f is not None}
-    summary_path = _write_outputs(out_csv, done, no_detection, fingerprint, extra, rejected)
+    summary_path = _write_outputs(out_csv, done, no_detection, fingerprint, extra, rejected, cap)
     skips = [{"scene_id": r["scene_id"], "im_id": r["im_id"], **s} for r in done.values() for s in r["skips"]]
     skips += rejected
     return RunResult(out_csv, len(done), sum(len(r["estimates"]) for r in done.values()), skips, no_detection, done,

@@ -12,6 +12,7 @@ import torch
 from ..dataset import BopDataset
 from ..errors import BopInputError
 from ..fingerprint import image_hashes
+from .scoring import combined_score
 
 
 def _np(x):
@@ -24,11 +25,8 @@ def _seed_for(seed: int, scene_id: int, im_id: int, obj_id: int, rank: int) -> i
     return (int(seed) * 1_000_003 + scene_id * 7_919_777 + im_id * 10_007 + obj_id * 101 + rank) % (2 ** 31)
 
 
-def process_image(dataset: BopDataset, scene_id: int, im_id: int, dets: list, references, estimator,
-                  seed: int = 0) -> dict:
-    """Estimate the selected detections ``dets`` of one image. Returns the cache record:
-    {scene_id, im_id, time, estimates: [...], skips: [{obj_id, reason}]}."""
-    rec = {"scene_id": scene_id, "im_id": im_id, "time": 0.0, "estimates": [], "skips": []}
+def _load_image(dataset: BopDataset, scene_id: int, im_id: int, rec: dict):
+    """(rgb, depth_mm, K) of one image, or None with the image's skip added to ``rec``."""
     try:
         scene = dataset.scene(scene_id)
         rec["inputs"] = image_hashes(scene, im_id)  # sha256 of the image files: a resume redoes changed images
@@ -37,62 +35,80 @@ def process_image(dataset: BopDataset, scene_id: int, im_id: int, dets: list, re
         K = scene.K(im_id)
     except BopInputError as exc:
         rec["skips"].append({"obj_id": None, "reason": f"image unusable: {exc}"})
-        return rec
+        return None
     if rgb.shape[:2] != depth.shape[:2]:
-        rec["skips"].append({"obj_id": None, "reason": f"rgb {rgb.shape[:2]} and depth {depth.shape[:2]} differ in size"})
+        rec["skips"].append({"obj_id": None,
+                             "reason": f"rgb {rgb.shape[:2]} and depth {depth.shape[:2]} differ in size"})
+        return None
+    return rgb, depth, K
+
+
+def _usable(det, references, depth: np.ndarray):
+    """(reference, mask) of one detection, or the reason it cannot be estimated (a str)."""
+    obj_id = int(det.obj_id)
+    try:
+        ref = references.get(obj_id)
+    except BopInputError as exc:
+        return f"reference unusable: {exc}"
+    if ref is None:
+        missing = getattr(references, "missing", {})
+        return f"no reference for object {obj_id}" + (f" ({missing[obj_id]})" if obj_id in missing else "")
+    try:
+        mask = det.mask
+    except BopInputError as exc:
+        return f"bad mask: {exc}"
+    if mask is None:
+        return "detection has no mask"
+    mask = np.asarray(mask).astype(bool)
+    if mask.shape != depth.shape:
+        return f"mask is {mask.shape[1]}x{mask.shape[0]}, image is {depth.shape[1]}x{depth.shape[0]}"
+    if not mask.any():
+        return "empty mask"
+    if not (mask & (depth > 0)).any():
+        return "no valid depth in the mask"
+    return ref, mask
+
+
+def process_image(dataset: BopDataset, scene_id: int, im_id: int, dets: list, references, estimator,
+                  seed: int = 0) -> dict:
+    """Estimate the selected detections ``dets`` of one image. Returns the cache record:
+    {scene_id, im_id, time, estimates: [...], skips: [{obj_id, reason}]}. Each estimate holds the
+    detector's score (``det_score``), the method's (``pose_score``) and the CSV score
+    (``score``, scoring.combined_score); ``rank`` = the detection's rank among its object's."""
+    rec = {"scene_id": scene_id, "im_id": im_id, "time": 0.0, "estimates": [], "skips": []}
+    image = _load_image(dataset, scene_id, im_id, rec)
+    if image is None:
         return rec
-    valid_depth = depth > 0
+    rgb, depth, K = image
     est_time = 0.0
     ranks = Counter()
     for det in dets:
         obj_id = int(det.obj_id)
         rank = ranks[obj_id]
         ranks[obj_id] += 1
-        skip = lambda reason: rec["skips"].append({"obj_id": obj_id, "rank": rank, "score": float(det.score),
-                                                   "reason": reason})
-        try:
-            ref = references.get(obj_id)
-        except BopInputError as exc:
-            skip(f"reference unusable: {exc}")
+        usable = _usable(det, references, depth)
+        if isinstance(usable, str):
+            rec["skips"].append({"obj_id": obj_id, "rank": rank, "score": float(det.score), "reason": usable})
             continue
-        if ref is None:
-            skip(f"no reference for object {obj_id}" + (f" ({references.missing[obj_id]})"
-                                                        if obj_id in getattr(references, "missing", {}) else ""))
-            continue
-        try:
-            mask = det.mask
-        except BopInputError as exc:
-            skip(f"bad mask: {exc}")
-            continue
-        if mask is None:
-            skip("detection has no mask")
-            continue
-        mask = np.asarray(mask).astype(bool)
-        if mask.shape != depth.shape:
-            skip(f"mask is {mask.shape[1]}x{mask.shape[0]}, image is {depth.shape[1]}x{depth.shape[0]}")
-            continue
-        n_mask = int(mask.sum())
-        if n_mask == 0:
-            skip("empty mask")
-            continue
-        if not (mask & valid_depth).any():
-            skip("no valid depth in the mask")
-            continue
+        ref, mask = usable
         torch.manual_seed(_seed_for(seed, scene_id, im_id, obj_id, rank))
         t0 = time.perf_counter()
         try:
             est = estimator.estimate(ref, rgb, depth, K, mask, bbox=tuple(det.bbox) if det.bbox is not None else None)
         except (BopInputError, RuntimeError, ValueError, FloatingPointError, IndexError) as exc:
-            skip(_estimation_skip(exc))  # costs this detection only
+            rec["skips"].append({"obj_id": obj_id, "rank": rank, "score": float(det.score),
+                                 "reason": _estimation_skip(exc)})  # costs this detection only
             continue
         dt = time.perf_counter() - t0
         est_time += dt
         R, t = _np(est.R).reshape(3, 3), _np(est.t).reshape(3)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
-            skip("estimation returned a non-finite pose")
+            rec["skips"].append({"obj_id": obj_id, "rank": rank, "score": float(det.score),
+                                 "reason": "estimation returned a non-finite pose"})
             continue
         rec["estimates"].append({
-            "obj_id": obj_id, "rank": rank, "score": float(det.score), "pose_score": float(est.score),
+            "obj_id": obj_id, "rank": rank, "score": combined_score(det.score, est.score),
+            "det_score": float(det.score), "pose_score": float(est.score),
             "R": R.reshape(-1).tolist(), "t": t.tolist(), "wall_s": dt,
             "timings": {k: float(v) for k, v in (getattr(est, "timings", None) or {}).items()},
             "n_hypotheses": int(getattr(est, "n_hypotheses", 0) or 0),

@@ -32,12 +32,18 @@ class RunResult:
     elapsed_s: float = 0.0
 
 
-def records_to_estimates(records: dict) -> list:
-    """Cache records -> submission.Estimate list, sorted by (scene, image, object, rank)."""
+def records_to_estimates(records: dict, max_per_image: int | None = None) -> list:
+    """Cache records -> submission.Estimate list, sorted by (scene, image, object, rank);
+    ``max_per_image``: only the best-scored estimates of each image (the 6D detection task's 100;
+    ties: the (object, rank) order)."""
     out = []
     for key in sorted(records):
         rec = records[key]
-        for e in sorted(rec["estimates"], key=lambda e: (e["obj_id"], e["rank"])):
+        ests = sorted(rec["estimates"], key=lambda e: (e["obj_id"], e["rank"]))
+        if max_per_image is not None and len(ests) > max_per_image:
+            kept = sorted(range(len(ests)), key=lambda i: (-ests[i]["score"], i))[:max_per_image]
+            ests = [ests[i] for i in sorted(kept)]
+        for e in ests:
             out.append(Estimate(rec["scene_id"], rec["im_id"], e["obj_id"], e["score"],
                                 np.asarray(e["R"], np.float64).reshape(3, 3), np.asarray(e["t"], np.float64),
                                 float(rec["time"])))
@@ -45,12 +51,13 @@ def records_to_estimates(records: dict) -> list:
 
 
 def _write_outputs(out_csv: Path, records: dict, no_detection: list[dict], fingerprint: dict, extra: dict,
-                   rejected: list[dict] = ()) -> Path:
+                   rejected: list[dict] = (), max_per_image: int | None = None) -> Path:
     """The CSV, ``_skips.json``/``_skips.md`` (image and detection skips, then the detection-file
     entries that were refused, ``rejected``) and ``_run.json``, each atomic. A failed write is a
     BopInputError that says the finished images are kept in the cache."""
     try:
-        return _write_outputs_unchecked(out_csv, records, no_detection, fingerprint, extra, list(rejected))
+        return _write_outputs_unchecked(out_csv, records, no_detection, fingerprint, extra, list(rejected),
+                                        max_per_image)
     except OSError as exc:
         raise BopInputError(f"cannot write the results ({exc.strerror or exc}); the finished images are kept in "
                             f"{cache_path(out_csv)}: fix the output folder and run the same command again",
@@ -58,10 +65,10 @@ def _write_outputs(out_csv: Path, records: dict, no_detection: list[dict], finge
 
 
 def _write_outputs_unchecked(out_csv: Path, records: dict, no_detection: list[dict], fingerprint: dict,
-                             extra: dict, rejected: list[dict]) -> Path:
+                             extra: dict, rejected: list[dict], max_per_image: int | None = None) -> Path:
     out_csv = Path(out_csv)
     out_csv.parent.mkdir(parents=True, exist_ok=True)
-    write_csv(out_csv, records_to_estimates(records))
+    write_csv(out_csv, records_to_estimates(records, max_per_image))
     skips = [{"scene_id": r["scene_id"], "im_id": r["im_id"], **s} for k in sorted(records) for r in [records[k]]
              for s in r["skips"]] + rejected
     stem = out_csv.with_name(out_csv.stem)

@@ -12,6 +12,12 @@ import numpy as np
 from ..dataset import BopDataset
 from ..detections import read_detections_file
 from ..errors import BopInputError
+from ..eval_bop24 import read_image_targets
+
+#: the image list of the 6D detection task (BOP 2024)
+BOP24_TARGETS = "test_targets_bop24.json"
+#: tasks of ``run --task``
+TASKS = ("target", "detection")
 
 
 @dataclass
@@ -68,9 +74,10 @@ def select_images(targets_by_image: dict, images=None, max_images: int | None = 
 
 
 def select_detections(dets, targets: dict[int, int], per_object: int | None = None) -> tuple[list, list[int]]:
-    """For one image: per target object (``targets`` = {obj_id: inst_count}) its ``inst_count``
-    top-scored detections (ties: file order). Returns (selected detections in (obj_id, rank) order,
-    target objects without any detection)."""
+    """For one image: per target object (``targets`` = {obj_id: inst_count}) its
+    max(inst_count, ``per_object``) top-scored detections (ties: file order; ``per_object`` None =
+    inst_count). Returns (selected detections in (obj_id, rank) order, target objects without any
+    detection)."""
     by_obj = defaultdict(list)
     for i, d in enumerate(dets):
         if int(d.obj_id) in targets:
@@ -84,12 +91,39 @@ def select_detections(dets, targets: dict[int, int], per_object: int | None = No
     return selected, missing
 
 
-def gt_detections(dataset: BopDataset, scene_id: int, im_id: int, targets: dict[int, int]) -> list[GtDetection]:
-    """Oracle detections of one image: per target object its inst_count most visible GT instances."""
+def select_all_detections(dets, score_floor: float = 0.0) -> list:
+    """For one image of the 6D detection task: every detection with score >= ``score_floor``, in
+    (obj_id, rank) order (rank: by score, ties in file order)."""
+    keep = [(int(d.obj_id), -float(d.score), i, d) for i, d in enumerate(dets) if float(d.score) >= score_floor]
+    return [d for *_, d in sorted(keep, key=lambda x: x[:3])]
+
+
+def image_keys(dataset: BopDataset, task: str = "target") -> dict[tuple[int, int], dict[int, int]]:
+    """The images of a run, {(scene_id, im_id): {obj_id: inst_count}}: ``target`` = the BOP19
+    targets; ``detection`` = the images of ``test_targets_bop24.json`` when the dataset has it, else
+    every image of the split (no objects: every detection is estimated)."""
+    out: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
+    if task == "target":
+        for tg in dataset.targets():
+            out[(tg.scene_id, tg.im_id)][tg.obj_id] = tg.inst_count
+    elif (dataset.root / BOP24_TARGETS).is_file():
+        for scene_id, im_ids in read_image_targets(dataset, BOP24_TARGETS).items():
+            for im_id in im_ids:
+                out[(int(scene_id), int(im_id))] = {}
+    else:
+        for scene_id in dataset.scene_ids:
+            for im_id in dataset.scene(scene_id).im_ids:
+                out[(int(scene_id), int(im_id))] = {}
+    return out
+
+
+def gt_detections(dataset: BopDataset, scene_id: int, im_id: int, targets: dict[int, int] | None) -> list[GtDetection]:
+    """Oracle detections of one image: every GT instance of the target objects (``targets`` None:
+    of every object), score = its visible fraction (select_detections keeps the most visible)."""
     scene = dataset.scene(scene_id)
     out = []
     for g in scene.gt.get(im_id, []):
-        if g.obj_id in targets:
+        if targets is None or g.obj_id in targets:
             vf = float(g.visib_fract) if g.visib_fract is not None else 1.0
             out.append(GtDetection(scene_id, im_id, g.obj_id, vf, tuple(g.bbox_visib or (0, 0, 0, 0)), 0.0,
                                    g.gt_id, scene))
