@@ -19,6 +19,7 @@ from pathlib import Path
 
 from .errors import BopInputError
 from .eval_bop24 import SCORE_KEYS, evaluate_bop24
+from .onboarding import KINDS as ONBOARDING_KINDS
 from .run import parse_images, select_images
 from .run.selection import BOP24_TARGETS, image_keys
 
@@ -70,6 +71,9 @@ def resolve_references(spec: str, dataset, log=print) -> str:
 
     if any((dataset.root / s).is_dir() for s in AUTO_SPLITS):
         return spec
+    if any((dataset.root / k).is_dir() for k in ONBOARDING_KINDS):  # BOP-H3 model-free layout
+        log(f"note: --references auto: {dataset.root} has onboarding folders (BOP-H3); using --references onboarding")
+        return "onboarding"
     log(f"note: --references auto found no reference split ({', '.join(AUTO_SPLITS)}) in {dataset.root}; "
         f"using rendered references (CAD model). Pass REFERENCES=<folder of obj_XXXXXX/ frames> "
         f"(e.g. ../shared/data/references/linemod_real) or a references file to choose.")

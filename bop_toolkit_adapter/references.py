@@ -35,6 +35,7 @@ from typing import Iterable
 
 from .dataset import BopDataset
 from .errors import BopInputError
+from .onboarding import pick_frame
 from .reference_frames import (  # noqa: F401
     ReferenceFrame,
     _check_frame,
@@ -59,6 +60,21 @@ from .rendered_reference import (  # noqa: F401
 # --references SPEC
 # --------------------------------------------------------------------------------------------
 
+def parse_onboarding_spec(spec: str) -> dict[int, str]:
+    """``onboarding`` -> {} (every object's frame picked by onboarding.pick_frame);
+    ``onboarding:3=obj_000003_up:2,5=7`` -> {3: "obj_000003_up:2", 5: "7"} (frames named per object:
+    FOLDER_NAME:IM_ID, or IM_ID in the object's first folder)."""
+    out: dict[int, str] = {}
+    rest = spec[len("onboarding:"):] if spec.startswith("onboarding:") else ""
+    for item in filter(None, rest.replace(" ", "").split(",")):
+        obj, sep, frame = item.partition("=")
+        if not sep or not obj.isdigit() or not frame:
+            raise BopInputError(f"--references onboarding: '{item}' is not OBJ_ID=FRAME (FRAME = FOLDER_NAME:IM_ID "
+                                f"or IM_ID), e.g. onboarding:3=obj_000003_up:2")
+        out[int(obj)] = frame
+    return out
+
+
 #: splits searched, in order, by ``--references auto`` (the first that exists is used)
 AUTO_SPLITS = ("train", "train_pbr", "train_real", "val")
 
@@ -67,6 +83,8 @@ class ReferenceProvider:
     """Resolves ``--references SPEC`` for a run and caches one frame (and method Reference) per object.
 
     SPEC: a folder of ``obj_{id:06d}/`` single frames; ``rendered``; a references JSON file;
+    ``onboarding[:OBJ=FRAME,...]`` (BOP-H3: a frame of the object's onboarding folders, picked by
+    onboarding.pick_frame, or named per object, see :func:`parse_onboarding_spec`);
     ``auto`` (most visible instance in ``ref_split``, default the first existing of AUTO_SPLITS, else the
     evaluated split minus the evaluated images); ``auto:SPLIT``.
 
@@ -94,6 +112,9 @@ class ReferenceProvider:
         self.kind: str
         if self.spec == "rendered":
             self.kind = "rendered"
+        elif self.spec == "onboarding" or self.spec.startswith("onboarding:"):
+            self.kind = "onboarding"  # BOP-H3 model-free: a frame of the object's onboarding folders
+            self.onboarding_frames = parse_onboarding_spec(self.spec)
         elif self.spec == "auto" or self.spec.startswith("auto:"):
             self.kind = "auto"
             self.ref_split = ref_split or (self.spec[5:] if self.spec.startswith("auto:") else None)
@@ -181,6 +202,8 @@ class ReferenceProvider:
             frame = self._rendered(obj_id)
         elif self.kind == "auto":
             frame = self._auto(obj_id)
+        elif self.kind == "onboarding":
+            frame = pick_frame(self.dataset, obj_id, self.onboarding_frames.get(obj_id))
         elif self.kind == "folder":
             folder = self.folders.get(obj_id)
             if folder is None:

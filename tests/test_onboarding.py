@@ -111,3 +111,33 @@ def test_end_to_end_from_onboarding_to_scores(h3, ds, tmp_path):
     # onboarding references of the right objects: most poses are right (a wrong reference gives ~0)
     assert s19["bop19_average_recall_mssd"] > 0.5 and s19["bop19_average_recall_mspd"] > 0.5
     assert s24["bop24_mAP"] > 0.4
+
+
+def test_cli_end_to_end_onboarding_references_both_tasks(h3, ds, tmp_path):
+    """make eval on the BOP-H3 mini-split through the eval driver: --references onboarding (the frame
+    of each object picked from its onboarding folders inside the run), the BOP19 target task and the
+    6D detection task, each scored."""
+    import torch
+
+    from bop_toolkit_adapter import eval_driver
+
+    torch.set_num_threads(1)
+    base = ["--dataset", H3_DATASET_NAME, "--bop-path", str(h3.bop_path), "--detections", str(h3.detections),
+            "--mode", "lightweight", "--quiet", "--no-resume", "--overlays", "0", "--workers", "1"]
+    out = tmp_path / "target"
+    assert eval_driver.main([*base, "--references", "onboarding", "--out", str(out)]) == 0
+    s19 = json.loads((out / "scores_bop19.json").read_text())
+    assert s19["bop19_average_recall_mssd"] > 0.5 and s19["bop19_average_recall_mspd"] > 0.5
+    run = json.loads((out / f"oneviewall_{H3_DATASET_NAME}-test_run.json").read_text())
+    for obj, source in run["references_used"].items():  # the picker's frames, read in the run
+        assert source == ob.pick_frame(ds, int(obj)).source
+    out24 = tmp_path / "detection"
+    named = "onboarding:4=obj_000004_down:1"
+    assert eval_driver.main([*base, "--references", named, "--task", "detection", "--out", str(out24)]) == 0
+    s24 = json.loads((out24 / "scores_bop24.json").read_text())
+    assert sorted(s24) == sorted(["bop24_average_time_per_image", "bop24_mAP", "bop24_mAP_mspd", "bop24_mAP_mssd",
+                                  "bop24_mAP_mssd_mm", "bop25_mAP", "bop25_mAP_mm"])
+    assert s24["bop24_mAP"] > 0.4
+    run24 = json.loads((out24 / f"oneviewall_{H3_DATASET_NAME}-test_run.json").read_text())
+    named_source = ob.pick_frame(ds, 4, "obj_000004_down:1").source
+    assert run24["references_used"]["4"] == named_source != ob.pick_frame(ds, 4).source  # the named frame, not the pick

@@ -316,3 +316,12 @@ def test_provider_reads_a_bad_reference_once(syn_bop, tmp_path, monkeypatch):
         with pytest.raises(BopInputError, match="not a rotation"):
             prov.get(3)
     assert len(calls) == 1
+
+
+def test_onboarding_spec_parsing():
+    from bop_toolkit_adapter.references import parse_onboarding_spec
+
+    assert parse_onboarding_spec("onboarding") == {}
+    assert parse_onboarding_spec("onboarding:3=obj_000003_up:2, 5=7") == {3: "obj_000003_up:2", 5: "7"}
+    with pytest.raises(BopInputError, match="'x3' is not OBJ_ID=FRAME"):
+        parse_onboarding_spec("onboarding:x3")

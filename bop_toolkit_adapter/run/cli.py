@@ -139,7 +139,8 @@ def add_arguments(p: argparse.ArgumentParser):
                                                        "or 'gt' = GT visible masks (oracle, for debugging)")
     p.add_argument("--references", default="auto",
                    help="folder of obj_XXXXXX/ single frames | 'rendered' | references JSON file | 'auto' "
-                        "(most visible instance in --ref-split, never an evaluated image) | auto:SPLIT")
+                        "(most visible instance in --ref-split, never an evaluated image) | auto:SPLIT | "
+                        "onboarding[:OBJ=FOLDER:IM_ID,...] (BOP-H3 onboarding folders, frame picked per object)")
     p.add_argument("--ref-split", default=None,
                    help="split for --references auto (default: train, train_pbr, train_real, val, else the "
                         "evaluated split minus its evaluated images)")
