@@ -77,7 +77,8 @@ def mini(mini_split, tmp_path, monkeypatch):
 
 def argv(m, out=None, *extra, detections=None, mode="lightweight"):
     return ["run", "--dataset", "mini", "--bop-path", str(m.bop), "--detections", str(detections or m.dets),
-            "--mode", mode, "--out", str(out or m.out), "--quiet", *extra]
+            "--mode", mode, "--out", str(out or m.out), "--quiet",
+            "--detections-per-object", "1", *extra]  # one estimate per target: the counts below (K > 1: test_detection_task)
 
 
 def cli(args, capsys):
@@ -171,8 +172,9 @@ def test_replaced_detections_file_refuses_resume(mini, capsys):
     assert (mini.out.read_bytes(), cache_path(mini.out).read_bytes()) == before  # nothing lost or mixed
     rc, out, err = cli(argv(mini, None, "--no-resume"), capsys)
     assert rc == 0
-    scores = {float(r.split(",")[3]) for r in csv_rows(mini.out)}
-    assert scores <= {round(float(d["score"]), 6) for d in dets}  # only the new file's scores
+    recs = [json.loads(ln) for ln in cache_path(mini.out).read_text().splitlines()[1:]]
+    scores = {round(e["det_score"], 6) for r in recs for e in r["estimates"]}
+    assert scores and scores <= {round(float(d["score"]), 6) for d in dets}  # only the new file's scores
 
 
 def test_other_config_refuses_resume_field_by_field(mini, capsys):

@@ -112,7 +112,7 @@ def test_long_run_200_images_memory_does_not_grow(tmp_path):
     th = threading.Thread(target=sample, daemon=True)
     th.start()
     try:
-        res = runmod.run(ds, dets, refs, est, out, progress=False, log=lambda *a: None)
+        res = runmod.run(ds, dets, refs, est, out, progress=False, log=lambda *a: None, per_object=1)
     finally:
         stop.set()
         th.join()
