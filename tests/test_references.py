@@ -228,7 +228,6 @@ def test_provider_file_and_folder(syn_bop, tmp_path):
 
 def test_rendered_reference_lies_on_model(tmp_path):
     """A rendered reference of a box: its points are on the box surface, in the model frame."""
-    pytest.importorskip("bop_oneviewall.render")
     import trimesh
 
     from bop_toolkit_adapter.dataset import ObjectModel
@@ -317,3 +316,12 @@ def test_provider_reads_a_bad_reference_once(syn_bop, tmp_path, monkeypatch):
         with pytest.raises(BopInputError, match="not a rotation"):
             prov.get(3)
     assert len(calls) == 1
+
+
+def test_onboarding_spec_parsing():
+    from bop_toolkit_adapter.references import parse_onboarding_spec
+
+    assert parse_onboarding_spec("onboarding") == {}
+    assert parse_onboarding_spec("onboarding:3=obj_000003_up:2, 5=7") == {3: "obj_000003_up:2", 5: "7"}
+    with pytest.raises(BopInputError, match="'x3' is not OBJ_ID=FRAME"):
+        parse_onboarding_spec("onboarding:x3")
