@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from .errors import BopInputError
+from .fingerprint import code_version
 from .eval_bop24 import SCORE_KEYS, evaluate_bop24
 from .onboarding import KINDS as ONBOARDING_KINDS
 from .run import parse_images, select_images
@@ -240,19 +241,14 @@ def write_eval_md(out_dir: Path, scores: dict, csv_path: Path, command: str, run
 
 
 def _code_version() -> str:
-    """git commit of the repository, plus the method files changed since (the run used the working tree)."""
-    import subprocess
-
-    repo = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--", "bop_oneviewall",
-                                "bop_toolkit_adapter"], capture_output=True, text=True, timeout=10).stdout.split("\n")
-    except (OSError, subprocess.SubprocessError):
+    """git commit of the package, plus the method files changed since (the run used the working tree)."""
+    info = code_version()
+    if not info["commit"]:
         return "unknown"
-    changed = [ln[3:] for ln in dirty if ln.strip()]
-    return f"commit {head}" + (f" + uncommitted changes in {', '.join(changed)}" if changed else "")
+    head = info["commit"][:7]
+    if not info["dirty"]:
+        return f"commit {head}"
+    return f"commit {head} + uncommitted changes (diff sha256 {info['diff_sha256'][:12]})"
 
 
 def _fmt(v) -> str:

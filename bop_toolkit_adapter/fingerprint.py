@@ -21,6 +21,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Iterable
 
+from .errors import BopInputError
+
 CHUNK = 1 << 20
 
 
@@ -146,12 +148,46 @@ def references_record(spec: str, references, dataset) -> dict:
         rec["choice"] = {str(o): list(c) for o, c in sorted(references._auto_choice.items())}
         for s_id, im_id, gt_id in references._auto_choice.values():
             files += _frame_files(ds, s_id, im_id, gt_id)
+    elif kind == "onboarding":
+        rec["choice"], onboarding_files = _onboarding_record(references, dataset)
+        files += onboarding_files
     if rendered:
         files += [root / "camera.json", dataset.models_dir(True) / "models_info.json"]
         files += sorted(Path(dataset.models_dir(False)).glob("obj_*.ply"))
         rec["render"] = {"elevation_deg": RENDER_ELEVATION_DEG, "azimuth_deg": RENDER_AZIMUTH_DEG}
     rec["files"] = _hash_files(files, root)
     return rec
+
+
+def _onboarding_record(references, dataset) -> tuple[dict, list[Path]]:
+    """BOP-H3 onboarding references: the frame picked per object (the provider's own pick, cached for
+    the run) and the files that decide it: every folder's JSON files and the picked frame's images.
+    The other frames' images count by name and size (hashing whole onboarding videos would cost more
+    than the run), so a replaced frame of another size, or a frame added or removed, is seen."""
+    from .onboarding import onboarding_folders
+
+    choice, files = {}, []
+    for obj_id, folders in sorted(onboarding_folders(dataset).items()):
+        listing = []
+        for folder in folders:
+            files += sorted(folder.glob("*.json"))
+            listing += [f"{p.relative_to(folder.parent)}:{p.stat().st_size}" for p in sorted(folder.rglob("*"))
+                        if p.is_file() and p.suffix != ".json"]
+        try:
+            frame = references.get_frame(obj_id)
+        except BopInputError as exc:
+            choice[str(obj_id)] = {"unusable": str(exc)}
+            continue
+        info = frame.info if frame is not None else {}
+        entry = {"source": frame.source if frame is not None else None,
+                 "listing_sha256": hashlib.sha256("\n".join(listing).encode()).hexdigest()}
+        if info.get("folder") is not None:
+            d = next(f for f in folders if f.name == info["folder"])
+            im, gt = int(info["im_id"]), int(info["gt_id"])
+            files += sorted(d.glob(f"rgb/{im:06d}.*")) + sorted(d.glob(f"gray/{im:06d}.*"))
+            files += sorted(d.glob(f"depth/{im:06d}.*")) + sorted(d.glob(f"mask_visib/{im:06d}_{gt:06d}.*"))
+        choice[str(obj_id)] = entry
+    return choice, files
 
 
 def folder_hashes(path: str | os.PathLike) -> dict:

@@ -141,3 +141,38 @@ def test_cli_end_to_end_onboarding_references_both_tasks(h3, ds, tmp_path):
     run24 = json.loads((out24 / f"oneviewall_{H3_DATASET_NAME}-test_run.json").read_text())
     named_source = ob.pick_frame(ds, 4, "obj_000004_down:1").source
     assert run24["references_used"]["4"] == named_source != ob.pick_frame(ds, 4).source  # the named frame, not the pick
+
+
+def test_run_fingerprint_sees_a_changed_onboarding_frame(h3, tmp_path):
+    """The run's fingerprint records the frame picked per object and the files that decide the pick:
+    a changed picked image, or another frame replaced, refuses a resume (the record differs)."""
+    import shutil
+
+    import imageio.v3 as iio
+
+    from bop_toolkit_adapter.fingerprint import references_record
+    from bop_toolkit_adapter.references import ReferenceProvider
+
+    root = tmp_path / "bop"
+    shutil.copytree(h3.bop_path / H3_DATASET_NAME, root / H3_DATASET_NAME)
+    dsc = BopDataset(H3_DATASET_NAME, root)
+
+    def record():
+        return references_record("onboarding", ReferenceProvider("onboarding", dsc), dsc)
+
+    before = record()
+    assert before["kind"] == "onboarding" and before == record()  # deterministic
+    obj = sorted(before["choice"])[0]
+    src = before["choice"][obj]["source"]
+    assert src.startswith("onboarding:") and before["files"]
+    folder, im = src.split("/")[-2], int(src.split("/")[-1])
+    rgb_path = next((root / H3_DATASET_NAME / "onboarding_static" / folder / "rgb").glob(f"{im:06d}.*"))
+    img = iio.imread(rgb_path)
+    img[0, 0] = 255 - img[0, 0]
+    iio.imwrite(rgb_path, img)
+    changed = record()
+    assert changed["files"] != before["files"] and changed["choice"][obj]["source"] == src
+    # another frame of the same folder replaced by a file of another size: the listing changes
+    other = next(p for p in sorted(rgb_path.parent.iterdir()) if p != rgb_path)
+    other.write_bytes(other.read_bytes() + b"\0")
+    assert record()["choice"][obj]["listing_sha256"] != changed["choice"][obj]["listing_sha256"]
