@@ -32,6 +32,11 @@ RENDER_BBOX = True  # render only inside each pose's projected box (a speed hint
 SKIP_HOPELESS = True  # skip the renders of estimates whose VSD provably exceeds every threshold
 RENDER_CHUNK = 16  # poses per render call (bounds the (B, H, W) render buffer)
 PAIR_BATCH_PIXELS = 1_000_000  # pixels of one batch of pair windows
+# Renders are computed in float64. In float32 the z-test's 1/z plane of the near-edge-on faces next
+# to a silhouette is off by enough that a farther face wins there (depth too large by up to several
+# mm at ~1 m, on about 1 % of the object's pixels), while the toolkit's OpenGL render gives the
+# nearest face at the pixel centre: that biased VSD upwards (AR_VSD -1.4e-4 on fuzz-dense).
+RENDER_DTYPE = torch.float64
 
 
 class RenderCache:
@@ -90,7 +95,8 @@ def _object(dataset: BopDataset, obj_id: int, device) -> _Object:
     path = str(dataset.models_dir(True) / f"obj_{obj_id:06d}.ply")
     if path not in _HULLS:
         _HULLS[path] = hull_points(model.vertices)
-    return _Object(path, torch.as_tensor(model.vertices, device=device), torch.as_tensor(model.faces, device=device),
+    return _Object(path, torch.as_tensor(model.vertices, dtype=RENDER_DTYPE, device=device),
+                   torch.as_tensor(model.faces, device=device),
                    torch.as_tensor(_HULLS[path], device=device), aabb_corners(model.vertices),
                    float(dataset.models_info[obj_id].diameter))
 
@@ -122,7 +128,8 @@ def _load_block(dataset: BopDataset, block: list[tuple[int, int]], device) -> _B
 
 
 def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
-    """Depth renders (mm) of poses inside their projected boxes -> (crops (B, h, w) float32, boxes (B, 4)).
+    """Depth renders (mm) of poses inside their projected boxes -> (crops (B, h, w) float32, boxes (B, 4)),
+    rasterised in :data:`RENDER_DTYPE` (float64: the nearest face wins at every pixel centre).
 
     The near plane is put below the nearest vertex (the toolkit's clip volume starts at the model box),
     so nothing of a pose in front of the camera is clipped however close it is."""
@@ -135,8 +142,9 @@ def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
     for s in range(0, len(R_t), RENDER_CHUNK):
         sl = slice(s, s + RENDER_CHUNK)
         near = float(min(DEFAULT_NEAR_MM, 0.5 * zmin[sl].min())) if zmin[sl].min() > 0 else DEFAULT_NEAR_MM
-        rend = render_mesh(obj.verts, obj.faces, K[sl], R_t[sl].to(obj.verts.dtype), t_t[sl].to(obj.verts.dtype),
-                           H, W, pixel_offset=0.5, bbox=boxes[sl] if RENDER_BBOX else None, near=near).depth
+        rend = render_mesh(obj.verts, obj.faces, K[sl], R_t[sl].to(RENDER_DTYPE), t_t[sl].to(RENDER_DTYPE), H, W,
+                           pixel_offset=0.5, bbox=boxes[sl] if RENDER_BBOX else None, near=near,
+                           dtype=RENDER_DTYPE).depth
         crops.append(crop_windows(rend.to(torch.float32), torch.arange(rend.shape[0], device=dev), boxes[sl]))
     return _stack_crops(crops, dev), boxes
 
