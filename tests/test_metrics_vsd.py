@@ -135,3 +135,50 @@ def test_the_toolkit_renderer_draws_nothing_once_the_model_box_reaches_the_camer
     R = np.stack([np.eye(3)] * 5)
     t = np.array([[0, 0, 400.0], [0, 0, 10.0], [0, 0, 10.001], [0, 0, -400.0], [0, 0, 5.0]])
     assert renders_empty(corners, R, t).tolist() == [False, True, False, True, True]
+
+
+# Two faces of LM-O object 1 (models_eval) under an estimate of fuzz-dense (scene 2, image 3), in camera
+# coordinates (mm): a fold, face 1 in front of face 0 at pixel (423, 255). The toolkit's OpenGL render
+# gives the nearest surface along the ray through the pixel centre (x + 0.5, y + 0.5); a float32
+# rasterisation let the farther face win there (944.816 mm instead of 943.536 mm).
+FOLD_VERTS = np.array([[161.8136767747, 22.6627327437, 942.6168306752], [162.2350007038, 22.5418204756, 945.3326589285],
+                       [162.3470675873, 20.8250154453, 945.2549016014], [161.97112395, 21.7424889912, 943.8366533505],
+                       [162.0171206321, 23.5043873718, 944.1859640672]])
+FOLD_FACES = np.array([[1, 3, 2], [0, 3, 4]])
+LMO_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+
+
+def _ray_hits(verts, faces, K, x, y):
+    """z (mm) where the ray through image point (x, y) meets each face's plane, and whether the hit
+    lies inside the face (barycentric coordinates >= 0), in float64."""
+    d = np.linalg.solve(K, [x, y, 1.0])
+    zs, inside = [], []
+    for f in faces:
+        a, b, c = verts[f]
+        n = np.cross(b - a, c - a)
+        s = (n @ a) / (n @ d)  # ray point s * d, with d_z = 1: s is the depth
+        p = s * d
+        w = [np.cross(verts[f[(i + 1) % 3]] - p, verts[f[(i + 2) % 3]] - p) @ n for i in range(3)]
+        zs.append(s)
+        inside.append(all(wi >= 0 for wi in w) or all(wi <= 0 for wi in w))
+    return np.array(zs), np.array(inside)
+
+
+def test_scorer_renders_give_the_nearest_face_at_the_pixel_centre():
+    from bop_toolkit_adapter.eval import vsd_stage
+
+    x, y = 423, 255
+    zs, inside = _ray_hits(FOLD_VERTS, FOLD_FACES, LMO_K, x + 0.5, y + 0.5)
+    assert inside.all()  # both faces cover the pixel centre: the nearer one must win
+    want = zs.min()
+    assert abs(want - 943.5362649715) < 1e-6 and zs.max() - want > 1.0
+    obj = vsd_stage._Object("fold", torch.as_tensor(FOLD_VERTS, dtype=vsd_stage.RENDER_DTYPE),
+                            torch.as_tensor(FOLD_FACES), torch.as_tensor(FOLD_VERTS), aabb_corners(FOLD_VERTS), 100.0)
+    crops, boxes = vsd_stage.render_crops(obj, np.eye(3)[None], np.zeros((1, 3)), torch.as_tensor(LMO_K)[None], 480, 640)
+    x0, y0 = int(boxes[0, 0]), int(boxes[0, 1])
+    got = float(crops[0, y - y0, x - x0])
+    assert abs(got - want) < 1e-3, got  # the stored render is float32: 1e-4 mm at 1 m
+    # the same faces rasterised in float32 give the farther face: the reason the scorer renders in float64
+    r32 = render_mesh(torch.as_tensor(FOLD_VERTS, dtype=torch.float32), torch.as_tensor(FOLD_FACES), LMO_K,
+                      torch.eye(3)[None], torch.zeros(1, 3), 480, 640, pixel_offset=0.5, dtype=torch.float32)
+    assert abs(float(r32.depth[0, y, x]) - zs.max()) < 1e-2
