@@ -18,7 +18,7 @@ def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_col
                 texture=None, pixel_offset: float = 0.5, bbox=None, near: float = DEFAULT_NEAR_MM,
                 device=None, dtype: Optional[torch.dtype] = None, return_face_id: bool = False,
                 max_pairs: int = 1 << 21, max_faces_per_chunk: int = 1 << 16,
-                cpu_threads: Optional[int] = 1) -> RenderOutput:
+                cpu_threads: Optional[int] = 1, subpixel_bits: Optional[int] = None) -> RenderOutput:
     """Rasterise a triangle mesh under B poses (see the module docstring for all conventions).
 
     Args:
@@ -46,6 +46,11 @@ def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_col
         cpu_threads: torch intra-op threads while rendering on CPU (restored afterwards); None keeps
             the caller's setting. Default 1: the rasteriser's many small ops gain nothing from OpenMP,
             and on a loaded machine 2 threads made it 10-30x slower (spinning, oversubscription).
+        subpixel_bits: None (default) rasterises the exact projections. An integer n snaps the projected
+            vertices to multiples of 2^-n pixel before coverage is decided, as fixed-point GPU
+            rasterisers do (Mesa llvmpipe: 8); depth stays that of the exact face plane at the sample.
+            Used by the bundled VSD scorer only, to reproduce the toolkit's OpenGL masks; triangles
+            clipped at the near plane are not snapped.
 
     Returns:
         RenderOutput(depth (B,H,W) mm, mask (B,H,W) bool, rgb (B,H,W,3) in [0,1] or None, face_id).
@@ -89,7 +94,7 @@ def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_col
                 b1 = min(B, b0 + bc)
                 render_chunk(mesh, Kc[b0:b1], Kinv[b0:b1], Rt[b0:b1], tt[b0:b1],
                              None if winn is None else winn[b0:b1], b0, H, W, float(pixel_offset), float(near),
-                             depth, rgb, face_out, int(max_pairs))
+                             depth, rgb, face_out, int(max_pairs), subpixel_bits)
 
     return RenderOutput(
         depth=depth.view(B, H, W),

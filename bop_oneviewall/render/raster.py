@@ -78,14 +78,19 @@ class _Layout:
 
 
 def render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_out, rgb_out, face_out,
-                  max_pairs):
+                  max_pairs, subpixel_bits=None):
     """Render poses b_base .. b_base + Bc - 1 of ``mesh`` into the flat outputs (see render_mesh).
 
     Kl, Kinvl: (Bc,9) float64 numpy (row-major K and its inverse); R (Bc,3,3); t (Bc,3) mm;
-    win: (Bc,4) int numpy half-open pixel windows or None; outputs flat (B*H*W,) / (B*H*W,3).
+    win: (Bc,4) int numpy half-open pixel windows or None; outputs flat (B*H*W,) / (B*H*W,3);
+    subpixel_bits: None, or snap the projected vertices to the 2^-n grid of sample space (samples are at
+    integers there, ox and oy are integers), as a fixed-point GPU rasteriser does.
     """
     ox, oy = W // 2, H // 2
     kc, cam, u, v, fidx = _project(mesh, Kl, R, t, offset, ox, oy)
+    if subpixel_bits is not None:
+        s = float(2 ** int(subpixel_bits))
+        u, v = torch.round(u * s) / s, torch.round(v * s) / s
     nF = mesh.faces_t.shape[1]
     wlo, whi, wsel = _sample_window(win, R.shape[0], nF, ox, oy, H, W, mesh.vertices_t)
     tris, crossing = _front_triangles(cam, u, v, fidx, nF, R.shape[0], wlo, whi, near)

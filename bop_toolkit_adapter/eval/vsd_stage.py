@@ -23,8 +23,8 @@ from bop_oneviewall.render import DEFAULT_NEAR_MM, render_mesh
 
 from ..dataset import BopDataset
 from ..errors import BopInputError
-from ..metrics.vsd import (aabb_corners, crop_windows, hull_points, local_window, projected_bboxes, union_boxes,
-                           vsd_from_distances)
+from ..metrics.vsd import (aabb_corners, clip_planes, crop_windows, depth_buffer_16, hull_points, local_window,
+                           projected_bboxes, union_boxes, vsd_from_distances)
 from .constants import VSD_TAUS
 from .selection import Pairs
 
@@ -37,6 +37,10 @@ PAIR_BATCH_PIXELS = 1_000_000  # pixels of one batch of pair windows
 # mm at ~1 m, on about 1 % of the object's pixels), while the toolkit's OpenGL render gives the
 # nearest face at the pixel centre: that biased VSD upwards (AR_VSD -1.4e-4 on fuzz-dense).
 RENDER_DTYPE = torch.float64
+# the toolkit's OpenGL (Mesa llvmpipe) rasteriser snaps vertices to 1/256 pixel before deciding
+# coverage, and its depth goes through vispy's 16-bit depth buffer: both are reproduced
+SUBPIXEL_BITS = 8
+TOOLKIT_DEPTH_BUFFER = True
 
 
 class RenderCache:
@@ -128,8 +132,11 @@ def _load_block(dataset: BopDataset, block: list[tuple[int, int]], device) -> _B
 
 
 def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
-    """Depth renders (mm) of poses inside their projected boxes -> (crops (B, h, w) float32, boxes (B, 4)),
-    rasterised in :data:`RENDER_DTYPE` (float64: the nearest face wins at every pixel centre).
+    """Depth renders (mm) of poses inside their projected boxes -> (crops (B, h, w) float64, boxes (B, 4)),
+    rasterised in :data:`RENDER_DTYPE` (float64: the nearest face wins at every pixel centre), with the
+    vertices snapped to the toolkit rasteriser's 1/256-pixel grid and the depth passed through its
+    16-bit depth buffer (:func:`~..metrics.vsd.depth_buffer_16`), so that masks and depths are the
+    toolkit's (renderer_vispy with Mesa llvmpipe).
 
     The near plane is put below the nearest vertex (the toolkit's clip volume starts at the model box),
     so nothing of a pose in front of the camera is clipped however close it is."""
@@ -144,8 +151,10 @@ def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
         near = float(min(DEFAULT_NEAR_MM, 0.5 * zmin[sl].min())) if zmin[sl].min() > 0 else DEFAULT_NEAR_MM
         rend = render_mesh(obj.verts, obj.faces, K[sl], R_t[sl].to(RENDER_DTYPE), t_t[sl].to(RENDER_DTYPE), H, W,
                            pixel_offset=0.5, bbox=boxes[sl] if RENDER_BBOX else None, near=near,
-                           dtype=RENDER_DTYPE).depth
-        crops.append(crop_windows(rend.to(torch.float32), torch.arange(rend.shape[0], device=dev), boxes[sl]))
+                           dtype=RENDER_DTYPE, subpixel_bits=SUBPIXEL_BITS).depth
+        if TOOLKIT_DEPTH_BUFFER:
+            rend = depth_buffer_16(rend, *clip_planes(obj.corners, R_t[sl].cpu().numpy(), t_t[sl].cpu().numpy()))
+        crops.append(crop_windows(rend.to(torch.float64), torch.arange(rend.shape[0], device=dev), boxes[sl]))
     return _stack_crops(crops, dev), boxes
 
 
@@ -154,7 +163,7 @@ def _stack_crops(crops: list[torch.Tensor], device) -> torch.Tensor:
     crops = [c[None] if c.dim() == 2 else c for c in crops]
     h = max([c.shape[1] for c in crops] + [1])
     w = max([c.shape[2] for c in crops] + [1])
-    out = torch.zeros((sum(c.shape[0] for c in crops), h, w), dtype=torch.float32, device=device)
+    out = torch.zeros((sum(c.shape[0] for c in crops), h, w), dtype=torch.float64, device=device)
     n = 0
     for c in crops:
         out[n:n + c.shape[0], : c.shape[1], : c.shape[2]] = c.to(device)
@@ -286,7 +295,7 @@ def _object_block(obj: _Object, pairs: Pairs, po: np.ndarray, blk: _Block, delta
         est_crops, est_boxes = render_crops(obj, pairs.R_e[po[first_est]], pairs.t_e[po[first_est]],
                                             blk.K[_idx(im_of[first_est], blk)], H, W)
     else:
-        est_crops = torch.zeros((0, 1, 1), dtype=torch.float32, device=gt_crops.device)
+        est_crops = torch.zeros((0, 1, 1), dtype=torch.float64, device=gt_crops.device)
         est_boxes = torch.zeros((0, 4), dtype=torch.int64, device=gt_crops.device)
     nq = est_crops.shape[0]
     src = _stack_crops([est_crops, gt_crops], gt_crops.device) if nq else gt_crops

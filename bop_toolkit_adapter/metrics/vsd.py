@@ -193,3 +193,36 @@ def renders_empty(corners, R, t) -> np.ndarray:
     t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
     z = np.einsum("nj,cj->nc", R[:, 2, :], c) + t[:, 2:3]
     return z.min(1) <= 0
+
+
+def clip_planes(corners, R, t) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) near and far clipping planes (mm) of the toolkit's renderer_vispy.render_object: the
+    smallest / largest camera z of the model-box corners, with the pose rounded to float32 as its view
+    matrix is (``np.eye(4, dtype=np.float32)`` filled with R, t), the product taken in float64."""
+    c = np.asarray(corners, dtype=np.float64)
+    R32 = np.asarray(R, dtype=np.float32).reshape(-1, 3, 3).astype(np.float64)
+    t32 = np.asarray(t, dtype=np.float32).reshape(-1, 3).astype(np.float64)
+    z = np.einsum("nj,cj->nc", R32[:, 2, :], c) + t32[:, 2:3]
+    return z.min(1), z.max(1)
+
+
+def depth_buffer_16(depth: torch.Tensor, near, far) -> torch.Tensor:
+    """Depth (B, ...) mm as the toolkit's renderer_vispy returns it: through vispy's 16-bit depth
+    renderbuffer (``GL_DEPTH_COMPONENT16``) and back.
+
+    The window depth ``d = far / (far - near) * (1 - near / z)`` is stored as round(65535 d) and read
+    back as float32 ``q / 65535``; ``_draw_depth`` turns it into ``mult / (d + addi)`` with
+    ``mult = near far / (near - far)``, ``addi = far / (near - far)`` in float64 and sets the pixels
+    with d == 1 (background, or a surface within half a step of the far plane) to 0. The step is
+    about 1.5e-5 (far - near) z^2 / (near far) mm, ~4e-3 mm for a 270 mm deep box at 1 m.
+    0 (nothing rendered) stays 0. :param near, far: (B,) clipping planes (:func:`clip_planes`)."""
+    dev = depth.device
+    shape = (-1,) + (1,) * (depth.dim() - 1)
+    n = torch.as_tensor(np.asarray(near, dtype=np.float64), device=dev).reshape(shape)
+    f = torch.as_tensor(np.asarray(far, dtype=np.float64), device=dev).reshape(shape)
+    z = depth.to(torch.float64)
+    d = f / (f - n) * (1.0 - n / torch.where(z > 0, z, n))
+    q = torch.round(d.clamp(0.0, 1.0) * 65535.0)
+    d32 = (q.to(torch.float32) / np.float32(65535.0)).to(torch.float64)
+    out = ((n * f) / (n - f)) / (d32 + f / (n - f))
+    return torch.where((z > 0) & (q < 65535), out, torch.zeros_like(out))
