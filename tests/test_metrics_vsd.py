@@ -177,8 +177,57 @@ def test_scorer_renders_give_the_nearest_face_at_the_pixel_centre():
     crops, boxes = vsd_stage.render_crops(obj, np.eye(3)[None], np.zeros((1, 3)), torch.as_tensor(LMO_K)[None], 480, 640)
     x0, y0 = int(boxes[0, 0]), int(boxes[0, 1])
     got = float(crops[0, y - y0, x - x0])
-    assert abs(got - want) < 1e-3, got  # the stored render is float32: 1e-4 mm at 1 m
+    assert abs(got - want) < 1e-3, got  # up to half a step of the toolkit's 16-bit depth buffer
     # the same faces rasterised in float32 give the farther face: the reason the scorer renders in float64
     r32 = render_mesh(torch.as_tensor(FOLD_VERTS, dtype=torch.float32), torch.as_tensor(FOLD_FACES), LMO_K,
                       torch.eye(3)[None], torch.zeros(1, 3), 480, 640, pixel_offset=0.5, dtype=torch.float32)
     assert abs(float(r32.depth[0, y, x]) - zs.max()) < 1e-2
+
+
+def test_toolkit_depth_buffer_16_by_hand():
+    from bop_toolkit_adapter.metrics.vsd import depth_buffer_16
+
+    near, far = 900.0, 1000.0
+    z = torch.tensor([[[950.0, 0.0, 999.9999, 900.0, 987.654321]]], dtype=torch.float64)
+    got = depth_buffer_16(z, [near], [far])[0, 0]
+    d = far / (far - near) * (1 - near / 950.0)  # window depth 0.5263157...
+    q = np.float32(round(d * 65535)) / np.float32(65535)  # 16-bit unorm, read back as float32
+    want = (near * far / (near - far)) / (np.float64(q) + far / (near - far))
+    assert round(d * 65535) == 34492 and got[0].item() == want
+    assert got[1].item() == 0.0  # nothing rendered stays 0
+    assert got[2].item() == 0.0  # within half a step of the far plane: d == 1 reads as background
+    assert got[3].item() == pytest.approx(900.0, abs=1e-9)
+    step = (far - near) * 987.654321 ** 2 / (near * far) / 65535  # mm per depth-buffer step there
+    assert 0 < abs(got[4].item() - 987.654321) <= 0.5 * step + 1e-9
+
+
+def test_subpixel_snapping_decides_coverage_on_the_snapped_triangles():
+    """render_mesh(subpixel_bits=8): a sample is covered iff it is inside a triangle whose projected
+    vertices are rounded to multiples of 1/256 pixel in sample space (pixel x samples u = x + 0.5),
+    as Mesa llvmpipe's fixed-point rasteriser does; depth is unchanged (a fronto-parallel plane here)."""
+    rng = np.random.default_rng(3)
+    H, W = 80, 120
+    K = np.array([[1000.0, 0, 0], [0, 1000.0, 0], [0, 0, 1]])  # at z = 1000 mm, u = X and v = Y (mm = px)
+    corners = np.stack(np.meshgrid(np.arange(0, W, 5.0), np.arange(0, H, 5.0)), -1).reshape(-1, 2)
+    n = len(corners)  # one triangle inside each 5 x 5 cell: many edge pixels
+    uv = corners[:, None, :] + rng.uniform(0.2, 4.8, size=(n, 3, 2))
+    verts = np.concatenate([uv.reshape(-1, 2), np.full((3 * n, 1), 1000.0)], 1)
+    faces = np.arange(3 * n).reshape(n, 3)
+    args = (torch.as_tensor(verts), torch.as_tensor(faces), K, torch.eye(3, dtype=torch.float64)[None],
+            torch.zeros(1, 3, dtype=torch.float64), H, W)
+    snapped = render_mesh(*args, pixel_offset=0.5, subpixel_bits=8).depth[0].numpy()
+    exact = render_mesh(*args, pixel_offset=0.5).depth[0].numpy()
+    s = np.round((uv - 0.5) * 256) / 256 + 0.5  # the snapped vertices, image coordinates
+    ys, xs = np.mgrid[0:H, 0:W]
+    px, py = xs + 0.5, ys + 0.5
+    inside = np.zeros((H, W), bool)
+    on_edge = np.zeros((H, W), bool)
+    for a, b, c in s:
+        e = [(q[0] - p[0]) * (py - p[1]) - (q[1] - p[1]) * (px - p[0]) for p, q in ((a, b), (b, c), (c, a))]
+        e = np.stack(e) * np.sign((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+        inside |= (e > 0).all(0)
+        on_edge |= (e >= 0).all(0) & (e == 0).any(0)
+    check = ~on_edge
+    assert ((snapped > 0) == inside)[check].all()
+    assert ((exact > 0) != inside)[check].sum() >= 2  # the snapping changed some pixels of this case
+    assert np.all(snapped[snapped > 0] == pytest.approx(1000.0))
