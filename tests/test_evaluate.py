@@ -172,12 +172,15 @@ KEYS = {"bop19_average_recall_vsd": "AR_VSD", "bop19_average_recall_mssd": "AR_M
         "add_0.1d": "ADD_0.1d_recall", "adi_0.1d": "ADI_0.1d_recall"}
 PER_OBJECT = {"AR_VSD": "AR_VSD", "AR_MSSD": "AR_MSSD", "AR_MSPD": "AR_MSPD", "AR": "AR",
               "add_s_0.1d": "ADD(-S)_0.1d", "add_0.1d": "ADD_0.1d", "adi_0.1d": "ADI_0.1d"}
-AR_TOL = 2e-4  # pooled AR terms (VSD: single pixels where our rasteriser and the toolkit's OpenGL disagree)
+# pooled AR terms: the contract is 2e-4; measured since the scorer reproduces the toolkit renderer's 1/256-px
+# vertex snapping and 16-bit depth buffer: at most 7.0e-5 (test-megapose, 5 net (tau, threshold) flips of a
+# few single pixels), 0 on six of the nine CSVs
+AR_TOL = 1e-4
 RECALL_TOL = 1e-6  # MSSD / MSPD (also per object) and the 0.1d recalls: exact formulas, any difference is a bug
 # per object, one VSD (tau, threshold) flip weighs 1 / (100 x ~90 targets) = 1.1e-4: a few flipped pixels
-# are allowed there (measured: up to 1.04e-3, 7 flips, on fuzz-dense object 11, the thin glue), never in
-# MSSD / MSPD / ADD
-PER_OBJECT_VSD_TOL = 2e-3
+# are allowed there (measured: up to 5.6e-4 on test-megapose, 0 on six CSVs; 1.04e-3 before the renders
+# reproduced the toolkit's), never in MSSD / MSPD / ADD
+PER_OBJECT_VSD_TOL = 1e-3
 FULL = ("vsd", "mssd", "mspd", "ad", "add", "adi")
 # The suite must stay fast on 2 cores (measured, 2 workers: VSD 5-15 s per CSV, exact ADI on near-GT
 # poses of the 18-23k-vertex models about 0.1 s per pair and object): every CSV in MSSD and MSPD;
@@ -197,7 +200,8 @@ ALL = list(ERRORS)
 @pytest.mark.parametrize("name", ALL)
 def test_matches_the_official_toolkit(lmo_dataset, lmo_bop_path, name):
     """Ours against the toolkit's scores in ../shared (fails, never skips, when ../shared is there):
-    AR terms to 2e-4, 0.1d recalls to 1e-6, pooled and per object; run with 2 workers (the split by
+    pooled AR terms to 1e-4 (the contract: 2e-4), per-object VSD to 1e-3, 0.1d recalls to 1e-6, pooled and
+    per object; run with 2 workers (the split by
     image is part of what is checked)."""
     expected = json.loads((lmo_bop_path / "results" / "expected_bop_toolkit_scores.json").read_text())["results"]
     assert set(expected) == set(ALL)  # a new reference CSV must be added here
