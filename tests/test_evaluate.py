@@ -201,8 +201,7 @@ ALL = list(ERRORS)
 def test_matches_the_official_toolkit(lmo_dataset, lmo_bop_path, name):
     """Ours against the toolkit's scores in ../shared (fails, never skips, when ../shared is there):
     pooled AR terms to 1e-4 (the contract: 2e-4), per-object VSD to 1e-3, 0.1d recalls to 1e-6, pooled and
-    per object; run with 2 workers (the split by
-    image is part of what is checked)."""
+    per object; run with 2 workers (the split by image is part of what is checked)."""
     expected = json.loads((lmo_bop_path / "results" / "expected_bop_toolkit_scores.json").read_text())["results"]
     assert set(expected) == set(ALL)  # a new reference CSV must be added here
     expected = expected[name]

@@ -2,8 +2,9 @@
 are in :mod:`..metrics.vsd`), rendered in blocks of images and per object.
 
 Per block and object: the GT instances are rendered (or taken from :data:`GT_RENDER_CACHE`) and
-the estimates are rendered, each only inside its projected box, in depth (mm) with the toolkit
-renderer's pixel convention (``pixel_offset=0.5``); an estimate identical to its GT reuses the GT
+the estimates are rendered, each only inside its projected box, in depth (mm) as the toolkit's
+renderer gives it (pixel convention ``pixel_offset=0.5``, 1/256-px vertex snapping, 16-bit depth
+buffer; see :func:`render_crops`); an estimate identical to its GT reuses the GT
 render, and an estimate whose VSD provably exceeds every threshold is not rendered
 (:func:`hopeless_pairs`, error 1). Every pair is then evaluated on the union of its two boxes.
 Each pair's errors depend on that pair only (windows are cropped per pair, the renders are

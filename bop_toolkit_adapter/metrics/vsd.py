@@ -5,7 +5,9 @@ Definitions (all lengths mm):
 - distance maps: ``dist = depth * sqrt(((x - cx)/fx)^2 + ((y - cy)/fy)^2 + 1)`` with the pixel at
   u = x (the toolkit's ``depth_im_to_dist_im_fast``), for the test depth and the two renders;
 - renders sample pixel x at u = x + 0.5 (the toolkit's OpenGL renderer): ``render_mesh(...,
-  pixel_offset=0.5)``;
+  pixel_offset=0.5)``, in float64, with the vertices snapped to 1/256 pixel (``subpixel_bits=8``, Mesa
+  llvmpipe's fixed-point rasteriser) and the depth passed through vispy's 16-bit depth buffer between
+  the model box's near and far planes (:func:`depth_buffer_16`, :func:`clip_planes`);
 - visibility (bop19): visible where d_model > 0 and (d_model - d_test <= delta or d_test == 0),
   the difference taken in float32 as the toolkit does; the estimate's mask is OR-ed with
   (GT-visible and d_est > 0);
