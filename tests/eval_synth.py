@@ -10,6 +10,7 @@ from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
+import torch
 import trimesh
 
 from bop_oneviewall.render import render_mesh
@@ -93,8 +94,18 @@ def reference_vsd(dataset: BopDataset, obj_id: int, R_e, t_e, R_g, t_g, im_id: i
         if (corners @ np.asarray(R)[2] + t[2]).min() <= 0:  # renderer_vispy: clip volume [near, far] is empty
             return np.zeros((H, W))
         near = min(1.0, 0.5 * (corners @ np.asarray(R)[2] + t[2]).min())
-        return render_mesh(model.vertices, model.faces, K, np.asarray(R, np.float32)[None],
-                           np.asarray(t, np.float32)[None], H, W, pixel_offset=0.5, near=near).depth[0].numpy()
+        # renderer_vispy on Mesa llvmpipe: vertices snapped to 1/256 pixel, the nearest face at the pixel
+        # centre, depth through the 16-bit depth buffer between the model box's near and far planes
+        z = render_mesh(model.vertices.astype(np.float64), model.faces, K, np.asarray(R, np.float64)[None],
+                        np.asarray(t, np.float64)[None], H, W, pixel_offset=0.5, near=near, subpixel_bits=8,
+                        dtype=torch.float64).depth[0].numpy()
+        r32 = np.asarray(R, np.float32).astype(np.float64)
+        zc = np.einsum("j,cj->c", r32[2], corners) + np.float64(np.float32(t[2]))
+        n, f = zc.min(), zc.max()
+        with np.errstate(divide="ignore"):
+            q = np.round(np.clip(f / (f - n) * (1 - n / z), 0, 1) * 65535)
+        d = (q.astype(np.float32) / np.float32(65535)).astype(np.float64)
+        return np.where((z > 0) & (q < 65535), (n * f / (n - f)) / (d + f / (n - f)), 0.0)
 
     d_test = _dist(dataset.scene(1).depth_mm(im_id))
     d_est, d_gt = _dist(render(R_e, t_e)), _dist(render(R_g, t_g))

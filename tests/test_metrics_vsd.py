@@ -174,7 +174,8 @@ def test_scorer_renders_give_the_nearest_face_at_the_pixel_centre():
     assert abs(want - 943.5362649715) < 1e-6 and zs.max() - want > 1.0
     obj = vsd_stage._Object("fold", torch.as_tensor(FOLD_VERTS, dtype=vsd_stage.RENDER_DTYPE),
                             torch.as_tensor(FOLD_FACES), torch.as_tensor(FOLD_VERTS), aabb_corners(FOLD_VERTS), 100.0)
-    crops, boxes = vsd_stage.render_crops(obj, np.eye(3)[None], np.zeros((1, 3)), torch.as_tensor(LMO_K)[None], 480, 640)
+    crops, boxes = vsd_stage.render_crops(obj, np.eye(3)[None], np.zeros((1, 3)), torch.as_tensor(LMO_K)[None],
+                                          480, 640)
     x0, y0 = int(boxes[0, 0]), int(boxes[0, 1])
     got = float(crops[0, y - y0, x - x0])
     assert abs(got - want) < 1e-3, got  # up to half a step of the toolkit's 16-bit depth buffer
