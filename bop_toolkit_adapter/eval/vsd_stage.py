@@ -153,9 +153,10 @@ def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
         rend = render_mesh(obj.verts, obj.faces, K[sl], R_t[sl].to(RENDER_DTYPE), t_t[sl].to(RENDER_DTYPE), H, W,
                            pixel_offset=0.5, bbox=boxes[sl] if RENDER_BBOX else None, near=near,
                            dtype=RENDER_DTYPE, subpixel_bits=SUBPIXEL_BITS).depth
-        if TOOLKIT_DEPTH_BUFFER:
-            rend = depth_buffer_16(rend, *clip_planes(obj.corners, R_t[sl].cpu().numpy(), t_t[sl].cpu().numpy()))
-        crops.append(crop_windows(rend.to(torch.float64), torch.arange(rend.shape[0], device=dev), boxes[sl]))
+        crop = crop_windows(rend.to(torch.float64), torch.arange(rend.shape[0], device=dev), boxes[sl])
+        if TOOLKIT_DEPTH_BUFFER:  # on the crops only (0 stays 0): the full images cost 10x more
+            crop = depth_buffer_16(crop, *clip_planes(obj.corners, R_t[sl].cpu().numpy(), t_t[sl].cpu().numpy()))
+        crops.append(crop)
     return _stack_crops(crops, dev), boxes
 
 
