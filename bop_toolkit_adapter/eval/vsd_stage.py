@@ -2,8 +2,9 @@
 are in :mod:`..metrics.vsd`), rendered in blocks of images and per object.
 
 Per block and object: the GT instances are rendered (or taken from :data:`GT_RENDER_CACHE`) and
-the estimates are rendered, each only inside its projected box, in depth (mm) with the toolkit
-renderer's pixel convention (``pixel_offset=0.5``); an estimate identical to its GT reuses the GT
+the estimates are rendered, each only inside its projected box, in depth (mm) as the toolkit's
+renderer gives it (pixel convention ``pixel_offset=0.5``, 1/256-px vertex snapping, 16-bit depth
+buffer; see :func:`render_crops`); an estimate identical to its GT reuses the GT
 render, and an estimate whose VSD provably exceeds every threshold is not rendered
 (:func:`hopeless_pairs`, error 1). Every pair is then evaluated on the union of its two boxes.
 Each pair's errors depend on that pair only (windows are cropped per pair, the renders are
@@ -23,8 +24,8 @@ from bop_oneviewall.render import DEFAULT_NEAR_MM, render_mesh
 
 from ..dataset import BopDataset
 from ..errors import BopInputError
-from ..metrics.vsd import (aabb_corners, crop_windows, hull_points, local_window, projected_bboxes, union_boxes,
-                           vsd_from_distances)
+from ..metrics.vsd import (aabb_corners, clip_planes, crop_windows, depth_buffer_16, hull_points, local_window,
+                           projected_bboxes, union_boxes, vsd_from_distances)
 from .constants import VSD_TAUS
 from .selection import Pairs
 
@@ -32,6 +33,15 @@ RENDER_BBOX = True  # render only inside each pose's projected box (a speed hint
 SKIP_HOPELESS = True  # skip the renders of estimates whose VSD provably exceeds every threshold
 RENDER_CHUNK = 16  # poses per render call (bounds the (B, H, W) render buffer)
 PAIR_BATCH_PIXELS = 1_000_000  # pixels of one batch of pair windows
+# Renders are computed in float64. In float32 the z-test's 1/z plane of the near-edge-on faces next
+# to a silhouette is off by enough that a farther face wins there (depth too large by up to several
+# mm at ~1 m, on about 1 % of the object's pixels), while the toolkit's OpenGL render gives the
+# nearest face at the pixel centre: that biased VSD upwards (AR_VSD -1.4e-4 on fuzz-dense).
+RENDER_DTYPE = torch.float64
+# the toolkit's OpenGL (Mesa llvmpipe) rasteriser snaps vertices to 1/256 pixel before deciding
+# coverage, and its depth goes through vispy's 16-bit depth buffer: both are reproduced
+SUBPIXEL_BITS = 8
+TOOLKIT_DEPTH_BUFFER = True
 
 
 class RenderCache:
@@ -90,7 +100,8 @@ def _object(dataset: BopDataset, obj_id: int, device) -> _Object:
     path = str(dataset.models_dir(True) / f"obj_{obj_id:06d}.ply")
     if path not in _HULLS:
         _HULLS[path] = hull_points(model.vertices)
-    return _Object(path, torch.as_tensor(model.vertices, device=device), torch.as_tensor(model.faces, device=device),
+    return _Object(path, torch.as_tensor(model.vertices, dtype=RENDER_DTYPE, device=device),
+                   torch.as_tensor(model.faces, device=device),
                    torch.as_tensor(_HULLS[path], device=device), aabb_corners(model.vertices),
                    float(dataset.models_info[obj_id].diameter))
 
@@ -122,7 +133,11 @@ def _load_block(dataset: BopDataset, block: list[tuple[int, int]], device) -> _B
 
 
 def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
-    """Depth renders (mm) of poses inside their projected boxes -> (crops (B, h, w) float32, boxes (B, 4)).
+    """Depth renders (mm) of poses inside their projected boxes -> (crops (B, h, w) float64, boxes (B, 4)),
+    rasterised in :data:`RENDER_DTYPE` (float64: the nearest face wins at every pixel centre), with the
+    vertices snapped to the toolkit rasteriser's 1/256-pixel grid and the depth passed through its
+    16-bit depth buffer (:func:`~..metrics.vsd.depth_buffer_16`), so that masks and depths are the
+    toolkit's (renderer_vispy with Mesa llvmpipe).
 
     The near plane is put below the nearest vertex (the toolkit's clip volume starts at the model box),
     so nothing of a pose in front of the camera is clipped however close it is."""
@@ -135,9 +150,13 @@ def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
     for s in range(0, len(R_t), RENDER_CHUNK):
         sl = slice(s, s + RENDER_CHUNK)
         near = float(min(DEFAULT_NEAR_MM, 0.5 * zmin[sl].min())) if zmin[sl].min() > 0 else DEFAULT_NEAR_MM
-        rend = render_mesh(obj.verts, obj.faces, K[sl], R_t[sl].to(obj.verts.dtype), t_t[sl].to(obj.verts.dtype),
-                           H, W, pixel_offset=0.5, bbox=boxes[sl] if RENDER_BBOX else None, near=near).depth
-        crops.append(crop_windows(rend.to(torch.float32), torch.arange(rend.shape[0], device=dev), boxes[sl]))
+        rend = render_mesh(obj.verts, obj.faces, K[sl], R_t[sl].to(RENDER_DTYPE), t_t[sl].to(RENDER_DTYPE), H, W,
+                           pixel_offset=0.5, bbox=boxes[sl] if RENDER_BBOX else None, near=near,
+                           dtype=RENDER_DTYPE, subpixel_bits=SUBPIXEL_BITS).depth
+        crop = crop_windows(rend.to(torch.float64), torch.arange(rend.shape[0], device=dev), boxes[sl])
+        if TOOLKIT_DEPTH_BUFFER:  # on the crops only (0 stays 0): the full images cost 10x more
+            crop = depth_buffer_16(crop, *clip_planes(obj.corners, R_t[sl].cpu().numpy(), t_t[sl].cpu().numpy()))
+        crops.append(crop)
     return _stack_crops(crops, dev), boxes
 
 
@@ -146,7 +165,7 @@ def _stack_crops(crops: list[torch.Tensor], device) -> torch.Tensor:
     crops = [c[None] if c.dim() == 2 else c for c in crops]
     h = max([c.shape[1] for c in crops] + [1])
     w = max([c.shape[2] for c in crops] + [1])
-    out = torch.zeros((sum(c.shape[0] for c in crops), h, w), dtype=torch.float32, device=device)
+    out = torch.zeros((sum(c.shape[0] for c in crops), h, w), dtype=torch.float64, device=device)
     n = 0
     for c in crops:
         out[n:n + c.shape[0], : c.shape[1], : c.shape[2]] = c.to(device)
@@ -278,7 +297,7 @@ def _object_block(obj: _Object, pairs: Pairs, po: np.ndarray, blk: _Block, delta
         est_crops, est_boxes = render_crops(obj, pairs.R_e[po[first_est]], pairs.t_e[po[first_est]],
                                             blk.K[_idx(im_of[first_est], blk)], H, W)
     else:
-        est_crops = torch.zeros((0, 1, 1), dtype=torch.float32, device=gt_crops.device)
+        est_crops = torch.zeros((0, 1, 1), dtype=torch.float64, device=gt_crops.device)
         est_boxes = torch.zeros((0, 4), dtype=torch.int64, device=gt_crops.device)
     nq = est_crops.shape[0]
     src = _stack_crops([est_crops, gt_crops], gt_crops.device) if nq else gt_crops
