@@ -9,6 +9,7 @@ ratio against the official toolkit. Writes results/bench_eval.md.
 The reference figure without --toolkit is the toolkit's check + eval_bop19_pose.py on the MegaPose
 CSV measured side by side on this 2-core machine, three runs each, quiet (issue 7): 77.7 s wall,
 143.6 s CPU, 241 MB peak (BOP_NUM_WORKERS=2, vispy on llvmpipe)."""
+
 from __future__ import annotations
 
 import argparse
@@ -29,12 +30,20 @@ sys.path.insert(0, str(REPO))
 from bop_oneviewall.io import atomic_write_text  # noqa: E402
 
 TOOLKIT_WALL_S, TOOLKIT_CPU_S, TOOLKIT_PEAK_MB = 77.7, 143.6, 241.0
-TOOLKIT_SOURCE = ("the toolkit's check_results_bop19.py + eval_bop19_pose.py (vispy, 2 workers) on the same CSV, "
-                  "measured side by side on this 2-core machine, three runs, quiet (issue 7)")
-STAGES = [("loading", "reading CSV, GT, models; selection"), ("vsd_loading", "VSD: test depth images"),
-          ("vsd_renders", "VSD: renders (estimates + GT instances, boxed)"),
-          ("vsd_pixels", "VSD: distance maps, visibility, costs"), ("mssd", "MSSD"), ("mspd", "MSPD"),
-          ("ad", "ADD(-S) (ADI k-d trees for the symmetric objects)"), ("matching", "matching + recalls + AUC")]
+TOOLKIT_SOURCE = (
+    "the toolkit's check_results_bop19.py + eval_bop19_pose.py (vispy, 2 workers) on the same CSV, "
+    "measured side by side on this 2-core machine, three runs, quiet (issue 7)"
+)
+STAGES = [
+    ("loading", "reading CSV, GT, models; selection"),
+    ("vsd_loading", "VSD: test depth images"),
+    ("vsd_renders", "VSD: renders (estimates + GT instances, boxed)"),
+    ("vsd_pixels", "VSD: distance maps, visibility, costs"),
+    ("mssd", "MSSD"),
+    ("mspd", "MSPD"),
+    ("ad", "ADD(-S) (ADI k-d trees for the symmetric objects)"),
+    ("matching", "matching + recalls + AUC"),
+]
 
 
 def _cpu_name() -> str:
@@ -56,14 +65,35 @@ def timed(cmd: list[str] | str, shell: bool = False) -> dict:
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
         raise SystemExit(f"command failed ({proc.returncode}): {cmd}\n{proc.stdout[-3000:]}")
-    return {"wall": wall, "cpu": (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime),
-            "peak_mb": r1.ru_maxrss / 1024.0}
+    return {
+        "wall": wall,
+        "cpu": (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime),
+        "peak_mb": r1.ru_maxrss / 1024.0,
+    }
 
 
 def _ours(args, csv: Path, out: Path) -> list[str]:
-    return [sys.executable, "-m", "bop_toolkit_adapter.cli", "eval", "--dataset", args.dataset, "--bop-path",
-            str(args.bop_path), "--results", str(csv), "--out", str(out), "--errors", args.errors, "--workers",
-            str(args.workers), "--threads", "1", "--no-progress"]
+    return [
+        sys.executable,
+        "-m",
+        "bop_toolkit_adapter.cli",
+        "eval",
+        "--dataset",
+        args.dataset,
+        "--bop-path",
+        str(args.bop_path),
+        "--results",
+        str(csv),
+        "--out",
+        str(out),
+        "--errors",
+        args.errors,
+        "--workers",
+        str(args.workers),
+        "--threads",
+        "1",
+        "--no-progress",
+    ]
 
 
 def _row(label, r):
@@ -76,27 +106,50 @@ def report(args, csv, runs, scores, tk_runs, load) -> str:
     tk_wall = sorted(r["wall"] for r in tk_runs)[len(tk_runs) // 2] if tk_runs else TOOLKIT_WALL_S
     src = "measured here, same session (median)" if tk_runs else f"reference figure: {TOOLKIT_SOURCE}"
     peak = scores.get("peak_rss_mb", {})
-    lines = ["# BOP19 + ADD(-S) scoring speed (`make bench-eval`)", "",
-             f"Command: `{' '.join(['python', 'benchmarks/bench_eval.py'] + args.argv)}`  ",
-             f"Scored: `{' '.join(shlex.quote(c) for c in _ours(args, csv, Path('OUT'))[1:])}`  ",
-             f"Results file: `{csv.name}` ({scores['n_estimates']} estimates, {scores['n_estimates_scored']} scored, "
-             f"{scores['n_targets']} targets)  ",
-             f"Machine: {_cpu_name()}, {os.cpu_count()} cores; load average {load[0]:.1f} at start, "
-             f"{load[1]:.1f} at the end", "",
-             "| run | wall (s) | CPU (s, with workers) | peak RSS (MB, largest process) |", "|---|---|---|---|"]
+    lines = [
+        "# BOP19 + ADD(-S) scoring speed (`make bench-eval`)",
+        "",
+        f"Command: `{' '.join(['python', 'benchmarks/bench_eval.py'] + args.argv)}`  ",
+        f"Scored: `{' '.join(shlex.quote(c) for c in _ours(args, csv, Path('OUT'))[1:])}`  ",
+        f"Results file: `{csv.name}` ({scores['n_estimates']} estimates, {scores['n_estimates_scored']} scored, "
+        f"{scores['n_targets']} targets)  ",
+        f"Machine: {_cpu_name()}, {os.cpu_count()} cores; load average {load[0]:.1f} at start, "
+        f"{load[1]:.1f} at the end",
+        "",
+        "| run | wall (s) | CPU (s, with workers) | peak RSS (MB, largest process) |",
+        "|---|---|---|---|",
+    ]
     lines += [_row(f"ours {i + 1}", r) for i, r in enumerate(runs)]
     lines += [_row(f"toolkit {i + 1}", r) for i, r in enumerate(tk_runs)]
     if not tk_runs:
         lines.append(f"| toolkit (reference) | {TOOLKIT_WALL_S} | {TOOLKIT_CPU_S} | {TOOLKIT_PEAK_MB:.0f} |")
-    lines += ["", f"**Speed-up in wall time: {tk_wall / med:.1f}x** (toolkit {tk_wall:.1f} s: {src}; ours: median "
-                  f"of {len(runs)} runs {med:.1f} s, best {best['wall']:.1f} s, {args.workers} workers).", "",
-              f"Peak memory (last run): main process {peak.get('main', 0):.0f} MB, largest worker "
-              f"{peak.get('largest_worker', 0):.0f} MB; total {peak.get('total_estimate', 0):.0f} MB (main + each "
-              f"worker's growth above the pages it shares with the main process after the fork).", "",
-              "Scores: " + ", ".join(f"{k} {scores[k]:.4f}" for k in (
-                  "bop19_average_recall_vsd", "bop19_average_recall_mssd", "bop19_average_recall_mspd",
-                  "bop19_average_recall", "add_s_0.1d") if k in scores), "",
-              "Where the time goes (s, last run, summed over the workers):", "", "| stage | s |", "|---|---|"]
+    lines += [
+        "",
+        f"**Speed-up in wall time: {tk_wall / med:.1f}x** (toolkit {tk_wall:.1f} s: {src}; ours: median "
+        f"of {len(runs)} runs {med:.1f} s, best {best['wall']:.1f} s, {args.workers} workers).",
+        "",
+        f"Peak memory (last run): main process {peak.get('main', 0):.0f} MB, largest worker "
+        f"{peak.get('largest_worker', 0):.0f} MB; total {peak.get('total_estimate', 0):.0f} MB (main + each "
+        f"worker's growth above the pages it shares with the main process after the fork).",
+        "",
+        "Scores: "
+        + ", ".join(
+            f"{k} {scores[k]:.4f}"
+            for k in (
+                "bop19_average_recall_vsd",
+                "bop19_average_recall_mssd",
+                "bop19_average_recall_mspd",
+                "bop19_average_recall",
+                "add_s_0.1d",
+            )
+            if k in scores
+        ),
+        "",
+        "Where the time goes (s, last run, summed over the workers):",
+        "",
+        "| stage | s |",
+        "|---|---|",
+    ]
     t = scores.get("timings_s", {})
     lines += [f"| {name} | {t.get(k, 0.0):.2f} |" for k, name in STAGES]
     lines += [f"| total (wall of the scoring call) | {t.get('total', 0.0):.2f} |", ""]

@@ -7,6 +7,7 @@ Writes results/bench_eval_scaling.md.
 
     python benchmarks/bench_eval_scaling.py [--rows 1000,5000,20000] [--workers 2] [--errors vsd,mssd,mspd,ad]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,7 +40,10 @@ def generate(ds: BopDataset, n_rows: int, seed: int = 0) -> list[Estimate]:
         tg = targets[i % len(targets)]
         gt = next(g for g in ds.scene(tg.scene_id).gt[tg.im_id] if g.obj_id == tg.obj_id)
         if rng.random() < 0.6:
-            R = gt.R @ Rotation.from_rotvec(rng.normal(size=3) * np.deg2rad(rng.uniform(0, 10)) / np.sqrt(3)).as_matrix()
+            R = (
+                gt.R
+                @ Rotation.from_rotvec(rng.normal(size=3) * np.deg2rad(rng.uniform(0, 10)) / np.sqrt(3)).as_matrix()
+            )
             t = gt.t + rng.normal(0, 5.0, 3)
         else:
             R = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
@@ -51,9 +55,19 @@ def generate(ds: BopDataset, n_rows: int, seed: int = 0) -> list[Estimate]:
 def all_kept_targets(ds: BopDataset, ests: list[Estimate], path: Path) -> Path:
     """A targets file whose inst_count keeps every estimate of each target."""
     n = Counter((e.scene_id, e.im_id, e.obj_id) for e in ests)
-    path.write_text(json.dumps([{"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id,
-                                 "inst_count": max(t.inst_count, n[(t.scene_id, t.im_id, t.obj_id)])}
-                                for t in ds.targets()]))
+    path.write_text(
+        json.dumps(
+            [
+                {
+                    "scene_id": t.scene_id,
+                    "im_id": t.im_id,
+                    "obj_id": t.obj_id,
+                    "inst_count": max(t.inst_count, n[(t.scene_id, t.im_id, t.obj_id)]),
+                }
+                for t in ds.targets()
+            ]
+        )
+    )
     return path
 
 
@@ -76,26 +90,40 @@ def main(argv=None) -> int:
             ests = generate(ds, n)
             csv = write_csv(Path(tmp) / f"scaling_{args.dataset}-test.csv", ests)
             for setting in args.settings.split(","):
-                tf = "test_targets_bop19.json" if setting == "bop19" else \
-                    str(all_kept_targets(ds, ests, Path(tmp) / f"targets_{n}.json"))
+                tf = (
+                    "test_targets_bop19.json"
+                    if setting == "bop19"
+                    else str(all_kept_targets(ds, ests, Path(tmp) / f"targets_{n}.json"))
+                )
                 GT_RENDER_CACHE.clear()
                 t0 = time.perf_counter()
                 s = evaluate(ds, csv, None, targets_filename=tf, errors=errors, progress=False, workers=args.workers)
                 wall = time.perf_counter() - t0
                 rows.append((setting, n, s["n_estimates_scored"], wall, s["peak_rss_mb"]))
                 print(rows[-1], flush=True)
-    lines = ["# Scoring time against the number of estimates", "",
-             f"Command: `python benchmarks/bench_eval_scaling.py {' '.join(argv if argv is not None else sys.argv[1:])}`  ",
-             f"{args.dataset}, errors {','.join(errors)}, {args.workers} workers, in-process (no start-up), GT render "
-             f"cache cleared before each run; load average {load0:.1f} at start, {os.getloadavg()[0]:.1f} at the end.",
-             "", "| setting | rows | estimates scored | wall (s) | ms per scored estimate | peak RSS main / largest worker / total (MB) |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "# Scoring time against the number of estimates",
+        "",
+        f"Command: `python benchmarks/bench_eval_scaling.py {' '.join(argv if argv is not None else sys.argv[1:])}`  ",
+        f"{args.dataset}, errors {','.join(errors)}, {args.workers} workers, in-process (no start-up), GT render "
+        f"cache cleared before each run; load average {load0:.1f} at start, {os.getloadavg()[0]:.1f} at the end.",
+        "",
+        "| setting | rows | estimates scored | wall (s) | ms per scored estimate "
+        "| peak RSS main / largest worker / total (MB) |",
+        "|---|---|---|---|---|---|",
+    ]
     for setting, n, scored, wall, peak in rows:
-        lines.append(f"| {setting} | {n} | {scored} | {wall:.1f} | {1000 * wall / max(scored, 1):.1f} | "
-                     f"{peak['main']:.0f} / {peak['largest_worker']:.0f} / {peak['total_estimate']:.0f} |")
-    lines += ["", "bop19: only the inst_count best estimates per target are scored (the work is capped); all: "
-              "every estimate is scored against the valid GTs. Linear or better: the ms per scored estimate "
-              "does not grow with the rows.", ""]
+        lines.append(
+            f"| {setting} | {n} | {scored} | {wall:.1f} | {1000 * wall / max(scored, 1):.1f} | "
+            f"{peak['main']:.0f} / {peak['largest_worker']:.0f} / {peak['total_estimate']:.0f} |"
+        )
+    lines += [
+        "",
+        "bop19: only the inst_count best estimates per target are scored (the work is capped); all: "
+        "every estimate is scored against the valid GTs. Linear or better: the ms per scored estimate "
+        "does not grow with the rows.",
+        "",
+    ]
     atomic_write_text(Path(args.out), "\n".join(lines))
     print(f"wrote {args.out}")
     return 0

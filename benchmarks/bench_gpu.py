@@ -18,6 +18,7 @@ weights of the full FoundationPose layout: latency and memory do not depend on t
 
 Writes a JSON report (``--out``, default results/bench_gpu.json) and prints a table.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,8 +41,11 @@ from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
 from bop_oneviewall.refine.learned import LearnedRefiner  # noqa: E402
 from bop_oneviewall.score.learned import LearnedScorer  # noqa: E402
 
-MODES = {"lightweight": dict(mode="lightweight"), "standard": dict(mode="standard", upright_pruning=True),
-         "full": dict(mode="full")}
+MODES = {
+    "lightweight": dict(mode="lightweight"),
+    "standard": dict(mode="standard", upright_pruning=True),
+    "full": dict(mode="full"),
+}
 GB = 2**30
 
 
@@ -50,19 +54,22 @@ def synthetic_scene(height=480, width=640, seed=0):
     from bop_oneviewall.train.synth import SynthConfig, make_sample, procedural_meshes
 
     mesh = procedural_meshes(2, seed=seed)[1]
-    return make_sample(mesh, 1, seed, SynthConfig(height=height, width=width, focal_px=572.0,
-                                                  dist_range=(600.0, 900.0)))
+    return make_sample(
+        mesh, 1, seed, SynthConfig(height=height, width=width, focal_px=572.0, dist_range=(600.0, 900.0))
+    )
 
 
 def build_modules(args, device):
     if args.weights_dir:
-        refiner = LearnedRefiner.from_weights(args.weights_dir, device, iterations=args.iterations,
-                                              memory_budget_mb=args.memory_budget_mb)
+        refiner = LearnedRefiner.from_weights(
+            args.weights_dir, device, iterations=args.iterations, memory_budget_mb=args.memory_budget_mb
+        )
         scorer = LearnedScorer.from_weights(args.weights_dir, device, memory_budget_mb=args.memory_budget_mb)
     else:
         torch.manual_seed(0)
-        refiner = LearnedRefiner(RefineNet(width=args.width).to(device), iterations=args.iterations,
-                                 memory_budget_mb=args.memory_budget_mb)
+        refiner = LearnedRefiner(
+            RefineNet(width=args.width).to(device), iterations=args.iterations, memory_budget_mb=args.memory_budget_mb
+        )
         scorer = LearnedScorer(ScoreNet(width=args.width).to(device), memory_budget_mb=args.memory_budget_mb)
     return refiner, scorer
 
@@ -75,19 +82,27 @@ def run(args) -> dict:
         torch.set_num_threads(args.threads)
     scene = synthetic_scene(args.height, args.width_px)
     refiner, scorer = build_modules(args, device)
-    report = {"device": str(device), "device_name": torch.cuda.get_device_name(device) if device.type == "cuda"
-              else platform.processor() or "cpu", "torch": torch.__version__, "width": refiner.net.width,
-              "weights": args.weights_dir or ("random (full FoundationPose layout)" if args.width == 1
-                                              else f"random (width {args.width:g})"), "iterations": args.iterations,
-              "memory_budget_mb": args.memory_budget_mb, "repeats": args.repeats, "results": []}
+    report = {
+        "device": str(device),
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu",
+        "torch": torch.__version__,
+        "width": refiner.net.width,
+        "weights": args.weights_dir
+        or ("random (full FoundationPose layout)" if args.width == 1 else f"random (width {args.width:g})"),
+        "iterations": args.iterations,
+        "memory_budget_mb": args.memory_budget_mb,
+        "repeats": args.repeats,
+        "results": [],
+    }
     for amp in args.amp:
         refiner.amp = scorer.amp = None if amp == "off" else amp
         if device.type == "cuda" and amp == "bf16" and not torch.cuda.is_bf16_supported():
             report["results"].append({"amp": amp, "skipped": "bf16 not supported on this GPU"})
             continue
         for mode in args.modes:
-            cfg = PipelineConfig(device=str(device), iterations=args.iterations, refiner="learned", scorer="learned",
-                                 **MODES[mode])
+            cfg = PipelineConfig(
+                device=str(device), iterations=args.iterations, refiner="learned", scorer="learned", **MODES[mode]
+            )
             ova = OneViewAll(cfg, refiner=refiner, scorer=scorer)
             times, parts = [], []
             if device.type == "cuda":
@@ -103,19 +118,27 @@ def run(args) -> dict:
                 if i >= args.warmup:
                     times.append(dt)
                     parts.append(est.timings)
-            rec = {"mode": mode, "n_hypotheses": est.n_hypotheses, "amp": amp,
-                   "latency_ms_median": round(1000 * statistics.median(times), 2),
-                   "latency_ms_min": round(1000 * min(times), 2),
-                   "parts_ms_median": {k: round(1000 * statistics.median(p[k] for p in parts), 2) for k in parts[0]},
-                   "refine_batch": refiner.last_batch_size, "score_batch": scorer.last_batch_size}
+            rec = {
+                "mode": mode,
+                "n_hypotheses": est.n_hypotheses,
+                "amp": amp,
+                "latency_ms_median": round(1000 * statistics.median(times), 2),
+                "latency_ms_min": round(1000 * min(times), 2),
+                "parts_ms_median": {k: round(1000 * statistics.median(p[k] for p in parts), 2) for k in parts[0]},
+                "refine_batch": refiner.last_batch_size,
+                "score_batch": scorer.last_batch_size,
+            }
             if device.type == "cuda":
                 peak = torch.cuda.max_memory_allocated(device)
                 rec["peak_memory_gb"] = round(peak / GB, 3)
                 rec["under_6gb"] = bool(peak < 6 * GB)
             report["results"].append(rec)
-            print(f"{amp:>4} {mode:>11} N={rec['n_hypotheses']:>3}: {rec['latency_ms_median']:9.1f} ms/detection "
-                  f"(refine batch {rec['refine_batch']}, score batch {rec['score_batch']})"
-                  + (f", peak {rec['peak_memory_gb']:.2f} GB" if "peak_memory_gb" in rec else ""), flush=True)
+            print(
+                f"{amp:>4} {mode:>11} N={rec['n_hypotheses']:>3}: {rec['latency_ms_median']:9.1f} ms/detection "
+                f"(refine batch {rec['refine_batch']}, score batch {rec['score_batch']})"
+                + (f", peak {rec['peak_memory_gb']:.2f} GB" if "peak_memory_gb" in rec else ""),
+                flush=True,
+            )
     return report
 
 

@@ -11,6 +11,7 @@ One warm-up estimate per mode is not counted. Times are wall-clock seconds from
 scoring) and the total wall time of ``OneViewAll.estimate``. Writes a Markdown table (and a JSON
 next to it) with the machine, torch version, thread count and the command.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -99,13 +100,18 @@ def bench(items, modes, device=None, log=print):
             for k in ("projection", "refinement", "scoring"):
                 t[k].append(float(e.timings.get(k, float("nan"))))
             nh = int(e.n_hypotheses)
-        rows[mode] = {"n_hypotheses": nh, "n_detections": len(items),
-                      **{f"median_{k}_ms": 1000 * float(np.median(v)) for k, v in t.items()},
-                      "p90_total_ms": 1000 * float(np.percentile(t["total"], 90)),
-                      "config": dataclasses.asdict(est.config)}  # every constant of the method
+        rows[mode] = {
+            "n_hypotheses": nh,
+            "n_detections": len(items),
+            **{f"median_{k}_ms": 1000 * float(np.median(v)) for k, v in t.items()},
+            "p90_total_ms": 1000 * float(np.percentile(t["total"], 90)),
+            "config": dataclasses.asdict(est.config),
+        }  # every constant of the method
         r = rows[mode]
-        log(f"{mode}: N={nh} median {r['median_total_ms']:.0f} ms (projection {r['median_projection_ms']:.0f}, "
-            f"refinement {r['median_refinement_ms']:.0f}, scoring {r['median_scoring_ms']:.0f}) over {len(items)}")
+        log(
+            f"{mode}: N={nh} median {r['median_total_ms']:.0f} ms (projection {r['median_projection_ms']:.0f}, "
+            f"refinement {r['median_refinement_ms']:.0f}, scoring {r['median_scoring_ms']:.0f}) over {len(items)}"
+        )
     return rows
 
 
@@ -125,8 +131,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n-detections", type=int, default=8)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--modes", default="lightweight,standard+pruned,standard,full",
-                   help="comma-separated modes; MODE+pruned forces upright pruning on")
+    p.add_argument(
+        "--modes",
+        default="lightweight,standard+pruned,standard,full",
+        help="comma-separated modes; MODE+pruned forces upright pruning on",
+    )
     p.add_argument("--data", choices=["lmo", "mini"], default=None, help="default: lmo when ../shared is present")
     p.add_argument("--device", default=None)
     p.add_argument("--out", type=Path, default=REPO / "results" / "bench_pipeline.md")
@@ -141,21 +150,39 @@ def main(argv=None) -> int:
     rows = bench(items, modes, args.device)
     command = "python benchmarks/bench_pipeline.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
     dev = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    lines = ["# OneViewAll latency per detection", "",
-             f"Data: {desc}; {len(items)} detections ({', '.join(i[6] for i in items)}).", "",
-             f"Machine: {machine()}; device {dev}.", "", f"Command: `{command}`", "",
-             "Median wall-clock time per detection (ms); one warm-up estimate per mode not counted; "
-             "projection = hypotheses + context (crop, splat inputs), refinement = ICP iterations over all "
-             "hypotheses, scoring = geometric score + selection.", "",
-             "| mode | hypotheses | total | projection | refinement | scoring | p90 total |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "# OneViewAll latency per detection",
+        "",
+        f"Data: {desc}; {len(items)} detections ({', '.join(i[6] for i in items)}).",
+        "",
+        f"Machine: {machine()}; device {dev}.",
+        "",
+        f"Command: `{command}`",
+        "",
+        "Median wall-clock time per detection (ms); one warm-up estimate per mode not counted; "
+        "projection = hypotheses + context (crop, splat inputs), refinement = ICP iterations over all "
+        "hypotheses, scoring = geometric score + selection.",
+        "",
+        "| mode | hypotheses | total | projection | refinement | scoring | p90 total |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for mode, r in rows.items():
-        lines.append(f"| {mode} | {r['n_hypotheses']} | {r['median_total_ms']:.0f} | {r['median_projection_ms']:.0f} | "
-                     f"{r['median_refinement_ms']:.0f} | {r['median_scoring_ms']:.0f} | {r['p90_total_ms']:.0f} |")
+        lines.append(
+            f"| {mode} | {r['n_hypotheses']} | {r['median_total_ms']:.0f} | {r['median_projection_ms']:.0f} | "
+            f"{r['median_refinement_ms']:.0f} | {r['median_scoring_ms']:.0f} | {r['p90_total_ms']:.0f} |"
+        )
     atomic_write_text(args.out, "\n".join(lines) + "\n")
-    atomic_write_json(args.out.with_suffix(".json"),
-                      {"data": desc, "machine": machine(), "device": dev, "command": command,
-                       "detections": [i[6] for i in items], "modes": rows})
+    atomic_write_json(
+        args.out.with_suffix(".json"),
+        {
+            "data": desc,
+            "machine": machine(),
+            "device": dev,
+            "command": command,
+            "detections": [i[6] for i in items],
+            "modes": rows,
+        },
+    )
     print(f"wrote {args.out}")
     return 0
 

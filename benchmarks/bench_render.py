@@ -6,6 +6,7 @@ Prints wall-clock and process CPU time per render (the machine may be shared: CP
 steadier number), single-pose calls (prepared mesh) and one batched call of --batch poses.
 Needs the shared LM-O data (BOP_ONEVIEWALL_SHARED or ../shared).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,14 +48,14 @@ def main() -> int:
         ts = np.stack([g.t for _, g in poses])
         n = min(args.reps, len(poses))
         for i in range(3):  # warm-up
-            render_mesh(mesh, None, Ks[i], Rs[i:i + 1], ts[i:i + 1], 480, 640)
+            render_mesh(mesh, None, Ks[i], Rs[i : i + 1], ts[i : i + 1], 480, 640)
         sync()
         w0, c0 = time.perf_counter(), time.process_time()
         px = 0
         each = []
         for i in range(n):
             a = time.perf_counter()
-            out = render_mesh(mesh, None, Ks[i], Rs[i:i + 1], ts[i:i + 1], 480, 640)
+            out = render_mesh(mesh, None, Ks[i], Rs[i : i + 1], ts[i : i + 1], 480, 640)
             sync()
             each.append(time.perf_counter() - a)
             px += int((out.depth > 0).sum())
@@ -63,10 +64,13 @@ def main() -> int:
         out = render_mesh(mesh, None, Ks[:nb], Rs[:nb], ts[:nb], 480, 640)
         sync()
         w2, c2 = time.perf_counter(), time.process_time()
-        print(f"obj {obj_id:2d}: {model.faces.shape[0]} faces, {px / n:.0f} px/render | single: "
-              f"{(w1 - w0) / n * 1e3:.2f} ms wall (min {min(each) * 1e3:.2f}), {(c1 - c0) / n * 1e3:.2f} ms cpu | batch {nb}: "
-              f"{(w2 - w1) / nb * 1e3:.2f} ms wall, {(c2 - c1) / nb * 1e3:.2f} ms cpu per render "
-              f"({args.device}, {args.threads} thread(s))")
+        print(
+            f"obj {obj_id:2d}: {model.faces.shape[0]} faces, {px / n:.0f} px/render | single: "
+            f"{(w1 - w0) / n * 1e3:.2f} ms wall (min {min(each) * 1e3:.2f}), {(c1 - c0) / n * 1e3:.2f} ms cpu "
+            f"| batch {nb}: "
+            f"{(w2 - w1) / nb * 1e3:.2f} ms wall, {(c2 - c1) / nb * 1e3:.2f} ms cpu per render "
+            f"({args.device}, {args.threads} thread(s))"
+        )
     return 0
 
 

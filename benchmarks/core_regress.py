@@ -11,6 +11,7 @@ Usage (CPU, a few minutes)::
 This is a refactoring tool (it compares two versions of the code on one machine), not a test of
 accuracy. The adapter is used only to read the inputs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -115,14 +116,22 @@ def collect(n_mini: int = 3, n_lmo: int = 3) -> dict[str, np.ndarray]:
     arrays: dict[str, np.ndarray] = _render_cases()
     weights = _small_weights(Path("/tmp/wt10-regress-weights"))
     configs = {mode: PipelineConfig(mode=mode, device="cpu") for mode in MODES}
-    configs["learned"] = PipelineConfig(mode="lightweight", refiner="learned", scorer="learned", weights_dir=weights,
-                                        device="cpu", iterations=2)
+    configs["learned"] = PipelineConfig(
+        mode="lightweight", refiner="learned", scorer="learned", weights_dir=weights, device="cpu", iterations=2
+    )
     mini = make_mini(Path("/tmp/wt10-regress-mini"), seed=0)
     sets = [("mini", BopDataset("mini", mini.bop_path), mini.detections, "auto", n_mini)]
     lmo_dets = SHARED / "data" / "bop" / "detections" / "sim-cnos_lmo-test.json"
     if lmo_dets.is_file():
-        sets.append(("lmo", BopDataset("lmo", SHARED / "data" / "bop"), lmo_dets,
-                     str(SHARED / "data" / "references" / "linemod_real"), n_lmo))
+        sets.append(
+            (
+                "lmo",
+                BopDataset("lmo", SHARED / "data" / "bop"),
+                lmo_dets,
+                str(SHARED / "data" / "references" / "linemod_real"),
+                n_lmo,
+            )
+        )
     else:
         print("../shared absent: mini split only", file=sys.stderr)
     for name, ds, det_path, refs, n in sets:
@@ -159,8 +168,11 @@ def main(argv=None) -> int:
         return 0
     ref = dict(np.load(args.compare))
     bad = sorted(set(ref) ^ set(arrays))
-    bad += [k for k in sorted(set(ref) & set(arrays))
-            if ref[k].shape != arrays[k].shape or not np.array_equal(ref[k], arrays[k])]
+    bad += [
+        k
+        for k in sorted(set(ref) & set(arrays))
+        if ref[k].shape != arrays[k].shape or not np.array_equal(ref[k], arrays[k])
+    ]
     for k in bad:
         print("DIFFERS:", k)
     print(f"{len(arrays)} arrays compared, {len(bad)} differ")

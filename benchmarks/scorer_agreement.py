@@ -5,6 +5,7 @@
 
     python benchmarks/scorer_agreement.py [--bop-path ../shared/data/bop] [--workers 2]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,11 +21,22 @@ from bop_oneviewall.io import atomic_write_text  # noqa: E402
 from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
 from bop_toolkit_adapter.evaluate import ALL_ERRORS, evaluate  # noqa: E402
 
-AR_KEYS = {"bop19_average_recall_vsd": "AR_VSD", "bop19_average_recall_mssd": "AR_MSSD",
-           "bop19_average_recall_mspd": "AR_MSPD", "bop19_average_recall": "AR"}
+AR_KEYS = {
+    "bop19_average_recall_vsd": "AR_VSD",
+    "bop19_average_recall_mssd": "AR_MSSD",
+    "bop19_average_recall_mspd": "AR_MSPD",
+    "bop19_average_recall": "AR",
+}
 AD_KEYS = {"add_s_0.1d": "ADD(-S)_0.1d_recall", "add_0.1d": "ADD_0.1d_recall", "adi_0.1d": "ADI_0.1d_recall"}
-PER_OBJ = {"AR_VSD": "AR_VSD", "AR_MSSD": "AR_MSSD", "AR_MSPD": "AR_MSPD", "AR": "AR",
-           "add_s_0.1d": "ADD(-S)_0.1d", "add_0.1d": "ADD_0.1d", "adi_0.1d": "ADI_0.1d"}
+PER_OBJ = {
+    "AR_VSD": "AR_VSD",
+    "AR_MSSD": "AR_MSSD",
+    "AR_MSPD": "AR_MSPD",
+    "AR": "AR",
+    "add_s_0.1d": "ADD(-S)_0.1d",
+    "add_0.1d": "ADD_0.1d",
+    "adi_0.1d": "ADI_0.1d",
+}
 TOL = {"AR": 2e-4, "ADD": 1e-6}
 
 
@@ -46,29 +58,50 @@ def _fmt(x: float) -> str:
 
 
 def markdown(rows: list[tuple[str, dict, float]], meta: dict, cmd: str) -> str:
-    lines = ["# Bundled scorers vs the official BOP toolkit", "",
-             f"Command: `{cmd}`  ", f"Reference: `expected_bop_toolkit_scores.json`, the toolkit at commit "
-             f"{meta.get('bop_toolkit', {}).get('commit', '?')} ({meta.get('bop_toolkit', {}).get('renderer', '?')}), "
-             f"{meta.get('dataset')} {meta.get('split')} split, {meta.get('n_images')} images, "
-             f"{meta.get('n_targets')} targets.", "",
-             "Ours minus the toolkit's, pooled over the dataset (tolerances: 2e-4 for the AR terms, 1e-6 for "
-             "the 0.1d recalls):", "",
-             "| CSV | AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S) 0.1d | ADD 0.1d | ADI 0.1d | ours (s) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Bundled scorers vs the official BOP toolkit",
+        "",
+        f"Command: `{cmd}`  ",
+        f"Reference: `expected_bop_toolkit_scores.json`, the toolkit at commit "
+        f"{meta.get('bop_toolkit', {}).get('commit', '?')} ({meta.get('bop_toolkit', {}).get('renderer', '?')}), "
+        f"{meta.get('dataset')} {meta.get('split')} split, {meta.get('n_images')} images, "
+        f"{meta.get('n_targets')} targets.",
+        "",
+        "Ours minus the toolkit's, pooled over the dataset (tolerances: 2e-4 for the AR terms, 1e-6 for "
+        "the 0.1d recalls):",
+        "",
+        "| CSV | AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S) 0.1d | ADD 0.1d | ADI 0.1d | ours (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, c, sec in rows:
         d = c["pooled"]
-        lines.append(f"| {name.replace('_lmo-test.csv', '')} | " + " | ".join(
-            _fmt(d[k]) if k in d else "-" for k in [*AR_KEYS, *AD_KEYS]) + f" | {sec:.1f} |")
-    lines += ["", "Largest |ours - toolkit| over the objects (per-object recalls):", "",
-              "| CSV | " + " | ".join(PER_OBJ) + " |", "|---|" + "---|" * len(PER_OBJ)]
+        lines.append(
+            f"| {name.replace('_lmo-test.csv', '')} | "
+            + " | ".join(_fmt(d[k]) if k in d else "-" for k in [*AR_KEYS, *AD_KEYS])
+            + f" | {sec:.1f} |"
+        )
+    lines += [
+        "",
+        "Largest |ours - toolkit| over the objects (per-object recalls):",
+        "",
+        "| CSV | " + " | ".join(PER_OBJ) + " |",
+        "|---|" + "---|" * len(PER_OBJ),
+    ]
     for name, c, _ in rows:
         w = c["per_object_max_abs"]
-        lines.append(f"| {name.replace('_lmo-test.csv', '')} | " + " | ".join(
-            (_fmt(w[k]).lstrip("+") if k in w else "-") for k in PER_OBJ) + " |")
+        lines.append(
+            f"| {name.replace('_lmo-test.csv', '')} | "
+            + " | ".join((_fmt(w[k]).lstrip("+") if k in w else "-") for k in PER_OBJ)
+            + " |"
+        )
     ok = all(abs(v) <= (TOL["AR"] if k in AR_KEYS else TOL["ADD"]) for _, c, _ in rows for k, v in c["pooled"].items())
-    lines += ["", f"All pooled differences within tolerance: {'yes' if ok else 'NO'}. MSSD, MSPD and the ADD "
-              "family are computed with the toolkit's formulas in float64; VSD differences come from single "
-              "pixels where the bundled rasteriser and the toolkit's OpenGL (vispy, llvmpipe) renderer disagree.", ""]
+    lines += [
+        "",
+        f"All pooled differences within tolerance: {'yes' if ok else 'NO'}. MSSD, MSPD and the ADD "
+        "family are computed with the toolkit's formulas in float64; VSD differences come from single "
+        "pixels where the bundled rasteriser and the toolkit's OpenGL (vispy, llvmpipe) renderer disagree.",
+        "",
+    ]
     return "\n".join(lines)
 
 

@@ -6,6 +6,7 @@ only place of the core that names the adapter, and no method module imports it (
 ``import bop_oneviewall`` and every core module work without the adapter; tests/test_layering.py
 allows exactly this one import).
 """
+
 from __future__ import annotations
 
 

@@ -3,6 +3,7 @@ of the method in one place.
 
 Units: millimetres for lengths, degrees for angles, pixels for image sizes.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -53,6 +54,7 @@ SPLAT_LAMBDA = 1.0
 SELF_CHECK_THRESHOLD = 0.3
 #: Candidate mirror planes (object frame): the coordinate that is negated.
 MIRROR_PLANES = ("x", "y", "z")
+
 
 def default_device(device: torch.device | str | None = None) -> torch.device:
     """``device`` as a torch.device; None / "" = CUDA when available, else CPU.
@@ -219,9 +221,7 @@ class PipelineConfig:
         if self.scorer not in SCORERS:
             raise BopInputError(f"scorer: unknown {self.scorer!r}; expected one of {SCORERS}")
         if self.mirror_fusion not in MIRROR_FUSION:
-            raise BopInputError(
-                f"mirror_fusion: unknown {self.mirror_fusion!r}; expected one of {MIRROR_FUSION}"
-            )
+            raise BopInputError(f"mirror_fusion: unknown {self.mirror_fusion!r}; expected one of {MIRROR_FUSION}")
         if not isinstance(self.refine, bool):
             raise BopInputError(f"refine: expected True or False, got {self.refine!r}")
         if self.iterations < 0:

@@ -3,6 +3,7 @@ pair, on one device, and :func:`build_context`, which validates a query and buil
 
 Units: mm for points, depth and translations; pixels for images. Poses are object-to-camera.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -85,16 +86,28 @@ class QueryContext:
         key = ("view", size)
         if key not in self.extras:
             if size == self.crop_depth_mm.shape[0]:
-                v = CropView(size, self.crop_K, self.crop_depth_mm, self.crop_xyz, self.crop_mask,
-                             self.crop_normals, self.crop_rgb)
+                v = CropView(
+                    size,
+                    self.crop_K,
+                    self.crop_depth_mm,
+                    self.crop_xyz,
+                    self.crop_mask,
+                    self.crop_normals,
+                    self.crop_rgb,
+                )
             else:
                 x0, y0, side = self.crop_box
                 sc = size / side
                 full_n = self.extras["full_normals"]
-                v = CropView(size, crop_intrinsics(self.K, x0, y0, sc, sc),
-                             sample_crop(self.depth_mm, x0, y0, sc, size), sample_crop(self.xyz, x0, y0, sc, size),
-                             sample_crop(self.mask, x0, y0, sc, size), sample_crop(full_n, x0, y0, sc, size),
-                             sample_crop(self.rgb, x0, y0, sc, size).float() / 255.0)
+                v = CropView(
+                    size,
+                    crop_intrinsics(self.K, x0, y0, sc, sc),
+                    sample_crop(self.depth_mm, x0, y0, sc, size),
+                    sample_crop(self.xyz, x0, y0, sc, size),
+                    sample_crop(self.mask, x0, y0, sc, size),
+                    sample_crop(full_n, x0, y0, sc, size),
+                    sample_crop(self.rgb, x0, y0, sc, size).float() / 255.0,
+                )
             self.extras[key] = v
         return self.extras[key]
 
@@ -119,8 +132,14 @@ class QueryContext:
     def crop_hw(self) -> tuple[int, int]:
         return tuple(self.crop_depth_mm.shape)
 
-    def project(self, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor | None = None,
-                height: int | None = None, width: int | None = None) -> SplatOutput:
+    def project(
+        self,
+        R: torch.Tensor,
+        t: torch.Tensor,
+        K: torch.Tensor | None = None,
+        height: int | None = None,
+        width: int | None = None,
+    ) -> SplatOutput:
         """Pi: splat the fused reference points at N poses (R (N,3,3), t (N,3) mm) with K
         (3,3)|(N,3,3) (default: the working crop's) into height x width (default: the crop)."""
         if K is None:
@@ -128,9 +147,16 @@ class QueryContext:
         return splat(transform_points(self.points_obj, R, t), self.colors, K, height, width)
 
 
-def build_context(reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, mask: ArrayLike,
-                  bbox: Optional[tuple] = None, config: Optional[PipelineConfig] = None,
-                  device: DeviceLike = None) -> QueryContext:
+def build_context(
+    reference,
+    rgb: ArrayLike,
+    depth_mm: ArrayLike,
+    K: ArrayLike,
+    mask: ArrayLike,
+    bbox: Optional[tuple] = None,
+    config: Optional[PipelineConfig] = None,
+    device: DeviceLike = None,
+) -> QueryContext:
     """Validate a query and build its QueryContext (fused, seeded-subsampled reference points,
     back-projected query, working crop). Raises BopInputError on an empty mask, a mask without
     valid depth, or mismatched shapes."""
@@ -184,10 +210,27 @@ def build_context(reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, 
         nrm[iy0:iy1, ix0:ix1] = normals_from_xyz(xyz[iy0:iy1, ix0:ix1], max_jump_mm=config.normals_max_jump_mm)
     c_nrm = sample_crop(nrm, x0, y0, scale, size)
     ctx = QueryContext(
-        reference=ref, rgb=rgb_t, depth_mm=depth, xyz=xyz, K=K_t, mask=m, bbox=bbox,
-        points_obj=pts, colors=col, is_mirrored=mir, size_mm=float(ref.size_mm),
-        crop_box=(x0, y0, side), crop_scale=scale, crop_K=crop_K, crop_depth_mm=c_depth,
-        crop_xyz=c_xyz, crop_mask=c_mask, crop_rgb=c_rgb, crop_normals=c_nrm, config=config, generator=gen,
+        reference=ref,
+        rgb=rgb_t,
+        depth_mm=depth,
+        xyz=xyz,
+        K=K_t,
+        mask=m,
+        bbox=bbox,
+        points_obj=pts,
+        colors=col,
+        is_mirrored=mir,
+        size_mm=float(ref.size_mm),
+        crop_box=(x0, y0, side),
+        crop_scale=scale,
+        crop_K=crop_K,
+        crop_depth_mm=c_depth,
+        crop_xyz=c_xyz,
+        crop_mask=c_mask,
+        crop_rgb=c_rgb,
+        crop_normals=c_nrm,
+        config=config,
+        generator=gen,
     )
     ctx.extras["full_normals"] = nrm
     return ctx

@@ -17,6 +17,7 @@ For hypothesis n with translation t_n (mm, camera frame) and object diameter D (
 
 Everything is batched over hypotheses (no Python loops) and runs on the device of the inputs.
 """
+
 from __future__ import annotations
 
 import torch
@@ -35,8 +36,13 @@ Z_MIN_SCORE_MM = 100.0
 XYZ_BOUND = 2.0
 
 
-def crop_windows(K: torch.Tensor, t: torch.Tensor, diameter_mm: float | torch.Tensor,
-                 crop_ratio: float = CROP_RATIO, out_size: int = CROP_SIZE) -> torch.Tensor:
+def crop_windows(
+    K: torch.Tensor,
+    t: torch.Tensor,
+    diameter_mm: float | torch.Tensor,
+    crop_ratio: float = CROP_RATIO,
+    out_size: int = CROP_SIZE,
+) -> torch.Tensor:
     """Crop transforms ``tf`` (N, 3, 3): original pixel -> crop pixel, for translations t (N, 3) mm.
 
     K (3, 3); diameter_mm a float or (N,) tensor. See the module docstring for the window.
@@ -85,8 +91,9 @@ def _source_coords(tf: torch.Tensor, out_size: int) -> torch.Tensor:
     return src.reshape(N, out_size, out_size, 2)
 
 
-def warp_to_crops(image: torch.Tensor, tf: torch.Tensor, out_size: int = CROP_SIZE,
-                  mode: str = "bilinear") -> torch.Tensor:
+def warp_to_crops(
+    image: torch.Tensor, tf: torch.Tensor, out_size: int = CROP_SIZE, mode: str = "bilinear"
+) -> torch.Tensor:
     """Warp one image (H, W, C) (any float/uint8 dtype) into N crops -> (N, C, S, S) float32.
 
     mode 'bilinear' (RGB) or 'nearest' (XYZ / depth, no mixing across edges); pixels sampling
@@ -114,8 +121,12 @@ def warp_to_crops(image: torch.Tensor, tf: torch.Tensor, out_size: int = CROP_SI
         u0f, v0f = torch.floor(u), torch.floor(v)
         au, av = (u - u0f)[..., None], (v - v0f)[..., None]
         u0, v0 = u0f.long(), v0f.long()
-        out = (gather(u0, v0) * (1 - au) * (1 - av) + gather(u0 + 1, v0) * au * (1 - av)
-               + gather(u0, v0 + 1) * (1 - au) * av + gather(u0 + 1, v0 + 1) * au * av)
+        out = (
+            gather(u0, v0) * (1 - au) * (1 - av)
+            + gather(u0 + 1, v0) * au * (1 - av)
+            + gather(u0, v0 + 1) * (1 - au) * av
+            + gather(u0 + 1, v0 + 1) * au * av
+        )
     return out.permute(0, 3, 1, 2).contiguous()
 
 
@@ -151,8 +162,9 @@ class QueryCrops:
         self.tf, self.K_crop, self.rgb, self.xyz = tf, K_crop, rgb, xyz
 
     @classmethod
-    def build(cls, rgb, xyz_map, K, t, diameter_mm, crop_ratio: float = CROP_RATIO,
-              out_size: int = CROP_SIZE) -> "QueryCrops":
+    def build(
+        cls, rgb, xyz_map, K, t, diameter_mm, crop_ratio: float = CROP_RATIO, out_size: int = CROP_SIZE
+    ) -> "QueryCrops":
         t = as_tensor(t)
         tf = crop_windows(K, t, diameter_mm, crop_ratio, out_size)
         K_crop = crop_transform_intrinsics(K, tf)
@@ -166,8 +178,9 @@ def query_xyz_map(depth_mm: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return backproject(as_tensor(depth_mm), as_tensor(K))
 
 
-def network_input(rgb01: torch.Tensor, xyz_mm: torch.Tensor, t: torch.Tensor, diameter_mm,
-                  z_min_mm: float) -> torch.Tensor:
+def network_input(
+    rgb01: torch.Tensor, xyz_mm: torch.Tensor, t: torch.Tensor, diameter_mm, z_min_mm: float
+) -> torch.Tensor:
     """Stack RGB (N,3,S,S) in [0,1] and normalised XYZ -> (N, 6, S, S) float32."""
     return torch.cat([rgb01.float(), normalize_xyz(xyz_mm.float(), t.float(), diameter_mm, z_min_mm)], 1)
 
@@ -177,10 +190,20 @@ def splat_to_channels(xyz: torch.Tensor, rgb: torch.Tensor) -> tuple[torch.Tenso
     return rgb_to_unit(rgb).permute(0, 3, 1, 2).float(), xyz.permute(0, 3, 1, 2).float()
 
 
-def make_pair_inputs(points_obj: torch.Tensor, colors: torch.Tensor, rgb: torch.Tensor, xyz_map: torch.Tensor,
-                     K: torch.Tensor, diameter_mm, R: torch.Tensor, t: torch.Tensor, *,
-                     crop_ratio: float = CROP_RATIO, z_min_mm: float = Z_MIN_REFINE_MM,
-                     out_size: int = CROP_SIZE) -> tuple[torch.Tensor, torch.Tensor]:
+def make_pair_inputs(
+    points_obj: torch.Tensor,
+    colors: torch.Tensor,
+    rgb: torch.Tensor,
+    xyz_map: torch.Tensor,
+    K: torch.Tensor,
+    diameter_mm,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    *,
+    crop_ratio: float = CROP_RATIO,
+    z_min_mm: float = Z_MIN_REFINE_MM,
+    out_size: int = CROP_SIZE,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Network inputs for N hypotheses in one batched call.
 
     points_obj (P, 3) mm object frame (mirror-fused reference points), colors (P, 3) [0,1];

@@ -5,6 +5,7 @@ Units: millimetres for lengths, pixels for image coordinates, radians unless a n
 (u = fx X / Z + cx). Everything accepts torch tensors (batched, on any device) and returns
 tensors on the input's device; numpy arrays are converted.
 """
+
 from __future__ import annotations
 
 import math
@@ -101,9 +102,7 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
     tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
     cos = ((tr - 1) / 2).clamp(-1.0, 1.0)
     theta = torch.acos(cos)
-    v = torch.stack(
-        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
-    )
+    v = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
     sin = torch.sin(theta)
     small = theta < 1e-4
     near_pi = theta > 2.5
@@ -261,7 +260,8 @@ def crop_intrinsics(K: torch.Tensor, x0: float, y0: float, scale_x: float, scale
     K = as_tensor(K)
     S = torch.tensor(
         [[scale_x, 0.0, -x0 * scale_x], [0.0, scale_y, -y0 * scale_y], [0.0, 0.0, 1.0]],
-        dtype=K.dtype, device=K.device,
+        dtype=K.dtype,
+        device=K.device,
     )
     return S @ K
 

@@ -3,6 +3,7 @@ translation guess from the detection mask and depth.
 
 Units: mm for translations and depth; K in pixels (OpenCV convention).
 """
+
 from __future__ import annotations
 
 import math
@@ -42,8 +43,9 @@ def rotation_hypotheses(
     return C.transpose(-1, -2).reshape(-1, 3, 3).to(dtype)
 
 
-def mode_hypotheses(mode: str | ModeSpec, prune: bool | None = None, device=None,
-                    tau: float = UPRIGHT_TAU) -> torch.Tensor:
+def mode_hypotheses(
+    mode: str | ModeSpec, prune: bool | None = None, device=None, tau: float = UPRIGHT_TAU
+) -> torch.Tensor:
     """Rotations (N, 3, 3) of a named mode (lightweight: 40, pruned 14; standard/full: 240,
     pruned 80 with this lattice). ``prune`` None = the mode's default; ``tau``: the upright
     threshold on the camera's object-frame height (unit sphere).

@@ -25,6 +25,7 @@ Every conv has a bias and is followed by BatchNorm (``use_BN``); modules are use
 inference (BN running statistics, no dropout). A small-width variant (``width < 1``) exists only for
 CPU training; its checkpoints are a different layout (see :mod:`bop_oneviewall.weights`).
 """
+
 from __future__ import annotations
 
 import math
@@ -129,12 +130,14 @@ def _check_pair(A: torch.Tensor, B: torch.Tensor) -> None:
         raise ValueError(f"A and B must both be (N, {C_IN}, H, W); got {tuple(A.shape)} and {tuple(B.shape)}")
     n_tok = (A.shape[2] // 8) * (A.shape[3] // 8)
     if n_tok > MAX_TOKENS or A.shape[2] % 8 or A.shape[3] % 8:
-        raise ValueError(f"crops must be at most {CROP_SIZE} x {CROP_SIZE} and a multiple of 8; "
-                         f"got {tuple(A.shape[2:])}")
+        raise ValueError(
+            f"crops must be at most {CROP_SIZE} x {CROP_SIZE} and a multiple of 8; got {tuple(A.shape[2:])}"
+        )
 
 
-def _pair_tokens(enc_single: nn.Module, enc_pair: nn.Module, pos: PositionalEmbedding,
-                 A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+def _pair_tokens(
+    enc_single: nn.Module, enc_pair: nn.Module, pos: PositionalEmbedding, A: torch.Tensor, B: torch.Tensor
+) -> torch.Tensor:
     """(N,6,H,W) x 2 -> tokens (N, H/8 * W/8, 8c) with positions added; A and B go through one encoder pass."""
     n = A.shape[0]
     feats = enc_single(torch.cat([A, B], dim=0))
@@ -161,13 +164,11 @@ class RefineNet(nn.Module):
         self.encodeAB = _encoder_pair(c)
         self.pos_embed = PositionalEmbedding(d, MAX_TOKENS)
         self.trans_head = nn.Sequential(
-            nn.TransformerEncoderLayer(d_model=d, nhead=N_HEADS, dim_feedforward=d, dropout=dropout,
-                                       batch_first=True),
+            nn.TransformerEncoderLayer(d_model=d, nhead=N_HEADS, dim_feedforward=d, dropout=dropout, batch_first=True),
             nn.Linear(d, 3),
         )
         self.rot_head = nn.Sequential(
-            nn.TransformerEncoderLayer(d_model=d, nhead=N_HEADS, dim_feedforward=d, dropout=dropout,
-                                       batch_first=True),
+            nn.TransformerEncoderLayer(d_model=d, nhead=N_HEADS, dim_feedforward=d, dropout=dropout, batch_first=True),
             nn.Linear(d, 3),
         )
 

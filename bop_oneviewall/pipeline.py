@@ -14,6 +14,7 @@ Usage on your own arrays (no BOP files needed)::
 
 Units: mm everywhere; poses object(reference frame)-to-camera.
 """
+
 from __future__ import annotations
 
 import time
@@ -78,8 +79,9 @@ class OneViewAll:
         True
     """
 
-    def __init__(self, config: PipelineConfig | None = None, refiner: Refiner | None = None,
-                 scorer: Scorer | None = None):
+    def __init__(
+        self, config: PipelineConfig | None = None, refiner: Refiner | None = None, scorer: Scorer | None = None
+    ):
         self.config = config or PipelineConfig()
         self.refiner = refiner if refiner is not None else make_refiner(self.config)
         self.scorer = scorer if scorer is not None else make_scorer(self.config)
@@ -97,8 +99,15 @@ class OneViewAll:
             self._rot_cache[key] = mode_hypotheses(cfg.mode, cfg.prune, tau=cfg.upright_tau).to(device)
         return self._rot_cache[key]
 
-    def context(self, reference: Reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, mask: ArrayLike,
-                bbox: Optional[tuple] = None) -> QueryContext:
+    def context(
+        self,
+        reference: Reference,
+        rgb: ArrayLike,
+        depth_mm: ArrayLike,
+        K: ArrayLike,
+        mask: ArrayLike,
+        bbox: Optional[tuple] = None,
+    ) -> QueryContext:
         return build_context(reference, rgb, depth_mm, K, mask, bbox=bbox, config=self.config, device=self.device)
 
     def initial_poses(self, ctx: QueryContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -130,8 +139,16 @@ class OneViewAll:
         return self.refiner.refine(ctx, R, t, stage="fine")
 
     @torch.no_grad()
-    def estimate(self, reference: Reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, mask: ArrayLike,
-                 bbox: Optional[tuple] = None, keep_all: bool = False) -> PoseEstimate:
+    def estimate(
+        self,
+        reference: Reference,
+        rgb: ArrayLike,
+        depth_mm: ArrayLike,
+        K: ArrayLike,
+        mask: ArrayLike,
+        bbox: Optional[tuple] = None,
+        keep_all: bool = False,
+    ) -> PoseEstimate:
         """Pose of the reference's object in a query frame.
 
         rgb (H, W, 3) uint8, depth_mm (H, W) mm (0 = invalid), K (3, 3), mask (H, W) bool (the
@@ -161,7 +178,9 @@ class OneViewAll:
         _sync(dev)
         t3 = time.perf_counter()
         est = PoseEstimate(
-            R=R[best].double().cpu().numpy(), t=t[best].double().cpu().numpy(), score=float(s[best]),
+            R=R[best].double().cpu().numpy(),
+            t=t[best].double().cpu().numpy(),
+            score=float(s[best]),
             timings={"projection": t1 - t0, "refinement": t2 - t1, "scoring": t3 - t2},
             n_hypotheses=n_hyp,
         )
@@ -170,8 +189,16 @@ class OneViewAll:
         return est
 
     @torch.no_grad()
-    def track(self, reference: Reference, rgb: ArrayLike, depth_mm: ArrayLike, K: ArrayLike, R_prev: ArrayLike,
-              t_prev: ArrayLike, mask: Optional[ArrayLike] = None) -> PoseEstimate:
+    def track(
+        self,
+        reference: Reference,
+        rgb: ArrayLike,
+        depth_mm: ArrayLike,
+        K: ArrayLike,
+        R_prev: ArrayLike,
+        t_prev: ArrayLike,
+        mask: Optional[ArrayLike] = None,
+    ) -> PoseEstimate:
         """Refine a single hypothesis, the previous pose (R_prev (3,3), t_prev (3,) mm), on a new
         frame (the paper's tracking use). Without ``mask`` the region is the projection of the
         reference at the previous pose (dilated by the crop margin)."""
@@ -198,8 +225,11 @@ class OneViewAll:
         _sync(dev)
         t3 = time.perf_counter()
         return PoseEstimate(
-            R=R[0].double().cpu().numpy(), t=t[0].double().cpu().numpy(), score=float(s[0]),
-            timings={"projection": t1 - t0, "refinement": t2 - t1, "scoring": t3 - t2}, n_hypotheses=1,
+            R=R[0].double().cpu().numpy(),
+            t=t[0].double().cpu().numpy(),
+            score=float(s[0]),
+            timings={"projection": t1 - t0, "refinement": t2 - t1, "scoring": t3 - t2},
+            n_hypotheses=1,
         )
 
     def _projected_mask(self, reference, R, t, K, depth) -> torch.Tensor:
@@ -208,8 +238,9 @@ class OneViewAll:
         ref = reference.to(depth.device)
         pts, _, _ = ref.fused(self.config.mirror_fusion)
         cfg = self.config
-        out = splat(transform_points(pts, R, t), None, K, H, W, kernel_lambda=cfg.splat_lambda,
-                    near_mm=cfg.splat_near_mm)
+        out = splat(
+            transform_points(pts, R, t), None, K, H, W, kernel_lambda=cfg.splat_lambda, near_mm=cfg.splat_near_mm
+        )
         m = out.valid[0]
         if not bool(m.any()):
             raise BopInputError("tracking: the previous pose projects outside the image")

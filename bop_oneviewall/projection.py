@@ -5,6 +5,7 @@ Units: mm for points and depth, pixels for images. All hypotheses of a query go 
 batched call (no Python loop over hypotheses or points); computation happens on the device of
 the input tensors.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -136,8 +137,14 @@ def _separable(adds: dict):
     return None
 
 
-def _packed_zbuffer(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int,
-                    kernel_lambda: float = SPLAT_LAMBDA, near_mm: float = 1.0) -> torch.Tensor:
+def _packed_zbuffer(
+    points_cam: torch.Tensor,
+    K: torch.Tensor,
+    height: int,
+    width: int,
+    kernel_lambda: float = SPLAT_LAMBDA,
+    near_mm: float = 1.0,
+) -> torch.Tensor:
     """Per-pixel minimal packed key (N, H, W) int64 (``_EMPTY`` where no point): key =
     round(E * 256) << 24 | point index, E = z + lambda * K(du, dv).
 
@@ -159,16 +166,16 @@ def _packed_zbuffer(points_cam: torch.Tensor, K: torch.Tensor, height: int, widt
     if sep is not None:
         a, b = sep
         # rows: tmp[:, y, x'] = min_dv buf[:, y + 1 - dv, x'] + a(dv)   (N, H, W + 2)
-        tmp = buf[:, 1:1 + height] + a[0] if a[0] else buf[:, 1:1 + height].clone()
+        tmp = buf[:, 1 : 1 + height] + a[0] if a[0] else buf[:, 1 : 1 + height].clone()
         for dv in (-1, 1):
-            tmp = torch.minimum(tmp, buf[:, 1 - dv: 1 - dv + height] + a[dv])
-        best = tmp[:, :, 1:1 + width] + b[0] if b[0] else tmp[:, :, 1:1 + width].clone()
+            tmp = torch.minimum(tmp, buf[:, 1 - dv : 1 - dv + height] + a[dv])
+        best = tmp[:, :, 1 : 1 + width] + b[0] if b[0] else tmp[:, :, 1 : 1 + width].clone()
         for du in (-1, 1):
-            best = torch.minimum(best, tmp[:, :, 1 - du: 1 - du + width] + b[du])
+            best = torch.minimum(best, tmp[:, :, 1 - du : 1 - du + width] + b[du])
         return best
     best = torch.full((N, height, width), _EMPTY, dtype=torch.long, device=points_cam.device)
     for (du, dv), add in adds.items():  # 9 fixed taps (not a loop over points or hypotheses)
-        src = buf[:, 1 - dv: 1 - dv + height, 1 - du: 1 - du + width]
+        src = buf[:, 1 - dv : 1 - dv + height, 1 - du : 1 - du + width]
         best = torch.minimum(best, src + add)  # _EMPTY + add stays above every real key
     return best
 
@@ -178,8 +185,9 @@ def _packed_zbuffer(points_cam: torch.Tensor, K: torch.Tensor, height: int, widt
 _FLOAT_Z_MAX_MM = float((1 << 24) - 1) / _Q
 
 
-def _float_zbuffer(points_cam: torch.Tensor, u0, v0, ok, height: int, width: int,
-                   kernel_lambda: float = SPLAT_LAMBDA) -> torch.Tensor:
+def _float_zbuffer(
+    points_cam: torch.Tensor, u0, v0, ok, height: int, width: int, kernel_lambda: float = SPLAT_LAMBDA
+) -> torch.Tensor:
     """Minimal splat energy per pixel (N, H, W) float32 mm (inf where empty) from float keys:
     the same values as the packed-key z-buffer (z rounded to 1/256 mm, kernel taps in whole
     1/256 mm, all exact in float32), at half the memory traffic of int64 keys, for callers that need
@@ -199,21 +207,27 @@ def _float_zbuffer(points_cam: torch.Tensor, u0, v0, ok, height: int, width: int
     if sep is None:
         best = torch.full((N, height, width), float("inf"), dtype=torch.float32, device=points_cam.device)
         for (du, dv), add in adds.items():
-            src = buf[:, 1 - dv: 1 - dv + height, 1 - du: 1 - du + width]
+            src = buf[:, 1 - dv : 1 - dv + height, 1 - du : 1 - du + width]
             best = torch.minimum(best, src + (add >> _IDX_BITS) / _Q)
         return best
     a, b = ({k: (v >> _IDX_BITS) / _Q for k, v in d.items()} for d in sep)
-    tmp = buf[:, 1:1 + height] + a[0]
+    tmp = buf[:, 1 : 1 + height] + a[0]
     for dv in (-1, 1):
-        tmp = torch.minimum(tmp, buf[:, 1 - dv: 1 - dv + height] + a[dv])
-    best = tmp[:, :, 1:1 + width] + b[0]
+        tmp = torch.minimum(tmp, buf[:, 1 - dv : 1 - dv + height] + a[dv])
+    best = tmp[:, :, 1 : 1 + width] + b[0]
     for du in (-1, 1):
-        best = torch.minimum(best, tmp[:, :, 1 - du: 1 - du + width] + b[du])
+        best = torch.minimum(best, tmp[:, :, 1 - du : 1 - du + width] + b[du])
     return best
 
 
-def zbuffer_at_points(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int,
-                      kernel_lambda: float = SPLAT_LAMBDA, near_mm: float = 1.0):
+def zbuffer_at_points(
+    points_cam: torch.Tensor,
+    K: torch.Tensor,
+    height: int,
+    width: int,
+    kernel_lambda: float = SPLAT_LAMBDA,
+    near_mm: float = 1.0,
+):
     """The splat z-buffer of :func:`zbuffer` read at each point's own rounded pixel, sharing
     the projection: (energy (N, P) mm, inf where the point's pixel is outside the image or the
     point is behind ``near_mm``; u0, v0 (N, P) long; inside (N, P) bool). Equal to
@@ -229,8 +243,9 @@ def zbuffer_at_points(points_cam: torch.Tensor, K: torch.Tensor, height: int, wi
     return e, u0, v0, inside
 
 
-def zbuffer(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int,
-            kernel_lambda: float = SPLAT_LAMBDA) -> torch.Tensor:
+def zbuffer(
+    points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int, kernel_lambda: float = SPLAT_LAMBDA
+) -> torch.Tensor:
     """Minimal splat energy per pixel (N, H, W) in mm (inf where empty), the z-buffer of
     :func:`splat` without retrieving the winners (same values, computed on float keys)."""
     if points_cam.dim() != 3 or points_cam.shape[-1] != 3:
@@ -285,8 +300,15 @@ def splat(
     )
 
 
-def splat_depth(points_cam: torch.Tensor, K: torch.Tensor, height: int, width: int, *,
-                kernel_lambda: float = SPLAT_LAMBDA, near_mm: float = 1.0):
+def splat_depth(
+    points_cam: torch.Tensor,
+    K: torch.Tensor,
+    height: int,
+    width: int,
+    *,
+    kernel_lambda: float = SPLAT_LAMBDA,
+    near_mm: float = 1.0,
+):
     """The winners of :func:`splat` without the xyz / colour images, for scorers that need the
     depth and the winner only: (z (N, H, W) mm of the winning point, meaningless (but finite)
     where not valid; valid (N, H, W) bool; index (N, H, W) long, the winner's index in P,

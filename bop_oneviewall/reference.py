@@ -3,6 +3,7 @@ object frame, the object size estimated from the points, and the self-checked mi
 
 Units: mm (points, depth, translations, size); colours float in [0, 1].
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -31,8 +32,14 @@ def estimate_size_mm(points: torch.Tensor, n_sigma: float = 3.0) -> float:
     return float((q[1] - q[0]).norm())
 
 
-def clean_reference_mask(depth_mm: torch.Tensor, mask: torch.Tensor, K: torch.Tensor,
-                         jump_mm: float = 15.0, n_mad: float = 4.0, min_points: int = 30) -> torch.Tensor:
+def clean_reference_mask(
+    depth_mm: torch.Tensor,
+    mask: torch.Tensor,
+    K: torch.Tensor,
+    jump_mm: float = 15.0,
+    n_mad: float = 4.0,
+    min_points: int = 30,
+) -> torch.Tensor:
     """Valid object pixels of a reference (H, W) bool.
 
     Kept: inside the mask, with depth, not a mixed pixel at a silhouette edge (more than
@@ -164,8 +171,14 @@ class Reference:
             raise BopInputError("reference has no valid depth inside the mask")
         if abs(float(torch.det(R)) - 1) > 1e-3:
             raise BopInputError(f"reference R_m2c is not a rotation (det {float(torch.det(R)):.4f})")
-        valid = clean_reference_mask(depth, m, K_t, jump_mm=cfg.reference_edge_jump_mm,
-                                     n_mad=cfg.reference_outlier_n_mad, min_points=cfg.reference_min_points)
+        valid = clean_reference_mask(
+            depth,
+            m,
+            K_t,
+            jump_mm=cfg.reference_edge_jump_mm,
+            n_mad=cfg.reference_outlier_n_mad,
+            min_points=cfg.reference_min_points,
+        )
         xyz = backproject(depth, K_t)
         pts_cam = xyz[valid]
         pts_obj = (pts_cam - t) @ R  # R^T (p - t)
@@ -173,9 +186,18 @@ class Reference:
         size = estimate_size_mm(pts_obj, n_sigma=cfg.reference_size_n_sigma)
         lo, hi = pts_obj.min(0).values, pts_obj.max(0).values
         ref = cls(
-            points_obj=pts_obj, colors=colors, R_m2c=R, t_m2c=t, K=K_t,
-            depth_mm=torch.where(valid, depth, torch.zeros_like(depth)), valid=valid, rgb=rgb_t,
-            size_mm=size, center_obj=(lo + hi) / 2, symmetry_plane=None, obj_id=obj_id,
+            points_obj=pts_obj,
+            colors=colors,
+            R_m2c=R,
+            t_m2c=t,
+            K=K_t,
+            depth_mm=torch.where(valid, depth, torch.zeros_like(depth)),
+            valid=valid,
+            rgb=rgb_t,
+            size_mm=size,
+            center_obj=(lo + hi) / 2,
+            symmetry_plane=None,
+            obj_id=obj_id,
         )
         ref.self_check = self_check_distortions(pts_obj, colors, R, t, K_t, ref.depth_mm, valid, size)
         if symmetry_plane == "auto":
@@ -190,11 +212,21 @@ class Reference:
         return ref
 
     @classmethod
-    def from_files(cls, rgb_path: str | Path, depth_path: str | Path, mask_path: str | Path, K: ArrayLike,
-                   R_m2c: ArrayLike, t_m2c: ArrayLike, depth_scale: float = 1.0,
-                   obj_id: int | None = None, **kw) -> "Reference":
+    def from_files(
+        cls,
+        rgb_path: str | Path,
+        depth_path: str | Path,
+        mask_path: str | Path,
+        K: ArrayLike,
+        R_m2c: ArrayLike,
+        t_m2c: ArrayLike,
+        depth_scale: float = 1.0,
+        obj_id: int | None = None,
+        **kw,
+    ) -> "Reference":
         """Build a reference from image files: rgb (any format imageio reads), depth (16-bit PNG;
         value * depth_scale = mm), mask (nonzero = object)."""
+
         def read(p):
             p = Path(p)
             if not p.exists():

@@ -14,6 +14,7 @@ A ``model_best.pth`` may hold the state dict itself, or a dict with it under ``"
 ``"state_dict"``), and its keys may carry a ``module.`` prefix (DataParallel); all are accepted.
 Loading is ``strict=True``: a layout mismatch is an error naming the missing / unexpected keys.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -96,8 +97,13 @@ def resolve_checkpoint(kind: str, weights: str | os.PathLike | None = None, widt
                 continue
             return c
     want = f"{run_folder_name(kind, width or 1.0)}/{CHECKPOINT_NAME}"
-    raise BopInputError(f"missing the {kind} checkpoint {want} (looked for: "
-                        + ", ".join(str(c) for c in candidates) + "). " + OBTAIN_HINT, path=root)
+    raise BopInputError(
+        f"missing the {kind} checkpoint {want} (looked for: "
+        + ", ".join(str(c) for c in candidates)
+        + "). "
+        + OBTAIN_HINT,
+        path=root,
+    )
 
 
 def _stored_kind(path: Path):
@@ -122,12 +128,13 @@ def extract_state_dict(obj) -> dict[str, torch.Tensor]:
     if not sd:
         raise BopInputError("checkpoint holds no tensors (expected a state dict, possibly under 'model')")
     if all(k.startswith("module.") for k in sd):
-        sd = {k[len("module."):]: v for k, v in sd.items()}
+        sd = {k[len("module.") :]: v for k, v in sd.items()}
     return sd
 
 
-def load_network(kind: str, weights: str | os.PathLike | None = None, device="cpu",
-                 width: float | None = None) -> nn.Module:
+def load_network(
+    kind: str, weights: str | os.PathLike | None = None, device="cpu", width: float | None = None
+) -> nn.Module:
     """Build the ``kind`` network ('refine' -> RefineNet, 'score' -> ScoreNet), load its checkpoint with
     ``strict=True`` and return it in eval mode on ``device``. The width comes from the checkpoint
     (``"width"`` key, written by our trainer) or defaults to 1 (FoundationPose's layout)."""
@@ -151,8 +158,9 @@ def load_network(kind: str, weights: str | os.PathLike | None = None, device="cp
     try:
         net.load_state_dict(sd, strict=True)
     except RuntimeError as e:
-        raise BopInputError(f"checkpoint does not match the {kind} network layout (width {ck_width:g}): {e}",
-                            path=path) from e
+        raise BopInputError(
+            f"checkpoint does not match the {kind} network layout (width {ck_width:g}): {e}", path=path
+        ) from e
     if isinstance(obj, dict) and "crop_size" in obj:  # small CPU variants may use smaller crops
         net.crop_size = int(obj["crop_size"])
     ratio = _config_crop_ratio(path.parent / "config.yml")
@@ -177,8 +185,12 @@ def save_checkpoint(path: str | os.PathLike, net: nn.Module, kind: str, **extra)
     """Write ``{"model": state_dict, "kind", "width", **extra}`` atomically (:func:`bop_oneviewall.io.atomic_path`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    obj = {"model": {k: v.detach().cpu() for k, v in net.state_dict().items()}, "kind": kind,
-           "width": float(getattr(net, "width", 1.0)), **extra}
+    obj = {
+        "model": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+        "kind": kind,
+        "width": float(getattr(net, "width", 1.0)),
+        **extra,
+    }
     if getattr(net, "crop_size", CROP_SIZE) != CROP_SIZE:
         obj["crop_size"] = int(net.crop_size)
     with atomic_path(path) as tmp:

@@ -5,6 +5,7 @@ Box convention everywhere in the core: ``(x, y, w, h)`` in pixels with inclusive
 ``w = x_max - x_min + 1`` (BOP's ``bbox_obj`` / ``bbox_visib``); the suffix ``_xywh`` says so.
 Pixel centres at integer coordinates (OpenCV).
 """
+
 from __future__ import annotations
 
 import torch

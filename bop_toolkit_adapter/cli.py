@@ -1,5 +1,6 @@
 """The ``bop-oneviewall`` command. Thin: each sub-command lives in the module that owns it and
 registers itself through ``add_parser(subparsers)`` and a ``main(args)`` function."""
+
 from __future__ import annotations
 
 import argparse
@@ -24,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="OneViewAll (model-free 6D pose from one RGB-D reference view) on the BOP benchmark.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    for name, module_name in SUBCOMMANDS.items():
+    for _name, module_name in SUBCOMMANDS.items():
         module = importlib.import_module(module_name)  # a broken sub-command fails loudly, never vanishes
         p = module.add_parser(sub)
         p.set_defaults(_handler=module.main)

@@ -17,12 +17,13 @@ Layout (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_form
 Units: millimetres and pixels, as BOP. Poses are model-to-camera (``cam_R_m2c``, ``cam_t_m2c``).
 Every read error names the file (and the field) that is wrong.
 """
+
 from __future__ import annotations
 
 import json
 import os
 from dataclasses import dataclass, field
-from functools import cached_property, lru_cache
+from functools import cache, cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -54,15 +55,17 @@ DATASET_PARAMS: dict[str, DatasetParams] = {
     for p in [
         DatasetParams("lm", tuple(range(1, 16)), (640, 480), 15.0, (3, 7, 10, 11)),
         DatasetParams("lmo", (1, 5, 6, 8, 9, 10, 11, 12), (640, 480), 15.0, (10, 11)),
-        DatasetParams(
-            "tless", tuple(range(1, 31)), (720, 540), 15.0, tuple(range(1, 31)), "primesense"
-        ),
+        DatasetParams("tless", tuple(range(1, 31)), (720, 540), 15.0, tuple(range(1, 31)), "primesense"),
         DatasetParams("tudl", (1, 2, 3), (640, 480), 15.0, ()),
         DatasetParams("icbin", (1, 2), (640, 480), 15.0, (1,)),
-        DatasetParams("itodd", tuple(range(1, 29)), (1280, 960), 5.0,
-                      (2, 3, 4, 5, 7, 8, 9, 11, 12, 14, 17, 18, 19, 23, 24, 25, 27, 28)),
-        DatasetParams("hb", tuple(range(1, 34)), (640, 480), 15.0, (6, 10, 11, 12, 13, 14, 18, 24, 29),
-                      "primesense"),
+        DatasetParams(
+            "itodd",
+            tuple(range(1, 29)),
+            (1280, 960),
+            5.0,
+            (2, 3, 4, 5, 7, 8, 9, 11, 12, 14, 17, 18, 19, 23, 24, 25, 27, 28),
+        ),
+        DatasetParams("hb", tuple(range(1, 34)), (640, 480), 15.0, (6, 10, 11, 12, 13, 14, 18, 24, 29), "primesense"),
         DatasetParams("ycbv", tuple(range(1, 22)), (640, 480), 15.0, (1, 13, 14, 16, 18, 19, 20, 21)),
         DatasetParams("hope", tuple(range(1, 29)), (1920, 1080), 15.0, ()),
     ]
@@ -108,8 +111,9 @@ def _read_json(path: Path):
         with open(path) as f:
             return json.load(f)
     except json.JSONDecodeError as exc:
-        raise BopInputError(f"invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})", path,
-                            exc.lineno) from None
+        raise BopInputError(
+            f"invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})", path, exc.lineno
+        ) from None
 
 
 def read_image(path: Path) -> np.ndarray:
@@ -140,7 +144,9 @@ def resolve_bop_path(bop_path: str | os.PathLike | None) -> Path:
     if bop_path is None or str(bop_path) == "":
         env = os.environ.get("BOP_PATH")
         if not env:
-            raise BopInputError("no dataset root: pass --bop-path DIR or set BOP_PATH (the folder that holds <dataset>/)")
+            raise BopInputError(
+                "no dataset root: pass --bop-path DIR or set BOP_PATH (the folder that holds <dataset>/)"
+            )
         bop_path = env
     p = Path(bop_path).expanduser()
     if not p.is_dir():
@@ -236,8 +242,12 @@ def read_models_info(path: Path) -> dict[int, ModelInfo]:
         cont = []
         for s in d.get("symmetries_continuous", []):
             try:
-                cont.append({"axis": np.asarray(s["axis"], float).reshape(3),
-                             "offset": np.asarray(s.get("offset", [0, 0, 0]), float).reshape(3)})
+                cont.append(
+                    {
+                        "axis": np.asarray(s["axis"], float).reshape(3),
+                        "offset": np.asarray(s.get("offset", [0, 0, 0]), float).reshape(3),
+                    }
+                )
             except (KeyError, TypeError, ValueError):
                 raise BopInputError(f"object '{key}': bad symmetries_continuous entry", path) from None
         out[obj_id] = ModelInfo(obj_id, diameter, extent, disc, tuple(cont))
@@ -274,8 +284,9 @@ class Target:
 class Scene:
     """One ``<split>/<scene_id:06d>`` folder. JSON files are read lazily and cached."""
 
-    def __init__(self, split_dir: Path, scene_id: int, default_depth_scale: float | None = None,
-                 camera_file: Path | None = None):
+    def __init__(
+        self, split_dir: Path, scene_id: int, default_depth_scale: float | None = None, camera_file: Path | None = None
+    ):
         self.scene_id = int(scene_id)
         self.dir = Path(split_dir) / f"{self.scene_id:06d}"
         #: the dataset camera file's depth_scale, used for images whose scene_camera entry has none
@@ -321,8 +332,10 @@ class Scene:
             scale, where = float(self.default_depth_scale), f"depth_scale of {self.camera_file}"
         else:
             cam = f" or in {self.camera_file}" if self.camera_file is not None else ""
-            raise BopInputError(f"image {key}: no 'depth_scale' (mm per depth-image unit) in this file{cam}; "
-                                "BOP defines no default", path)
+            raise BopInputError(
+                f"image {key}: no 'depth_scale' (mm per depth-image unit) in this file{cam}; BOP defines no default",
+                path,
+            )
         if not (np.isfinite(scale) and scale > 0):
             raise BopInputError(f"image {key}: {where} must be a positive number, got {scale}", path)
         return {"K": K, "depth_scale": scale}
@@ -356,13 +369,18 @@ class Scene:
                 R = _mat(d.get("cam_R_m2c"), (3, 3), path, f"{key}[{gt_id}].cam_R_m2c")
                 t = _mat(d.get("cam_t_m2c"), (3,), path, f"{key}[{gt_id}].cam_t_m2c")
                 gi = im_info[gt_id] if gt_id < len(im_info) else {}
-                lst.append(GtInstance(
-                    gt_id, obj_id, R, t,
-                    visib_fract=float(gi["visib_fract"]) if "visib_fract" in gi else None,
-                    bbox_visib=tuple(int(v) for v in gi["bbox_visib"]) if "bbox_visib" in gi else None,
-                    bbox_obj=tuple(int(v) for v in gi["bbox_obj"]) if "bbox_obj" in gi else None,
-                    px_count_visib=int(gi["px_count_visib"]) if "px_count_visib" in gi else None,
-                ))
+                lst.append(
+                    GtInstance(
+                        gt_id,
+                        obj_id,
+                        R,
+                        t,
+                        visib_fract=float(gi["visib_fract"]) if "visib_fract" in gi else None,
+                        bbox_visib=tuple(int(v) for v in gi["bbox_visib"]) if "bbox_visib" in gi else None,
+                        bbox_obj=tuple(int(v) for v in gi["bbox_obj"]) if "bbox_obj" in gi else None,
+                        px_count_visib=int(gi["px_count_visib"]) if "px_count_visib" in gi else None,
+                    )
+                )
             out[int(key)] = lst
         return out
 
@@ -421,15 +439,18 @@ class BopDataset:
     >>> ds.targets()[0], ds.models_info[1].diameter  # doctest: +SKIP
     """
 
-    def __init__(self, name: str, bop_path: str | os.PathLike | None = None, split: str = "test",
-                 split_type: str | None = None):
+    def __init__(
+        self, name: str, bop_path: str | os.PathLike | None = None, split: str = "test", split_type: str | None = None
+    ):
         self.name = name
         self.bop_path = resolve_bop_path(bop_path)
         self.root = self.bop_path / name
         if not self.root.is_dir():
             raise BopInputError(
                 f"dataset '{name}' not found under the dataset root (expected {self.root}/ with models/ and "
-                f"{split}/; download it from https://bop.felk.cvut.cz/datasets/)", self.bop_path)
+                f"{split}/; download it from https://bop.felk.cvut.cz/datasets/)",
+                self.bop_path,
+            )
         self.params = dataset_params(name, self.root)
         self.split = split
         if split_type is None and split == "test":
@@ -464,7 +485,7 @@ class BopDataset:
     def scene(self, scene_id: int) -> Scene:
         return self._scene_cached(int(scene_id))
 
-    @lru_cache(maxsize=None)
+    @cache  # noqa: B019 - one scene reader per (dataset, scene), kept for the dataset's life by design
     def _scene_cached(self, scene_id: int) -> Scene:
         cam_file, scale = self.camera_depth_scale
         return Scene(self.split_dir, scene_id, scale, cam_file)

@@ -40,6 +40,7 @@ IoU 0.78 (0.88), 6.2 false positives per image (1.1).
 Every image draws from ``numpy.random.default_rng([seed, scene_id, im_id])``: the output is a
 function of the seed and the image only (byte-identical per seed, in any order).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -151,8 +152,9 @@ def half_plane_part(mask: np.ndarray, fraction: float, rng: np.random.Generator)
     return out
 
 
-def background_blob(shape: tuple[int, int], area_px: float, occupied: np.ndarray, rng: np.random.Generator,
-                    tries: int = 20) -> np.ndarray:
+def background_blob(
+    shape: tuple[int, int], area_px: float, occupied: np.ndarray, rng: np.random.Generator, tries: int = 20
+) -> np.ndarray:
     """An ellipse of about ``area_px`` pixels that covers ``occupied`` (the GT objects) by at most
     10 % of its area (the best of ``tries`` draws otherwise)."""
     H, W = shape
@@ -175,7 +177,7 @@ def background_blob(shape: tuple[int, int], area_px: float, occupied: np.ndarray
             break
     if best is None:
         best = np.zeros((H, W), bool)
-        best[H // 2 - 2:H // 2 + 3, W // 2 - 2:W // 2 + 3] = True
+        best[H // 2 - 2 : H // 2 + 3, W // 2 - 2 : W // 2 + 3] = True
     return best
 
 
@@ -226,8 +228,14 @@ def _true_detection(g: GtMask, p: HardCnosParams, rng: np.random.Generator):
     return m, s * (0.9 if partial else 1.0), q
 
 
-def simulate_image(scene_id: int, im_id: int, gts: Sequence[GtMask], obj_ids: Sequence[int], seed: int = 0,
-                   params: HardCnosParams | None = None) -> list[SimDetection]:
+def simulate_image(
+    scene_id: int,
+    im_id: int,
+    gts: Sequence[GtMask],
+    obj_ids: Sequence[int],
+    seed: int = 0,
+    params: HardCnosParams | None = None,
+) -> list[SimDetection]:
     """hard-cnos detections of one image from its GT visible masks (see the module docstring).
 
     >>> m = np.zeros((60, 80), bool); m[20:40, 20:50] = True
@@ -261,19 +269,33 @@ def simulate_image(scene_id: int, im_id: int, gts: Sequence[GtMask], obj_ids: Se
         m, s, q = _true_detection(g, p, rng)
         add(g.obj_id, s, m, "true", g.gt_id, q)
         if rng.uniform() < p.p_confuser:
-            fm, kind, gid, fq = _fp_mask(_pick(rng, p.confuser_kinds), gts, g.obj_id, areas[g.obj_id], occupied,
-                                         shape, rng, p.fragment_iou)
+            fm, kind, gid, fq = _fp_mask(
+                _pick(rng, p.confuser_kinds), gts, g.obj_id, areas[g.obj_id], occupied, shape, rng, p.fragment_iou
+            )
             add(g.obj_id, min(0.99, s + float(rng.uniform(*p.confuser_margin))), fm, "confuser_" + kind, gid, fq)
     for obj_id in obj_ids:
         for _ in range(int(rng.poisson(p.fp_rate))):
-            fm, kind, gid, fq = _fp_mask(_pick(rng, p.fp_kinds), gts, int(obj_id), areas.get(int(obj_id), mean_area),
-                                         occupied, shape, rng, p.fragment_iou)
+            fm, kind, gid, fq = _fp_mask(
+                _pick(rng, p.fp_kinds),
+                gts,
+                int(obj_id),
+                areas.get(int(obj_id), mean_area),
+                occupied,
+                shape,
+                rng,
+                p.fragment_iou,
+            )
             add(int(obj_id), rng.uniform(*p.fp_score), fm, "fp_" + kind, gid, fq)
     return out
 
 
-def simulate_dataset(dataset: BopDataset, seed: int = 0, params: HardCnosParams | None = None,
-                     images: Sequence[tuple[int, int]] | None = None, progress: bool = False) -> list[SimDetection]:
+def simulate_dataset(
+    dataset: BopDataset,
+    seed: int = 0,
+    params: HardCnosParams | None = None,
+    images: Sequence[tuple[int, int]] | None = None,
+    progress: bool = False,
+) -> list[SimDetection]:
     """hard-cnos detections of every image with GT of ``dataset`` (or of ``images``: (scene_id, im_id)),
     from its ``mask_visib`` PNGs and ``scene_gt_info`` visib_fract. Labels: the dataset's obj_ids."""
     if images is None:
@@ -284,8 +306,9 @@ def simulate_dataset(dataset: BopDataset, seed: int = 0, params: HardCnosParams 
         gts = []
         for g in sc.gt.get(int(im_id), []):
             if g.visib_fract is None:
-                raise BopInputError(f"image {im_id}, instance {g.gt_id}: missing 'visib_fract'",
-                                    sc.dir / "scene_gt_info.json")
+                raise BopInputError(
+                    f"image {im_id}, instance {g.gt_id}: missing 'visib_fract'", sc.dir / "scene_gt_info.json"
+                )
             gts.append(GtMask(g.obj_id, g.gt_id, g.visib_fract, sc.mask_visib(im_id, g.gt_id)))
         out += simulate_image(scene_id, im_id, gts, dataset.params.obj_ids, seed, params)
         if progress and (n + 1) % 20 == 0:
@@ -299,8 +322,12 @@ def write_sim(path, sims: Sequence[SimDetection]) -> Path:
     return Path(path)
 
 
-def measure(gts_by_image: dict[tuple[int, int], Sequence[GtMask]], detections: Sequence[Detection],
-            visib_min: float = 0.1, iou_min: float = 0.5) -> dict:
+def measure(
+    gts_by_image: dict[tuple[int, int], Sequence[GtMask]],
+    detections: Sequence[Detection],
+    visib_min: float = 0.1,
+    iou_min: float = 0.5,
+) -> dict:
     """Statistics of detections measured from masks alone (no simulation labels), per GT instance
     with visib_fract >= ``visib_min``: a detection *finds* it when it has its label and mask IoU
     >= ``iou_min`` with its visible mask. Returns ``miss_rate`` (instances not found),
@@ -314,8 +341,9 @@ def measure(gts_by_image: dict[tuple[int, int], Sequence[GtMask]], detections: S
     ious: list[float] = []
     for key, gts in gts_by_image.items():
         dets = by_image.get(key, [])
-        iou = np.array([[mask_iou(d.mask, g.mask) if d.obj_id == g.obj_id else 0.0 for g in gts] for d in dets]
-                       ).reshape(len(dets), len(gts))
+        iou = np.array(
+            [[mask_iou(d.mask, g.mask) if d.obj_id == g.obj_id else 0.0 for g in gts] for d in dets]
+        ).reshape(len(dets), len(gts))
         finds = iou >= iou_min
         n_fp += int((~finds.any(axis=1)).sum())
         for j, g in enumerate(gts):
@@ -331,21 +359,30 @@ def measure(gts_by_image: dict[tuple[int, int], Sequence[GtMask]], detections: S
             rivals = [d.score for i, d in enumerate(dets) if d.obj_id == g.obj_id and not finds[i].any()]
             n_out += int(bool(rivals) and max(rivals) > dets[best].score)
     n_found = n_inst - n_missed
-    return {"n_instances": n_inst, "miss_rate": n_missed / max(n_inst, 1),
-            "outscored": n_out / max(n_found, 1), "ious": np.array(ious),
-            "fp_per_image": n_fp / max(len(gts_by_image), 1)}
+    return {
+        "n_instances": n_inst,
+        "miss_rate": n_missed / max(n_inst, 1),
+        "outscored": n_out / max(n_found, 1),
+        "ious": np.array(ious),
+        "fp_per_image": n_fp / max(len(gts_by_image), 1),
+    }
 
 
-def dataset_gt_masks(dataset: BopDataset, images: Sequence[tuple[int, int]] | None = None
-                     ) -> dict[tuple[int, int], list[GtMask]]:
+def dataset_gt_masks(
+    dataset: BopDataset, images: Sequence[tuple[int, int]] | None = None
+) -> dict[tuple[int, int], list[GtMask]]:
     """{(scene_id, im_id): [GtMask]} of every image with GT (or of ``images``)."""
     if images is None:
         images = [(s, i) for s in dataset.scene_ids for i in sorted(dataset.scene(s).gt)]
     out = {}
     for s, i in images:
         sc = dataset.scene(s)
-        out[(s, i)] = [GtMask(g.obj_id, g.gt_id, float(g.visib_fract if g.visib_fract is not None else 0.0),
-                              sc.mask_visib(i, g.gt_id)) for g in sc.gt.get(int(i), [])]
+        out[(s, i)] = [
+            GtMask(
+                g.obj_id, g.gt_id, float(g.visib_fract if g.visib_fract is not None else 0.0), sc.mask_visib(i, g.gt_id)
+            )
+            for g in sc.gt.get(int(i), [])
+        ]
     return out
 
 
@@ -378,16 +415,22 @@ def add_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--split", default="test")
     ap.add_argument("--out", required=True, metavar="FILE.json", help="e.g. work_dirs/hard-cnos_lmo-test.json")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                    help="override a HardCnosParams field (tuples: comma-separated), e.g. --set p_confuser=0.4")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a HardCnosParams field (tuples: comma-separated), e.g. --set p_confuser=0.4",
+    )
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m bop_toolkit_adapter.detection_sim --dataset lmo --bop-path ../shared/data/bop
     --out work_dirs/hard-cnos_lmo-test.json --seed 0``; bad input exits 2 with the message."""
-    args = add_arguments(argparse.ArgumentParser(prog="detection_sim", description=__doc__.split("\n")[0])
-                         ).parse_args(argv)
+    args = add_arguments(argparse.ArgumentParser(prog="detection_sim", description=__doc__.split("\n")[0])).parse_args(
+        argv
+    )
     try:
         ds = BopDataset(args.dataset, args.bop_path, split=args.split)
         sims = simulate_dataset(ds, args.seed, _parse_set(args.set), progress=True)

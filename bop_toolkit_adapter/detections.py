@@ -23,6 +23,7 @@ Masks are decoded lazily (``Detection.mask`` is computed on first access and cac
 file holds thousands of detections; the counts are validated when the file is read, so a bad
 entry is reported with the file, its index and its line at load time.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -178,9 +179,13 @@ def _counts_array(counts) -> np.ndarray:
 
 def _size(seg) -> tuple[int, int]:
     size = seg.get("size") if isinstance(seg, dict) else None
-    if (not isinstance(size, (list, tuple)) or len(size) != 2
-            or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in size)
-            or size[0] <= 0 or size[1] <= 0):
+    if (
+        not isinstance(size, (list, tuple))
+        or len(size) != 2
+        or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in size)
+        or size[0] <= 0
+        or size[1] <= 0
+    ):
         raise ValueError(f"'size' must be [height, width] (two positive integers), got {size!r}")
     return int(size[0]), int(size[1])
 
@@ -265,20 +270,40 @@ class Detection:
         return (x, y, x + w, y + h)
 
     @classmethod
-    def from_mask(cls, scene_id: int, im_id: int, obj_id: int, score: float, mask: np.ndarray,
-                  time: float = -1.0, compressed: bool = False) -> "Detection":
+    def from_mask(
+        cls,
+        scene_id: int,
+        im_id: int,
+        obj_id: int,
+        score: float,
+        mask: np.ndarray,
+        time: float = -1.0,
+        compressed: bool = False,
+    ) -> "Detection":
         """A detection whose bbox (w = x_max - x_min + 1) and RLE come from a (H, W) bool mask."""
         bb = mask_bbox(mask)
         if bb is None:
             raise ValueError("cannot make a detection from an empty mask")
-        return cls(int(scene_id), int(im_id), int(obj_id), float(score), tuple(float(v) for v in bb),
-                   float(time), rle_encode(mask, compressed))
+        return cls(
+            int(scene_id),
+            int(im_id),
+            int(obj_id),
+            float(score),
+            tuple(float(v) for v in bb),
+            float(time),
+            rle_encode(mask, compressed),
+        )
 
     def to_json(self) -> dict:
         """The entry as written in a BOP detection file (integral bbox values as ints)."""
-        d = {"scene_id": self.scene_id, "image_id": self.im_id, "category_id": self.obj_id,
-             "score": self.score, "bbox": [int(v) if float(v).is_integer() else v for v in self.bbox],
-             "time": self.time}
+        d = {
+            "scene_id": self.scene_id,
+            "image_id": self.im_id,
+            "category_id": self.obj_id,
+            "score": self.score,
+            "bbox": [int(v) if float(v).is_integer() else v for v in self.bbox],
+            "time": self.time,
+        }
         if self.segmentation is not None:
             d["segmentation"] = self.segmentation
         return d
@@ -320,8 +345,11 @@ def _parse_entry(entry, where: str) -> Detection:
     if isinstance(score, bool) or not isinstance(score, (int, float)) or not math.isfinite(score):
         raise BopInputError(f"{where}: field 'score' must be a finite number, got {score!r}")
     _, bbox = _get(entry, "bbox", where)
-    if (not isinstance(bbox, (list, tuple)) or len(bbox) != 4
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in bbox)):
+    if (
+        not isinstance(bbox, (list, tuple))
+        or len(bbox) != 4
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in bbox)
+    ):
         raise BopInputError(f"{where}: field 'bbox' must be [x, y, w, h] (4 numbers), got {bbox!r}")
     x, y, w, h = (float(v) for v in bbox)
     if w < 0 or h < 0:
@@ -345,8 +373,10 @@ def _parse_entry(entry, where: str) -> Detection:
             raise BopInputError(f"{where}: field 'segmentation.counts': {exc}") from None
         total = int(counts.sum())
         if total != hh * ww:
-            raise BopInputError(f"{where}: field 'segmentation.counts': run lengths sum to {total}, "
-                                f"not height x width = {hh} x {ww} = {hh * ww}")
+            raise BopInputError(
+                f"{where}: field 'segmentation.counts': run lengths sum to {total}, "
+                f"not height x width = {hh} x {ww} = {hh * ww}"
+            )
         # the box must lie in the image (1 px of slack for float boxes / x_max + 1 conventions)
         if x < -1 or y < -1 or x + w > ww + 1 or y + h > hh + 1:
             raise BopInputError(f"{where}: field 'bbox' {list(bbox)!r} lies outside the {ww} x {hh} image")
@@ -376,10 +406,14 @@ def _iter_list_entries(text: str, path) -> Iterable[tuple[int, int, object]]:
         try:
             json.loads(text)
         except json.JSONDecodeError as exc:
-            raise BopInputError(f"invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})",
-                                path, exc.lineno) from None
-        raise BopInputError("expected a JSON list of detections [{scene_id, image_id, category_id, score, "
-                            "bbox, segmentation, time}, ...]", path)
+            raise BopInputError(
+                f"invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})", path, exc.lineno
+            ) from None
+        raise BopInputError(
+            "expected a JSON list of detections [{scene_id, image_id, category_id, score, "
+            "bbox, segmentation, time}, ...]",
+            path,
+        )
     i = skip(i + 1)
     line, last = 1, 0
     if i < n and text[i] == "]":
@@ -394,8 +428,9 @@ def _iter_list_entries(text: str, path) -> Iterable[tuple[int, int, object]]:
         try:
             value, end = dec.raw_decode(text, i)
         except json.JSONDecodeError as exc:
-            raise BopInputError(f"invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})",
-                                path, exc.lineno) from None
+            raise BopInputError(
+                f"invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})", path, exc.lineno
+            ) from None
         yield index, line, value
         index += 1
         i = skip(end)
@@ -473,9 +508,16 @@ def read_detections_file(path: str | os.PathLike) -> DetectionList:
         try:
             good.append(_parse_entry(entry, where))
         except BopInputError as exc:
-            rejected.append({"index": index, "line": line, "scene_id": _loose_id(entry, "scene_id"),
-                             "im_id": _loose_id(entry, "im_id"), "obj_id": _loose_id(entry, "obj_id"),
-                             "reason": str(exc)})
+            rejected.append(
+                {
+                    "index": index,
+                    "line": line,
+                    "scene_id": _loose_id(entry, "scene_id"),
+                    "im_id": _loose_id(entry, "im_id"),
+                    "obj_id": _loose_id(entry, "obj_id"),
+                    "reason": str(exc),
+                }
+            )
     return DetectionList(good, rejected, hashlib.sha256(data).hexdigest())
 
 
@@ -495,8 +537,9 @@ def detections_by_image(detections: Iterable[Detection]) -> dict[tuple[int, int]
     return out
 
 
-def top_k_per_object(detections: Iterable[Detection], k: int = 1,
-                     min_score: float | None = None) -> dict[tuple[int, int, int], list[Detection]]:
+def top_k_per_object(
+    detections: Iterable[Detection], k: int = 1, min_score: float | None = None
+) -> dict[tuple[int, int, int], list[Detection]]:
     """The ``k`` best-scored detections of each (scene_id, im_id, obj_id), decreasing score (ties
     keep file order); ``k`` <= 0 keeps all. Detections below ``min_score`` are dropped first."""
     out: dict[tuple[int, int, int], list[Detection]] = {}
@@ -504,7 +547,7 @@ def top_k_per_object(detections: Iterable[Detection], k: int = 1,
         if min_score is not None and d.score < min_score:
             continue
         out.setdefault((d.scene_id, d.im_id, d.obj_id), []).append(d)
-    for key, lst in out.items():
+    for _key, lst in out.items():
         lst.sort(key=lambda d: -d.score)
         if k > 0:
             del lst[k:]

@@ -21,6 +21,7 @@ cea62d6, with ``eval_calc_errors.py`` and ``eval_calc_scores.py`` in ``--eval_mo
 ``scores_bop24.json`` holds exactly the toolkit's seven keys; ``scores_bop24_details.json`` adds
 per-object APs and counts.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,8 +52,15 @@ MSPD_THRESHOLDS = np.arange(5, 51, 5).astype(np.float64)
 VISIB_GT_MIN = 0.1
 MAX_ESTIMATES_PER_IMAGE = 100
 MAX_SYM_DISC_STEP = 0.01
-SCORE_KEYS = ("bop24_average_time_per_image", "bop24_mAP", "bop24_mAP_mspd", "bop24_mAP_mssd",
-              "bop24_mAP_mssd_mm", "bop25_mAP", "bop25_mAP_mm")
+SCORE_KEYS = (
+    "bop24_average_time_per_image",
+    "bop24_mAP",
+    "bop24_mAP_mspd",
+    "bop24_mAP_mssd",
+    "bop24_mAP_mssd_mm",
+    "bop25_mAP",
+    "bop25_mAP_mm",
+)
 
 
 def read_image_targets(dataset: BopDataset, filename: str) -> dict[int, list[int]]:
@@ -87,8 +95,10 @@ def _time_per_image(ests: list[Estimate]) -> float:
             continue
         key = (e.scene_id, e.im_id)
         if key in times and abs(times[key] - e.time) > 0.001:
-            raise BopInputError(f"scene {e.scene_id}, image {e.im_id}: the time differs between estimates "
-                                "(every estimate of one image must carry the same time, within 1e-3 s)")
+            raise BopInputError(
+                f"scene {e.scene_id}, image {e.im_id}: the time differs between estimates "
+                "(every estimate of one image must carry the same time, within 1e-3 s)"
+            )
         times.setdefault(key, e.time)
     return float(np.mean(list(times.values()))) if available and times else -1.0
 
@@ -136,8 +146,9 @@ def _mssd_like_toolkit(R_e, t_e, R_g, t_g, pts, sym_R, sym_t, diameter: float) -
     """MSSD (mm) by the fast formula, recomputed with :func:`mssd_pointwise` where it lies within
     1e-9 relative of a threshold (mm, or a fraction x ``diameter``): only there can rounding decide."""
     v = perr.mssd(R_e, t_e, R_g, t_g, pts, sym_R, sym_t)
-    th = torch.as_tensor(np.concatenate([MSSD_MM_THRESHOLDS, MSSD_THRESHOLDS * float(diameter)]),
-                         dtype=torch.float64, device=v.device)
+    th = torch.as_tensor(
+        np.concatenate([MSSD_MM_THRESHOLDS, MSSD_THRESHOLDS * float(diameter)]), dtype=torch.float64, device=v.device
+    )
     near = ((v[:, None] - th[None]).abs() <= 1e-9 * th[None]).any(dim=1).nonzero().squeeze(1)
     if near.numel():
         v[near] = mssd_pointwise(R_e[near], t_e[near], R_g[near], t_g[near], pts, sym_R, sym_t)
@@ -160,8 +171,7 @@ def _pair_errors(dataset: BopDataset, ests, entries, gts_of, device) -> tuple[di
         info = dataset.models_info.get(int(obj_id))
         if info is None:
             raise BopInputError(f"object {obj_id} has no entry", dataset.models_dir(True) / "models_info.json")
-        pts = torch.as_tensor(dataset.model(int(obj_id), eval_models=True).vertices, dtype=torch.float64,
-                              device=device)
+        pts = torch.as_tensor(dataset.model(int(obj_id), eval_models=True).vertices, dtype=torch.float64, device=device)
         sR, st = symmetry_transformations(info, MAX_SYM_DISC_STEP)
         ent = [entries[pk[j]] for j in sel]
         gt = [gts_of[(e[0], e[1])][pairs[j][1]] for e, j in zip(ent, sel)]
@@ -238,9 +248,16 @@ def _load(estimates_or_csv):
     return [e if isinstance(e, Estimate) else Estimate(**e) for e in estimates_or_csv], None
 
 
-def evaluate_bop24(dataset: BopDataset, csv_or_estimates, out_dir=None, *,
-                   targets_filename: str = "test_targets_bop24.json", device=None,
-                   max_estimates_per_image: int | None = None, visib_gt_min: float = VISIB_GT_MIN) -> dict:
+def evaluate_bop24(
+    dataset: BopDataset,
+    csv_or_estimates,
+    out_dir=None,
+    *,
+    targets_filename: str = "test_targets_bop24.json",
+    device=None,
+    max_estimates_per_image: int | None = None,
+    visib_gt_min: float = VISIB_GT_MIN,
+) -> dict:
     """Score estimates (a CSV path or a list of :class:`~.submission.Estimate`) on the BOP 2024 6D
     detection task. Returns the toolkit's keys (:data:`SCORE_KEYS`) plus ``per_object`` ({error type:
     {obj_id: mAP over thresholds}}), ``n_positives``, ``n_estimates`` and ``n_estimates_scored``;
@@ -256,17 +273,20 @@ def evaluate_bop24(dataset: BopDataset, csv_or_estimates, out_dir=None, *,
     entries, gts_of = _scored_entries(dataset, kept, targets)
     err, pairs = _pair_errors(dataset, kept, entries, gts_of, dev)
     diam = np.array([dataset.models_info[entries[k][2]].diameter for k, _ in pairs], dtype=np.float64)
-    settings = {"mssd": (err["mssd"] / diam if pairs else err["mssd"], MSSD_THRESHOLDS),
-                "mssd_mm": (err["mssd"], MSSD_MM_THRESHOLDS),
-                "mspd": (err["mspd"], MSPD_THRESHOLDS)}
+    settings = {
+        "mssd": (err["mssd"] / diam if pairs else err["mssd"], MSSD_THRESHOLDS),
+        "mssd_mm": (err["mssd"], MSSD_MM_THRESHOLDS),
+        "mspd": (err["mspd"], MSPD_THRESHOLDS),
+    }
     obj_ids = dataset.params.obj_ids
     maps, per_object, n_pos = {}, {}, {}
     for name, (values, th) in settings.items():
         matched = _match_all(entries, pairs, gts_of, values, th)
         maps[name], per_object[name], n_pos = _map_of(entries, kept, gts_of, matched, obj_ids, visib_gt_min)
     if not per_object["mssd"]:
-        raise BopInputError(f"no GT instance with visib_fract >= {visib_gt_min} in the target images",
-                            dataset.root / targets_filename)
+        raise BopInputError(
+            f"no GT instance with visib_fract >= {visib_gt_min} in the target images", dataset.root / targets_filename
+        )
     scores = {
         "bop24_average_time_per_image": avg_time,
         "bop24_mAP": float(np.mean([maps["mssd"], maps["mspd"]])),
@@ -277,13 +297,18 @@ def evaluate_bop24(dataset: BopDataset, csv_or_estimates, out_dir=None, *,
         "bop25_mAP_mm": maps["mssd_mm"],
     }
     details = dict(scores)
-    details.update({
-        "dataset": dataset.name, "split": dataset.split_name,
-        "results_file": str(csv_path) if csv_path is not None else None,
-        "per_object": {k: {str(o): v for o, v in d.items()} for k, d in per_object.items()},
-        "n_positives": {str(o): n for o, n in n_pos.items()},
-        "n_estimates": len(ests), "n_estimates_kept": len(kept), "n_estimates_scored": len(entries),
-    })
+    details.update(
+        {
+            "dataset": dataset.name,
+            "split": dataset.split_name,
+            "results_file": str(csv_path) if csv_path is not None else None,
+            "per_object": {k: {str(o): v for o, v in d.items()} for k, d in per_object.items()},
+            "n_positives": {str(o): n for o, n in n_pos.items()},
+            "n_estimates": len(ests),
+            "n_estimates_kept": len(kept),
+            "n_estimates_scored": len(entries),
+        }
+    )
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -313,13 +338,13 @@ def main_bop24(args) -> int:
     if not targets or targets == "test_targets_bop19.json":
         targets = "test_targets_bop24.json"
     ds = BopDataset(args.dataset, args.bop_path, split=getattr(args, "split", "test"))
-    problems = [p for p in validate_csv(args.results, obj_ids=ds.params.obj_ids, check_name=False)
-                if p.severity == "error"]
+    problems = [
+        p for p in validate_csv(args.results, obj_ids=ds.params.obj_ids, check_name=False) if p.severity == "error"
+    ]
     if problems:
         for p in problems[:20]:
             print(p.format(args.results))
-        raise BopInputError(f"{len(problems)} problem(s) in the results file; run 'bop-oneviewall check'",
-                            args.results)
+        raise BopInputError(f"{len(problems)} problem(s) in the results file; run 'bop-oneviewall check'", args.results)
     scores = evaluate_bop24(ds, args.results, args.out, targets_filename=targets, device=getattr(args, "device", None))
     for k in SCORE_KEYS:
         print(f"{k}: {scores[k]:.6f}")
@@ -330,8 +355,9 @@ def main_bop24(args) -> int:
 def cli(argv: list[str] | None = None) -> int:
     """``python -m bop_toolkit_adapter.eval_bop24 ...``; bad input exits 2 with the message."""
 
-    args = add_arguments(argparse.ArgumentParser(prog="eval_bop24", description=__doc__.split("\n")[0])
-                         ).parse_args(argv)
+    args = add_arguments(argparse.ArgumentParser(prog="eval_bop24", description=__doc__.split("\n")[0])).parse_args(
+        argv
+    )
     try:
         return main_bop24(args)
     except BopInputError as exc:

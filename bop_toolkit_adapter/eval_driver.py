@@ -9,6 +9,7 @@ Outputs in ``--out``: ``<method>_<dataset>-<split>.csv`` (+ its run cache, ``_sk
 ``_run.json``), the scorer's files (scores_bop19.json, tables), ``overlays/``, and ``eval.md``
 (the scores and the command that made them).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,8 +19,8 @@ import sys
 from pathlib import Path
 
 from .errors import BopInputError
-from .fingerprint import code_version
 from .eval_bop24 import SCORE_KEYS, evaluate_bop24
+from .fingerprint import code_version
 from .onboarding import KINDS as ONBOARDING_KINDS
 from .run import parse_images, select_images
 from .run.selection import BOP24_TARGETS, image_keys
@@ -29,19 +30,23 @@ BOP23_DETECTIONS_URL = "https://bop.felk.cvut.cz/challenges/bop-challenge-2023/#
 
 
 def dataset_help(name: str, bop_path) -> str:
-    return (f"dataset '{name}' not found under {bop_path}.\n"
-            f"  Get it from {BOP_DATASETS_URL}: download {name}_base.zip, {name}_models.zip and "
-            f"{name}_test_bop19.zip (or _test_all.zip), unzip them into $BOP_PATH/{name}/ (models/, models_eval/, "
-            f"test/, test_targets_bop19.json), then run\n"
-            f"  make eval DATASET={name} BOP_PATH=/path/to/bop_datasets")
+    return (
+        f"dataset '{name}' not found under {bop_path}.\n"
+        f"  Get it from {BOP_DATASETS_URL}: download {name}_base.zip, {name}_models.zip and "
+        f"{name}_test_bop19.zip (or _test_all.zip), unzip them into $BOP_PATH/{name}/ (models/, models_eval/, "
+        f"test/, test_targets_bop19.json), then run\n"
+        f"  make eval DATASET={name} BOP_PATH=/path/to/bop_datasets"
+    )
 
 
 def detections_help(name: str, split: str, path) -> str:
-    return (f"detections file not found: {path}\n"
-            f"  The default detections are the BOP 2023 CNOS (FastSAM) ones for unseen objects, from the "
-            f"'default detections' section of {BOP23_DETECTIONS_URL} (file name cnos-fastsam_{name}-{split}_<id>.json).\n"
-            f"  Pass it with: make eval DATASET={name} DETECTIONS=/path/to/cnos-fastsam_{name}-{split}_....json\n"
-            f"  (or DETECTIONS=gt to use the GT visible masks, an oracle for debugging).")
+    return (
+        f"detections file not found: {path}\n"
+        f"  The default detections are the BOP 2023 CNOS (FastSAM) ones for unseen objects, from the "
+        f"'default detections' section of {BOP23_DETECTIONS_URL} (file name cnos-fastsam_{name}-{split}_<id>.json).\n"
+        f"  Pass it with: make eval DATASET={name} DETECTIONS=/path/to/cnos-fastsam_{name}-{split}_....json\n"
+        f"  (or DETECTIONS=gt to use the GT visible masks, an oracle for debugging)."
+    )
 
 
 def check_inputs(args) -> list[str]:
@@ -75,9 +80,11 @@ def resolve_references(spec: str, dataset, log=print) -> str:
     if any((dataset.root / k).is_dir() for k in ONBOARDING_KINDS):  # BOP-H3 model-free layout
         log(f"note: --references auto: {dataset.root} has onboarding folders (BOP-H3); using --references onboarding")
         return "onboarding"
-    log(f"note: --references auto found no reference split ({', '.join(AUTO_SPLITS)}) in {dataset.root}; "
+    log(
+        f"note: --references auto found no reference split ({', '.join(AUTO_SPLITS)}) in {dataset.root}; "
         f"using rendered references (CAD model). Pass REFERENCES=<folder of obj_XXXXXX/ frames> "
-        f"(e.g. ../shared/data/references/linemod_real) or a references file to choose.")
+        f"(e.g. ../shared/data/references/linemod_real) or a references file to choose."
+    )
     return "rendered"
 
 
@@ -102,8 +109,11 @@ def write_targets_subset(dataset, images=None, max_images=None, path: Path | Non
     for t in dataset.targets():
         tb[(t.scene_id, t.im_id)][t.obj_id] = t.inst_count
     keys = set(select_images(tb, parse_images(images) if isinstance(images, str) else images, max_images))
-    sub = [{"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id, "inst_count": t.inst_count}
-           for t in dataset.targets() if (t.scene_id, t.im_id) in keys]
+    sub = [
+        {"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id, "inst_count": t.inst_count}
+        for t in dataset.targets()
+        if (t.scene_id, t.im_id) in keys
+    ]
     path = Path(path)
     path.write_text(json.dumps(sub))
     return path
@@ -116,8 +126,9 @@ def write_bop24_targets(dataset, images=None, max_images=None, path: Path | None
     ([{scene_id, im_id}]) and returned; else None (the dataset's file is used)."""
     if (dataset.root / BOP24_TARGETS).is_file() and images is None and max_images is None:
         return None
-    keys = select_images(image_keys(dataset, "detection"), parse_images(images) if isinstance(images, str) else images,
-                         max_images)
+    keys = select_images(
+        image_keys(dataset, "detection"), parse_images(images) if isinstance(images, str) else images, max_images
+    )
     path = Path(path)
     path.write_text(json.dumps([{"scene_id": s, "im_id": i} for s, i in keys]))
     return path
@@ -128,26 +139,49 @@ def bop24_score_line(scores: dict) -> str:
     return ", ".join(f"{k} {float(scores[k]):.4f}" for k in SCORE_KEYS if k in scores)
 
 
-def _score_detection_task(args, dataset, csv_path: Path, out_dir: Path, command: str, run_summary: dict | None,
-                          code_version: str) -> int:
+def _score_detection_task(
+    args, dataset, csv_path: Path, out_dir: Path, command: str, run_summary: dict | None, code_version: str
+) -> int:
     """``make eval TASK=detection``: the CSV scored on the BOP 2024 6D detection task
     (eval_bop24.evaluate_bop24: scores_bop24.json, scores_bop24_details.json), and eval.md."""
     targets_file = write_bop24_targets(dataset, args.images, args.max_images, out_dir / "targets_evaluated_bop24.json")
     if targets_file:
         print(f"scoring the images that were run only ({targets_file})")
     kw = {"targets_filename": str(Path(targets_file).resolve())} if targets_file else {}
-    scores = evaluate_bop24(dataset, csv_path, out_dir, device=getattr(args, "device", None),
-                            max_estimates_per_image=getattr(args, "max_per_image", None), **kw)
+    scores = evaluate_bop24(
+        dataset,
+        csv_path,
+        out_dir,
+        device=getattr(args, "device", None),
+        max_estimates_per_image=getattr(args, "max_per_image", None),
+        **kw,
+    )
     print(f"scores ({csv_path.name}): {bop24_score_line(scores)}")
-    lines = [f"# {csv_path.name} (6D detection task, BOP 2024)", "", "Command:", "", "```", command, "```", "",
-             "| " + " | ".join(SCORE_KEYS) + " |", "|---" * len(SCORE_KEYS) + "|",
-             "| " + " | ".join(_fmt(scores.get(k)) for k in SCORE_KEYS) + " |", "",
-             f"Estimates: {scores['n_estimates']} ({scores['n_estimates_kept']} within the per-image cap, "
-             f"{scores['n_estimates_scored']} scored).", "",
-             f"Code (at the start of this command): {code_version}.", ""]
+    lines = [
+        f"# {csv_path.name} (6D detection task, BOP 2024)",
+        "",
+        "Command:",
+        "",
+        "```",
+        command,
+        "```",
+        "",
+        "| " + " | ".join(SCORE_KEYS) + " |",
+        "|---" * len(SCORE_KEYS) + "|",
+        "| " + " | ".join(_fmt(scores.get(k)) for k in SCORE_KEYS) + " |",
+        "",
+        f"Estimates: {scores['n_estimates']} ({scores['n_estimates_kept']} within the per-image cap, "
+        f"{scores['n_estimates_scored']} scored).",
+        "",
+        f"Code (at the start of this command): {code_version}.",
+        "",
+    ]
     if run_summary:
-        lines += [f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
-                  f"{run_summary.get('n_skipped')} skipped; references: {run_summary.get('references')}.", ""]
+        lines += [
+            f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
+            f"{run_summary.get('n_skipped')} skipped; references: {run_summary.get('references')}.",
+            "",
+        ]
     (out_dir / "eval.md").write_text("\n".join(lines))
     print(f"summary: {out_dir / 'eval.md'}")
     return 0
@@ -179,32 +213,55 @@ def per_estimate_errors(dataset, csv_path) -> list[dict]:
             ad = adi if e.obj_id in sym else add
             i = int(np.argmin(ad))
             diam = dataset.models_info[e.obj_id].diameter
-            row.update({"gt_id": gts[i].gt_id, "visib_fract": gts[i].visib_fract,
-                        "re_deg": float(E.re(e.R[None], Rg[i:i + 1])[0]),
-                        "te_mm": float(np.linalg.norm(e.t - tg[i])), "add_mm": float(add[i]), "adi_mm": float(adi[i]),
-                        "ad_over_diameter": float(ad[i] / diam), "correct_0.1d": bool(ad[i] < 0.1 * diam)})
+            row.update(
+                {
+                    "gt_id": gts[i].gt_id,
+                    "visib_fract": gts[i].visib_fract,
+                    "re_deg": float(E.re(e.R[None], Rg[i : i + 1])[0]),
+                    "te_mm": float(np.linalg.norm(e.t - tg[i])),
+                    "add_mm": float(add[i]),
+                    "adi_mm": float(adi[i]),
+                    "ad_over_diameter": float(ad[i] / diam),
+                    "correct_0.1d": bool(ad[i] < 0.1 * diam),
+                }
+            )
         rows.append(row)
     return rows
 
 
 def errors_markdown(rows: list[dict], title: str) -> str:
-    lines = [f"# {title}", "", "ad = ADD (ADI for symmetric objects) to the nearest GT instance of the object.", "",
-             "| scene | image | obj | score | gt | visib | re (deg) | te (mm) | ADD (mm) | ADI (mm) | ad/diam | <0.1d |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# {title}",
+        "",
+        "ad = ADD (ADI for symmetric objects) to the nearest GT instance of the object.",
+        "",
+        "| scene | image | obj | score | gt | visib | re (deg) | te (mm) | ADD (mm) | ADI (mm) | ad/diam | <0.1d |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         if r["gt_id"] is None:
-            lines.append(f"| {r['scene_id']} | {r['im_id']} | {r['obj_id']} | {r['score']:.3f} | - | - | - | - | - | - | - | no GT |")
+            lines.append(
+                f"| {r['scene_id']} | {r['im_id']} | {r['obj_id']} | {r['score']:.3f} | - | - | - | - | - | - | - "
+                f"| no GT |"
+            )
         else:
-            lines.append(f"| {r['scene_id']} | {r['im_id']} | {r['obj_id']} | {r['score']:.3f} | {r['gt_id']} | "
-                         f"{r['visib_fract']:.2f} | {r['re_deg']:.1f} | {r['te_mm']:.1f} | {r['add_mm']:.1f} | "
-                         f"{r['adi_mm']:.1f} | {r['ad_over_diameter']:.3f} | {'yes' if r['correct_0.1d'] else 'no'} |")
+            lines.append(
+                f"| {r['scene_id']} | {r['im_id']} | {r['obj_id']} | {r['score']:.3f} | {r['gt_id']} | "
+                f"{r['visib_fract']:.2f} | {r['re_deg']:.1f} | {r['te_mm']:.1f} | {r['add_mm']:.1f} | "
+                f"{r['adi_mm']:.1f} | {r['ad_over_diameter']:.3f} | {'yes' if r['correct_0.1d'] else 'no'} |"
+            )
     return "\n".join(lines) + "\n"
 
 
 def score_line(scores: dict) -> str:
-    keys = [("AR", "bop19_average_recall"), ("VSD", "bop19_average_recall_vsd"), ("MSSD", "bop19_average_recall_mssd"),
-            ("MSPD", "bop19_average_recall_mspd"), ("ADD(-S)-0.1d", "add_s_0.1d"),
-            ("time/image s", "bop19_average_time_per_image")]
+    keys = [
+        ("AR", "bop19_average_recall"),
+        ("VSD", "bop19_average_recall_vsd"),
+        ("MSSD", "bop19_average_recall_mssd"),
+        ("MSPD", "bop19_average_recall_mspd"),
+        ("ADD(-S)-0.1d", "add_s_0.1d"),
+        ("time/image s", "bop19_average_time_per_image"),
+    ]
     return ", ".join(f"{n} {float(scores[k]):.4f}" for n, k in keys if k in scores and _is_num(scores[k]))
 
 
@@ -216,27 +273,60 @@ def _is_num(x) -> bool:
         return False
 
 
-def write_eval_md(out_dir: Path, scores: dict, csv_path: Path, command: str, run_summary: dict | None = None,
-                  code_version: str | None = None):
-    lines = [f"# {csv_path.name}", "", "Command:", "", "```", command, "```", "",
-             "| AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S)-0.1d | time/image (s) |", "|---|---|---|---|---|---|",
-             "| " + " | ".join(_fmt(scores.get(k)) for k in (
-                 "bop19_average_recall", "bop19_average_recall_vsd", "bop19_average_recall_mssd",
-                 "bop19_average_recall_mspd", "add_s_0.1d", "bop19_average_time_per_image")) + " |", ""]
+def write_eval_md(
+    out_dir: Path,
+    scores: dict,
+    csv_path: Path,
+    command: str,
+    run_summary: dict | None = None,
+    code_version: str | None = None,
+):
+    lines = [
+        f"# {csv_path.name}",
+        "",
+        "Command:",
+        "",
+        "```",
+        command,
+        "```",
+        "",
+        "| AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S)-0.1d | time/image (s) |",
+        "|---|---|---|---|---|---|",
+        "| "
+        + " | ".join(
+            _fmt(scores.get(k))
+            for k in (
+                "bop19_average_recall",
+                "bop19_average_recall_vsd",
+                "bop19_average_recall_mssd",
+                "bop19_average_recall_mspd",
+                "add_s_0.1d",
+                "bop19_average_time_per_image",
+            )
+        )
+        + " |",
+        "",
+    ]
     per = scores.get("per_object") or {}
     if per:
         cols = ["AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "add_s_0.1d"]
         lines += ["| obj | name | GT instances | " + " | ".join(cols) + " |", "|---" * (len(cols) + 3) + "|"]
         for obj in sorted(per, key=lambda o: int(o)):
             d = per[obj]
-            lines.append(f"| {obj} | {d.get('name') or '-'} | {d.get('n_targets', '-')} | "
-                         + " | ".join(_fmt(d.get(c)) for c in cols) + " |")
+            lines.append(
+                f"| {obj} | {d.get('name') or '-'} | {d.get('n_targets', '-')} | "
+                + " | ".join(_fmt(d.get(c)) for c in cols)
+                + " |"
+            )
         lines.append("")
     lines += [f"Code (at the start of this command): {code_version or _code_version()}.", ""]
     if run_summary:
-        lines += [f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
-                  f"{run_summary.get('n_skipped')} skipped, {run_summary.get('n_targets_without_detection')} targets "
-                  f"without detection; references: {run_summary.get('references')}.", ""]
+        lines += [
+            f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
+            f"{run_summary.get('n_skipped')} skipped, {run_summary.get('n_targets_without_detection')} targets "
+            f"without detection; references: {run_summary.get('references')}.",
+            "",
+        ]
     (out_dir / "eval.md").write_text("\n".join(lines))
 
 
@@ -258,8 +348,11 @@ def _fmt(v) -> str:
 def build_parser() -> argparse.ArgumentParser:
     from .run import add_arguments
 
-    p = argparse.ArgumentParser(prog="python -m bop_toolkit_adapter.eval_driver", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bop_toolkit_adapter.eval_driver",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_arguments(p)
     for a in p._actions:  # --out is a folder here; the CSV name is METHOD_DATASET-SPLIT.csv inside it
         if a.dest == "out":
@@ -267,8 +360,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="oneviewall", help="METHOD part of the CSV name (no '_')")
     p.add_argument("--results", default=None, help="score this CSV instead of running the method")
     p.add_argument("--overlays", type=int, default=4, help="number of overlay images (0 = none)")
-    p.add_argument("--errors-table", action="store_true",
-                   help="also write errors_per_estimate.md/.json (re, te, ADD, ADI of each estimate vs its nearest GT)")
+    p.add_argument(
+        "--errors-table",
+        action="store_true",
+        help="also write errors_per_estimate.md/.json (re, te, ADD, ADI of each estimate vs its nearest GT)",
+    )
     return p
 
 
@@ -313,8 +409,10 @@ def _main(args, command: str) -> int:
         run_args.out = str(csv_path)
         run_args.references = resolve_references(args.references, dataset)
         res = run_from_args(run_args)
-        print(f"run: {res.n_estimates} estimates on {res.n_images} images, {len(res.skips)} skipped, "
-              f"{len(res.no_detection)} targets without detection -> {csv_path}")
+        print(
+            f"run: {res.n_estimates} estimates on {res.n_images} images, {len(res.skips)} skipped, "
+            f"{len(res.no_detection)} targets without detection -> {csv_path}"
+        )
         if res.n_estimates == 0 or res.problems:  # nothing to score, or a CSV the scorer must not see
             why = "nothing was estimated" if res.n_estimates == 0 else f"{csv_path} fails the BOP19 check"
             for p in res.problems[:20]:
@@ -334,7 +432,9 @@ def _main(args, command: str) -> int:
     if args.errors_table:
         rows = per_estimate_errors(dataset, csv_path)
         (out_dir / "errors_per_estimate.json").write_text(json.dumps(rows, indent=1))
-        (out_dir / "errors_per_estimate.md").write_text(errors_markdown(rows, f"Per-estimate errors of {csv_path.name}"))
+        (out_dir / "errors_per_estimate.md").write_text(
+            errors_markdown(rows, f"Per-estimate errors of {csv_path.name}")
+        )
     print(f"scores ({csv_path.name}): {score_line(scores)}")
     if args.overlays > 0:
         from .overlays import write_overlays

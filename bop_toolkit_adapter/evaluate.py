@@ -5,17 +5,45 @@ split by image, scoring, report, CLI); this module keeps the public names in one
 :func:`evaluate`, :func:`write_outputs`, :func:`summary_markdown`, :func:`plot_per_object`,
 :func:`add_parser`, :func:`main`, :data:`GT_RENDER_CACHE` and the protocol's constants.
 """
+
 from __future__ import annotations
 
 from .eval.cli import add_parser, main, name_warnings
-from .eval.constants import (AD_THRESHOLD, ALL_ERRORS, AUC_MAX_MM, DEFAULT_ERRORS, MAX_SYM_DISC_STEP,
-                             MSPD_THRESHOLDS, MSSD_THRESHOLDS, OBJECT_NAMES, VSD_TAUS, VSD_THRESHOLDS)
+from .eval.constants import (
+    AD_THRESHOLD,
+    ALL_ERRORS,
+    AUC_MAX_MM,
+    DEFAULT_ERRORS,
+    MAX_SYM_DISC_STEP,
+    MSPD_THRESHOLDS,
+    MSSD_THRESHOLDS,
+    OBJECT_NAMES,
+    VSD_TAUS,
+    VSD_THRESHOLDS,
+)
 from .eval.core import evaluate
 from .eval.parallel import default_workers
 from .eval.report import plot_per_object, summary_markdown, write_outputs
 from .eval.vsd_stage import GT_RENDER_CACHE
 
-__all__ = ["evaluate", "write_outputs", "summary_markdown", "plot_per_object", "add_parser", "main",
-           "name_warnings", "default_workers", "GT_RENDER_CACHE", "AD_THRESHOLD", "ALL_ERRORS", "AUC_MAX_MM",
-           "DEFAULT_ERRORS", "MAX_SYM_DISC_STEP", "MSPD_THRESHOLDS", "MSSD_THRESHOLDS", "OBJECT_NAMES", "VSD_TAUS",
-           "VSD_THRESHOLDS"]
+__all__ = [
+    "evaluate",
+    "write_outputs",
+    "summary_markdown",
+    "plot_per_object",
+    "add_parser",
+    "main",
+    "name_warnings",
+    "default_workers",
+    "GT_RENDER_CACHE",
+    "AD_THRESHOLD",
+    "ALL_ERRORS",
+    "AUC_MAX_MM",
+    "DEFAULT_ERRORS",
+    "MAX_SYM_DISC_STEP",
+    "MSPD_THRESHOLDS",
+    "MSSD_THRESHOLDS",
+    "OBJECT_NAMES",
+    "VSD_TAUS",
+    "VSD_THRESHOLDS",
+]

@@ -10,6 +10,7 @@ the cache record (:func:`image_hashes`).
 
 :func:`diff_fingerprints` lists what differs field by field (nested keys dotted).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -61,8 +62,7 @@ def code_version() -> dict:
     the package is not in a git work tree)."""
     import bop_oneviewall
 
-    info = {"version": getattr(bop_oneviewall, "__version__", None), "commit": None, "dirty": None,
-            "diff_sha256": None}
+    info = {"version": getattr(bop_oneviewall, "__version__", None), "commit": None, "dirty": None, "diff_sha256": None}
     repo = Path(bop_oneviewall.__file__).resolve().parent.parent
 
     def git(*args):
@@ -93,8 +93,12 @@ def dataset_files(dataset, keys: Iterable[tuple[int, int]]) -> dict:
     """Hashes of the dataset files a run reads besides the images: camera file(s), targets,
     dataset_params, models_info, and scene_camera / scene_gt / scene_gt_info of the scenes of ``keys``."""
     root = Path(dataset.root)
-    files = [root / "camera.json", root / "test_targets_bop19.json", root / "dataset_params.json",
-             dataset.models_dir(True) / "models_info.json"]
+    files = [
+        root / "camera.json",
+        root / "test_targets_bop19.json",
+        root / "dataset_params.json",
+        dataset.models_dir(True) / "models_info.json",
+    ]
     if getattr(dataset, "split_type", None):
         files.append(root / f"camera_{dataset.split_type}.json")
     for scene_id in sorted({int(s) for s, _ in keys}):
@@ -122,8 +126,11 @@ def references_record(spec: str, references, dataset) -> dict:
     from .references import RENDER_AZIMUTH_DEG, RENDER_ELEVATION_DEG, select_bop_frames
 
     kind = getattr(references, "kind", None)
-    rec = {"spec": str(spec), "kind": kind,
-           "description": references.describe() if hasattr(references, "describe") else str(references)}
+    rec = {
+        "spec": str(spec),
+        "kind": kind,
+        "description": references.describe() if hasattr(references, "describe") else str(references),
+    }
     root = Path(dataset.root)
     files: list[Path] = []
     rendered = kind == "rendered"
@@ -171,16 +178,21 @@ def _onboarding_record(references, dataset) -> tuple[dict, list[Path]]:
         listing = []
         for folder in folders:
             files += sorted(folder.glob("*.json"))
-            listing += [f"{p.relative_to(folder.parent)}:{p.stat().st_size}" for p in sorted(folder.rglob("*"))
-                        if p.is_file() and p.suffix != ".json"]
+            listing += [
+                f"{p.relative_to(folder.parent)}:{p.stat().st_size}"
+                for p in sorted(folder.rglob("*"))
+                if p.is_file() and p.suffix != ".json"
+            ]
         try:
             frame = references.get_frame(obj_id)
         except BopInputError as exc:
             choice[str(obj_id)] = {"unusable": str(exc)}
             continue
         info = frame.info if frame is not None else {}
-        entry = {"source": frame.source if frame is not None else None,
-                 "listing_sha256": hashlib.sha256("\n".join(listing).encode()).hexdigest()}
+        entry = {
+            "source": frame.source if frame is not None else None,
+            "listing_sha256": hashlib.sha256("\n".join(listing).encode()).hexdigest(),
+        }
         if info.get("folder") is not None:
             d = next(f for f in folders if f.name == info["folder"])
             im, gt = int(info["im_id"]), int(info["gt_id"])
@@ -236,5 +248,6 @@ def diff_fingerprints(old: dict, new: dict) -> list[str]:
         s = repr(v)
         return s if len(s) <= 80 else s[:77] + "..."
 
-    return [f"{k}: {show(a.get(k)) if k in a else '(absent)'} -> {show(b.get(k)) if k in b else '(absent)'}"
-            for k in keys]
+    return [
+        f"{k}: {show(a.get(k)) if k in a else '(absent)'} -> {show(b.get(k)) if k in b else '(absent)'}" for k in keys
+    ]

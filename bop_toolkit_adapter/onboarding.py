@@ -23,6 +23,7 @@ The chosen frames can be written as single-frame folders in the ``linemod_real``
 FOLDER`` reads today: ``python -m bop_toolkit_adapter.onboarding --dataset minih3 --bop-path DIR
 --out work_dirs/refs``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -105,8 +106,18 @@ def measure_frames(folder: OnboardingFolder) -> list[FrameQuality]:
         valid = float((mask & (depth > 0)).sum()) / n if n else 0.0
         border = bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
         vis = g.visib_fract if g.visib_fract is not None else -1.0
-        out.append(FrameQuality(folder.dir.name, int(im_id), g.gt_id, n, vis, valid,
-                                _sharpness(folder.rgb(im_id), mask) if n else 0.0, border))
+        out.append(
+            FrameQuality(
+                folder.dir.name,
+                int(im_id),
+                g.gt_id,
+                n,
+                vis,
+                valid,
+                _sharpness(folder.rgb(im_id), mask) if n else 0.0,
+                border,
+            )
+        )
     if out and any(q.visible < 0 for q in out):  # no scene_gt_info: relative mask size
         biggest = max(q.mask_px for q in out) or 1
         for q in out:
@@ -114,26 +125,40 @@ def measure_frames(folder: OnboardingFolder) -> list[FrameQuality]:
     return out
 
 
-def rank_frames(cands: list[FrameQuality], min_mask_px: int = MIN_MASK_PX,
-                min_depth_valid: float = MIN_DEPTH_VALID) -> list[FrameQuality]:
+def rank_frames(
+    cands: list[FrameQuality], min_mask_px: int = MIN_MASK_PX, min_depth_valid: float = MIN_DEPTH_VALID
+) -> list[FrameQuality]:
     """The usable candidates, best first, with ``quality`` set (see the module docstring)."""
     ok = [q for q in cands if q.mask_px >= min_mask_px and q.depth_valid >= min_depth_valid]
     top = max([q.sharpness for q in ok] + [1e-12])
     for q in ok:
-        q.quality = q.visible * q.depth_valid * math.sqrt(max(q.sharpness, 0.0) / top) * (
-            0.5 if q.touches_border else 1.0)
+        q.quality = (
+            q.visible * q.depth_valid * math.sqrt(max(q.sharpness, 0.0) / top) * (0.5 if q.touches_border else 1.0)
+        )
     return sorted(ok, key=lambda q: (-q.quality, q.folder, q.im_id))
 
 
 def _frame(folder: OnboardingFolder, q: FrameQuality, dataset: BopDataset) -> ReferenceFrame:
     g = folder.gt[q.im_id][q.gt_id]
-    frame = ReferenceFrame(folder.obj_id, folder.rgb(q.im_id), folder.depth_mm(q.im_id),
-                           folder.mask_visib(q.im_id, q.gt_id), folder.K(q.im_id), orthonormalize(g.R),
-                           np.asarray(g.t, np.float64),
-                           source=f"onboarding:{dataset.name}/{folder.dir.parent.name}/{folder.dir.name}/{q.im_id:06d}",
-                           info={"folder": folder.dir.name, "im_id": q.im_id, "gt_id": q.gt_id,
-                                 "quality": q.quality, "visible": q.visible, "depth_valid": q.depth_valid,
-                                 "sharpness": q.sharpness})
+    frame = ReferenceFrame(
+        folder.obj_id,
+        folder.rgb(q.im_id),
+        folder.depth_mm(q.im_id),
+        folder.mask_visib(q.im_id, q.gt_id),
+        folder.K(q.im_id),
+        orthonormalize(g.R),
+        np.asarray(g.t, np.float64),
+        source=f"onboarding:{dataset.name}/{folder.dir.parent.name}/{folder.dir.name}/{q.im_id:06d}",
+        info={
+            "folder": folder.dir.name,
+            "im_id": q.im_id,
+            "gt_id": q.gt_id,
+            "quality": q.quality,
+            "visible": q.visible,
+            "depth_valid": q.depth_valid,
+            "sharpness": q.sharpness,
+        },
+    )
     if frame.n_valid < 10:
         raise BopInputError(f"frame {q.im_id}: {frame.n_valid} mask pixels with depth (needs >= 10)", folder.dir)
     return frame
@@ -144,15 +169,19 @@ def pick_frame(dataset: BopDataset, obj_id: int, frame: str | int | None = None)
     named ``frame`` (``IM_ID`` in the first folder, or ``FOLDER_NAME:IM_ID``)."""
     folders = onboarding_folders(dataset).get(int(obj_id))
     if not folders:
-        raise BopInputError(f"no onboarding folder of object {obj_id} (expected "
-                            f"onboarding_static/obj_{int(obj_id):06d}_up/ or onboarding_dynamic/obj_{int(obj_id):06d}/)",
-                            dataset.root)
+        raise BopInputError(
+            f"no onboarding folder of object {obj_id} (expected "
+            f"onboarding_static/obj_{int(obj_id):06d}_up/ or onboarding_dynamic/obj_{int(obj_id):06d}/)",
+            dataset.root,
+        )
     if frame is not None:
         name, _, im = str(frame).rpartition(":")
         path = next((p for p in folders if p.name == name), None) if name else folders[0]
         if path is None or not im.isdigit():
-            raise BopInputError(f"object {obj_id}: frame {frame!r} is not FOLDER:IM_ID of "
-                                f"{', '.join(p.name for p in folders)}", dataset.root)
+            raise BopInputError(
+                f"object {obj_id}: frame {frame!r} is not FOLDER:IM_ID of {', '.join(p.name for p in folders)}",
+                dataset.root,
+            )
         f = OnboardingFolder(path, obj_id)
         q = next((c for c in measure_frames(f) if c.im_id == int(im)), None)
         if q is None:
@@ -161,8 +190,11 @@ def pick_frame(dataset: BopDataset, obj_id: int, frame: str | int | None = None)
     cands = [(OnboardingFolder(p, obj_id), q) for p in folders for q in measure_frames(OnboardingFolder(p, obj_id))]
     ranked = rank_frames([q for _, q in cands])
     if not ranked:
-        raise BopInputError(f"object {obj_id}: no onboarding frame with a pose, >= {MIN_MASK_PX} mask pixels and "
-                            f">= {MIN_DEPTH_VALID:.0%} valid depth", folders[0])
+        raise BopInputError(
+            f"object {obj_id}: no onboarding frame with a pose, >= {MIN_MASK_PX} mask pixels and "
+            f">= {MIN_DEPTH_VALID:.0%} valid depth",
+            folders[0],
+        )
     best = ranked[0]
     folder = next(f for f, q in cands if q is best)
     return _frame(folder, best, dataset)
@@ -173,16 +205,26 @@ def export_single_frame(frame: ReferenceFrame, folder) -> Path:
     ``--references FOLDER`` reads): rgb.png, depth.png (uint16 mm, depth_scale 1), mask.png, frame.json."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    for name, img in (("rgb.png", frame.rgb[..., ::-1]), ("mask.png", frame.mask.astype(np.uint8) * 255),
-                      ("depth.png", np.clip(np.round(frame.depth_mm), 0, 65535).astype(np.uint16))):
+    for name, img in (
+        ("rgb.png", frame.rgb[..., ::-1]),
+        ("mask.png", frame.mask.astype(np.uint8) * 255),
+        ("depth.png", np.clip(np.round(frame.depth_mm), 0, 65535).astype(np.uint16)),
+    ):
         ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
         if not ok:
             raise OSError(f"cannot encode {folder / name}")
         atomic_write_bytes(folder / name, buf.tobytes())
-    atomic_write_json(folder / "frame.json", {
-        "obj_id": frame.obj_id, "cam_K": np.asarray(frame.K, float).reshape(-1).tolist(), "depth_scale": 1.0,
-        "cam_R_m2c": np.asarray(frame.R_m2c, float).reshape(-1).tolist(),
-        "cam_t_m2c": np.asarray(frame.t_m2c, float).reshape(-1).tolist(), "source": frame.source})
+    atomic_write_json(
+        folder / "frame.json",
+        {
+            "obj_id": frame.obj_id,
+            "cam_K": np.asarray(frame.K, float).reshape(-1).tolist(),
+            "depth_scale": 1.0,
+            "cam_R_m2c": np.asarray(frame.R_m2c, float).reshape(-1).tolist(),
+            "cam_t_m2c": np.asarray(frame.t_m2c, float).reshape(-1).tolist(),
+            "source": frame.source,
+        },
+    )
     return folder
 
 
@@ -205,8 +247,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--bop-path", default=None)
     ap.add_argument("--out", required=True, metavar="DIR", help="folder for obj_{id:06d}/ single frames")
-    ap.add_argument("--frame", action="append", default=[], metavar="OBJ=[FOLDER:]IM_ID",
-                    help="use this frame for object OBJ instead of the automatic choice")
+    ap.add_argument(
+        "--frame",
+        action="append",
+        default=[],
+        metavar="OBJ=[FOLDER:]IM_ID",
+        help="use this frame for object OBJ instead of the automatic choice",
+    )
     args = ap.parse_args(argv)
     try:
         named = {}

@@ -1,5 +1,6 @@
 """``--out`` checked before any work: a run that cannot write its results must say so at once,
 not after every image was computed."""
+
 from __future__ import annotations
 
 import os
@@ -30,12 +31,18 @@ def check_output_path(out_csv: str | os.PathLike, dataset: str | None = None) ->
     out_csv = Path(out_csv)
     parts = parse_result_filename(out_csv)  # the name the CSV writer will insist on, checked now
     if dataset is not None and parts["dataset"] != dataset:
-        raise BopInputError(f"--out names dataset '{parts['dataset']}' but the run is on '{dataset}'; the BOP scorer "
-                            f"reads the dataset from the file name (use e.g. oneviewall_{dataset}-test.csv)", out_csv)
+        raise BopInputError(
+            f"--out names dataset '{parts['dataset']}' but the run is on '{dataset}'; the BOP scorer "
+            f"reads the dataset from the file name (use e.g. oneviewall_{dataset}-test.csv)",
+            out_csv,
+        )
     for p in output_files(out_csv):
         if p.is_dir():
-            raise BopInputError("--out: this output path is an existing directory; name a .csv file "
-                                "(e.g. DIR/oneviewall_DATASET-test.csv)", p)
+            raise BopInputError(
+                "--out: this output path is an existing directory; name a .csv file "
+                "(e.g. DIR/oneviewall_DATASET-test.csv)",
+                p,
+            )
     parent = out_csv.parent
     for anc in [parent, *parent.parents]:
         if anc.exists():

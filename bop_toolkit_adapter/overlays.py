@@ -6,6 +6,7 @@ the estimate's (GT instances of target objects without an estimate are drawn in 
 Boxes come from models_info.json (min_x/y/z + size_x/y/z) when present, else from the model's
 vertices. Units: mm, pixels; projection u = fx X/Z + cx (OpenCV, as the BOP GT).
 """
+
 from __future__ import annotations
 
 from collections import defaultdict
@@ -36,8 +37,9 @@ def box_corners_mm(dataset: BopDataset, obj_id: int) -> np.ndarray:
         v = dataset.model(obj_id).vertices
         lo, hi = v.min(0).astype(np.float64), v.max(0).astype(np.float64)
     idx = np.arange(8)
-    return np.stack([np.where(idx & 4, hi[0], lo[0]), np.where(idx & 2, hi[1], lo[1]),
-                     np.where(idx & 1, hi[2], lo[2])], axis=1)
+    return np.stack(
+        [np.where(idx & 4, hi[0], lo[0]), np.where(idx & 2, hi[1], lo[1]), np.where(idx & 1, hi[2], lo[2])], axis=1
+    )
 
 
 def project_mm(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:

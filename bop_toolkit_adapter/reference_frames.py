@@ -4,6 +4,7 @@ its object-to-camera pose, mm) read from an external single-frame folder (the la
 of a BOP split (:func:`bop_frame`, the most visible one by :func:`select_bop_frames`), or named per
 object in a references JSON file (:func:`read_references_file`). Every frame passes the same checks
 (:func:`_check_frame`); errors name the file or folder."""
+
 from __future__ import annotations
 
 import json
@@ -62,8 +63,16 @@ class ReferenceFrame:
 
     def to_reference(self, **kwargs):
         """The method's ``Reference`` (bop_oneviewall.reference.Reference.from_rgbd)."""
-        return Reference.from_rgbd(self.rgb, self.depth_mm, self.mask, self.K, orthonormalize(self.R_m2c),
-                                   self.t_m2c, obj_id=self.obj_id, **kwargs)
+        return Reference.from_rgbd(
+            self.rgb,
+            self.depth_mm,
+            self.mask,
+            self.K,
+            orthonormalize(self.R_m2c),
+            self.t_m2c,
+            obj_id=self.obj_id,
+            **kwargs,
+        )
 
 
 def orthonormalize(R: np.ndarray) -> np.ndarray:
@@ -87,8 +96,11 @@ def _check_frame(frame: ReferenceFrame, where) -> ReferenceFrame:
     R = np.asarray(frame.R_m2c, np.float64)
     dev = float(np.abs(R.T @ R - np.eye(3)).max())
     if dev > ORTHONORMAL_TOL:  # the CSV checker's tolerance: a sheared matrix is refused, not projected
-        raise BopInputError(f"cam_R_m2c is not a rotation (max |R^T R - I| = {dev:.3g} > {ORTHONORMAL_TOL}, the "
-                            f"tolerance of the results check)", where)
+        raise BopInputError(
+            f"cam_R_m2c is not a rotation (max |R^T R - I| = {dev:.3g} > {ORTHONORMAL_TOL}, the "
+            f"tolerance of the results check)",
+            where,
+        )
     if np.linalg.det(R) < 0:
         raise BopInputError(f"cam_R_m2c is a reflection (det = {np.linalg.det(R):.3g}), not a rotation", where)
     if frame.t_m2c[2] <= 0:
@@ -168,8 +180,17 @@ def load_single_frame(folder: str | Path, obj_id: int | None = None) -> Referenc
     mask = read_image(folder / "mask.png")
     if mask.ndim == 3:
         mask = mask[..., 0]
-    frame = ReferenceFrame(oid, rgb, depth_mm, mask > 0, K, R, t, source=f"external:{folder}",
-                           info={k: meta[k] for k in ("source",) if k in meta})
+    frame = ReferenceFrame(
+        oid,
+        rgb,
+        depth_mm,
+        mask > 0,
+        K,
+        R,
+        t,
+        source=f"external:{folder}",
+        info={k: meta[k] for k in ("source",) if k in meta},
+    )
     return _check_frame(frame, folder)
 
 
@@ -211,16 +232,28 @@ def bop_frame(dataset: BopDataset, scene_id: int, im_id: int, obj_id: int, gt_id
         if gt.obj_id != int(obj_id):
             raise BopInputError(f"image {im_id} instance {gt_id} is object {gt.obj_id}, not {obj_id}", where)
     frame = ReferenceFrame(
-        int(obj_id), scene.rgb(im_id), scene.depth_mm(im_id), scene.mask_visib(im_id, gt.gt_id), scene.K(im_id),
-        np.asarray(gt.R, np.float64), np.asarray(gt.t, np.float64),
+        int(obj_id),
+        scene.rgb(im_id),
+        scene.depth_mm(im_id),
+        scene.mask_visib(im_id, gt.gt_id),
+        scene.K(im_id),
+        np.asarray(gt.R, np.float64),
+        np.asarray(gt.t, np.float64),
         source=f"bop:{dataset.name}/{dataset.split_name}/{int(scene_id):06d}/{int(im_id):06d}#{gt.gt_id}",
-        info={"split": dataset.split_name, "scene_id": int(scene_id), "im_id": int(im_id), "gt_id": gt.gt_id,
-              "visib_fract": gt.visib_fract})
+        info={
+            "split": dataset.split_name,
+            "scene_id": int(scene_id),
+            "im_id": int(im_id),
+            "gt_id": gt.gt_id,
+            "visib_fract": gt.visib_fract,
+        },
+    )
     return _check_frame(frame, scene.dir / f"{int(im_id):06d} (object {obj_id})")
 
 
-def select_bop_frames(dataset: BopDataset, obj_ids: Iterable[int],
-                      exclude: Iterable[tuple[int, int]] = ()) -> dict[int, tuple[int, int, int]]:
+def select_bop_frames(
+    dataset: BopDataset, obj_ids: Iterable[int], exclude: Iterable[tuple[int, int]] = ()
+) -> dict[int, tuple[int, int, int]]:
     """Automatic choice: for each object the most visible GT instance in ``dataset``'s split
     (highest visib_fract, then px_count_visib; ties: lowest scene, image, gt_id), skipping the
     images ``exclude`` = {(scene_id, im_id)} (those being evaluated). Returns
@@ -236,8 +269,13 @@ def select_bop_frames(dataset: BopDataset, obj_ids: Iterable[int],
             for g in gts:
                 if g.obj_id not in wanted:
                     continue
-                key = (g.visib_fract if g.visib_fract is not None else -1.0, g.px_count_visib or 0,
-                       -scene_id, -im_id, -g.gt_id)
+                key = (
+                    g.visib_fract if g.visib_fract is not None else -1.0,
+                    g.px_count_visib or 0,
+                    -scene_id,
+                    -im_id,
+                    -g.gt_id,
+                )
                 if g.obj_id not in best or key > best[g.obj_id][0]:
                     best[g.obj_id] = (key, (scene_id, im_id, g.gt_id))
     return {o: v[1] for o, v in sorted(best.items())}
@@ -255,8 +293,9 @@ def read_references_file(path: str | Path) -> dict[int, dict]:
     except json.JSONDecodeError as exc:
         raise BopInputError(f"invalid JSON ({exc.msg})", path, exc.lineno) from None
     if not isinstance(raw, dict):
-        raise BopInputError("expected an object {obj_id: {split, scene_id, im_id[, gt_id]} | {folder} | \"rendered\"}",
-                            path)
+        raise BopInputError(
+            'expected an object {obj_id: {split, scene_id, im_id[, gt_id]} | {folder} | "rendered"}', path
+        )
     out = {}
     for key, d in raw.items():
         try:
@@ -267,7 +306,7 @@ def read_references_file(path: str | Path) -> dict[int, dict]:
             out[obj_id] = {"kind": "rendered"}
             continue
         if not isinstance(d, dict):
-            raise BopInputError(f"object {key}: expected an object or \"rendered\"", path)
+            raise BopInputError(f'object {key}: expected an object or "rendered"', path)
         if "folder" in d:
             folder = Path(d["folder"])
             if not folder.is_absolute():
@@ -275,9 +314,15 @@ def read_references_file(path: str | Path) -> dict[int, dict]:
             out[obj_id] = {"kind": "folder", "folder": folder}
             continue
         try:
-            out[obj_id] = {"kind": "bop", "split": str(d.get("split", "test")), "scene_id": int(d["scene_id"]),
-                           "im_id": int(d["im_id"]), "gt_id": int(d["gt_id"]) if d.get("gt_id") is not None else None}
+            out[obj_id] = {
+                "kind": "bop",
+                "split": str(d.get("split", "test")),
+                "scene_id": int(d["scene_id"]),
+                "im_id": int(d["im_id"]),
+                "gt_id": int(d["gt_id"]) if d.get("gt_id") is not None else None,
+            }
         except (KeyError, TypeError, ValueError):
-            raise BopInputError(f"object {key}: needs integer 'scene_id' and 'im_id' (and optional 'split', 'gt_id')",
-                                path) from None
+            raise BopInputError(
+                f"object {key}: needs integer 'scene_id' and 'im_id' (and optional 'split', 'gt_id')", path
+            ) from None
     return out

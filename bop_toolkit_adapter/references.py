@@ -28,6 +28,7 @@ References file format (JSON), keys are object ids::
 
 Relative folders are resolved against the file's own folder.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -60,17 +61,20 @@ from .rendered_reference import (  # noqa: F401
 # --references SPEC
 # --------------------------------------------------------------------------------------------
 
+
 def parse_onboarding_spec(spec: str) -> dict[int, str]:
     """``onboarding`` -> {} (every object's frame picked by onboarding.pick_frame);
     ``onboarding:3=obj_000003_up:2,5=7`` -> {3: "obj_000003_up:2", 5: "7"} (frames named per object:
     FOLDER_NAME:IM_ID, or IM_ID in the object's first folder)."""
     out: dict[int, str] = {}
-    rest = spec[len("onboarding:"):] if spec.startswith("onboarding:") else ""
+    rest = spec[len("onboarding:") :] if spec.startswith("onboarding:") else ""
     for item in filter(None, rest.replace(" ", "").split(",")):
         obj, sep, frame = item.partition("=")
         if not sep or not obj.isdigit() or not frame:
-            raise BopInputError(f"--references onboarding: '{item}' is not OBJ_ID=FRAME (FRAME = FOLDER_NAME:IM_ID "
-                                f"or IM_ID), e.g. onboarding:3=obj_000003_up:2")
+            raise BopInputError(
+                f"--references onboarding: '{item}' is not OBJ_ID=FRAME (FRAME = FOLDER_NAME:IM_ID "
+                f"or IM_ID), e.g. onboarding:3=obj_000003_up:2"
+            )
         out[int(obj)] = frame
     return out
 
@@ -93,9 +97,17 @@ class ReferenceProvider:
     reports as a skip.
     """
 
-    def __init__(self, spec: str, dataset: BopDataset, *, exclude_images: Iterable[tuple[int, int]] = (),
-                 ref_split: str | None = None, bbox_sizes_px: dict[int, list[float]] | None = None,
-                 render_distance_mm: float | None = None, device=None):
+    def __init__(
+        self,
+        spec: str,
+        dataset: BopDataset,
+        *,
+        exclude_images: Iterable[tuple[int, int]] = (),
+        ref_split: str | None = None,
+        bbox_sizes_px: dict[int, list[float]] | None = None,
+        render_distance_mm: float | None = None,
+        device=None,
+    ):
         self.spec = str(spec)
         self.dataset = dataset
         self.exclude = {(int(s), int(i)) for s, i in exclude_images}
@@ -165,8 +177,9 @@ class ReferenceProvider:
         model = ds.model(obj_id)
         K = _dataset_K(ds)
         w, h = ds.params.im_size
-        d = rendered_distance_mm(info.diameter, K[0, 0], self.bbox_sizes_px.get(int(obj_id), ()),
-                                 self.render_distance_mm)
+        d = rendered_distance_mm(
+            info.diameter, K[0, 0], self.bbox_sizes_px.get(int(obj_id), ()), self.render_distance_mm
+        )
         return rendered_frame(model, obj_id, K, w, h, distance_mm=d, device=self.device)
 
     def _auto(self, obj_id: int) -> ReferenceFrame | None:
@@ -177,7 +190,8 @@ class ReferenceProvider:
         choice = self._auto_choice.get(int(obj_id))
         if choice is None:
             self.missing[int(obj_id)] = f"no instance of object {obj_id} in split '{ds.split_name}'" + (
-                " outside the evaluated images" if ds is self.dataset else "")
+                " outside the evaluated images" if ds is self.dataset else ""
+            )
             return None
         return bop_frame(ds, *choice[:2], obj_id, choice[2])
 
@@ -221,8 +235,10 @@ class ReferenceProvider:
             else:
                 ds = self._split_dataset(e["split"])
                 if ds is self.dataset and (e["scene_id"], e["im_id"]) in self.exclude:
-                    raise BopInputError(f"object {obj_id}: reference image {e['scene_id']}/{e['im_id']} is one of the "
-                                        f"evaluated images", self.spec)
+                    raise BopInputError(
+                        f"object {obj_id}: reference image {e['scene_id']}/{e['im_id']} is one of the evaluated images",
+                        self.spec,
+                    )
                 frame = bop_frame(ds, e["scene_id"], e["im_id"], obj_id, e["gt_id"])
         return frame
 

@@ -18,6 +18,7 @@ Suites:
 The baseline is only rewritten with ``--update`` (deliberately); it then prints, per suite, by how
 much AR moved. Tolerance: ``--tolerance`` (default: the baseline file's, else 0.02 AR).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -83,20 +84,42 @@ def measure(suite: Suite, work_dir: Path, log=print) -> dict:
 
     t0 = time.perf_counter()
     out = work_dir / suite.name / f"oneviewall_{suite.dataset}-test.csv"
-    argv = ["--dataset", suite.dataset, "--bop-path", str(suite.bop_path), "--detections", suite.detections,
-            "--references", suite.references, "--mode", suite.mode, "--out", str(out), "--no-resume", "--quiet"]
+    argv = [
+        "--dataset",
+        suite.dataset,
+        "--bop-path",
+        str(suite.bop_path),
+        "--detections",
+        suite.detections,
+        "--references",
+        suite.references,
+        "--mode",
+        suite.mode,
+        "--out",
+        str(out),
+        "--no-resume",
+        "--quiet",
+    ]
     if suite.max_images:
         argv += ["--max-images", str(suite.max_images)]
     args = add_arguments(argparse.ArgumentParser()).parse_args(argv)
     res = run_from_args(args, log=lambda *a: None)
     if res.n_estimates == 0 or res.problems:  # an empty or invalid CSV is no measurement
-        raise BopInputError(f"suite {suite.name}: the run " + ("estimated nothing" if res.n_estimates == 0 else
-                            f"wrote a CSV that fails the check ({res.problems[0].message})"), out)
+        raise BopInputError(
+            f"suite {suite.name}: the run "
+            + (
+                "estimated nothing"
+                if res.n_estimates == 0
+                else f"wrote a CSV that fails the check ({res.problems[0].message})"
+            ),
+            out,
+        )
     ds = BopDataset(suite.dataset, suite.bop_path)
     images = None
     if suite.max_images:
-        from .run import select_images
         from collections import defaultdict
+
+        from .run import select_images
 
         tb = defaultdict(dict)
         for tg in ds.targets():
@@ -104,19 +127,36 @@ def measure(suite: Suite, work_dir: Path, log=print) -> dict:
         images = set(select_images(tb, None, suite.max_images))
     targets_file = None
     if images is not None:  # score only the suite's images (the other targets would count as misses)
-        targets = [{"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id, "inst_count": t.inst_count}
-                   for t in ds.targets() if (t.scene_id, t.im_id) in images]
+        targets = [
+            {"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id, "inst_count": t.inst_count}
+            for t in ds.targets()
+            if (t.scene_id, t.im_id) in images
+        ]
         targets_file = _subset_targets(ds, targets, work_dir / suite.name)
     # an absolute targets file name replaces <root>/test_targets_bop19.json (pathlib join)
-    scores = evaluate(ds, out, work_dir / suite.name / "eval", progress=False,
-                      **({"targets_filename": str(targets_file.resolve())} if targets_file else {}))
-    res = {k: float(scores[v]) for k, v in (("AR", "bop19_average_recall"), ("AR_VSD", "bop19_average_recall_vsd"),
-                                            ("AR_MSSD", "bop19_average_recall_mssd"),
-                                            ("AR_MSPD", "bop19_average_recall_mspd"), ("add_s_0.1d", "add_s_0.1d"))}
+    scores = evaluate(
+        ds,
+        out,
+        work_dir / suite.name / "eval",
+        progress=False,
+        **({"targets_filename": str(targets_file.resolve())} if targets_file else {}),
+    )
+    res = {
+        k: float(scores[v])
+        for k, v in (
+            ("AR", "bop19_average_recall"),
+            ("AR_VSD", "bop19_average_recall_vsd"),
+            ("AR_MSSD", "bop19_average_recall_mssd"),
+            ("AR_MSPD", "bop19_average_recall_mspd"),
+            ("add_s_0.1d", "add_s_0.1d"),
+        )
+    }
     res["per_object"] = {str(o): round(float(d["AR"]), 4) for o, d in scores.get("per_object", {}).items() if "AR" in d}
     res["seconds"] = round(time.perf_counter() - t0, 1)
-    log(f"{suite.name}: AR {res['AR']:.4f} (VSD {res['AR_VSD']:.4f}, MSSD {res['AR_MSSD']:.4f}, MSPD "
-        f"{res['AR_MSPD']:.4f}), ADD(-S)-0.1d {res['add_s_0.1d']:.4f}, {res['seconds']} s")
+    log(
+        f"{suite.name}: AR {res['AR']:.4f} (VSD {res['AR_VSD']:.4f}, MSSD {res['AR_MSSD']:.4f}, MSPD "
+        f"{res['AR_MSPD']:.4f}), ADD(-S)-0.1d {res['add_s_0.1d']:.4f}, {res['seconds']} s"
+    )
     return res
 
 
@@ -144,15 +184,21 @@ def compare(results: dict, baseline: dict, tolerance: float) -> list[str]:
                     per.append((b - now, f"obj {o}: {b:.3f} -> {now:.3f} (-{b - now:.3f})"))
             per.sort(key=lambda x: -x[0])
             where = "; ".join(p[1] for p in per) or "no single object (spread over all)"
-            failures.append(f"{name}: AR dropped by {drop:.4f} (baseline {base['AR']:.4f}, now {res['AR']:.4f}, "
-                            f"tolerance {tolerance}); where: {where}")
+            failures.append(
+                f"{name}: AR dropped by {drop:.4f} (baseline {base['AR']:.4f}, now {res['AR']:.4f}, "
+                f"tolerance {tolerance}); where: {where}"
+            )
     return failures
 
 
 def _git_commit() -> str | None:
     try:
-        return subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, timeout=10).stdout.strip() or None
+        return (
+            subprocess.run(
+                ["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10
+            ).stdout.strip()
+            or None
+        )
     except (OSError, subprocess.SubprocessError):
         return None
 
@@ -166,11 +212,15 @@ def write_baseline(path: Path, results: dict, old: dict | None, tolerance: float
         else:
             log(f"baseline {name}: AR {res['AR']:.4f} (new)")
         suites[name] = {k: v for k, v in res.items() if k != "seconds"}
-    data = {"tolerance": tolerance, "updated": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "commit": _git_commit(), "command": "python -m bop_toolkit_adapter.regress --update",
-            "note": "AR of the lightweight mode on each suite; make regress fails when AR falls more than "
-                    "'tolerance' below. Rewrite only deliberately (--update).",
-            "suites": suites}
+    data = {
+        "tolerance": tolerance,
+        "updated": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "commit": _git_commit(),
+        "command": "python -m bop_toolkit_adapter.regress --update",
+        "note": "AR of the lightweight mode on each suite; make regress fails when AR falls more than "
+        "'tolerance' below. Rewrite only deliberately (--update).",
+        "suites": suites,
+    }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=1) + "\n")
@@ -178,8 +228,11 @@ def write_baseline(path: Path, results: dict, old: dict | None, tolerance: float
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bop_toolkit_adapter.regress", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bop_toolkit_adapter.regress",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--baseline", type=Path, default=DEFAULT_BASELINE)
     p.add_argument("--work", type=Path, default=REPO / "work_dirs" / "regress")
     p.add_argument("--suites", default=None, help="comma-separated: mini, lmo-dev5 (default: all available)")
@@ -212,8 +265,10 @@ def main(argv=None) -> int:
             return 1
         for n, r in results.items():
             if n in old.get("suites", {}):
-                print(f"ok {n}: AR {r['AR']:.4f} vs baseline {old['suites'][n]['AR']:.4f} "
-                      f"({r['AR'] - old['suites'][n]['AR']:+.4f}, tolerance {tol})")
+                print(
+                    f"ok {n}: AR {r['AR']:.4f} vs baseline {old['suites'][n]['AR']:.4f} "
+                    f"({r['AR'] - old['suites'][n]['AR']:+.4f}, tolerance {tol})"
+                )
         return 0
     except BopInputError as exc:
         print(f"error: {exc}", file=sys.stderr)

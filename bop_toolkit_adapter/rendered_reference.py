@@ -1,6 +1,7 @@
 """Rendered references: the CAD model rendered at a fixed, documented viewpoint
 (:data:`RENDER_ELEVATION_DEG`, :data:`RENDER_AZIMUTH_DEG`) at the distance where it has about the
 size of the queries (:func:`rendered_distance_mm`), with the project renderer."""
+
 from __future__ import annotations
 
 import json
@@ -23,8 +24,9 @@ RENDER_ELEVATION_DEG = 40.0
 RENDER_AZIMUTH_DEG = 0.0
 
 
-def look_at_pose(center_obj_mm: np.ndarray, elevation_deg: float, azimuth_deg: float,
-                 distance_mm: float) -> tuple[np.ndarray, np.ndarray]:
+def look_at_pose(
+    center_obj_mm: np.ndarray, elevation_deg: float, azimuth_deg: float, distance_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Model-to-camera pose (R (3,3), t (3,) mm) of a camera at ``distance_mm`` from
     ``center_obj_mm`` (object frame), direction (cos el cos az, cos el sin az, sin el), looking at the
     centre, with the object +z axis pointing up in the image (camera -y)."""
@@ -40,9 +42,18 @@ def look_at_pose(center_obj_mm: np.ndarray, elevation_deg: float, azimuth_deg: f
     return R, t
 
 
-def rendered_frame(model, obj_id: int, K: np.ndarray, width: int, height: int, *, distance_mm: float,
-                   elevation_deg: float = RENDER_ELEVATION_DEG, azimuth_deg: float = RENDER_AZIMUTH_DEG,
-                   device=None) -> ReferenceFrame:
+def rendered_frame(
+    model,
+    obj_id: int,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    *,
+    distance_mm: float,
+    elevation_deg: float = RENDER_ELEVATION_DEG,
+    azimuth_deg: float = RENDER_AZIMUTH_DEG,
+    device=None,
+) -> ReferenceFrame:
     """Render ``model`` (dataset.ObjectModel, mm) with the project renderer at the default
     viewpoint: looking at the centre of the model's bounding box from ``distance_mm``, elevation and
     azimuth as in :func:`look_at_pose`, image width x height with intrinsics ``K`` (the query
@@ -59,23 +70,39 @@ def rendered_frame(model, obj_id: int, K: np.ndarray, width: int, height: int, *
         kw["uv"], kw["texture"] = model.uv, model.texture
     else:
         kw["vertex_colors"] = np.full((len(v), 3), 0.5, np.float32)
-    out = render_mesh(v, np.asarray(model.faces), np.asarray(K, np.float32), R[None].astype(np.float32),
-                      t[None].astype(np.float32), int(height), int(width), pixel_offset=0.0, **kw,
-                      **({"device": device} if device is not None else {}))
+    out = render_mesh(
+        v,
+        np.asarray(model.faces),
+        np.asarray(K, np.float32),
+        R[None].astype(np.float32),
+        t[None].astype(np.float32),
+        int(height),
+        int(width),
+        pixel_offset=0.0,
+        **kw,
+        **({"device": device} if device is not None else {}),
+    )
     depth = _np(out.depth)[0].astype(np.float32)
     mask = _np(out.mask)[0].astype(bool)
     rgb_f = _np(out.rgb)[0] if out.rgb is not None else np.full(depth.shape + (3,), 0.5, np.float32)
     rgb = np.clip(np.round(rgb_f * 255.0), 0, 255).astype(np.uint8)
-    frame = ReferenceFrame(int(obj_id), rgb, depth, mask, np.asarray(K, np.float64), R, t,
-                           source=f"rendered:obj{int(obj_id)} el={elevation_deg} az={azimuth_deg} "
-                                  f"d={distance_mm:.0f}mm",
-                           info={"elevation_deg": elevation_deg, "azimuth_deg": azimuth_deg,
-                                 "distance_mm": float(distance_mm)})
+    frame = ReferenceFrame(
+        int(obj_id),
+        rgb,
+        depth,
+        mask,
+        np.asarray(K, np.float64),
+        R,
+        t,
+        source=f"rendered:obj{int(obj_id)} el={elevation_deg} az={azimuth_deg} d={distance_mm:.0f}mm",
+        info={"elevation_deg": elevation_deg, "azimuth_deg": azimuth_deg, "distance_mm": float(distance_mm)},
+    )
     return _check_frame(frame, f"rendered reference of object {obj_id}")
 
 
-def rendered_distance_mm(diameter_mm: float, fx: float, bbox_sizes_px: Iterable[float] = (),
-                         default_mm: float | None = None) -> float:
+def rendered_distance_mm(
+    diameter_mm: float, fx: float, bbox_sizes_px: Iterable[float] = (), default_mm: float | None = None
+) -> float:
     """Distance at which the rendered reference has about the size of the queries: with the median
     query bounding-box diagonal s (px) of the object's detections, d = fx * diameter / s (the
     diameter spans about the box diagonal), clamped to [2, 30] diameters. Without boxes:

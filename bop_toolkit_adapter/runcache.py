@@ -12,6 +12,7 @@ Reading is tolerant where the truth is known and strict where it is not:
 * an unreadable header, a cache of another cache version, or another fingerprint refuses the
   resume with what differs and how to start fresh (``--no-resume``) or write elsewhere (``--out``).
 """
+
 from __future__ import annotations
 
 import json
@@ -56,8 +57,14 @@ def record_problem(rec) -> str | None:
         if not isinstance(e, dict) or not all(k in e for k in ("obj_id", "rank", "score", "R", "t", "wall_s")):
             return "an estimate lacks fields"
         R, t = e["R"], e["t"]
-        if (not isinstance(R, list) or len(R) != 9 or not isinstance(t, list) or len(t) != 3
-                or not all(_finite(v) for v in R + t) or not _finite(e["score"])):
+        if (
+            not isinstance(R, list)
+            or len(R) != 9
+            or not isinstance(t, list)
+            or len(t) != 3
+            or not all(_finite(v) for v in R + t)
+            or not _finite(e["score"])
+        ):
             return "an estimate has a bad pose or score"
     for s in rec["skips"]:
         if not isinstance(s, dict) or not isinstance(s.get("reason"), str):
@@ -126,15 +133,19 @@ def scan_cache(path: str | os.PathLike) -> CacheScan:
 
 def check_header(scan: CacheScan, path: Path, fingerprint: dict) -> None:
     """Refuse a cache whose header is unreadable, of another version, or of another fingerprint."""
-    how = ("pass --no-resume to start fresh (this discards the images of that run) or write elsewhere "
-           "with another --out")
+    how = "pass --no-resume to start fresh (this discards the images of that run) or write elsewhere with another --out"
     if scan.header_error:
-        raise BopInputError(f"run cache: {scan.header_error}, so the settings it was made with are unknown; {how}",
-                            path, 1)
+        raise BopInputError(
+            f"run cache: {scan.header_error}, so the settings it was made with are unknown; {how}", path, 1
+        )
     version = scan.header.get("version")
     if version != CACHE_VERSION:
-        raise BopInputError(f"run cache has version {version!r}, this run writes version {CACHE_VERSION} (its "
-                            f"fingerprint records more); {how}", path, 1)
+        raise BopInputError(
+            f"run cache has version {version!r}, this run writes version {CACHE_VERSION} (its "
+            f"fingerprint records more); {how}",
+            path,
+            1,
+        )
     old = scan.header.get("run", {})
     if old != fingerprint:
         diffs = diff_fingerprints(old, fingerprint)

@@ -11,6 +11,7 @@ Race-free takeover: after the flock is obtained, the path must still name the lo
 releasing run may have removed the file in between); otherwise the lock is taken again on the new
 file.
 """
+
 from __future__ import annotations
 
 import fcntl
@@ -49,8 +50,10 @@ def _describe(holder: dict) -> str:
         return "another process (no details recorded)"
     started = holder.get("started")
     when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(started)) if isinstance(started, (int, float)) else "?"
-    return (f"pid {holder.get('pid', '?')} on host {holder.get('host', '?')}, started {when}, "
-            f"command: {holder.get('command', '?')}")
+    return (
+        f"pid {holder.get('pid', '?')} on host {holder.get('host', '?')}, started {when}, "
+        f"command: {holder.get('command', '?')}"
+    )
 
 
 class RunLock:
@@ -81,7 +84,9 @@ class RunLock:
                 os.close(fd)
                 raise BopInputError(
                     f"another run is writing these outputs: {_describe(holder)}. Wait for it to finish, stop it "
-                    f"(kill {holder.get('pid', 'PID')}), or write elsewhere with another --out", self.path) from None
+                    f"(kill {holder.get('pid', 'PID')}), or write elsewhere with another --out",
+                    self.path,
+                ) from None
             except OSError as exc:
                 os.close(fd)
                 raise BopInputError(f"cannot lock the output ({exc.strerror})", self.path) from None
@@ -95,8 +100,7 @@ class RunLock:
             old = _read_holder(fd)
             if old and old.get("pid") != os.getpid():
                 self.stale = old
-            record = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(),
-                      "command": self.command}
+            record = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), "command": self.command}
             os.ftruncate(fd, 0)
             os.lseek(fd, 0, os.SEEK_SET)
             os.write(fd, (json.dumps(record) + "\n").encode("utf-8"))

@@ -9,10 +9,9 @@ R: the row-major model-to-camera rotation (9 space-separated floats), t: transla
 time: seconds for the whole image (the same on every row of one image). The file name is
 ``METHOD_DATASET-SPLIT[-SPLITTYPE][_ID].csv`` where METHOD holds no '_'.
 """
+
 from __future__ import annotations
 
-import math
-import os
 import re
 import sys
 from dataclasses import dataclass
@@ -78,8 +77,10 @@ def _to_numpy(x):
 # File names
 # ---------------------------------------------------------------------------------------------
 
-_NAME_RE = re.compile(r"^(?P<method>[^_]+)_(?P<dataset>[A-Za-z0-9]+)-(?P<split>[A-Za-z0-9]+)"
-                      r"(?:-(?P<split_type>[A-Za-z0-9]+))?(?:_(?P<id>[^_]+))?$")
+_NAME_RE = re.compile(
+    r"^(?P<method>[^_]+)_(?P<dataset>[A-Za-z0-9]+)-(?P<split>[A-Za-z0-9]+)"
+    r"(?:-(?P<split_type>[A-Za-z0-9]+))?(?:_(?P<id>[^_]+))?$"
+)
 
 
 def parse_result_filename(path) -> dict:
@@ -94,7 +95,9 @@ def parse_result_filename(path) -> dict:
     if m is None:
         raise BopInputError(
             "results file name must be METHOD_DATASET-SPLIT[-SPLITTYPE][_ID].csv with no '_' in METHOD "
-            f"(got '{p.name}')", p)
+            f"(got '{p.name}')",
+            p,
+        )
     return m.groupdict()
 
 
@@ -131,12 +134,16 @@ def write_csv(path, estimates: Iterable[Estimate], *, check_name: bool = True) -
     for i, e in enumerate(ests):
         vals = np.concatenate([e.R.reshape(9), e.t, [e.score, e.time]])
         if not np.all(np.isfinite(vals)):
-            raise BopInputError(f"estimate {i} (scene {e.scene_id}, image {e.im_id}, object {e.obj_id}) has NaN "
-                                "or inf", path)
+            raise BopInputError(
+                f"estimate {i} (scene {e.scene_id}, image {e.im_id}, object {e.obj_id}) has NaN or inf", path
+            )
         key = (e.scene_id, e.im_id)
         if key in times and abs(times[key] - e.time) > TIME_TOLERANCE_S:
-            raise BopInputError(f"scene {e.scene_id} image {e.im_id}: estimates carry different times "
-                                f"({times[key]} s and {e.time} s); {TIME_DIGITS_NOTE}", path)
+            raise BopInputError(
+                f"scene {e.scene_id} image {e.im_id}: estimates carry different times "
+                f"({times[key]} s and {e.time} s); {TIME_DIGITS_NOTE}",
+                path,
+            )
         times.setdefault(key, e.time)
     atomic_write_text(path, "\n".join([HEADER] + [format_row(e) for e in ests]) + "\n")
     return path
@@ -202,8 +209,10 @@ def _parse_line(line: str, line_no: int, problems: list[Problem] | None, dataset
             if tm is not None and tm[0] < 0:
                 bad("negative time: the toolkit then reports average time -1", "time", "warning")
             if len(ints) == 3 and dataset_obj_ids is not None and ints[2] not in dataset_obj_ids:
-                bad(f"obj_id {ints[2]} is not an object of the dataset (known: "
-                    f"{', '.join(map(str, dataset_obj_ids))})", "obj_id")
+                bad(
+                    f"obj_id {ints[2]} is not an object of the dataset (known: {', '.join(map(str, dataset_obj_ids))})",
+                    "obj_id",
+                )
             if not any(p.severity == "error" for p in found):
                 est = Estimate(ints[0], ints[1], ints[2], score[0], R.reshape(3, 3), t, tm[0])
     if problems is None:
@@ -222,7 +231,7 @@ def read_csv(path) -> list[Estimate]:
     if not path.is_file():
         raise BopInputError("results file not found", path)
     out = []
-    with open(path, "r", newline="") as f:
+    with open(path, newline="") as f:
         for line_no, raw in enumerate(f, 1):
             line = raw.rstrip("\r\n")
             if line_no == 1 and HEADER in line:
@@ -251,8 +260,13 @@ def average_time_per_image(estimates: Sequence[Estimate]) -> float:
 # ---------------------------------------------------------------------------------------------
 
 
-def validate_csv(path, dataset: str | None = None, obj_ids: Sequence[int] | None = None,
-                 image_ids: set[tuple[int, int]] | None = None, check_name: bool = True) -> list[Problem]:
+def validate_csv(
+    path,
+    dataset: str | None = None,
+    obj_ids: Sequence[int] | None = None,
+    image_ids: set[tuple[int, int]] | None = None,
+    check_name: bool = True,
+) -> list[Problem]:
     """All problems of a results file, each with its line: header, field count, numbers, NaN/inf,
     R orthonormal, obj_id known (``obj_ids`` or the named dataset's), consistent per-image time
     (within 1e-3 s, as the toolkit), file name (METHOD without '_', DATASET matching ``dataset``),
@@ -266,8 +280,14 @@ def validate_csv(path, dataset: str | None = None, obj_ids: Sequence[int] | None
         try:
             parts = parse_result_filename(path)
             if dataset is not None and parts["dataset"] != dataset:
-                problems.append(Problem(None, f"file name names dataset '{parts['dataset']}', expected "
-                                              f"'{dataset}'", "error", "file name"))
+                problems.append(
+                    Problem(
+                        None,
+                        f"file name names dataset '{parts['dataset']}', expected '{dataset}'",
+                        "error",
+                        "file name",
+                    )
+                )
         except BopInputError as exc:
             problems.append(Problem(None, str(exc).split(": ", 1)[-1], "error", "file name"))
     if obj_ids is None and dataset is not None:
@@ -278,7 +298,7 @@ def validate_csv(path, dataset: str | None = None, obj_ids: Sequence[int] | None
     obj_set = tuple(sorted(int(o) for o in obj_ids)) if obj_ids is not None else None
 
     try:
-        with open(path, "r", newline="") as f:
+        with open(path, newline="") as f:
             lines = f.read().split("\n")
     except UnicodeDecodeError:
         return problems + [Problem(None, "not a text file (UTF-8)")]
@@ -290,8 +310,7 @@ def validate_csv(path, dataset: str | None = None, obj_ids: Sequence[int] | None
     start = 1
     if first.strip() != HEADER:
         if HEADER in first:
-            problems.append(Problem(1, f"header line has extra characters (expected exactly '{HEADER}')",
-                                    "warning"))
+            problems.append(Problem(1, f"header line has extra characters (expected exactly '{HEADER}')", "warning"))
         else:
             problems.append(Problem(1, f"missing header '{HEADER}'"))
             start = 0
@@ -309,14 +328,25 @@ def validate_csv(path, dataset: str | None = None, obj_ids: Sequence[int] | None
         if key in times:
             t0, l0 = times[key]
             if abs(t0 - est.time) > TIME_TOLERANCE_S:
-                problems.append(Problem(line_no, f"time {est.time} s differs from {t0} s on line {l0} for scene "
-                                                 f"{est.scene_id} image {est.im_id}; {TIME_DIGITS_NOTE}",
-                                        "error", "time"))
+                problems.append(
+                    Problem(
+                        line_no,
+                        f"time {est.time} s differs from {t0} s on line {l0} for scene "
+                        f"{est.scene_id} image {est.im_id}; {TIME_DIGITS_NOTE}",
+                        "error",
+                        "time",
+                    )
+                )
         else:
             times[key] = (est.time, line_no)
         if image_ids is not None and key not in image_ids:
-            problems.append(Problem(line_no, f"scene {est.scene_id} image {est.im_id} is not in the split "
-                                             "(the row is ignored by the scorer)", "warning"))
+            problems.append(
+                Problem(
+                    line_no,
+                    f"scene {est.scene_id} image {est.im_id} is not in the split (the row is ignored by the scorer)",
+                    "warning",
+                )
+            )
         row_key = (est.scene_id, est.im_id, est.obj_id, est.score, tuple(est.R.ravel()), tuple(est.t))
         if row_key in seen:
             problems.append(Problem(line_no, f"duplicate of line {seen[row_key]}", "warning"))
@@ -334,8 +364,10 @@ def validate_csv(path, dataset: str | None = None, obj_ids: Sequence[int] | None
 
 def add_parser(subparsers):
     p = subparsers.add_parser(
-        "check", help="validate a BOP19 results CSV (exit 1 with line-numbered problems if invalid)",
-        description="Validate a BOP19 results CSV: the official toolkit's checks and more.")
+        "check",
+        help="validate a BOP19 results CSV (exit 1 with line-numbered problems if invalid)",
+        description="Validate a BOP19 results CSV: the official toolkit's checks and more.",
+    )
     p.add_argument("csv", metavar="FILE.csv")
     p.add_argument("--dataset", default=None, help="dataset name (checks obj_ids and the file name)")
     p.add_argument("--bop-path", default=None, help="dataset root; with --dataset also checks image ids")

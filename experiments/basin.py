@@ -3,6 +3,7 @@ axes (+ translation noise), refined, fraction with ADD(-S) < 0.1 d, per angle.
 
     nice .venv/bin/python experiments/basin.py --images 6
 """
+
 from __future__ import annotations
 
 import argparse
@@ -14,11 +15,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from experiments.lmo_accuracy import SHARED, load_reference  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
 from bop_oneviewall.config import PipelineConfig  # noqa: E402
 from bop_oneviewall.geometry import so3_exp  # noqa: E402
 from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
+from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
+from experiments.lmo_accuracy import SHARED, load_reference  # noqa: E402
 
 
 def main():

@@ -4,6 +4,7 @@ GT masks, with the median wall-time split projection / refinement / scoring.
     nice .venv/bin/python experiments/timing.py --targets 10
     nice .venv/bin/python experiments/timing.py --targets 10 --threads 2 --prune on   # standard = 78 hypotheses
 """
+
 from __future__ import annotations
 
 import argparse
@@ -15,10 +16,10 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from experiments.lmo_accuracy import SHARED, load_reference  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
 from bop_oneviewall.config import PipelineConfig  # noqa: E402
 from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
+from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
+from experiments.lmo_accuracy import SHARED, load_reference  # noqa: E402
 
 
 def main():
@@ -58,9 +59,12 @@ def main():
             wall.append(time.perf_counter() - w)
             parts.append([e.timings[k] for k in ("projection", "refinement", "scoring")])
         p = np.median(parts, 0)
-        print(f"{mode:12s} N={e.n_hypotheses:3d} threads {args.threads}: CPU {np.mean(cpu):.3f} s/detection "
-              f"(median {np.median(cpu):.3f}), wall {np.mean(wall):.3f} s (median {np.median(wall):.3f}); median wall "
-              f"parts projection {p[0]:.3f} refinement {p[1]:.3f} scoring {p[2]:.3f}", flush=True)
+        print(
+            f"{mode:12s} N={e.n_hypotheses:3d} threads {args.threads}: CPU {np.mean(cpu):.3f} s/detection "
+            f"(median {np.median(cpu):.3f}), wall {np.mean(wall):.3f} s (median {np.median(wall):.3f}); median wall "
+            f"parts projection {p[0]:.3f} refinement {p[1]:.3f} scoring {p[2]:.3f}",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

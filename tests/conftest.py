@@ -1,5 +1,6 @@
 """Shared fixtures. ``shared_dir`` points at ../shared (the project's read-only data); tests that
 need it skip with a message when it is absent (a fresh machine)."""
+
 from __future__ import annotations
 
 import os

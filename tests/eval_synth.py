@@ -2,6 +2,7 @@
 independent, direct implementation of the toolkit's VSD (pose_error.vsd, bop19 visibility, step
 cost, full-image renders, the vispy renderer's empty render when the model box reaches z <= 0) to
 check the scorer's windowed / skipped / cached / parallel path against."""
+
 from __future__ import annotations
 
 import json
@@ -43,14 +44,16 @@ def make_dataset(root: Path, gt: dict, targets: list, depth_noise_mm: float = 0.
         info[str(obj_id)] = {"diameter": float(np.linalg.norm(ext))}
     info["2"]["symmetries_discrete"] = [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]
     (ds_root / "models_eval" / "models_info.json").write_text(json.dumps(info))
-    (ds_root / "dataset_params.json").write_text(json.dumps({"obj_ids": [1, 2], "im_size": [W, H],
-                                                             "vsd_delta_mm": 15, "symmetric_obj_ids": [2]}))
+    (ds_root / "dataset_params.json").write_text(
+        json.dumps({"obj_ids": [1, 2], "im_size": [W, H], "vsd_delta_mm": 15, "symmetric_obj_ids": [2]})
+    )
     rng = np.random.default_rng(seed)
     cam, gts, gti = {}, {}, {}
     for im_id, insts in gt.items():
         cam[str(im_id)] = {"cam_K": K.reshape(-1).tolist(), "depth_scale": 1.0}
-        gts[str(im_id)] = [{"obj_id": o, "cam_R_m2c": np.asarray(R).reshape(-1).tolist(), "cam_t_m2c": list(t)}
-                           for o, R, t, _ in insts]
+        gts[str(im_id)] = [
+            {"obj_id": o, "cam_R_m2c": np.asarray(R).reshape(-1).tolist(), "cam_t_m2c": list(t)} for o, R, t, _ in insts
+        ]
         gti[str(im_id)] = [{"visib_fract": v} for *_, v in insts]
         depth = np.zeros((H, W))
         for o, R, t, _ in insts:
@@ -65,8 +68,9 @@ def make_dataset(root: Path, gt: dict, targets: list, depth_noise_mm: float = 0.
     (scene / "scene_camera.json").write_text(json.dumps(cam))
     (scene / "scene_gt.json").write_text(json.dumps(gts))
     (scene / "scene_gt_info.json").write_text(json.dumps(gti))
-    (ds_root / "test_targets_bop19.json").write_text(json.dumps(
-        [{"scene_id": 1, "im_id": i, "obj_id": o, "inst_count": n} for i, o, n in targets]))
+    (ds_root / "test_targets_bop19.json").write_text(
+        json.dumps([{"scene_id": 1, "im_id": i, "obj_id": o, "inst_count": n} for i, o, n in targets])
+    )
     return BopDataset("synth", root)
 
 
@@ -96,9 +100,23 @@ def reference_vsd(dataset: BopDataset, obj_id: int, R_e, t_e, R_g, t_g, im_id: i
         near = min(1.0, 0.5 * (corners @ np.asarray(R)[2] + t[2]).min())
         # renderer_vispy on Mesa llvmpipe: vertices snapped to 1/256 pixel, the nearest face at the pixel
         # centre, depth through the 16-bit depth buffer between the model box's near and far planes
-        z = render_mesh(model.vertices.astype(np.float64), model.faces, K, np.asarray(R, np.float64)[None],
-                        np.asarray(t, np.float64)[None], H, W, pixel_offset=0.5, near=near, subpixel_bits=8,
-                        dtype=torch.float64).depth[0].numpy()
+        z = (
+            render_mesh(
+                model.vertices.astype(np.float64),
+                model.faces,
+                K,
+                np.asarray(R, np.float64)[None],
+                np.asarray(t, np.float64)[None],
+                H,
+                W,
+                pixel_offset=0.5,
+                near=near,
+                subpixel_bits=8,
+                dtype=torch.float64,
+            )
+            .depth[0]
+            .numpy()
+        )
         r32 = np.asarray(R, np.float32).astype(np.float64)
         zc = np.einsum("j,cj->c", r32[2], corners) + np.float64(np.float32(t[2]))
         n, f = zc.min(), zc.max()

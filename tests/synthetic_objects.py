@@ -1,5 +1,6 @@
 """Synthetic box-union objects rendered with bop_oneviewall.render (OpenCV pixel convention) for
 the method's tests: a reference view and query views with known poses, no files needed."""
+
 from __future__ import annotations
 
 import math
@@ -57,8 +58,7 @@ def render_view(boxes, R, t, K=K_SYN, size=SIZE):
     from bop_oneviewall.render import render_mesh
 
     v, f, c = boxes_mesh(boxes)
-    out = render_mesh(v, f, K, np.asarray(R)[None], np.asarray(t)[None], size, size, vertex_colors=c,
-                      pixel_offset=0.0)
+    out = render_mesh(v, f, K, np.asarray(R)[None], np.asarray(t)[None], size, size, vertex_colors=c, pixel_offset=0.0)
     depth = out.depth[0].float().numpy()
     mask = out.mask[0].numpy()
     rgb = (out.rgb[0].clamp(0, 1).numpy() * 255).round().astype(np.uint8)

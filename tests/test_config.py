@@ -1,5 +1,6 @@
 """bop_oneviewall.config: PipelineConfig is the complete record of the method's constants, and those
 fields are live (changing one changes what the refiner / scorer / pipeline do)."""
+
 import dataclasses
 
 import pytest
@@ -18,15 +19,37 @@ from synthetic_objects import K_QUERY as K_Q, symmetric_query
 
 #: the method's constants as published / as they were before they moved into the config
 DEFAULTS = {
-    "score_w_violation": 1.0, "score_w_outside": 0.5, "score_w_color": 0.3, "score_min_inlier_mm": 5.0,
-    "score_inlier_frac": 0.05, "icp_visibility_min_mm": 3.0, "icp_visibility_frac": 0.03,
-    "icp_damping_rel": 1e-3, "icp_damping_abs": 1e-6, "icp_min_pairs": 12, "icp_max_translation_frac": 0.3,
-    "icp_max_step_deg": 15.0, "icp_point_to_point_weight": 0.05, "icp_search_stride_px": (1, 2),
-    "icp_coarse_search_last_steps": 2, "icp_mask_dilation_px": 2, "score_mask_dilation_px": 2,
-    "coarse_radius": (0.4, 0.1), "fine_radius": (0.12, 0.03), "polish_radius": (0.1, 0.03),
-    "upright_tau": 0.35, "splat_lambda": 1.0, "splat_near_mm": 1.0, "self_check_threshold": 0.3,
-    "reference_edge_jump_mm": 15.0, "reference_outlier_n_mad": 4.0, "reference_min_points": 30,
-    "reference_size_n_sigma": 3.0, "normals_max_jump_mm": 20.0, "iterations": 3, "refine": True,
+    "score_w_violation": 1.0,
+    "score_w_outside": 0.5,
+    "score_w_color": 0.3,
+    "score_min_inlier_mm": 5.0,
+    "score_inlier_frac": 0.05,
+    "icp_visibility_min_mm": 3.0,
+    "icp_visibility_frac": 0.03,
+    "icp_damping_rel": 1e-3,
+    "icp_damping_abs": 1e-6,
+    "icp_min_pairs": 12,
+    "icp_max_translation_frac": 0.3,
+    "icp_max_step_deg": 15.0,
+    "icp_point_to_point_weight": 0.05,
+    "icp_search_stride_px": (1, 2),
+    "icp_coarse_search_last_steps": 2,
+    "icp_mask_dilation_px": 2,
+    "score_mask_dilation_px": 2,
+    "coarse_radius": (0.4, 0.1),
+    "fine_radius": (0.12, 0.03),
+    "polish_radius": (0.1, 0.03),
+    "upright_tau": 0.35,
+    "splat_lambda": 1.0,
+    "splat_near_mm": 1.0,
+    "self_check_threshold": 0.3,
+    "reference_edge_jump_mm": 15.0,
+    "reference_outlier_n_mad": 4.0,
+    "reference_min_points": 30,
+    "reference_size_n_sigma": 3.0,
+    "normals_max_jump_mm": 20.0,
+    "iterations": 3,
+    "refine": True,
 }
 
 
@@ -64,8 +87,9 @@ def test_icp_and_scorer_read_their_constants_from_the_config(scene):
     Rn, tn = ICPRefiner(cfg.replace(icp_min_pairs=10**9)).refine(ctx, R0, t0, stage="fine")
     assert torch.equal(Rn, R0) and torch.equal(tn, t0)
     # a zero translation clamp: the translation moves only with the rotation about the centre
-    _, tz = ICPRefiner(cfg.replace(icp_max_translation_frac=0.0, icp_max_step_deg=0.0)).refine(ctx, R0, t0,
-                                                                                               stage="fine")
+    _, tz = ICPRefiner(cfg.replace(icp_max_translation_frac=0.0, icp_max_step_deg=0.0)).refine(
+        ctx, R0, t0, stage="fine"
+    )
     torch.testing.assert_close(tz, t0)
     sc = GeometricScorer(cfg)
     terms = sc.terms(ctx, R0, t0)
@@ -73,8 +97,9 @@ def test_icp_and_scorer_read_their_constants_from_the_config(scene):
         s2 = GeometricScorer(cfg.replace(**{w: 0.0})).combine(terms)
         key = {"score_w_violation": "violation", "score_w_outside": "outside", "score_w_color": "color"}[w]
         extra = terms["inlier"] if key == "color" else 1.0
-        torch.testing.assert_close(sc.combine(terms) - s2, getattr(sc, w[6:]) * terms[key] * extra
-                                   * (1 if key == "color" else -1))
+        torch.testing.assert_close(
+            sc.combine(terms) - s2, getattr(sc, w[6:]) * terms[key] * extra * (1 if key == "color" else -1)
+        )
     # an argument to the constructor still overrides the field
     assert GeometricScorer(cfg, w_color=0.7).w_color == 0.7 and ICPRefiner(cfg, max_step_deg=3.0).max_step_deg == 3.0
 

@@ -9,7 +9,9 @@ from bop_toolkit_adapter.errors import BopInputError
 
 def test_dataset_params_as_data():
     assert DATASET_PARAMS["itodd"].vsd_delta_mm == 5.0
-    assert all(DATASET_PARAMS[n].vsd_delta_mm == 15.0 for n in ["lm", "lmo", "tless", "tudl", "icbin", "hb", "ycbv", "hope"])
+    assert all(
+        DATASET_PARAMS[n].vsd_delta_mm == 15.0 for n in ["lm", "lmo", "tless", "tudl", "icbin", "hb", "ycbv", "hope"]
+    )
     assert DATASET_PARAMS["lmo"].obj_ids == (1, 5, 6, 8, 9, 10, 11, 12)
     assert DATASET_PARAMS["tless"].im_size == (720, 540)
 
@@ -27,7 +29,7 @@ def test_missing_root_and_bad_json(tmp_path, monkeypatch):
         BopDataset("lmo", tmp_path)
     root = tmp_path / "lmo"
     (root / "test" / "000001").mkdir(parents=True)
-    (root / "test_targets_bop19.json").write_text("[{\"scene_id\": 1,,}]")
+    (root / "test_targets_bop19.json").write_text('[{"scene_id": 1,,}]')
     ds = BopDataset("lmo", tmp_path)
     with pytest.raises(BopInputError, match=r"test_targets_bop19.json:1: invalid JSON"):
         ds.targets()
@@ -84,9 +86,15 @@ def _one_scene(tmp_path, cams: dict, camera_json: dict | None):
 
 def test_bad_camera_entry_costs_that_image_only(tmp_path):
     K = [100.0, 0, 2, 0, 100.0, 1.5, 0, 0, 1]
-    scene = _one_scene(tmp_path, {"0": {"cam_K": K, "depth_scale": 1.0},
-                                  "1": {"cam_K": [float("nan")] + K[1:], "depth_scale": 1.0},
-                                  "2": {"depth_scale": 1.0}}, None)
+    scene = _one_scene(
+        tmp_path,
+        {
+            "0": {"cam_K": K, "depth_scale": 1.0},
+            "1": {"cam_K": [float("nan")] + K[1:], "depth_scale": 1.0},
+            "2": {"depth_scale": 1.0},
+        },
+        None,
+    )
     assert scene.K(0)[0, 0] == 100.0 and scene.im_ids == [0, 1, 2]
     with pytest.raises(BopInputError, match="1.cam_K' has NaN") as exc:
         scene.K(1)
@@ -97,8 +105,11 @@ def test_bad_camera_entry_costs_that_image_only(tmp_path):
 
 def test_depth_scale_default_is_the_camera_file_else_an_error(tmp_path):
     K = [100.0, 0, 2, 0, 100.0, 1.5, 0, 0, 1]
-    scene = _one_scene(tmp_path, {"0": {"cam_K": K}, "1": {"cam_K": K, "depth_scale": 1.0}},
-                       {"fx": 100.0, "fy": 100.0, "cx": 2, "cy": 1.5, "depth_scale": 0.1})
+    scene = _one_scene(
+        tmp_path,
+        {"0": {"cam_K": K}, "1": {"cam_K": K, "depth_scale": 1.0}},
+        {"fx": 100.0, "fy": 100.0, "cx": 2, "cy": 1.5, "depth_scale": 0.1},
+    )
     np.testing.assert_allclose(scene.depth_mm(0), 100.0)  # 1000 x camera.json's 0.1 mm
     np.testing.assert_allclose(scene.depth_mm(1), 1000.0)  # its own depth_scale wins
     scene = _one_scene(tmp_path / "b", {"0": {"cam_K": K}}, {"fx": 100.0, "fy": 100.0, "cx": 2, "cy": 1.5})

@@ -1,5 +1,6 @@
 """The hard-cnos detection simulation: its designed statistics (miss rate, confusers that outscore
 the truth, mask IoU distribution) measured from masks alone, determinism, the file and the CLI."""
+
 from __future__ import annotations
 
 import doctest
@@ -13,9 +14,21 @@ import pytest
 
 from bop_toolkit_adapter import detection_sim
 from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.detection_sim import (KINDS, GtMask, HardCnosParams, _parse_set, dataset_gt_masks,
-                                               half_plane_part, main, mask_iou, mask_with_iou, measure,
-                                               simulate_dataset, simulate_image, write_sim)
+from bop_toolkit_adapter.detection_sim import (
+    KINDS,
+    GtMask,
+    HardCnosParams,
+    _parse_set,
+    dataset_gt_masks,
+    half_plane_part,
+    main,
+    mask_iou,
+    mask_with_iou,
+    measure,
+    simulate_dataset,
+    simulate_image,
+    write_sim,
+)
 from bop_toolkit_adapter.detections import load_detections
 from bop_toolkit_adapter.errors import BopInputError
 
@@ -33,8 +46,16 @@ def _synthetic_images(n_images=160, seed=123, shape=(120, 160)):
             for _ in range(50):
                 m = np.zeros(shape, np.uint8)
                 c = (int(rng.integers(20, shape[1] - 20)), int(rng.integers(20, shape[0] - 20)))
-                cv2.ellipse(m, c, (int(rng.integers(10, 22)), int(rng.integers(10, 22))), float(rng.uniform(0, 180)),
-                            0, 360, 1, -1)
+                cv2.ellipse(
+                    m,
+                    c,
+                    (int(rng.integers(10, 22)), int(rng.integers(10, 22))),
+                    float(rng.uniform(0, 180)),
+                    0,
+                    360,
+                    1,
+                    -1,
+                )
                 m = m.astype(bool)
                 if not (m & occupied).any():
                     break
@@ -69,8 +90,13 @@ def test_false_positives_outscore_the_truth_as_designed(synthetic):
     # a found instance is outscored by its confuser (p_confuser) or by one of Poisson(fp_rate)
     # low-score FPs of its label, U(fp_score), above the truth's score s
     lo, hi = p.fp_score
-    truths = [d for d in sims if d.kind == "true" and mask_iou(d.detection.mask, _gt(images, d).mask) >= 0.5
-              and _gt(images, d).visib_fract >= 0.1]
+    truths = [
+        d
+        for d in sims
+        if d.kind == "true"
+        and mask_iou(d.detection.mask, _gt(images, d).mask) >= 0.5
+        and _gt(images, d).visib_fract >= 0.1
+    ]
     q = [min(max((hi - d.detection.score) / (hi - lo), 0.0), 1.0) for d in truths]
     expected = float(np.mean([p.p_confuser + (1 - p.p_confuser) * (1 - math.exp(-p.fp_rate * x)) for x in q]))
     sd = math.sqrt(expected * (1 - expected) / len(truths))
@@ -79,8 +105,13 @@ def test_false_positives_outscore_the_truth_as_designed(synthetic):
     # confusers score above their truth, by design
     for d in sims:
         if d.kind.startswith("confuser"):
-            t = [x for x in sims if x.kind == "true" and x.detection.im_id == d.detection.im_id
-                 and x.detection.obj_id == d.detection.obj_id]
+            t = [
+                x
+                for x in sims
+                if x.kind == "true"
+                and x.detection.im_id == d.detection.im_id
+                and x.detection.obj_id == d.detection.obj_id
+            ]
             assert t and d.detection.score > max(x.detection.score for x in t)
     assert m["fp_per_image"] > 2.0
 
@@ -137,8 +168,9 @@ def test_mini_split_file_and_cli(mini_split, tmp_path):
     assert main(["--dataset", "mini", "--bop-path", str(mini_split.bop_path), "--out", str(out), "--seed", "0"]) == 0
     dets = load_detections(out)
     assert len(dets) == len(sims)
-    assert [(d.im_id, d.obj_id, d.score) for d in dets] == [(s.detection.im_id, s.detection.obj_id,
-                                                             s.detection.score) for s in sims]
+    assert [(d.im_id, d.obj_id, d.score) for d in dets] == [
+        (s.detection.im_id, s.detection.obj_id, s.detection.score) for s in sims
+    ]
     raw = json.loads(out.read_text())
     assert all(isinstance(e["segmentation"]["counts"], list) for e in raw)
     m = measure(dataset_gt_masks(ds), dets)

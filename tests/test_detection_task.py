@@ -4,6 +4,7 @@ top-K detections per object of the target task, on the generated mini-split.
 The pose comes from an oracle estimator (the GT pose of the instance whose visible mask is the
 detection's mask), so the BOP24 scores have known values: every estimate correct -> mAP 1; one of
 the four objects always wrong -> that object's AP 0 and the mAP 3/4."""
+
 from __future__ import annotations
 
 import json
@@ -57,8 +58,21 @@ def mini(mini_split, tmp_path, monkeypatch):
 
 
 def _args(m, out, *extra, detections=None):
-    return ["--dataset", "mini", "--bop-path", str(m.bop), "--detections", str(detections or m.dets),
-            "--mode", "lightweight", "--out", str(out), "--quiet", "--no-resume", *extra]
+    return [
+        "--dataset",
+        "mini",
+        "--bop-path",
+        str(m.bop),
+        "--detections",
+        str(detections or m.dets),
+        "--mode",
+        "lightweight",
+        "--out",
+        str(out),
+        "--quiet",
+        "--no-resume",
+        *extra,
+    ]
 
 
 def _cache(out):
@@ -103,9 +117,15 @@ def test_score_floor_and_per_image_cap(mini, capsys):
 def test_records_cap_keeps_the_100_best_in_file_order():
     rng = np.random.default_rng(0)
     scores = rng.uniform(size=150)
-    rec = {"scene_id": 1, "im_id": 0, "time": 1.0, "estimates": [
-        {"obj_id": i % 5 + 1, "rank": i // 5, "score": float(s), "R": np.eye(3).ravel().tolist(), "t": [0, 0, 500]}
-        for i, s in enumerate(scores)]}
+    rec = {
+        "scene_id": 1,
+        "im_id": 0,
+        "time": 1.0,
+        "estimates": [
+            {"obj_id": i % 5 + 1, "rank": i // 5, "score": float(s), "R": np.eye(3).ravel().tolist(), "t": [0, 0, 500]}
+            for i, s in enumerate(scores)
+        ],
+    }
     ests = runmod.records_to_estimates({(1, 0): rec}, max_per_image=100)
     assert len(ests) == 100 and sorted(e.score for e in ests) == sorted(scores.tolist())[50:]
     assert [(e.obj_id) for e in ests] == sorted(e.obj_id for e in ests)  # (object, rank) order kept

@@ -91,12 +91,19 @@ def test_known_coco_string():
     assert np.array_equal(rle_decode({"counts": "kj61`iil1c?", "size": [1000, 2000]}), m)
 
 
-@pytest.mark.parametrize("mask_fn, coco", [
-    (lambda: (np.arange(35).reshape(7, 5) * 7919 % 11) < 4, "0110000010O00030M00030M0002"),
-    (lambda: (lambda yy, xx: ((yy - 60) ** 2 + (xx - 90) ** 2 < 900) | ((xx > 150) & (yy < 30)))(*np.mgrid[:120, :200]),
-     "]V7?V36J6L2M4M2M4M2N2N2N2O0O2N2O0O2N2O000O2O000O2O0000000000000000000000000001N10001N10001N2N101N2N101N2N2N2N3"
-     "L3N3L3N4J6Jfb3?n\\L" + "0" * 96),
-])
+@pytest.mark.parametrize(
+    "mask_fn, coco",
+    [
+        (lambda: (np.arange(35).reshape(7, 5) * 7919 % 11) < 4, "0110000010O00030M00030M0002"),
+        (
+            lambda: (lambda yy, xx: ((yy - 60) ** 2 + (xx - 90) ** 2 < 900) | ((xx > 150) & (yy < 30)))(
+                *np.mgrid[:120, :200]
+            ),
+            "]V7?V36J6L2M4M2M4M2N2N2N2O0O2N2O0O2N2O000O2O000O2O0000000000000000000000000001N10001N10001N2N101N2N101N2N2N2N3"
+            "L3N3L3N4J6Jfb3?n\\L" + "0" * 96,
+        ),
+    ],
+)
 def test_matches_pycocotools_strings(mask_fn, coco):
     # strings from pycocotools.mask.encode (2.0.11) for these masks; pycocotools is not a dependency
     m = mask_fn()
@@ -124,8 +131,15 @@ def _write(tmp_path, entries, name="dets.json", indent=None):
 def _entry(**kw):
     m = np.zeros((6, 8), bool)
     m[1:4, 2:5] = True
-    d = {"scene_id": 1, "image_id": 2, "category_id": 3, "score": 0.5, "bbox": [2, 1, 3, 3],
-         "segmentation": rle_encode(m), "time": 0.25}
+    d = {
+        "scene_id": 1,
+        "image_id": 2,
+        "category_id": 3,
+        "score": 0.5,
+        "bbox": [2, 1, 3, 3],
+        "segmentation": rle_encode(m),
+        "time": 0.25,
+    }
     d.update(kw)
     return d
 
@@ -156,7 +170,7 @@ def test_write_and_from_mask_round_trip(tmp_path):
     for i in range(5):
         m = np.zeros((20, 30), bool)
         y, x = rng.integers(0, 15), rng.integers(0, 25)
-        m[y:y + 4, x:x + 3] = True
+        m[y : y + 4, x : x + 3] = True
         dets.append(Detection.from_mask(1, i, 2, float(rng.random()), m, time=0.1, compressed=i % 2 == 1))
     assert dets[0].bbox[2:] == (3.0, 4.0)  # w = x_max - x_min + 1
     p = tmp_path / "out.json"
@@ -233,9 +247,11 @@ def test_broken_files(tmp_path):
 
 
 def test_bad_counts_type_found_when_decoding_directly():
-    d = Detection(1, 1, 1, 0.5, (0.0, 0.0, 1.0, 1.0), segmentation={"counts": [1, 2], "size": [2, 2]}, source="x.json: entry 0")
+    d = Detection(
+        1, 1, 1, 0.5, (0.0, 0.0, 1.0, 1.0), segmentation={"counts": [1, 2], "size": [2, 2]}, source="x.json: entry 0"
+    )
     with pytest.raises(BopInputError, match="x.json: entry 0: field 'segmentation'"):
-        d.mask
+        _ = d.mask
 
 
 @pytest.mark.shared
@@ -280,16 +296,23 @@ def test_read_detections_file_drops_bad_entries_only(tmp_path):
     """Each refused entry is listed with its index, line, ids and the reason; the others are kept."""
     from bop_toolkit_adapter.detections import read_detections_file
 
-    entries = [_entry(), _entry(bbox=[6, 4, 5, 5]), _entry(bbox=[1, 2, -3, 2]),
-               _entry(segmentation={"counts": [], "size": [6, 8]}), _entry(score=float("nan")),
-               {k: v for k, v in _entry().items() if k != "scene_id"}, _entry(score=0.1)]
+    entries = [
+        _entry(),
+        _entry(bbox=[6, 4, 5, 5]),
+        _entry(bbox=[1, 2, -3, 2]),
+        _entry(segmentation={"counts": [], "size": [6, 8]}),
+        _entry(score=float("nan")),
+        {k: v for k, v in _entry().items() if k != "scene_id"},
+        _entry(score=0.1),
+    ]
     p = _write(tmp_path, entries, indent=1)
     got = read_detections_file(p)
     assert [d.score for d in got] == [_entry()["score"], 0.1]
     assert [r["index"] for r in got.rejected] == [1, 2, 3, 4, 5]
     reasons = [r["reason"] for r in got.rejected]
-    for needle, reason in zip(["outside the 8 x 6 image", "negative width", "sum to 0", "finite number",
-                               "missing field 'scene_id'"], reasons):
+    for needle, reason in zip(
+        ["outside the 8 x 6 image", "negative width", "sum to 0", "finite number", "missing field 'scene_id'"], reasons
+    ):
         assert needle in reason and f"{p}:" in reason
     assert got.rejected[0]["im_id"] == _entry()["image_id"] and got.rejected[4]["scene_id"] is None
     import hashlib

@@ -1,5 +1,6 @@
 """The ``Example:`` blocks in the docstrings of the core's public API run and give what they show
 (doctest on every module of bop_oneviewall; a module without examples counts zero)."""
+
 from __future__ import annotations
 
 import doctest
@@ -11,12 +12,20 @@ import torch
 
 import bop_oneviewall
 
-MODULES = sorted(m.name for m in pkgutil.walk_packages(bop_oneviewall.__path__, "bop_oneviewall.")
-                 if not m.name.endswith("__main__"))
+MODULES = sorted(
+    m.name for m in pkgutil.walk_packages(bop_oneviewall.__path__, "bop_oneviewall.") if not m.name.endswith("__main__")
+)
 #: modules whose public API must carry runnable examples
-MUST_HAVE_EXAMPLES = ["bop_oneviewall.config", "bop_oneviewall.errors", "bop_oneviewall.geometry",
-                      "bop_oneviewall.hypotheses", "bop_oneviewall.io", "bop_oneviewall.pipeline",
-                      "bop_oneviewall.reference", "bop_oneviewall.windows"]
+MUST_HAVE_EXAMPLES = [
+    "bop_oneviewall.config",
+    "bop_oneviewall.errors",
+    "bop_oneviewall.geometry",
+    "bop_oneviewall.hypotheses",
+    "bop_oneviewall.io",
+    "bop_oneviewall.pipeline",
+    "bop_oneviewall.reference",
+    "bop_oneviewall.windows",
+]
 
 
 @pytest.mark.parametrize("name", MODULES)

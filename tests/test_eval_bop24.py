@@ -1,5 +1,6 @@
 """BOP 2024 6D-detection scorer: the official toolkit's numbers on ../shared (fail, not skip, when
 the data is there), and hand-derived values on the generated mini-split (a fresh machine)."""
+
 from __future__ import annotations
 
 import doctest
@@ -79,8 +80,11 @@ def _all_gts(ds):
 
 
 def _gt_estimates(ds, score=1.0, keep=lambda s, i, g: True, shift_mm=(0.0, 0.0, 0.0)):
-    return [Estimate(s, i, g.obj_id, score, g.R, g.t + np.asarray(shift_mm), 0.25)
-            for s, i, g in _all_gts(ds) if keep(s, i, g)]
+    return [
+        Estimate(s, i, g.obj_id, score, g.R, g.t + np.asarray(shift_mm), 0.25)
+        for s, i, g in _all_gts(ds)
+        if keep(s, i, g)
+    ]
 
 
 def _positives(ds):
@@ -247,12 +251,20 @@ def test_cli_and_bad_input(mini, tmp_path, capsys):
     import argparse
 
     args = add_arguments(argparse.ArgumentParser()).parse_args(
-        ["--dataset", "mini", "--bop-path", str(mini.bop_path), "--results", str(csv), "--out", str(tmp_path / "o")])
+        ["--dataset", "mini", "--bop-path", str(mini.bop_path), "--results", str(csv), "--out", str(tmp_path / "o")]
+    )
     assert main_bop24(args) == 0
     assert "bop24_mAP: 1.000000" in capsys.readouterr().out
     # the hook for ``bop-oneviewall eval --task bop24``: eval's namespace, its BOP19 targets default
-    hook = argparse.Namespace(dataset="mini", bop_path=str(mini.bop_path), results=str(csv), out=str(tmp_path / "h"),
-                              split="test", targets="test_targets_bop19.json", device=None)
+    hook = argparse.Namespace(
+        dataset="mini",
+        bop_path=str(mini.bop_path),
+        results=str(csv),
+        out=str(tmp_path / "h"),
+        split="test",
+        targets="test_targets_bop19.json",
+        device=None,
+    )
     assert main_bop24(hook) == 0 and (tmp_path / "h" / "scores_bop24.json").is_file()
     ests = _gt_estimates(mini)
     ests[1].time = ests[0].time + 0.5
@@ -269,8 +281,21 @@ def test_eval_cli_task_bop24(mini, tmp_path, capsys):
 
     ests = _gt_estimates(mini, keep=lambda s, i, g: g.visib_fract >= 0.1 and g.obj_id != 1)
     csv = write_csv(tmp_path / "gt_mini-test.csv", ests)
-    rc = cli_main(["eval", "--task", "bop24", "--dataset", "mini", "--bop-path", str(mini.bop_path),
-                   "--results", str(csv), "--out", str(tmp_path / "o")])
+    rc = cli_main(
+        [
+            "eval",
+            "--task",
+            "bop24",
+            "--dataset",
+            "mini",
+            "--bop-path",
+            str(mini.bop_path),
+            "--results",
+            str(csv),
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     assert rc == 0
     written = json.loads((tmp_path / "o" / "scores_bop24.json").read_text())
     n_obj = len(_positives(mini))
@@ -299,9 +324,20 @@ def test_pointwise_mssd_is_mssd(mini):
         q = torch.as_tensor(rng.normal(size=(6, 4)))
         q = q / q.norm(dim=1, keepdim=True)
         w, x, y, z = q.T
-        R = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], 1).reshape(6, 3, 3)
+        R = torch.stack(
+            [
+                1 - 2 * (y * y + z * z),
+                2 * (x * y - w * z),
+                2 * (x * z + w * y),
+                2 * (x * y + w * z),
+                1 - 2 * (x * x + z * z),
+                2 * (y * z - w * x),
+                2 * (x * z - w * y),
+                2 * (y * z + w * x),
+                1 - 2 * (x * x + y * y),
+            ],
+            1,
+        ).reshape(6, 3, 3)
         t = torch.as_tensor(rng.normal(0, 20, (6, 3))) + torch.tensor([0.0, 0.0, 600.0])
         Rg, tg = R.roll(1, 0), t.roll(1, 0)
         a = mssd_pointwise(R, t, Rg, tg, pts, sR, st)

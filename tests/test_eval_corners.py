@@ -3,6 +3,7 @@ the camera, z from 5 mm to 20 m, random and symmetric-equivalent rotations, tied
 estimates of images / objects outside the targets, one-pixel objects. Each test asserts what the
 toolkit's definitions give there (tests/eval_synth.reference_vsd, pose_matching.match_poses), not only
 that nothing raised; and the same scores for any number of workers."""
+
 from __future__ import annotations
 
 import json
@@ -18,8 +19,11 @@ from bop_toolkit_adapter.submission import Estimate
 from eval_synth import make_dataset, reference_vsd, rot
 
 GT = {  # im_id -> [(obj_id, R, t mm, visib_fract)]
-    0: [(1, rot(20, [1, 1, 0]), [-15.0, 0.0, 400.0], 0.9), (2, rot(-30, [0, 1, 1]), [20.0, 5.0, 420.0], 0.8),
-        (1, rot(50, [0, 0, 1]), [5.0, -15.0, 450.0], 0.3)],
+    0: [
+        (1, rot(20, [1, 1, 0]), [-15.0, 0.0, 400.0], 0.9),
+        (2, rot(-30, [0, 1, 1]), [20.0, 5.0, 420.0], 0.8),
+        (1, rot(50, [0, 0, 1]), [5.0, -15.0, 450.0], 0.3),
+    ],
     1: [(1, rot(10, [0, 1, 0]), [90.0, 40.0, 380.0], 0.7), (2, rot(70, [1, 0, 1]), [-100.0, -60.0, 390.0], 0.5)],
     2: [(1, np.eye(3), [0.0, 0.0, 400.0], 0.9)],
 }
@@ -31,8 +35,9 @@ ALL = "targets_all.json"
 def ds(tmp_path_factory):
     d = make_dataset(tmp_path_factory.mktemp("corners"), GT, TARGETS, depth_noise_mm=3.0)
     # every estimate kept and every instance valid: all pairs are scored
-    (d.root / ALL).write_text(json.dumps([{"scene_id": 1, "im_id": i, "obj_id": o, "inst_count": 99}
-                                          for i, o, _ in TARGETS]))
+    (d.root / ALL).write_text(
+        json.dumps([{"scene_id": 1, "im_id": i, "obj_id": o, "inst_count": 99} for i, o, _ in TARGETS])
+    )
     return d
 
 
@@ -44,8 +49,11 @@ def _corner_estimates(seed: int, n: int = 60) -> list[Estimate]:
         im_id = int(rng.choice([0, 1]))
         o, Rg, tg, _ = GT[im_id][int(rng.integers(len(GT[im_id])))]
         kind = rng.integers(5)
-        R = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix() if kind == 0 else \
-            Rg @ rot(float(rng.uniform(0, 8)), rng.normal(size=3))
+        R = (
+            Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
+            if kind == 0
+            else Rg @ rot(float(rng.uniform(0, 8)), rng.normal(size=3))
+        )
         t = np.array(tg, float) + rng.normal(0, 6, 3)
         if kind == 1:  # anywhere from well left / above to well right / below the image, at 1/3x .. 3x depth
             z = tg[2] * float(rng.choice([0.3, 1.0, 3.0]))
@@ -58,8 +66,10 @@ def _corner_estimates(seed: int, n: int = 60) -> list[Estimate]:
         out.append(Estimate(1, im_id, o, float(np.round(rng.uniform(0, 1), 1)), R, t, 0.5))
     # near the camera, beside the GT: the projected spheres overlap but the boxes are disjoint (the
     # windows of issue 7's IndexError in the hopeless-pair test)
-    out += [Estimate(1, 1, 2, 0.3, rot(90, [0, 1, 0]), [-25.6 + dx, -15.4 + dy, 100.0], 0.5)
-            for dx, dy in ((22.0, 0.0), (24.0, 0.0), (0.0, 22.0))]
+    out += [
+        Estimate(1, 1, 2, 0.3, rot(90, [0, 1, 0]), [-25.6 + dx, -15.4 + dy, 100.0], 0.5)
+        for dx, dy in ((22.0, 0.0), (24.0, 0.0), (0.0, 22.0))
+    ]
     return out
 
 
@@ -72,8 +82,14 @@ def test_vsd_equals_the_toolkit_definition_on_corners(ds, seed):
     groups, pairs = build_groups(ds, ests, ds.targets(ALL))
     GT_RENDER_CACHE.clear()
     err, _ = compute_errors(ds, pairs, ("vsd",))
-    want = np.array([reference_vsd(ds, int(pairs.obj[p]), pairs.R_e[p], pairs.t_e[p], pairs.R_g[p], pairs.t_g[p],
-                                   int(pairs.im[p])) for p in range(len(pairs))])
+    want = np.array(
+        [
+            reference_vsd(
+                ds, int(pairs.obj[p]), pairs.R_e[p], pairs.t_e[p], pairs.R_g[p], pairs.t_g[p], int(pairs.im[p])
+            )
+            for p in range(len(pairs))
+        ]
+    )
     assert len(pairs) == sum(sum(g[0] == e.obj_id for g in GT[e.im_id]) for e in ests)  # every (estimate, GT)
     np.testing.assert_array_equal(err["vsd"], want)
     assert (want < 1).any(axis=1).sum() >= 10 and (want < 0.5).any(axis=1).sum() >= 3  # not only VSD = 1
@@ -128,8 +144,12 @@ def test_ties_duplicates_and_rows_outside_the_targets(ds):
     assert first_good["per_object"]["1"]["AR_MSSD"] == 0.5 and first_bad["per_object"]["1"]["AR_MSSD"] == 0.0
     dup = evaluate(ds, [bad, bad, good], None, errors=("mssd",), progress=False)
     assert dup["per_object"]["1"]["AR_MSSD"] == 0.0 and dup["n_estimates_scored"] == 1
-    noise = [Estimate(1, 2, 1, 1.0, np.eye(3), [0, 0, 400.0], 0.5), Estimate(1, 0, 3, 1.0, np.eye(3), t, 0.5),
-             Estimate(7, 0, 1, 1.0, R, t, 0.5), Estimate(1, 99, 1, 1.0, R, t, 0.5)]
+    noise = [
+        Estimate(1, 2, 1, 1.0, np.eye(3), [0, 0, 400.0], 0.5),
+        Estimate(1, 0, 3, 1.0, np.eye(3), t, 0.5),
+        Estimate(7, 0, 1, 1.0, R, t, 0.5),
+        Estimate(1, 99, 1, 1.0, R, t, 0.5),
+    ]
     ests = _corner_estimates(3)
     base = evaluate(ds, ests, None, errors=("vsd", "mssd", "mspd", "ad"), progress=False)
     more = evaluate(ds, noise + ests + noise, None, errors=("vsd", "mssd", "mspd", "ad"), progress=False)
@@ -139,15 +159,37 @@ def test_ties_duplicates_and_rows_outside_the_targets(ds):
 
 def test_scores_are_the_same_for_any_number_of_workers(ds):
     ests = [e for s in range(3) for e in _corner_estimates(20 + s, 60)]
-    one = evaluate(ds, ests, None, errors=("vsd", "mssd", "mspd", "ad", "add", "adi"), progress=False, workers=1,
-                   targets_filename=ALL)
+    one = evaluate(
+        ds,
+        ests,
+        None,
+        errors=("vsd", "mssd", "mspd", "ad", "add", "adi"),
+        progress=False,
+        workers=1,
+        targets_filename=ALL,
+    )
     assert one["n_estimates_scored"] == 189
     for n in (2, 3):
         GT_RENDER_CACHE.clear()
-        other = evaluate(ds, ests, None, errors=("vsd", "mssd", "mspd", "ad", "add", "adi"), progress=False,
-                         workers=n, targets_filename=ALL)
+        other = evaluate(
+            ds,
+            ests,
+            None,
+            errors=("vsd", "mssd", "mspd", "ad", "add", "adi"),
+            progress=False,
+            workers=n,
+            targets_filename=ALL,
+        )
         assert other["workers"] == n
-        for k in ("bop19_average_recall_vsd", "bop19_average_recall_mssd", "bop19_average_recall_mspd",
-                  "bop19_average_recall", "add_s_0.1d", "add_0.1d", "adi_0.1d", "add_s_auc"):
+        for k in (
+            "bop19_average_recall_vsd",
+            "bop19_average_recall_mssd",
+            "bop19_average_recall_mspd",
+            "bop19_average_recall",
+            "add_s_0.1d",
+            "add_0.1d",
+            "adi_0.1d",
+            "add_s_auc",
+        ):
             assert abs(other[k] - one[k]) <= 1e-12, k
         assert other["per_object"] == one["per_object"] and other["recalls"] == one["recalls"]

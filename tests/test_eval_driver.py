@@ -1,4 +1,5 @@
 """make eval's driver: input checks with download hints, target subsets, per-estimate errors."""
+
 from __future__ import annotations
 
 import json
@@ -10,8 +11,16 @@ from bop_toolkit_adapter import eval_driver
 
 
 def _args(tmp_path, **kw):
-    argv = ["--dataset", "lmo", "--bop-path", str(tmp_path), "--detections", str(tmp_path / "none.json"),
-            "--out", str(tmp_path / "out")]
+    argv = [
+        "--dataset",
+        "lmo",
+        "--bop-path",
+        str(tmp_path),
+        "--detections",
+        str(tmp_path / "none.json"),
+        "--out",
+        str(tmp_path / "out"),
+    ]
     for k, v in kw.items():
         argv += [f"--{k.replace('_', '-')}", str(v)]
     return eval_driver.build_parser().parse_args(argv)
@@ -22,8 +31,9 @@ def test_missing_dataset_and_detections_say_how_to_get_them(tmp_path, capsys):
     assert len(probs) == 2
     assert "https://bop.felk.cvut.cz/datasets/" in probs[0] and "lmo_models.zip" in probs[0]
     assert "cnos-fastsam_lmo-test" in probs[1] and "DETECTIONS=" in probs[1] and "DETECTIONS=gt" in probs[1]
-    rc = eval_driver.main(["--dataset", "lmo", "--bop-path", str(tmp_path), "--detections", "gt",
-                           "--out", str(tmp_path / "out")])
+    rc = eval_driver.main(
+        ["--dataset", "lmo", "--bop-path", str(tmp_path), "--detections", "gt", "--out", str(tmp_path / "out")]
+    )
     assert rc == 2 and "dataset 'lmo' not found" in capsys.readouterr().err
 
 
@@ -61,8 +71,21 @@ def test_eval_does_not_score_a_run_that_estimated_nothing(mini_split, tmp_path, 
     for v in cam.values():
         v["cam_K"][0] = float("nan")
     path.write_text(json.dumps(cam))
-    rc = eval_driver.main(["--dataset", "mini", "--bop-path", str(bop), "--detections", str(mini_split.detections),
-                           "--mode", "lightweight", "--quiet", "--out", str(tmp_path / "ev")])
+    rc = eval_driver.main(
+        [
+            "--dataset",
+            "mini",
+            "--bop-path",
+            str(bop),
+            "--detections",
+            str(mini_split.detections),
+            "--mode",
+            "lightweight",
+            "--quiet",
+            "--out",
+            str(tmp_path / "ev"),
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 1 and "nothing was estimated" in err and "not scored" in err
     assert not (tmp_path / "ev" / "eval.md").exists()

@@ -1,5 +1,6 @@
 """End-to-end BOP19 scoring: a synthetic dataset with hand-computed scores (no ../shared needed),
 and the official toolkit's numbers on the real LM-O split in ../shared."""
+
 from __future__ import annotations
 
 import json
@@ -26,8 +27,11 @@ def _rot(deg, axis):
 
 
 GT = {  # im_id -> [(obj_id, R, t mm, visib_fract)]
-    0: [(1, _rot(20, [1, 1, 0]), [-15.0, 0.0, 400.0], 0.9), (2, _rot(-30, [0, 1, 1]), [20.0, 5.0, 420.0], 0.8),
-        (1, _rot(50, [0, 0, 1]), [5.0, -15.0, 450.0], 0.3)],
+    0: [
+        (1, _rot(20, [1, 1, 0]), [-15.0, 0.0, 400.0], 0.9),
+        (2, _rot(-30, [0, 1, 1]), [20.0, 5.0, 420.0], 0.8),
+        (1, _rot(50, [0, 0, 1]), [5.0, -15.0, 450.0], 0.3),
+    ],
     1: [(1, _rot(10, [0, 1, 0]), [0.0, 0.0, 380.0], 0.7)],
     2: [(1, np.eye(3), [0.0, 0.0, 400.0], 0.9)],
 }
@@ -50,21 +54,25 @@ def synth(tmp_path_factory):
     # object 2: 180 deg about z is a symmetry (a box)
     info["2"]["symmetries_discrete"] = [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]
     (root / "models_eval" / "models_info.json").write_text(json.dumps(info))
-    (root / "dataset_params.json").write_text(json.dumps({"obj_ids": [1, 2], "im_size": [64, 48],
-                                                          "vsd_delta_mm": 15, "symmetric_obj_ids": [2]}))
+    (root / "dataset_params.json").write_text(
+        json.dumps({"obj_ids": [1, 2], "im_size": [64, 48], "vsd_delta_mm": 15, "symmetric_obj_ids": [2]})
+    )
     cam, gt, gti = {}, {}, {}
     import imageio.v3 as iio
 
     for im_id, insts in GT.items():
         cam[str(im_id)] = {"cam_K": K, "depth_scale": 1.0}
-        gt[str(im_id)] = [{"obj_id": o, "cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": list(t)} for o, R, t, _ in insts]
+        gt[str(im_id)] = [
+            {"obj_id": o, "cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": list(t)} for o, R, t, _ in insts
+        ]
         gti[str(im_id)] = [{"visib_fract": v} for *_, v in insts]
         iio.imwrite(scene / "depth" / f"{im_id:06d}.png", np.zeros((48, 64), np.uint16))  # no measurements
     (scene / "scene_camera.json").write_text(json.dumps(cam))
     (scene / "scene_gt.json").write_text(json.dumps(gt))
     (scene / "scene_gt_info.json").write_text(json.dumps(gti))
-    (root / "test_targets_bop19.json").write_text(json.dumps(
-        [{"scene_id": 1, "im_id": i, "obj_id": o, "inst_count": n} for i, o, n in TARGETS]))
+    (root / "test_targets_bop19.json").write_text(
+        json.dumps([{"scene_id": 1, "im_id": i, "obj_id": o, "inst_count": n} for i, o, n in TARGETS])
+    )
     return BopDataset("synth", root.parent)
 
 
@@ -76,8 +84,14 @@ def _gt_est(im_id, k, score=1.0, R=None, dt=(0.0, 0.0, 0.0), obj_id=None, time=0
 def test_ground_truth_scores_one(synth, tmp_path):
     ests = [_gt_est(0, 0), _gt_est(0, 1), _gt_est(1, 0, time=1.5)]
     s = evaluate(synth, ests, tmp_path, progress=False)
-    for k in ("bop19_average_recall_vsd", "bop19_average_recall_mssd", "bop19_average_recall_mspd",
-              "bop19_average_recall", "add_s_0.1d", "add_s_auc"):
+    for k in (
+        "bop19_average_recall_vsd",
+        "bop19_average_recall_mssd",
+        "bop19_average_recall_mspd",
+        "bop19_average_recall",
+        "add_s_0.1d",
+        "add_s_auc",
+    ):
         assert s[k] == 1.0, k
     assert s["bop19_average_time_per_image"] == 1.0 and s["n_targets"] == 3
     assert s["per_object"]["1"]["n_targets"] == 2 and s["per_object"]["2"]["AR"] == 1.0
@@ -104,8 +118,13 @@ def test_selection_duplicates_missing_and_non_targets(synth):
     s = evaluate(synth, ests, None, progress=False)
     third = 1.0 / 3.0
     assert s["n_estimates"] == 6 and s["n_estimates_scored"] == 2
-    for k in ("bop19_average_recall_vsd", "bop19_average_recall_mssd", "bop19_average_recall_mspd",
-              "bop19_average_recall", "add_s_0.1d"):
+    for k in (
+        "bop19_average_recall_vsd",
+        "bop19_average_recall_mssd",
+        "bop19_average_recall_mspd",
+        "bop19_average_recall",
+        "add_s_0.1d",
+    ):
         assert s[k] == pytest.approx(third, abs=1e-12), k
     assert s["recalls"]["mssd"] == [pytest.approx(third)] * 10 and len(s["recalls"]["vsd"]) == 100
     assert s["per_object"]["1"]["AR"] == 0.0 and s["per_object"]["2"]["AR"] == 1.0
@@ -134,29 +153,66 @@ def test_ties_in_score_keep_file_order_and_thresholds(synth):
 def test_eval_command(synth, tmp_path, capsys):
     csv = write_csv(tmp_path / "gtcopy_synth-test.csv", [_gt_est(0, 0), _gt_est(0, 1), _gt_est(1, 0)])
     out = tmp_path / "out"
-    rc = cli_main(["eval", "--dataset", "synth", "--bop-path", str(synth.bop_path), "--results", str(csv),
-                   "--out", str(out), "--no-progress"])
+    rc = cli_main(
+        [
+            "eval",
+            "--dataset",
+            "synth",
+            "--bop-path",
+            str(synth.bop_path),
+            "--results",
+            str(csv),
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     assert "bop19_average_recall: 1.0000" in capsys.readouterr().out
     assert json.loads((out / "scores_bop19.json").read_text())["method"] == "gtcopy"
     bad = tmp_path / "bad_synth-test.csv"
     bad.write_text(csv.read_text().replace(",1,1.0,", ",9,1.0,", 1))
-    assert cli_main(["eval", "--dataset", "synth", "--bop-path", str(synth.bop_path), "--results", str(bad),
-                     "--out", str(out)]) == 2
+    assert (
+        cli_main(
+            ["eval", "--dataset", "synth", "--bop-path", str(synth.bop_path), "--results", str(bad), "--out", str(out)]
+        )
+        == 2
+    )
 
 
 def test_eval_warns_when_the_file_name_breaks_the_contract(synth, tmp_path, capsys):
     """The leaderboard parses METHOD_DATASET-SPLIT.csv: a name that is not of that form, or names
     another dataset or split than the one scored, is warned about on stderr (and still scored)."""
     rows = [_gt_est(0, 0), _gt_est(0, 1), _gt_est(1, 0)]
-    cases = {"gtcopy_synth-test.csv": [], "my_method_synth-test.csv": ["is not METHOD_DATASET-SPLIT.csv"],
-             "results.csv": ["is not METHOD_DATASET-SPLIT.csv"], "gtcopy_lmo-test.csv": ["names dataset 'lmo'"],
-             "gtcopy_synth-val.csv": ["names split 'val'"], "gtcopy_lmo-val.csv": ["dataset 'lmo'", "split 'val'"]}
+    cases = {
+        "gtcopy_synth-test.csv": [],
+        "my_method_synth-test.csv": ["is not METHOD_DATASET-SPLIT.csv"],
+        "results.csv": ["is not METHOD_DATASET-SPLIT.csv"],
+        "gtcopy_lmo-test.csv": ["names dataset 'lmo'"],
+        "gtcopy_synth-val.csv": ["names split 'val'"],
+        "gtcopy_lmo-val.csv": ["dataset 'lmo'", "split 'val'"],
+    }
     for name, want in cases.items():
         csv = write_csv(tmp_path / name, rows, check_name=False)
         capsys.readouterr()
-        rc = cli_main(["eval", "--dataset", "synth", "--bop-path", str(synth.bop_path), "--results", str(csv),
-                       "--out", str(tmp_path / "o"), "--no-progress", "--workers", "1", "--errors", "mssd"])
+        rc = cli_main(
+            [
+                "eval",
+                "--dataset",
+                "synth",
+                "--bop-path",
+                str(synth.bop_path),
+                "--results",
+                str(csv),
+                "--out",
+                str(tmp_path / "o"),
+                "--no-progress",
+                "--workers",
+                "1",
+                "--errors",
+                "mssd",
+            ]
+        )
         err = capsys.readouterr().err
         assert rc == 0
         assert [w for w in want if w not in err] == [], (name, err)
@@ -167,11 +223,24 @@ def test_eval_warns_when_the_file_name_breaks_the_contract(synth, tmp_path, caps
 # The official toolkit's scores on the real LM-O split (../shared).
 # ---------------------------------------------------------------------------------------------
 
-KEYS = {"bop19_average_recall_vsd": "AR_VSD", "bop19_average_recall_mssd": "AR_MSSD",
-        "bop19_average_recall_mspd": "AR_MSPD", "bop19_average_recall": "AR", "add_s_0.1d": "ADD(-S)_0.1d_recall",
-        "add_0.1d": "ADD_0.1d_recall", "adi_0.1d": "ADI_0.1d_recall"}
-PER_OBJECT = {"AR_VSD": "AR_VSD", "AR_MSSD": "AR_MSSD", "AR_MSPD": "AR_MSPD", "AR": "AR",
-              "add_s_0.1d": "ADD(-S)_0.1d", "add_0.1d": "ADD_0.1d", "adi_0.1d": "ADI_0.1d"}
+KEYS = {
+    "bop19_average_recall_vsd": "AR_VSD",
+    "bop19_average_recall_mssd": "AR_MSSD",
+    "bop19_average_recall_mspd": "AR_MSPD",
+    "bop19_average_recall": "AR",
+    "add_s_0.1d": "ADD(-S)_0.1d_recall",
+    "add_0.1d": "ADD_0.1d_recall",
+    "adi_0.1d": "ADI_0.1d_recall",
+}
+PER_OBJECT = {
+    "AR_VSD": "AR_VSD",
+    "AR_MSSD": "AR_MSSD",
+    "AR_MSPD": "AR_MSPD",
+    "AR": "AR",
+    "add_s_0.1d": "ADD(-S)_0.1d",
+    "add_0.1d": "ADD_0.1d",
+    "adi_0.1d": "ADI_0.1d",
+}
 # pooled AR terms: the contract is 2e-4; measured since the scorer reproduces the toolkit renderer's 1/256-px
 # vertex snapping and 16-bit depth buffer: at most 7.0e-5 (test-megapose, 5 net (tau, threshold) flips of a
 # few single pixels), 0 on six of the nine CSVs
@@ -188,11 +257,17 @@ FULL = ("vsd", "mssd", "mspd", "ad", "add", "adi")
 # symmetric objects matter (sym, MegaPose, fuzz-edge, fuzz-dense); ADI on fuzz-dense (random poses:
 # most pairs are decided by the bounding-sphere bound). benchmarks/scorer_agreement.py scores all
 # nine fully (results/scorer_agreement.md), as does BOP_ONEVIEWALL_FULL_EVAL_TEST=1 here.
-ERRORS = {"test-gt_lmo-test.csv": ("vsd", "mssd", "mspd", "add"), "test-megapose_lmo-test.csv": ("vsd", "mssd", "mspd", "ad"),
-          "test-small_lmo-test.csv": ("mssd", "mspd", "add"), "test-sym_lmo-test.csv": ("mssd", "mspd", "ad", "add"),
-          "test-large_lmo-test.csv": ("mssd", "mspd", "add"), "test-mix_lmo-test.csv": ("mssd", "mspd", "add"),
-          "fuzz-edge_lmo-test.csv": ("vsd", "mssd", "mspd", "ad", "add"), "fuzz-dense_lmo-test.csv": FULL,
-          "fuzz-rot_lmo-test.csv": ("vsd", "mssd", "mspd", "add")}
+ERRORS = {
+    "test-gt_lmo-test.csv": ("vsd", "mssd", "mspd", "add"),
+    "test-megapose_lmo-test.csv": ("vsd", "mssd", "mspd", "ad"),
+    "test-small_lmo-test.csv": ("mssd", "mspd", "add"),
+    "test-sym_lmo-test.csv": ("mssd", "mspd", "ad", "add"),
+    "test-large_lmo-test.csv": ("mssd", "mspd", "add"),
+    "test-mix_lmo-test.csv": ("mssd", "mspd", "add"),
+    "fuzz-edge_lmo-test.csv": ("vsd", "mssd", "mspd", "ad", "add"),
+    "fuzz-dense_lmo-test.csv": FULL,
+    "fuzz-rot_lmo-test.csv": ("vsd", "mssd", "mspd", "add"),
+}
 ALL = list(ERRORS)
 
 

@@ -1,13 +1,22 @@
 """bop_oneviewall.geometry: rotations, lattice, back-projection / projection (synthetic, exact values)."""
+
 import math
 
-import numpy as np
 import pytest
 import torch
 
 from bop_oneviewall.geometry import (
-    backproject, crop_intrinsics, fibonacci_sphere, look_at, normals_from_xyz, orthonormalize, project,
-    rot_z, rotation_angle_deg, so3_exp, so3_log,
+    backproject,
+    crop_intrinsics,
+    fibonacci_sphere,
+    look_at,
+    normals_from_xyz,
+    orthonormalize,
+    project,
+    rot_z,
+    rotation_angle_deg,
+    so3_exp,
+    so3_log,
 )
 
 
@@ -21,7 +30,9 @@ def test_so3_exp_log_roundtrip_and_known_values():
     assert torch.allclose(so3_log(R), w, atol=1e-8)
     # 90 deg about z maps x to y
     Rz = so3_exp(torch.tensor([0.0, 0.0, math.pi / 2], dtype=torch.float64))
-    assert torch.allclose(Rz @ torch.tensor([1.0, 0, 0], dtype=torch.float64), torch.tensor([0.0, 1, 0], dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(
+        Rz @ torch.tensor([1.0, 0, 0], dtype=torch.float64), torch.tensor([0.0, 1, 0], dtype=torch.float64), atol=1e-12
+    )
     # exactly pi about y
     w_pi = torch.tensor([0.0, math.pi, 0.0], dtype=torch.float64)
     assert torch.allclose(so3_log(so3_exp(w_pi)).abs(), w_pi, atol=1e-6)
@@ -30,7 +41,9 @@ def test_so3_exp_log_roundtrip_and_known_values():
 
 def test_rotation_angle_deg():
     R = rot_z(torch.tensor([0.3, -1.0, 2.5], dtype=torch.float64))
-    assert torch.allclose(rotation_angle_deg(R), torch.tensor([0.3, 1.0, 2.5], dtype=torch.float64) * 180 / math.pi, atol=1e-9)
+    assert torch.allclose(
+        rotation_angle_deg(R), torch.tensor([0.3, 1.0, 2.5], dtype=torch.float64) * 180 / math.pi, atol=1e-9
+    )
     assert float(rotation_angle_deg(R[0], R[0])) == pytest.approx(0.0, abs=1e-5)
 
 

@@ -1,7 +1,5 @@
 """bop_oneviewall.hypotheses: counts per mode, pruning, lattice construction, translation guess."""
-import math
 
-import numpy as np
 import pytest
 import torch
 
@@ -12,11 +10,16 @@ from bop_oneviewall.windows import mask_bbox_xywh
 from bop_oneviewall.errors import BopInputError
 
 
-@pytest.mark.parametrize("mode,prune,count", [
-    ("lightweight", False, 40), ("lightweight", True, 14),
-    ("standard", False, 240), ("standard", True, 80),
-    ("full", False, 240),
-])
+@pytest.mark.parametrize(
+    "mode,prune,count",
+    [
+        ("lightweight", False, 40),
+        ("lightweight", True, 14),
+        ("standard", False, 240),
+        ("standard", True, 80),
+        ("full", False, 240),
+    ],
+)
 def test_counts_per_mode(mode, prune, count):
     R = mode_hypotheses(mode, prune)
     assert R.shape == (count, 3, 3)
@@ -76,10 +79,14 @@ def test_lattice_covers_so3():
     q = torch.randn(200, 4, generator=g)
     q = q / q.norm(dim=-1, keepdim=True)
     w, x, y, z = q.unbind(-1)
-    Rr = torch.stack([
-        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+    Rr = torch.stack(
+        [
+            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
     ang = rotation_angle_deg(Rr[:, None], R[None])  # (200, 240)
     nearest = ang.min(1).values
     assert float(nearest.max()) < 47.0

@@ -5,6 +5,7 @@ The single allowed exception is the lazy hand-over of ``python -m bop_oneviewall
 command line (bop_oneviewall/__main__.py, inside ``main()``): the command lives in the adapter, and
 ``-m bop_oneviewall`` is the documented way to reach it; no module of the method imports it.
 """
+
 from __future__ import annotations
 
 import ast
@@ -50,8 +51,10 @@ def test_core_never_imports_the_adapter():
 def test_the_checker_sees_an_upward_import(tmp_path):
     """The check itself can fail: a module with an adapter import is reported."""
     p = tmp_path / "m.py"
-    p.write_text("import os\nfrom bop_toolkit_adapter.errors import BopInputError\n"
-                 "def f():\n    import bop_toolkit_adapter.cli\n")
+    p.write_text(
+        "import os\nfrom bop_toolkit_adapter.errors import BopInputError\n"
+        "def f():\n    import bop_toolkit_adapter.cli\n"
+    )
     found = [(line, name, lazy) for line, name, lazy in _imports(p) if name.startswith(ADAPTER)]
     assert found == [(2, "bop_toolkit_adapter.errors", False), (4, "bop_toolkit_adapter.cli", True)]
 
@@ -61,7 +64,6 @@ def test_python_m_bop_oneviewall_reaches_the_adapter_cli():
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "bop_oneviewall", "--help"], capture_output=True, text=True,
-                       timeout=120)
+    r = subprocess.run([sys.executable, "-m", "bop_oneviewall", "--help"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "bop-oneviewall" in r.stdout and "run" in r.stdout and "train" in r.stdout

@@ -1,5 +1,6 @@
 """crops.py, refine/learned.py, score/learned.py: crop geometry, the checkpoint's update rule, grouped
 scoring with top-half re-scoring, memory batching, and the learned path of the pipeline end to end."""
+
 from __future__ import annotations
 
 import math
@@ -7,12 +8,23 @@ import math
 import pytest
 import torch
 
-from bop_oneviewall.crops import (QueryCrops, crop_transform_intrinsics, crop_windows, make_pair_inputs, normalize_xyz,
-                                  query_xyz_map, warp_to_crops)
+from bop_oneviewall.crops import (
+    QueryCrops,
+    crop_transform_intrinsics,
+    crop_windows,
+    normalize_xyz,
+    query_xyz_map,
+    warp_to_crops,
+)
 from bop_oneviewall.geometry import so3_exp
 from bop_oneviewall.networks import RefineNet, ScoreNet
-from bop_oneviewall.refine.learned import (ROT_NORMALIZER_RAD, LearnedRefiner, apply_update, batch_size_for,
-                                           context_arrays)
+from bop_oneviewall.refine.learned import (
+    ROT_NORMALIZER_RAD,
+    LearnedRefiner,
+    apply_update,
+    batch_size_for,
+    context_arrays,
+)
 from bop_oneviewall.score.learned import LearnedScorer, rescore_top_half
 from bop_oneviewall.weights import save_checkpoint, small_folder_name, write_fixture_weights
 from bop_oneviewall.errors import BopInputError
@@ -22,6 +34,7 @@ K = torch.tensor([[500.0, 0.0, 160.0], [0.0, 510.0, 120.0], [0.0, 0.0, 1.0]])
 
 
 # ---------------------------------------------------------------- crops
+
 
 def test_crop_window_on_axis():
     t = torch.tensor([[0.0, 0.0, 1000.0]])
@@ -42,7 +55,7 @@ def test_crop_intrinsics_project_into_the_crop():
     tf = crop_windows(K, t, 120.0)
     Kc = crop_transform_intrinsics(K, tf)
     X = torch.randn(5, 3, generator=g) * 30 + t
-    uv = (X @ K.T)
+    uv = X @ K.T
     uv = uv[:, :2] / uv[:, 2:]
     via_tf = (tf @ torch.cat([uv, torch.ones(5, 1)], 1)[..., None])[..., 0][:, :2]
     direct = (Kc @ X[..., None])[..., 0]
@@ -107,6 +120,7 @@ def test_query_crop_xyz_is_consistent_with_k_crop():
 
 
 # ---------------------------------------------------------------- update rule, batching
+
 
 class _ConstRefine(torch.nn.Module):
     """Stands in for RefineNet: constant outputs, to check the update rule and the iteration loop."""
@@ -174,7 +188,8 @@ def test_oracle_outputs_move_a_perturbed_pose_to_the_truth():
     assert float(rotation_angle_deg(R1[0], s.R_gt)) < 0.05
     torch.testing.assert_close(t1[0], s.t_gt, atol=1e-3, rtol=0)
     Rh, th = LearnedRefiner(_ConstRefine([v / 2 for v in trans], [0.0, 0.0, 0.0]), iterations=1).refine_arrays(
-        R=R0, t=t0, **_arrays(s))
+        R=R0, t=t0, **_arrays(s)
+    )
     torch.testing.assert_close(Rh, R0)  # rot = 0: no rotation
     assert float((th[0] - s.t_gt).norm()) == pytest.approx(0.5 * float((t0[0] - s.t_gt).norm()), rel=1e-4)
 
@@ -240,6 +255,7 @@ def test_rescore_top_half():
 
 # ---------------------------------------------------------------- pipeline wiring
 
+
 def _write_small_weights(tmp_path):
     torch.manual_seed(3)
     save_checkpoint(tmp_path / small_folder_name("refine", 0.125) / "model_best.pth", RefineNet(0.125), "refine")
@@ -265,8 +281,9 @@ def test_pipeline_estimate_with_learned_modules(tmp_path):
 
     _write_small_weights(tmp_path)
     s = _synthetic_query(3)
-    cfg = PipelineConfig(mode="lightweight", refiner="learned", scorer="learned", weights_dir=str(tmp_path),
-                         device="cpu", iterations=1)
+    cfg = PipelineConfig(
+        mode="lightweight", refiner="learned", scorer="learned", weights_dir=str(tmp_path), device="cpu", iterations=1
+    )
     ova = OneViewAll(cfg)
     assert isinstance(ova.refiner, LearnedRefiner) and isinstance(ova.scorer, LearnedScorer)
     est = ova.estimate(s.reference, s.rgb, s.depth_mm, s.K, s.mask, keep_all=True)
@@ -290,8 +307,9 @@ def test_standin_weights_end_to_end(tmp_path, shared_dir):
     paths = write_fixture_weights(fx, tmp_path)
     assert paths["refine"].parent.name == "2023-10-28-18-33-37"
     s = _synthetic_query(4)
-    cfg = PipelineConfig(mode="lightweight", refiner="learned", scorer="learned", weights_dir=str(tmp_path),
-                         device="cpu", iterations=1)
+    cfg = PipelineConfig(
+        mode="lightweight", refiner="learned", scorer="learned", weights_dir=str(tmp_path), device="cpu", iterations=1
+    )
     ova = OneViewAll(cfg)
     est = ova.estimate(s.reference, s.rgb, s.depth_mm, s.K, s.mask, keep_all=True)
     assert est.n_hypotheses == 14
@@ -330,9 +348,32 @@ def test_bench_gpu_runs_on_cpu_with_tiny_settings(tmp_path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     out = tmp_path / "bench.json"
-    rc = mod.main(["--device", "cpu", "--width", "0.125", "--modes", "lightweight", "--amp", "off", "--repeats", "1",
-                   "--warmup", "0", "--iterations", "1", "--height", "120", "--width-px", "160",
-                   "--memory-budget-mb", "12", "--out", str(out)])
+    rc = mod.main(
+        [
+            "--device",
+            "cpu",
+            "--width",
+            "0.125",
+            "--modes",
+            "lightweight",
+            "--amp",
+            "off",
+            "--repeats",
+            "1",
+            "--warmup",
+            "0",
+            "--iterations",
+            "1",
+            "--height",
+            "120",
+            "--width-px",
+            "160",
+            "--memory-budget-mb",
+            "12",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     rep = json.loads(out.read_text())
     r = rep["results"][0]

@@ -1,4 +1,5 @@
 """Pose errors and symmetries against hand-computed values."""
+
 from __future__ import annotations
 
 import math
@@ -32,8 +33,9 @@ def test_translation_only():
 
 
 def test_symmetric_object_rotated_by_its_symmetry():
-    sR, st = symmetry_transformations(ModelInfo(1, 60.0, None, (np.block([[RZ180, np.zeros((3, 1))],
-                                                                            [np.zeros((1, 3)), np.ones((1, 1))]]),)))
+    sR, st = symmetry_transformations(
+        ModelInfo(1, 60.0, None, (np.block([[RZ180, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]),))
+    )
     assert sR.shape == (2, 3, 3)
     Re = RZ180[None]
     # ADD: corresponding points are 60, 60, 20, 20 mm apart; ADI: the set is unchanged
@@ -66,17 +68,20 @@ def test_batched_equals_single_and_numpy_equals_torch():
     Rg = np.stack([axis_angle_matrix(a, rng.normal(size=3)) for a in rng.uniform(0, 3, 6)])
     te = rng.normal(size=(6, 3)) * 20 + [0, 0, 900]
     tg = rng.normal(size=(6, 3)) * 20 + [0, 0, 900]
-    sR, st = symmetry_transformations(ModelInfo(1, 100.0, None, (), ({"axis": np.array([0, 0, 1.0]),
-                                                                      "offset": np.array([1.0, 2.0, 0])},)))
+    sR, st = symmetry_transformations(
+        ModelInfo(1, 100.0, None, (), ({"axis": np.array([0, 0, 1.0]), "offset": np.array([1.0, 2.0, 0])},))
+    )
     batch = E.mssd(Re, te, Rg, tg, pts, sR, st).numpy()
     for i in range(6):  # the toolkit's loop: min over symmetries of the max vertex distance
         pe = pts @ Re[i].T + te[i]
-        ref = min(np.linalg.norm(pe - (pts @ (Rg[i] @ sR[s]).T + Rg[i] @ st[s] + tg[i]), axis=1).max()
-                  for s in range(len(sR)))
+        ref = min(
+            np.linalg.norm(pe - (pts @ (Rg[i] @ sR[s]).T + Rg[i] @ st[s] + tg[i]), axis=1).max() for s in range(len(sR))
+        )
         assert batch[i] == pytest.approx(ref, rel=1e-12)
     tt = [torch.as_tensor(x) for x in (Re, te, Rg, tg, pts)]
-    assert torch.allclose(E.mspd(*tt[:4], torch.as_tensor(K), tt[4], sR, st),
-                          E.mspd(Re, te, Rg, tg, K, pts, sR, st), rtol=1e-12)
+    assert torch.allclose(
+        E.mspd(*tt[:4], torch.as_tensor(K), tt[4], sR, st), E.mspd(Re, te, Rg, tg, K, pts, sR, st), rtol=1e-12
+    )
     assert E.add(*tt).dtype == torch.float64 and E.add(*tt).device.type == "cpu"
     # chunking does not change values
     old = E.CHUNK_ELEMS
@@ -96,16 +101,29 @@ def test_continuous_symmetry_discretisation():
     assert np.allclose(t[1], -R[1] @ [5.0, 0, 0] + [5.0, 0, 0])
     # discrete x continuous: R = Rc Rd, t = Rc td + tc, continuous index fastest
     Rd = np.diag([1.0, -1.0, -1.0])
-    info2 = ModelInfo(1, 100.0, None, (np.block([[Rd, np.array([[0.0], [0.0], [7.0]])], [np.zeros((1, 3)), 1.0]]),),
-                      info.symmetries_continuous)
+    info2 = ModelInfo(
+        1,
+        100.0,
+        None,
+        (np.block([[Rd, np.array([[0.0], [0.0], [7.0]])], [np.zeros((1, 3)), 1.0]]),),
+        info.symmetries_continuous,
+    )
     R2, t2 = symmetry_transformations(info2, 0.01)
     assert len(R2) == 630
     assert np.allclose(R2[315 + 4], R[4] @ Rd) and np.allclose(t2[315 + 4], R[4] @ [0, 0, 7.0] + t[4])
     # an object rotated about its axis by a multiple of the step has MSSD 0
     pts = np.array([[50.0, 0, 0], [0, 50.0, 10.0], [-50.0, 0, -10.0]])
     Re = axis_angle_matrix(20 * step, [0, 0, 1])[None]
-    assert E.mssd(Re, T0, I3[None], T0, pts, *symmetry_transformations(ModelInfo(1, 100.0, None, (), (
-        {"axis": np.array([0, 0, 1.0]), "offset": np.zeros(3)},)))).item() == pytest.approx(0.0, abs=1e-9)
+    assert E.mssd(
+        Re,
+        T0,
+        I3[None],
+        T0,
+        pts,
+        *symmetry_transformations(
+            ModelInfo(1, 100.0, None, (), ({"axis": np.array([0, 0, 1.0]), "offset": np.zeros(3)},))
+        ),
+    ).item() == pytest.approx(0.0, abs=1e-9)
 
 
 def test_infinity_rules():
@@ -120,8 +138,9 @@ def test_infinity_rules():
     assert E.sphere_projections_overlap(tg + [100.1, 0, 0], tg, 50.0).item() is False
     assert E.sphere_projections_overlap(np.array([[0.0, 0, 0]]), tg, 50.0).item() is False  # z = 0
     # per-pair radii
-    assert E.sphere_projections_overlap(np.repeat(tg + [150.0, 0, 0], 2, 0), np.repeat(tg, 2, 0),
-                                        np.array([50.0, 80.0])).tolist() == [False, True]
+    assert E.sphere_projections_overlap(
+        np.repeat(tg + [150.0, 0, 0], 2, 0), np.repeat(tg, 2, 0), np.array([50.0, 80.0])
+    ).tolist() == [False, True]
 
 
 def test_rotation_error_of_non_orthonormal_inputs_is_clipped():

@@ -1,4 +1,5 @@
 """BOP19 estimate / GT selection, greedy matching and recalls on hand-made cases."""
+
 from __future__ import annotations
 
 import numpy as np

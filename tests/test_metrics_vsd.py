@@ -1,4 +1,5 @@
 """VSD pieces on hand-made distance maps, windows, boxes."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -8,9 +9,18 @@ import torch
 import trimesh
 
 from bop_oneviewall.render import render_mesh
-from bop_toolkit_adapter.metrics.vsd import (aabb_corners, crop_windows, depth_to_dist, distance_factor, hull_points,
-                                             local_window, projected_bboxes, renders_empty, union_boxes,
-                                             vsd_from_distances)
+from bop_toolkit_adapter.metrics.vsd import (
+    aabb_corners,
+    crop_windows,
+    depth_to_dist,
+    distance_factor,
+    hull_points,
+    local_window,
+    projected_bboxes,
+    renders_empty,
+    union_boxes,
+    vsd_from_distances,
+)
 
 TAUS = np.arange(0.05, 0.51, 0.05)
 
@@ -80,8 +90,9 @@ def test_distance_factor_and_windows():
     assert torch.equal(c[0, :2, :3], img[0, 1:3, 1:4]) and (c[0, 2:] == 0).all()
     assert torch.equal(c[1, :, :2], img[1, :, 4:6]) and (c[1, :, 2] == 0).all()
     # a source with an origin: pixel (y, x) of the source is image pixel (y + 1, x + 4)
-    c2 = crop_windows(img[1:, :, :2].clone(), torch.tensor([0]), torch.tensor([[3, 1, 6, 3]]),
-                      origin=torch.tensor([[4, 1]]))
+    c2 = crop_windows(
+        img[1:, :, :2].clone(), torch.tensor([0]), torch.tensor([[3, 1, 6, 3]]), origin=torch.tensor([[4, 1]])
+    )
     assert c2[0, 0].tolist() == [0.0, img[1, 0, 0].item(), img[1, 0, 1].item()]
     u = union_boxes(torch.tensor([[0, 0, 2, 2], [5, 5, 5, 9]]), torch.tensor([[1, 3, 4, 4], [1, 1, 2, 2]]))
     assert u.tolist() == [[0, 0, 4, 4], [1, 1, 2, 2]]  # an empty box is ignored
@@ -141,9 +152,15 @@ def test_the_toolkit_renderer_draws_nothing_once_the_model_box_reaches_the_camer
 # coordinates (mm): a fold, face 1 in front of face 0 at pixel (423, 255). The toolkit's OpenGL render
 # gives the nearest surface along the ray through the pixel centre (x + 0.5, y + 0.5); a float32
 # rasterisation let the farther face win there (944.816 mm instead of 943.536 mm).
-FOLD_VERTS = np.array([[161.8136767747, 22.6627327437, 942.6168306752], [162.2350007038, 22.5418204756, 945.3326589285],
-                       [162.3470675873, 20.8250154453, 945.2549016014], [161.97112395, 21.7424889912, 943.8366533505],
-                       [162.0171206321, 23.5043873718, 944.1859640672]])
+FOLD_VERTS = np.array(
+    [
+        [161.8136767747, 22.6627327437, 942.6168306752],
+        [162.2350007038, 22.5418204756, 945.3326589285],
+        [162.3470675873, 20.8250154453, 945.2549016014],
+        [161.97112395, 21.7424889912, 943.8366533505],
+        [162.0171206321, 23.5043873718, 944.1859640672],
+    ]
+)
 FOLD_FACES = np.array([[1, 3, 2], [0, 3, 4]])
 LMO_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 
@@ -172,16 +189,32 @@ def test_scorer_renders_give_the_nearest_face_at_the_pixel_centre():
     assert inside.all()  # both faces cover the pixel centre: the nearer one must win
     want = zs.min()
     assert abs(want - 943.5362649715) < 1e-6 and zs.max() - want > 1.0
-    obj = vsd_stage._Object("fold", torch.as_tensor(FOLD_VERTS, dtype=vsd_stage.RENDER_DTYPE),
-                            torch.as_tensor(FOLD_FACES), torch.as_tensor(FOLD_VERTS), aabb_corners(FOLD_VERTS), 100.0)
-    crops, boxes = vsd_stage.render_crops(obj, np.eye(3)[None], np.zeros((1, 3)), torch.as_tensor(LMO_K)[None],
-                                          480, 640)
+    obj = vsd_stage._Object(
+        "fold",
+        torch.as_tensor(FOLD_VERTS, dtype=vsd_stage.RENDER_DTYPE),
+        torch.as_tensor(FOLD_FACES),
+        torch.as_tensor(FOLD_VERTS),
+        aabb_corners(FOLD_VERTS),
+        100.0,
+    )
+    crops, boxes = vsd_stage.render_crops(
+        obj, np.eye(3)[None], np.zeros((1, 3)), torch.as_tensor(LMO_K)[None], 480, 640
+    )
     x0, y0 = int(boxes[0, 0]), int(boxes[0, 1])
     got = float(crops[0, y - y0, x - x0])
     assert abs(got - want) < 1e-3, got  # up to half a step of the toolkit's 16-bit depth buffer
     # the same faces rasterised in float32 give the farther face: the reason the scorer renders in float64
-    r32 = render_mesh(torch.as_tensor(FOLD_VERTS, dtype=torch.float32), torch.as_tensor(FOLD_FACES), LMO_K,
-                      torch.eye(3)[None], torch.zeros(1, 3), 480, 640, pixel_offset=0.5, dtype=torch.float32)
+    r32 = render_mesh(
+        torch.as_tensor(FOLD_VERTS, dtype=torch.float32),
+        torch.as_tensor(FOLD_FACES),
+        LMO_K,
+        torch.eye(3)[None],
+        torch.zeros(1, 3),
+        480,
+        640,
+        pixel_offset=0.5,
+        dtype=torch.float32,
+    )
     assert abs(float(r32.depth[0, y, x]) - zs.max()) < 1e-2
 
 
@@ -198,7 +231,7 @@ def test_toolkit_depth_buffer_16_by_hand():
     assert got[1].item() == 0.0  # nothing rendered stays 0
     assert got[2].item() == 0.0  # within half a step of the far plane: d == 1 reads as background
     assert got[3].item() == pytest.approx(900.0, abs=1e-9)
-    step = (far - near) * 987.654321 ** 2 / (near * far) / 65535  # mm per depth-buffer step there
+    step = (far - near) * 987.654321**2 / (near * far) / 65535  # mm per depth-buffer step there
     assert 0 < abs(got[4].item() - 987.654321) <= 0.5 * step + 1e-9
 
 
@@ -214,8 +247,15 @@ def test_subpixel_snapping_decides_coverage_on_the_snapped_triangles():
     uv = corners[:, None, :] + rng.uniform(0.2, 4.8, size=(n, 3, 2))
     verts = np.concatenate([uv.reshape(-1, 2), np.full((3 * n, 1), 1000.0)], 1)
     faces = np.arange(3 * n).reshape(n, 3)
-    args = (torch.as_tensor(verts), torch.as_tensor(faces), K, torch.eye(3, dtype=torch.float64)[None],
-            torch.zeros(1, 3, dtype=torch.float64), H, W)
+    args = (
+        torch.as_tensor(verts),
+        torch.as_tensor(faces),
+        K,
+        torch.eye(3, dtype=torch.float64)[None],
+        torch.zeros(1, 3, dtype=torch.float64),
+        H,
+        W,
+    )
     snapped = render_mesh(*args, pixel_offset=0.5, subpixel_bits=8).depth[0].numpy()
     exact = render_mesh(*args, pixel_offset=0.5).depth[0].numpy()
     s = np.round((uv - 0.5) * 256) / 256 + 0.5  # the snapped vertices, image coordinates

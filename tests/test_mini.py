@@ -14,8 +14,11 @@ from bop_toolkit_adapter.errors import BopInputError
 
 
 def _hashes(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +71,13 @@ def _versions() -> dict[str, str]:
     import torch
     import trimesh
 
-    return {"numpy": np.__version__, "torch": torch.__version__.split("+")[0], "opencv": cv2.__version__,
-            "trimesh": trimesh.__version__, "scipy": scipy.__version__}
+    return {
+        "numpy": np.__version__,
+        "torch": torch.__version__.split("+")[0],
+        "opencv": cv2.__version__,
+        "trimesh": trimesh.__version__,
+        "scipy": scipy.__version__,
+    }
 
 
 def test_byte_identical_to_the_recorded_output(generated):
@@ -83,8 +91,10 @@ def test_byte_identical_to_the_recorded_output(generated):
     if _versions() != golden["versions"]:
         models = [k for k in golden["sha256"] if k.startswith("mini/models")]
         assert {k: got[k] for k in models} == {k: golden["sha256"][k] for k in models}
-        pytest.skip(f"rendered files recorded with {golden['versions']}, this machine has {_versions()}: "
-                    "only the model files were compared")
+        pytest.skip(
+            f"rendered files recorded with {golden['versions']}, this machine has {_versions()}: "
+            "only the model files were compared"
+        )
     differ = sorted(k for k in got if got[k] != golden["sha256"][k])
     assert not differ, f"{len(differ)} files differ from the recorded output, e.g. {differ[:5]}"
 
@@ -152,6 +162,7 @@ def test_models_and_symmetries(ds):
         size = m.vertices.max(0) - m.vertices.min(0)
         assert np.allclose(size, info[obj_id].extent, atol=1e-3)
         assert np.allclose((m.vertices.max(0) + m.vertices.min(0)) / 2, 0, atol=1e-3)  # bbox-centred
+
     # the symmetries are real (shape and colour), and the asymmetric objects are not symmetric
     def sym_error(obj_id, R):
         m = ds.model(obj_id)
@@ -230,7 +241,7 @@ def test_depth_lies_on_the_posed_meshes_and_the_plane(ds, surface_trees, split, 
             tree, spacing = trees[g.obj_id]
             dist, _ = tree.query(P)
             z = depth[sel]
-            sigma = 1.425e-6 * z ** 2  # mm
+            sigma = 1.425e-6 * z**2  # mm
             assert np.median(dist) < 1.0
             assert np.mean(dist < 4 * sigma + 0.5 + 2 * spacing) > 0.99
             on_obj_res.append(dist)
@@ -242,7 +253,7 @@ def test_depth_lies_on_the_posed_meshes_and_the_plane(ds, surface_trees, split, 
         Pn = (X[near] - tw) @ Rw
         # back-projected plane pixels lie on world z = 0 within a few sigma (+ 0.5 mm rounding)
         zs = depth[near]
-        assert np.mean(np.abs(Pn[:, 2]) < 4 * 1.425e-6 * zs ** 2 + 0.6) > 0.98
+        assert np.mean(np.abs(Pn[:, 2]) < 4 * 1.425e-6 * zs**2 + 0.6) > 0.98
         assert np.abs(np.median(Pn[:, 2])) < 0.3
         # holes: ~1 % random dropout plus part of the discontinuity pixels, on the plane's pixels
         rays = np.stack([xs + 0.5, ys + 0.5, np.ones_like(xs)], -1) @ np.linalg.inv(K).T

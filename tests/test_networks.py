@@ -1,4 +1,5 @@
 """networks.py + weights.py: FoundationPose layout, golden outputs (strict load), checkpoint variants."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -9,8 +10,13 @@ import pytest
 import torch
 
 from bop_oneviewall.networks import RefineNet, ScoreNet, layout, sinusoidal_table
-from bop_oneviewall.weights import (FOUNDATIONPOSE_FOLDERS, extract_state_dict, load_network,
-                                    resolve_checkpoint, save_checkpoint)
+from bop_oneviewall.weights import (
+    FOUNDATIONPOSE_FOLDERS,
+    extract_state_dict,
+    load_network,
+    resolve_checkpoint,
+    save_checkpoint,
+)
 from bop_oneviewall.errors import BopInputError
 
 torch.set_num_threads(1)
@@ -44,6 +50,7 @@ def _standin(manifest, make_weights, kind):
 
 # ---------------------------------------------------------------- fixture (needs ../shared)
 
+
 @pytest.mark.shared
 @pytest.mark.parametrize("kind,cls", [("refine", RefineNet), ("score", ScoreNet)])
 def test_layout_matches_manifest(manifest, kind, cls):
@@ -53,8 +60,9 @@ def test_layout_matches_manifest(manifest, kind, cls):
     # n_params in the manifest counts every float entry but the positional table
     n = sum(v.numel() for k, v in net.state_dict().items() if v.is_floating_point() and not k.endswith(".pe"))
     assert n == manifest[kind]["n_params"]
-    assert float(net.pos_embed.pe.double().sum()) == pytest.approx(manifest[kind]["param_sums"]["pos_embed.pe"],
-                                                                   rel=1e-9)
+    assert float(net.pos_embed.pe.double().sum()) == pytest.approx(
+        manifest[kind]["param_sums"]["pos_embed.pe"], rel=1e-9
+    )
 
 
 @pytest.mark.shared
@@ -114,6 +122,7 @@ def test_real_checkpoint_variants_load(tmp_path, fixture_dir, manifest, make_wei
 
 # ---------------------------------------------------------------- self-contained (fresh machine)
 
+
 def test_positional_table_formula():
     pe = sinusoidal_table(400, 512)[0].double()
     assert pe.shape == (400, 512)
@@ -162,6 +171,7 @@ def _small_inputs(n, seed=0, size=160):
 # (7x7/2 and 3x3/2 conv-BN-ReLU, two residual blocks) shared by A and B, pair encoder on the
 # channel concatenation, tokens + sinusoidal positions, post-norm transformer layers / attention.
 
+
 def _f_conv_bn_relu(x, sd, pre, stride):
     w = sd[pre + "net.0.weight"]
     x = torch.nn.functional.conv2d(x, w, sd[pre + "net.0.bias"], stride, (w.shape[-1] - 1) // 2)
@@ -186,8 +196,8 @@ def _f_attention(q_in, kv_in, sd, pre, heads=4):
     d = q_in.shape[-1]
     W, b = sd[pre + "in_proj_weight"], sd[pre + "in_proj_bias"]
     q = q_in @ W[:d].T + b[:d]
-    k = kv_in @ W[d:2 * d].T + b[d:2 * d]
-    v = kv_in @ W[2 * d:].T + b[2 * d:]
+    k = kv_in @ W[d : 2 * d].T + b[d : 2 * d]
+    v = kv_in @ W[2 * d :].T + b[2 * d :]
     split = lambda x: x.reshape(*x.shape[:-1], heads, d // heads).transpose(-2, -3)  # (B, h, T, dh)
     att = torch.softmax(split(q) @ split(k).transpose(-1, -2) / math.sqrt(d // heads), dim=-1)
     o = (att @ split(v)).transpose(-2, -3).reshape(q_in.shape)
@@ -239,8 +249,10 @@ def _f_score(A, B, L, sd):
 def _randomised(net, seed):
     """The net with random weights and BatchNorm statistics (not the zero-init heads), eval mode."""
     g = torch.Generator().manual_seed(seed)
-    sd = {k: (torch.randn(v.shape, generator=g) * 0.2 if v.is_floating_point() and not k.endswith(".pe") else v)
-          for k, v in net.state_dict().items()}
+    sd = {
+        k: (torch.randn(v.shape, generator=g) * 0.2 if v.is_floating_point() and not k.endswith(".pe") else v)
+        for k, v in net.state_dict().items()
+    }
     for k in sd:
         if k.endswith("running_var"):
             sd[k] = sd[k].abs() + 0.5
@@ -327,8 +339,12 @@ def test_small_width_checkpoint_roundtrip(tmp_path):
     assert back.width == 0.125
     for k, v in net.state_dict().items():
         assert torch.equal(v, back.state_dict()[k])
-    assert extract_state_dict(torch.load(tmp_path / "oneviewall-score-w0.125" / "model_best.pth",
-                                         weights_only=True)).keys() == net.state_dict().keys()
+    assert (
+        extract_state_dict(
+            torch.load(tmp_path / "oneviewall-score-w0.125" / "model_best.pth", weights_only=True)
+        ).keys()
+        == net.state_dict().keys()
+    )
     with pytest.raises(BopInputError, match="missing the refine checkpoint"):
         load_network("refine", tmp_path)
 
@@ -351,8 +367,15 @@ def test_small_variant_crop_size_is_stored_and_used(tmp_path):
     from bop_oneviewall.crops import query_xyz_map
 
     LearnedRefiner(back, iterations=1).refine_arrays(
-        points_obj=pts, colors=torch.rand(300, 3, generator=g), rgb=torch.zeros(120, 160, 3, dtype=torch.uint8),
-        xyz_map=query_xyz_map(depth, K), K=K, diameter_mm=100.0, R=torch.eye(3)[None], t=torch.tensor([[0, 0, 600.0]]))
+        points_obj=pts,
+        colors=torch.rand(300, 3, generator=g),
+        rgb=torch.zeros(120, 160, 3, dtype=torch.uint8),
+        xyz_map=query_xyz_map(depth, K),
+        K=K,
+        diameter_mm=100.0,
+        R=torch.eye(3)[None],
+        t=torch.tensor([[0, 0, 600.0]]),
+    )
     assert seen == [(1, 6, 80, 80)]
 
 

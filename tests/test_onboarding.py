@@ -1,5 +1,6 @@
 """The BOP-H3 (model-free) mini-split variant and the onboarding reference picker, end to end:
 onboarding folders -> picked reference frames -> run -> BOP19 and BOP24 scores."""
+
 from __future__ import annotations
 
 import json
@@ -28,7 +29,8 @@ def ds(h3):
 def test_layout_is_bop_h3(h3, ds, mini_split):
     root = h3.root
     assert sorted(p.name for p in (root / "onboarding_static").iterdir()) == [
-        f"obj_{o:06d}_{s}" for o in (1, 2, 3, 4) for s in ("down", "up")]
+        f"obj_{o:06d}_{s}" for o in (1, 2, 3, 4) for s in ("down", "up")
+    ]
     assert not (root / "train").exists()
     folders = ob.onboarding_folders(ds)
     assert sorted(folders) == [1, 2, 3, 4] and all(len(v) == 2 for v in folders.values())
@@ -48,7 +50,9 @@ def test_layout_is_bop_h3(h3, ds, mini_split):
     assert float(z_up @ z_dn) < 0.5
     # the test scene and its detections are the mini-split's
     for name in ("scene_gt.json", "scene_gt_info.json", "rgb/000003.png"):
-        assert (root / "test" / "000001" / name).read_bytes() == (mini_split.root / "test" / "000001" / name).read_bytes()
+        assert (root / "test" / "000001" / name).read_bytes() == (
+            mini_split.root / "test" / "000001" / name
+        ).read_bytes()
     assert h3.detections.read_bytes() == mini_split.detections.read_bytes()
     targets = json.loads((root / "test_targets_bop24.json").read_text())
     assert targets == [{"im_id": i, "scene_id": 1} for i in range(8)]
@@ -62,10 +66,12 @@ def test_picker_prefers_visible_sharp_frames_with_depth(ds):
     assert ranked[0].quality == max(q.quality for q in ranked) > 0
     # a frame without depth, a blurred frame and a cut-off frame lose
     best = ranked[0]
-    bad = [ob.FrameQuality("x", 99, 0, best.mask_px, 1.0, 0.1, best.sharpness, False),
-           ob.FrameQuality("x", 98, 0, best.mask_px, 1.0, best.depth_valid, best.sharpness / 100, False),
-           ob.FrameQuality("x", 97, 0, best.mask_px, 1.0, best.depth_valid, best.sharpness, True),
-           ob.FrameQuality("x", 96, 0, 50, 1.0, 1.0, best.sharpness, False)]
+    bad = [
+        ob.FrameQuality("x", 99, 0, best.mask_px, 1.0, 0.1, best.sharpness, False),
+        ob.FrameQuality("x", 98, 0, best.mask_px, 1.0, best.depth_valid, best.sharpness / 100, False),
+        ob.FrameQuality("x", 97, 0, best.mask_px, 1.0, best.depth_valid, best.sharpness, True),
+        ob.FrameQuality("x", 96, 0, 50, 1.0, 1.0, best.sharpness, False),
+    ]
     reranked = ob.rank_frames(cands + bad)
     assert reranked[0].folder == best.folder and reranked[0].im_id == best.im_id
     assert {q.im_id for q in reranked}.isdisjoint({99, 96})  # no depth / too small: not candidates
@@ -103,8 +109,24 @@ def test_end_to_end_from_onboarding_to_scores(h3, ds, tmp_path):
     np.testing.assert_allclose(frame.t_m2c, src.t_m2c)
     torch.set_num_threads(1)
     csv = tmp_path / f"oneviewall_{H3_DATASET_NAME}-test.csv"
-    rc = main(["run", "--dataset", H3_DATASET_NAME, "--bop-path", str(h3.bop_path), "--detections", str(h3.detections),
-               "--references", str(refs), "--mode", "lightweight", "--out", str(csv), "--quiet"])
+    rc = main(
+        [
+            "run",
+            "--dataset",
+            H3_DATASET_NAME,
+            "--bop-path",
+            str(h3.bop_path),
+            "--detections",
+            str(h3.detections),
+            "--references",
+            str(refs),
+            "--mode",
+            "lightweight",
+            "--out",
+            str(csv),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     s19 = evaluate(ds, csv, errors=("mssd", "mspd"), progress=False)
     s24 = evaluate_bop24(ds, csv)
@@ -122,8 +144,22 @@ def test_cli_end_to_end_onboarding_references_both_tasks(h3, ds, tmp_path):
     from bop_toolkit_adapter import eval_driver
 
     torch.set_num_threads(1)
-    base = ["--dataset", H3_DATASET_NAME, "--bop-path", str(h3.bop_path), "--detections", str(h3.detections),
-            "--mode", "lightweight", "--quiet", "--no-resume", "--overlays", "0", "--workers", "1"]
+    base = [
+        "--dataset",
+        H3_DATASET_NAME,
+        "--bop-path",
+        str(h3.bop_path),
+        "--detections",
+        str(h3.detections),
+        "--mode",
+        "lightweight",
+        "--quiet",
+        "--no-resume",
+        "--overlays",
+        "0",
+        "--workers",
+        "1",
+    ]
     out = tmp_path / "target"
     assert eval_driver.main([*base, "--references", "onboarding", "--out", str(out)]) == 0
     s19 = json.loads((out / "scores_bop19.json").read_text())
@@ -135,8 +171,17 @@ def test_cli_end_to_end_onboarding_references_both_tasks(h3, ds, tmp_path):
     named = "onboarding:4=obj_000004_down:1"
     assert eval_driver.main([*base, "--references", named, "--task", "detection", "--out", str(out24)]) == 0
     s24 = json.loads((out24 / "scores_bop24.json").read_text())
-    assert sorted(s24) == sorted(["bop24_average_time_per_image", "bop24_mAP", "bop24_mAP_mspd", "bop24_mAP_mssd",
-                                  "bop24_mAP_mssd_mm", "bop25_mAP", "bop25_mAP_mm"])
+    assert sorted(s24) == sorted(
+        [
+            "bop24_average_time_per_image",
+            "bop24_mAP",
+            "bop24_mAP_mspd",
+            "bop24_mAP_mssd",
+            "bop24_mAP_mssd_mm",
+            "bop25_mAP",
+            "bop25_mAP_mm",
+        ]
+    )
     assert s24["bop24_mAP"] > 0.4
     run24 = json.loads((out24 / f"oneviewall_{H3_DATASET_NAME}-test_run.json").read_text())
     named_source = ob.pick_frame(ds, 4, "obj_000004_down:1").source

@@ -1,4 +1,5 @@
 """Overlays: projected 3-D boxes of estimates (green) and GT (blue)."""
+
 from __future__ import annotations
 
 import numpy as np

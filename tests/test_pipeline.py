@@ -1,5 +1,6 @@
 """bop_oneviewall.pipeline: the user API end to end on synthetic renders (estimate, track),
 determinism, timings, bad inputs."""
+
 import numpy as np
 import pytest
 import torch
@@ -10,7 +11,6 @@ from bop_oneviewall.pipeline import OneViewAll, PoseEstimate
 from bop_oneviewall.errors import BopInputError
 
 from synthetic_objects import K_QUERY as K_Q, symmetric_query
-
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,6 @@
 """bop_oneviewall.projection: splatting vs a brute-force reference, relative transform, mirror
 fusion, self-projection and the symmetry self-check (synthetic; the real references when present)."""
+
 import json
 
 import numpy as np
@@ -7,9 +8,15 @@ import pytest
 import torch
 
 from bop_oneviewall.config import SPLAT_KERNEL_MM
-from bop_oneviewall.geometry import backproject, look_at, so3_exp
+from bop_oneviewall.geometry import backproject, so3_exp
 from bop_oneviewall.projection import (
-    grey, mirror_fuse, mirror_points, relative_transform, splat, transform_points, zbuffer,
+    grey,
+    mirror_fuse,
+    mirror_points,
+    relative_transform,
+    splat,
+    transform_points,
+    zbuffer,
 )
 
 
@@ -41,7 +48,10 @@ def test_splat_matches_brute_force():
     g = torch.Generator().manual_seed(3)
     N, P, H, W = 3, 60, 11, 13
     K = torch.tensor([[40.0, 0, 6.0], [0, 42.0, 5.0], [0, 0, 1]], dtype=torch.float64)
-    uv = torch.rand(N, P, 2, generator=g, dtype=torch.float64) * torch.tensor([W + 2.0, H + 2.0], dtype=torch.float64) - 1.5
+    uv = (
+        torch.rand(N, P, 2, generator=g, dtype=torch.float64) * torch.tensor([W + 2.0, H + 2.0], dtype=torch.float64)
+        - 1.5
+    )
     # distinct depths 0.05 mm apart at least, spread over 8 mm so the kernel matters
     z = 500 + torch.randperm(N * P, generator=g).reshape(N, P).double() * 0.05 * (8 / (0.05 * N * P))
     z[0, :5] = -3.0  # behind the camera: ignored
@@ -127,8 +137,15 @@ def test_self_projection_returns_the_reference_on_real_data(shared_dir):
 
     d = _reference_frame_path(shared_dir)
     f = json.loads((d / "frame.json").read_text())
-    ref = Reference.from_files(d / "rgb.png", d / "depth.png", d / "mask.png", np.array(f["cam_K"]).reshape(3, 3),
-                               np.array(f["cam_R_m2c"]).reshape(3, 3), f["cam_t_m2c"], depth_scale=f["depth_scale"])
+    ref = Reference.from_files(
+        d / "rgb.png",
+        d / "depth.png",
+        d / "mask.png",
+        np.array(f["cam_K"]).reshape(3, 3),
+        np.array(f["cam_R_m2c"]).reshape(3, 3),
+        f["cam_t_m2c"],
+        depth_scale=f["depth_scale"],
+    )
     H, W = ref.depth_mm.shape
     out = splat(transform_points(ref.points_obj, ref.R_m2c[None], ref.t_m2c[None]), ref.colors, ref.K, H, W)
     v = ref.valid

@@ -2,6 +2,7 @@
 ``ray start --address``, 1 CPU each) started by the fixture and stopped after the module. The
 mini-split through ``--engine ray --address ...`` gives the CSV of ``--workers 1``; an actor
 SIGKILLed mid-run loses nothing. Skips only when Ray is not importable (``make setup`` installs it)."""
+
 from __future__ import annotations
 
 import json
@@ -41,9 +42,25 @@ def _start_node(args: list[str], env: dict, log: Path) -> subprocess.Popen:
     """``ray start ... --block`` in its own process group (so that stopping it stops only this node);
     returns once the node is up."""
     f = open(log, "w")
-    proc = subprocess.Popen([_ray_bin(), "start", "--block", "--num-cpus", "1", "--include-log-monitor", "false",
-                             "--disable-usage-stats", "--object-store-memory", str(80 * 2 ** 20), *args],
-                            stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            _ray_bin(),
+            "start",
+            "--block",
+            "--num-cpus",
+            "1",
+            "--include-log-monitor",
+            "false",
+            "--disable-usage-stats",
+            "--object-store-memory",
+            str(80 * 2**20),
+            *args,
+        ],
+        stdout=f,
+        stderr=subprocess.STDOUT,
+        env=env,
+        start_new_session=True,
+    )
     t0 = time.monotonic()
     while "will now block" not in log.read_text():
         if proc.poll() is not None or time.monotonic() - t0 > 120:
@@ -68,11 +85,18 @@ def _stop_node(proc: subprocess.Popen):
 
 def _wait_for_nodes(address: str, env: dict, n: int, timeout_s: float = 120.0):
     """Until the cluster has ``n`` live nodes (a node's ``ray start`` returns before it registers)."""
-    code = ("import sys, time, ray\nray.init(address=sys.argv[1], log_to_driver=False)\nt0 = time.time()\n"
-            "while sum(x['Alive'] for x in ray.nodes()) < int(sys.argv[2]) and time.time() - t0 < float(sys.argv[3]):\n"
-            "    time.sleep(0.2)\nsys.exit(0 if sum(x['Alive'] for x in ray.nodes()) >= int(sys.argv[2]) else 1)\n")
-    r = subprocess.run([sys.executable, "-c", code, address, str(n), str(timeout_s)], env=env, capture_output=True,
-                       text=True, timeout=timeout_s + 60)
+    code = (
+        "import sys, time, ray\nray.init(address=sys.argv[1], log_to_driver=False)\nt0 = time.time()\n"
+        "while sum(x['Alive'] for x in ray.nodes()) < int(sys.argv[2]) and time.time() - t0 < float(sys.argv[3]):\n"
+        "    time.sleep(0.2)\nsys.exit(0 if sum(x['Alive'] for x in ray.nodes()) >= int(sys.argv[2]) else 1)\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, address, str(n), str(timeout_s)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s + 60,
+    )
     assert r.returncode == 0, f"the Ray cluster did not reach {n} nodes:\n{r.stderr[-2000:]}"
 
 
@@ -86,8 +110,13 @@ def ray_cluster():
     address = f"127.0.0.1:{port}"
     nodes = []
     try:
-        nodes.append(_start_node(["--head", "--port", str(port), "--include-dashboard", "false",
-                                  "--temp-dir", str(tmp)], env, tmp / "head.log"))
+        nodes.append(
+            _start_node(
+                ["--head", "--port", str(port), "--include-dashboard", "false", "--temp-dir", str(tmp)],
+                env,
+                tmp / "head.log",
+            )
+        )
         nodes.append(_start_node(["--address", address], env, tmp / "worker.log"))
         _wait_for_nodes(address, env, 2)
         yield address, env
@@ -103,9 +132,28 @@ def csv_rows(path) -> list[str]:
 
 
 def _cmd(mini, out: Path, *extra) -> list[str]:
-    return [sys.executable, "-m", "bop_toolkit_adapter.cli", "run", "--dataset", "mini", "--bop-path",
-            str(mini.bop_path), "--detections", str(mini.detections), "--references", "auto", "--mode",
-            "lightweight", "--max-images", str(N_IMAGES), "--out", str(out), "--quiet", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "bop_toolkit_adapter.cli",
+        "run",
+        "--dataset",
+        "mini",
+        "--bop-path",
+        str(mini.bop_path),
+        "--detections",
+        str(mini.detections),
+        "--references",
+        "auto",
+        "--mode",
+        "lightweight",
+        "--max-images",
+        str(N_IMAGES),
+        "--out",
+        str(out),
+        "--quiet",
+        *extra,
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -118,8 +166,14 @@ def clean_csv(mini_split, tmp_path_factory):
 def test_ray_cluster_run_gives_the_same_csv(ray_cluster, mini_split, clean_csv, tmp_path):
     address, env = ray_cluster
     out = tmp_path / "oneviewall_mini-test.csv"
-    r = subprocess.run(_cmd(mini_split, out, "--engine", "ray", "--address", address, "--num-workers", "2"),
-                       cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        _cmd(mini_split, out, "--engine", "ray", "--address", address, "--num-workers", "2"),
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert csv_rows(out) == csv_rows(clean_csv)
     eng = json.loads(out.with_name("oneviewall_mini-test_run.json").read_text())["engine"]
@@ -143,8 +197,14 @@ def _actor_in_run() -> int | None:
 def test_killed_actor_loses_nothing(ray_cluster, mini_split, clean_csv, tmp_path):
     address, env = ray_cluster
     out = tmp_path / "oneviewall_mini-test.csv"
-    proc = subprocess.Popen(_cmd(mini_split, out, "--engine", "ray", "--address", address, "--num-workers", "2"),
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        _cmd(mini_split, out, "--engine", "ray", "--address", address, "--num-workers", "2"),
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     killed, t0 = None, time.monotonic()
     while killed is None and proc.poll() is None and time.monotonic() - t0 < 240:
         pid = _actor_in_run()
@@ -158,8 +218,10 @@ def test_killed_actor_loses_nothing(ray_cluster, mini_split, clean_csv, tmp_path
     eng = json.loads(out.with_name("oneviewall_mini-test_run.json").read_text())["engine"]
     assert eng["worker_deaths"] == 1 and eng["retried"] == 1 and eng["failed"] == 0
     assert any(f"pid {killed})" in e and "died" in e for e in eng["events"]), eng["events"]
-    keys = [tuple(json.loads(ln)[k] for k in ("scene_id", "im_id"))
-            for ln in runmod.cache_path(out).read_text().splitlines()[1:]]
+    keys = [
+        tuple(json.loads(ln)[k] for k in ("scene_id", "im_id"))
+        for ln in runmod.cache_path(out).read_text().splitlines()[1:]
+    ]
     assert len(keys) == len(set(keys)) == N_IMAGES
 
 
@@ -174,8 +236,13 @@ def test_path_missing_on_a_node_is_a_clear_error(ray_cluster, mini_split, monkey
     address, env = ray_cluster
     monkeypatch.setenv("RAY_AUTH_TOKEN", env["RAY_AUTH_TOKEN"])
     ds = BopDataset("mini", mini_split.bop_path)
-    spec = WorkerSpec(ds, ReferenceProvider("auto", ds), EstimatorFactory(runmod.make_estimator, ()),
-                      runmod.process_image, paths=[str(ds.split_dir), "/nonexistent/bop/mini/test"])
+    spec = WorkerSpec(
+        ds,
+        ReferenceProvider("auto", ds),
+        EstimatorFactory(runmod.make_estimator, ()),
+        runmod.process_image,
+        paths=[str(ds.split_dir), "/nonexistent/bop/mini/test"],
+    )
     engine = RayEngine(address, num_workers=1, log=lambda *a: None)
     try:
         with pytest.raises(BopInputError, match=f"on node {socket.gethostname()}.*/nonexistent/bop/mini/test"):

@@ -1,4 +1,5 @@
 """bop_oneviewall.reference: cleaning, size estimate, symmetry self-check, bad input."""
+
 import json
 
 import numpy as np
@@ -84,7 +85,9 @@ def test_explicit_plane_and_bad_inputs():
 
 def test_from_files_bad_path(tmp_path):
     with pytest.raises(BopInputError, match="not found"):
-        Reference.from_files(tmp_path / "no.png", tmp_path / "d.png", tmp_path / "m.png", np.eye(3), np.eye(3), [0, 0, 0])
+        Reference.from_files(
+            tmp_path / "no.png", tmp_path / "d.png", tmp_path / "m.png", np.eye(3), np.eye(3), [0, 0, 0]
+        )
 
 
 def test_real_linemod_references_self_check(shared_dir):
@@ -97,8 +100,15 @@ def test_real_linemod_references_self_check(shared_dir):
     for o, plane in expect.items():
         d = root / f"obj_{o:06d}"
         f = json.loads((d / "frame.json").read_text())
-        ref = Reference.from_files(d / "rgb.png", d / "depth.png", d / "mask.png", np.array(f["cam_K"]).reshape(3, 3),
-                                   np.array(f["cam_R_m2c"]).reshape(3, 3), f["cam_t_m2c"],
-                                   depth_scale=f["depth_scale"], obj_id=o)
+        ref = Reference.from_files(
+            d / "rgb.png",
+            d / "depth.png",
+            d / "mask.png",
+            np.array(f["cam_K"]).reshape(3, 3),
+            np.array(f["cam_R_m2c"]).reshape(3, 3),
+            f["cam_t_m2c"],
+            depth_scale=f["depth_scale"],
+            obj_id=o,
+        )
         assert ref.symmetry_plane == plane, (o, ref.self_check)
         assert 80 < ref.size_mm < 320

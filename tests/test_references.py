@@ -1,4 +1,5 @@
 """Reference loaders: external single frame, BOP frame (file + automatic choice), rendered."""
+
 from __future__ import annotations
 
 import json
@@ -42,8 +43,13 @@ def write_single_frame(folder: Path, obj_id=3, depth_scale=0.1, **over):
     iio.imwrite(folder / "rgb.png", rgb)
     iio.imwrite(folder / "depth.png", np.round(depth / depth_scale).astype(np.uint16))
     iio.imwrite(folder / "mask.png", (mask * 255).astype(np.uint8))
-    meta = {"cam_K": K_SYN.reshape(-1).tolist(), "depth_scale": depth_scale,
-            "cam_R_m2c": np.eye(3).reshape(-1).tolist(), "cam_t_m2c": [0.0, 0.0, 500.0], "obj_id": obj_id}
+    meta = {
+        "cam_K": K_SYN.reshape(-1).tolist(),
+        "depth_scale": depth_scale,
+        "cam_R_m2c": np.eye(3).reshape(-1).tolist(),
+        "cam_t_m2c": [0.0, 0.0, 500.0],
+        "obj_id": obj_id,
+    }
     meta.update(over)
     (folder / "frame.json").write_text(json.dumps(meta))
     return folder
@@ -60,13 +66,16 @@ def test_single_frame_roundtrip(tmp_path):
     np.testing.assert_allclose([pts[:, 1].min(), pts[:, 1].max()], [-47.5, 47.5])
 
 
-@pytest.mark.parametrize("over,needle", [
-    ({"cam_K": [1, 2, 3]}, "cam_K"),
-    ({"cam_t_m2c": None}, "cam_t_m2c"),
-    ({"obj_id": 7}, "obj_id"),
-    ({"depth_scale": -1}, "depth_scale"),
-    ({"cam_R_m2c": [2, 0, 0, 0, 2, 0, 0, 0, 2]}, "cam_R_m2c"),
-])
+@pytest.mark.parametrize(
+    "over,needle",
+    [
+        ({"cam_K": [1, 2, 3]}, "cam_K"),
+        ({"cam_t_m2c": None}, "cam_t_m2c"),
+        ({"obj_id": 7}, "obj_id"),
+        ({"depth_scale": -1}, "depth_scale"),
+        ({"cam_R_m2c": [2, 0, 0, 0, 2, 0, 0, 0, 2]}, "cam_R_m2c"),
+    ],
+)
 def test_single_frame_bad_fields_name_the_field(tmp_path, over, needle):
     folder = write_single_frame(tmp_path / "obj_000003", **over)
     with pytest.raises(BopInputError) as exc:
@@ -121,8 +130,11 @@ def test_orthonormalize():
 
 def test_references_file(tmp_path):
     p = tmp_path / "refs.json"
-    p.write_text(json.dumps({"1": {"split": "train", "scene_id": 1, "im_id": 4}, "2": {"folder": "ext/obj_000002"},
-                             "3": "rendered"}))
+    p.write_text(
+        json.dumps(
+            {"1": {"split": "train", "scene_id": 1, "im_id": 4}, "2": {"folder": "ext/obj_000002"}, "3": "rendered"}
+        )
+    )
     e = read_references_file(p)
     assert e[1] == {"kind": "bop", "split": "train", "scene_id": 1, "im_id": 4, "gt_id": None}
     assert e[2] == {"kind": "folder", "folder": tmp_path / "ext/obj_000002"}
@@ -152,11 +164,16 @@ def _write_bop_split(root: Path, split: str, images: dict[int, list[tuple[int, f
         gt[str(im_id)], info[str(im_id)] = [], []
         for gt_id, (obj_id, vf) in enumerate(insts):
             m = np.zeros((48, 64), bool)
-            m[5 + 12 * gt_id: 15 + 12 * gt_id, 5:15] = True
+            m[5 + 12 * gt_id : 15 + 12 * gt_id, 5:15] = True
             depth[m] = 400
             iio.imwrite(d / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png", (m * 255).astype(np.uint8))
-            gt[str(im_id)].append({"obj_id": obj_id, "cam_R_m2c": np.eye(3).reshape(-1).tolist(),
-                                   "cam_t_m2c": [(9.5 - 31.5) * 4, (9.5 + 12 * gt_id - 23.5) * 4, 400.0]})
+            gt[str(im_id)].append(
+                {
+                    "obj_id": obj_id,
+                    "cam_R_m2c": np.eye(3).reshape(-1).tolist(),
+                    "cam_t_m2c": [(9.5 - 31.5) * 4, (9.5 + 12 * gt_id - 23.5) * 4, 400.0],
+                }
+            )
             info[str(im_id)].append({"visib_fract": vf, "px_count_visib": int(m.sum()), "bbox_visib": [5, 5, 10, 10]})
         iio.imwrite(d / "rgb" / f"{im_id:06d}.png", np.full((48, 64, 3), 100, np.uint8))
         iio.imwrite(d / "depth" / f"{im_id:06d}.png", depth)
@@ -170,8 +187,9 @@ def syn_bop(tmp_path):
     root = tmp_path / "syn"
     root.mkdir()
     (root / "dataset_params.json").write_text(json.dumps({"obj_ids": [1, 2], "im_size": [64, 48]}))
-    (root / "test_targets_bop19.json").write_text(json.dumps(
-        [{"scene_id": 1, "im_id": 0, "obj_id": 1, "inst_count": 1}]))
+    (root / "test_targets_bop19.json").write_text(
+        json.dumps([{"scene_id": 1, "im_id": 0, "obj_id": 1, "inst_count": 1}])
+    )
     _write_bop_split(root, "test", {0: [(1, 0.9), (2, 0.5)], 1: [(1, 0.95), (2, 0.3)], 2: [(2, 0.8)]})
     _write_bop_split(root, "train", {7: [(1, 0.6), (2, 0.2)]})
     return tmp_path
@@ -234,8 +252,13 @@ def test_rendered_reference_lies_on_model(tmp_path):
     from bop_toolkit_adapter.references import rendered_frame
 
     box = trimesh.creation.box(extents=(60.0, 40.0, 80.0))
-    model = ObjectModel(1, np.asarray(box.vertices, np.float32), np.asarray(box.faces), None,
-                        np.tile([[0.8, 0.2, 0.1]], (len(box.vertices), 1)).astype(np.float32))
+    model = ObjectModel(
+        1,
+        np.asarray(box.vertices, np.float32),
+        np.asarray(box.faces),
+        None,
+        np.tile([[0.8, 0.2, 0.1]], (len(box.vertices), 1)).astype(np.float32),
+    )
     K = np.array([[500.0, 0, 79.5], [0, 500.0, 59.5], [0, 0, 1]])
     f = rendered_frame(model, 1, K, 160, 120, distance_mm=600.0)
     assert f.n_valid > 500

@@ -1,5 +1,6 @@
 """bop_oneviewall.refine: the ICP refiner converges from perturbed poses (synthetic renders),
 batched = one-by-one, deterministic, and the QueryContext / bad-input handling."""
+
 import numpy as np
 import pytest
 import torch
@@ -12,7 +13,6 @@ from bop_oneviewall.refine.icp import ICPRefiner
 from bop_oneviewall.errors import BopInputError
 
 from synthetic_objects import K_QUERY as K_Q, symmetric_query
-
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_icp_batched_equals_one_by_one_and_is_deterministic(scene):
     Rb2, tb2 = icp.refine(build_context(ref, rgb, depth, K_Q, mask, config=cfg), R0, t0)
     assert torch.equal(Rb, Rb2) and torch.equal(tb, tb2)
     for i in range(4):
-        Ri, ti = icp.refine(ctx, R0[i:i + 1], t0[i:i + 1])
+        Ri, ti = icp.refine(ctx, R0[i : i + 1], t0[i : i + 1])
         assert torch.allclose(Ri[0], Rb[i], atol=1e-4) and torch.allclose(ti[0], tb[i], atol=1e-2)
 
 
@@ -78,7 +78,7 @@ def test_context_crop_and_bad_inputs(scene):
     # crop pixel (u', v') samples image pixel round(x0 + u'/s): the crop depth equals the image's
     x0, y0, side = ctx.crop_box
     s = ctx.crop_scale
-    for (v, u) in [(10, 20), (32, 32), (50, 40)]:
+    for v, u in [(10, 20), (32, 32), (50, 40)]:
         iu, iv = int(round(x0 + u / s)), int(round(y0 + v / s))
         assert float(ctx.crop_depth_mm[v, u]) == float(depth[iv, iu])
     # crop K maps a 3-D point to the crop pixel that samples it
@@ -125,7 +125,9 @@ def test_local_search_association_equals_brute_force(scene, sp):
     for n in range(3):
         for i in range(0, pts.shape[0], 7):
             u, v = int(uv[n, i, 0]), int(uv[n, i, 1])
-            if not (0 <= u < w and 0 <= v < h) or cam[n, i, 2] > zb[n, v, u] + max(3.0, icp.visibility_frac * ctx.size_mm):
+            if not (0 <= u < w and 0 <= v < h) or cam[n, i, 2] > zb[n, v, u] + max(
+                3.0, icp.visibility_frac * ctx.size_mm
+            ):
                 assert wt[n, i] == 0
                 continue
             best, bq = float("inf"), None

@@ -1,4 +1,5 @@
 """``make regress``: the pipeline on the generated mini-split, AR compared with a recorded baseline."""
+
 from __future__ import annotations
 
 import json
@@ -52,8 +53,11 @@ def test_regress_update_then_check(tmp_path, monkeypatch, capsys):
     # the check path of main, on the recorded result (the pipeline's determinism is tested in test_run)
     recorded = json.loads(json.dumps(rec))
     monkeypatch.setattr(regress, "measure", lambda suite, work_dir, log=print: dict(recorded))
-    monkeypatch.setattr(regress, "available_suites", lambda work_dir, names=None, log=print: [
-        regress.Suite("mini", "mini", work, "", "auto")])
+    monkeypatch.setattr(
+        regress,
+        "available_suites",
+        lambda work_dir, names=None, log=print: [regress.Suite("mini", "mini", work, "", "auto")],
+    )
     capsys.readouterr()
     assert regress.main(["--suites", "mini", "--baseline", str(base)]) == 0
     assert "ok mini: AR" in capsys.readouterr().out
@@ -67,7 +71,9 @@ def test_regress_update_then_check(tmp_path, monkeypatch, capsys):
 
 def test_repository_baseline_is_well_formed():
     """results/regression_baseline.json (what make regress compares with) names its suites and tolerance."""
-    assert regress.DEFAULT_BASELINE.is_file(), f"{regress.DEFAULT_BASELINE} is missing (make regress has nothing to guard)"
+    assert regress.DEFAULT_BASELINE.is_file(), (
+        f"{regress.DEFAULT_BASELINE} is missing (make regress has nothing to guard)"
+    )
     data = json.loads(regress.DEFAULT_BASELINE.read_text())
     assert 0 < data["tolerance"] < 0.2 and "mini" in data["suites"]
     for s in data["suites"].values():

@@ -7,6 +7,7 @@ deterministic fake (t = centre of the mask's back-projected points, R = I; it re
 reference frame instead of a method Reference) except in the SIGTERM / kill -9 test and the
 long-run test, which run the real method: what is checked here is the driver, not the method.
 """
+
 from __future__ import annotations
 
 import json
@@ -56,8 +57,14 @@ def mini(mini_split, tmp_path, monkeypatch):
     shutil.copytree(mini_split.root, bop / "mini")
     dets = tmp_path / "dets.json"
     shutil.copy(mini_split.detections, dets)
-    ns = types.SimpleNamespace(bop=bop, root=bop / "mini", dets=dets, tmp=tmp_path,
-                               out=tmp_path / "res" / "fake_mini-test.csv", est=FakeEstimator())
+    ns = types.SimpleNamespace(
+        bop=bop,
+        root=bop / "mini",
+        dets=dets,
+        tmp=tmp_path,
+        out=tmp_path / "res" / "fake_mini-test.csv",
+        est=FakeEstimator(),
+    )
 
     def use(est):
         ns.est = est
@@ -76,9 +83,23 @@ def mini(mini_split, tmp_path, monkeypatch):
 
 
 def argv(m, out=None, *extra, detections=None, mode="lightweight"):
-    return ["run", "--dataset", "mini", "--bop-path", str(m.bop), "--detections", str(detections or m.dets),
-            "--mode", mode, "--out", str(out or m.out), "--quiet",
-            "--detections-per-object", "1", *extra]  # one estimate per target: the counts below (K > 1: test_detection_task)
+    return [
+        "run",
+        "--dataset",
+        "mini",
+        "--bop-path",
+        str(m.bop),
+        "--detections",
+        str(detections or m.dets),
+        "--mode",
+        mode,
+        "--out",
+        str(out or m.out),
+        "--quiet",
+        "--detections-per-object",
+        "1",
+        *extra,
+    ]  # one estimate per target: the counts below (K > 1: test_detection_task)
 
 
 def cli(args, capsys):
@@ -119,9 +140,13 @@ def test_second_run_at_once_is_refused_and_first_run_is_intact(mini, capsys):
     second = {}
 
     def start_second():
-        p = subprocess.run([sys.executable, "-m", "bop_toolkit_adapter.cli", *argv(mini, None, "--no-resume",
-                                                                                   mode="standard")],
-                           capture_output=True, text=True, cwd=REPO, timeout=300)
+        p = subprocess.run(
+            [sys.executable, "-m", "bop_toolkit_adapter.cli", *argv(mini, None, "--no-resume", mode="standard")],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=300,
+        )
         second.update(rc=p.returncode, err=p.stderr)
 
     mini.use(FakeEstimator(on_first_call=start_second))
@@ -137,9 +162,11 @@ def test_second_run_at_once_is_refused_and_first_run_is_intact(mini, capsys):
 
 def test_stale_lock_of_a_killed_run_is_taken_over(mini, capsys):
     mini.out.parent.mkdir(parents=True)
-    code = ("import sys, time; from bop_toolkit_adapter.runlock import RunLock; "
-            f"RunLock({str(mini.out)!r}, command='the killed run').acquire(); print('locked', flush=True); "
-            "time.sleep(120)")
+    code = (
+        "import sys, time; from bop_toolkit_adapter.runlock import RunLock; "
+        f"RunLock({str(mini.out)!r}, command='the killed run').acquire(); print('locked', flush=True); "
+        "time.sleep(120)"
+    )
     p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=REPO)
     assert p.stdout.readline().strip() == "locked"
     rc, out, err = cli(argv(mini), capsys)  # refused while the holder lives
@@ -236,10 +263,14 @@ def test_changed_image_file_is_recomputed(mini, capsys):
 def test_bad_detection_entries_cost_those_entries_only(mini, capsys):
     dets = json.loads(mini.dets.read_text())
     bad = {}
-    for i, change in enumerate([lambda d: d.update(bbox=[300, 200, 100, 100]),     # outside 320 x 240
-                                lambda d: d["bbox"].__setitem__(2, -5),            # negative width
-                                lambda d: d["segmentation"].update(counts=[]),     # empty counts
-                                lambda d: d.update(score=float("nan"))]):          # NaN score
+    for i, change in enumerate(
+        [
+            lambda d: d.update(bbox=[300, 200, 100, 100]),  # outside 320 x 240
+            lambda d: d["bbox"].__setitem__(2, -5),  # negative width
+            lambda d: d["segmentation"].update(counts=[]),  # empty counts
+            lambda d: d.update(score=float("nan")),
+        ]
+    ):  # NaN score
         idx = [j for j, d in enumerate(dets) if d["image_id"] == i][0]
         change(dets[idx])
         bad[idx] = i
@@ -315,9 +346,17 @@ def _export_references(m) -> Path:
         iio.imwrite(d / "rgb.png", f.rgb)
         iio.imwrite(d / "depth.png", np.round(f.depth_mm).astype(np.uint16))
         iio.imwrite(d / "mask.png", (f.mask * 255).astype(np.uint8))
-        (d / "frame.json").write_text(json.dumps({"cam_K": f.K.ravel().tolist(), "depth_scale": 1.0,
-                                                  "cam_R_m2c": f.R_m2c.ravel().tolist(),
-                                                  "cam_t_m2c": f.t_m2c.tolist(), "obj_id": obj_id}))
+        (d / "frame.json").write_text(
+            json.dumps(
+                {
+                    "cam_K": f.K.ravel().tolist(),
+                    "depth_scale": 1.0,
+                    "cam_R_m2c": f.R_m2c.ravel().tolist(),
+                    "cam_t_m2c": f.t_m2c.tolist(),
+                    "obj_id": obj_id,
+                }
+            )
+        )
     return root
 
 
@@ -352,7 +391,9 @@ def test_missing_depth_scale_uses_camera_json_else_names_file_and_image(mini, ca
     path.write_text(json.dumps(cam))
     out2 = mini.tmp / "res2" / "fake_mini-test.csv"
     rc, out, err = cli(argv(mini, out2), capsys)
-    assert rc == 0 and poses(out2.read_bytes()) == poses(normal)  # camera.json's depth_scale 1.0 (BOP's documented place)
+    assert rc == 0 and poses(out2.read_bytes()) == poses(
+        normal
+    )  # camera.json's depth_scale 1.0 (BOP's documented place)
     camera = json.loads((mini.root / "camera.json").read_text())
     del camera["depth_scale"]
     (mini.root / "camera.json").write_text(json.dumps(camera))
@@ -402,8 +443,10 @@ def test_invalid_csv_exits_1_and_summary_line(mini, capsys):
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("case", ["directory", "under_file", "bad_name", "read_only", "other_dataset",
-                                  "trailing_slash", "bad_threads", "bad_split"])
+@pytest.mark.parametrize(
+    "case",
+    ["directory", "under_file", "bad_name", "read_only", "other_dataset", "trailing_slash", "bad_threads", "bad_split"],
+)
 def test_unusable_out_is_refused_before_any_work(mini, capsys, case, monkeypatch):
     made, extra = [], []
     monkeypatch.setattr(runmod, "make_estimator", lambda config: made.append(1) or FakeEstimator())
@@ -498,10 +541,17 @@ def test_fingerprint_diff_names_nested_fields_and_lock_is_reentrant(tmp_path):
     from bop_toolkit_adapter.runlock import RunLock
 
     old = {"mode": "a", "config": {"coarse_steps": 5, "keep_min": 6}, "inputs": {"detections": {"sha256": "x"}}}
-    new = {"mode": "a", "config": {"coarse_steps": 4, "keep_min": 6}, "inputs": {"detections": {"sha256": "y"}},
-           "seed": 1}
-    assert diff_fingerprints(old, new) == ["config.coarse_steps: 5 -> 4", "inputs.detections.sha256: 'x' -> 'y'",
-                                           "seed: (absent) -> 1"]
+    new = {
+        "mode": "a",
+        "config": {"coarse_steps": 4, "keep_min": 6},
+        "inputs": {"detections": {"sha256": "y"}},
+        "seed": 1,
+    }
+    assert diff_fingerprints(old, new) == [
+        "config.coarse_steps: 5 -> 4",
+        "inputs.detections.sha256: 'x' -> 'y'",
+        "seed: (absent) -> 1",
+    ]
     out = tmp_path / "m_d-test.csv"
     with RunLock(out) as outer:
         with RunLock(out) as inner:  # run_from_args -> run in one process: no self-deadlock

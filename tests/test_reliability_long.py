@@ -1,5 +1,6 @@
 """Run integrity, the long cases (issue 8): signals mid-run with the real method, and a 200-image
 run whose memory must stay flat. The fault cases with a fake estimator are in test_reliability.py."""
+
 from __future__ import annotations
 
 import os
@@ -33,8 +34,13 @@ def images_in(path):
 def _start_and_stop(args, cache, sig, after_records=2):
     """Start ``bop-oneviewall run`` in a subprocess; send ``sig`` once ``after_records`` images are in
     its cache. Returns the exit status."""
-    p = subprocess.Popen([sys.executable, "-m", "bop_toolkit_adapter.cli", *args], cwd=REPO,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "bop_toolkit_adapter.cli", *args],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 240
     while p.poll() is None and time.time() < deadline:
         if cache.is_file() and cache.read_bytes().count(b"\n") >= 1 + after_records:
@@ -49,10 +55,26 @@ def test_sigterm_and_kill9_mid_run_then_resume_equals_uninterrupted(mini_split, 
     """The real method: SIGTERM ends a run like Ctrl-C (exit 130, a valid CSV of the finished images,
     lock released); kill -9 leaves a stale lock that the resume takes over; the resumed CSV has the
     poses of an uninterrupted run."""
+
     def args(out):
-        return ["run", "--dataset", "mini", "--bop-path", str(mini_split.bop_path), "--detections",
-                str(mini_split.detections), "--mode", "lightweight", "--threads", "1", "--max-images", "4",
-                "--out", str(out), "--quiet"]
+        return [
+            "run",
+            "--dataset",
+            "mini",
+            "--bop-path",
+            str(mini_split.bop_path),
+            "--detections",
+            str(mini_split.detections),
+            "--mode",
+            "lightweight",
+            "--threads",
+            "1",
+            "--max-images",
+            "4",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
 
     full = tmp_path / "a" / "oneviewall_mini-test.csv"
     assert main(args(full)) == 0
@@ -121,5 +143,5 @@ def test_long_run_200_images_memory_does_not_grow(tmp_path):
     end = [r for n, r in samples if n >= 180]
     assert len(start) >= 3 and len(end) >= 3
     growth = np.median(end) - np.median(start)
-    print(f"RSS {np.median(start) / 2 ** 20:.1f} MiB at 20-40 images, {np.median(end) / 2 ** 20:.1f} MiB at 180-200")
-    assert growth < 16 * 2 ** 20, f"RSS grew by {growth / 2 ** 20:.1f} MiB over 160 images"
+    print(f"RSS {np.median(start) / 2**20:.1f} MiB at 20-40 images, {np.median(end) / 2**20:.1f} MiB at 180-200")
+    assert growth < 16 * 2**20, f"RSS grew by {growth / 2**20:.1f} MiB over 160 images"

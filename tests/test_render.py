@@ -4,6 +4,7 @@ casting in numpy (float64) through the pixel sample points (x + offset, y + offs
 (trimesh's RayMeshIntersector needs the optional ``rtree`` package, which is not installed, so the
 ray caster is written here; it shares no code with the rasteriser.)
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -149,8 +150,7 @@ def test_batch_equals_single_calls_and_is_deterministic(dtype):
     again = render_mesh(V, F, Kb, R, t, H_SMALL, W_SMALL, return_face_id=True)
     assert torch.equal(out.depth, again.depth) and torch.equal(out.face_id, again.face_id)
     # tiny chunks (one pose per chunk, few pairs per chunk) give the same images
-    small = render_mesh(V, F, Kb, R, t, H_SMALL, W_SMALL, return_face_id=True, max_pairs=97,
-                        max_faces_per_chunk=1)
+    small = render_mesh(V, F, Kb, R, t, H_SMALL, W_SMALL, return_face_id=True, max_pairs=97, max_faces_per_chunk=1)
     assert torch.equal(out.depth, small.depth) and torch.equal(out.face_id, small.face_id)
     for b in range(4):
         one = render_mesh(V, F, Kb[b], R[b], t[b], H_SMALL, W_SMALL, return_face_id=True)
@@ -228,7 +228,7 @@ def test_watertight_grid_with_vertices_on_sample_points():
     gx, gy = np.meshgrid(np.arange(n + 1), np.arange(n + 1))
     idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
     quads = np.stack([idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]], -1).reshape(-1, 4)
-    diag = (np.arange(len(quads)) % 3 == 0)  # mix both diagonals
+    diag = np.arange(len(quads)) % 3 == 0  # mix both diagonals
     f1 = np.where(diag[:, None], quads[:, [0, 1, 2]], quads[:, [0, 1, 3]])
     f2 = np.where(diag[:, None], quads[:, [0, 2, 3]], quads[:, [1, 2, 3]])
     F = np.concatenate([f1, f2])
@@ -240,10 +240,10 @@ def test_watertight_grid_with_vertices_on_sample_points():
     eye = (np.eye(3), np.zeros(3))
     full = render_mesh(V, F, K, eye[0], eye[1], 24, 24, pixel_offset=0.0, dtype=torch.float64)
     inside = np.zeros((24, 24), bool)
-    inside[2:2 + 2 * n + 1, 3:3 + 2 * n + 1] = True  # closed square of samples (boundary included or not)
+    inside[2 : 2 + 2 * n + 1, 3 : 3 + 2 * n + 1] = True  # closed square of samples (boundary included or not)
     m = full.mask[0].numpy()
     inner = np.zeros_like(inside)
-    inner[3:2 + 2 * n, 4:3 + 2 * n] = True
+    inner[3 : 2 + 2 * n, 4 : 3 + 2 * n] = True
     assert m[inner].all(), "hole inside the grid"
     assert not m[~inside].any()
     assert np.allclose(full.depth[0].numpy()[m], z)
@@ -281,7 +281,9 @@ def test_vertex_colors_are_perspective_correct():
     # the test is sensitive: screen-space (affine, not perspective-correct) interpolation of the
     # colours differs by more than 2 % somewhere on this oblique quad
     P = V @ R.T + t
-    uv2 = np.stack([K_SMALL[0, 0] * P[:, 0] / P[:, 2] + K_SMALL[0, 2], K_SMALL[1, 1] * P[:, 1] / P[:, 2] + K_SMALL[1, 2]], 1)
+    uv2 = np.stack(
+        [K_SMALL[0, 0] * P[:, 0] / P[:, 2] + K_SMALL[0, 2], K_SMALL[1, 1] * P[:, 1] / P[:, 2] + K_SMALL[1, 2]], 1
+    )
     ys, xs = np.nonzero(m)
     q = np.stack([xs + 0.5, ys + 0.5], 1)
     tri = uv2[F[rf[ys, xs]]]  # (n,3,2)
@@ -301,7 +303,7 @@ def test_two_colour_mesh():
     F = np.concatenate([a.faces, b.faces + len(a.vertices)])
     col = np.zeros((len(V), 3), np.uint8)
     col[: len(a.vertices)] = (255, 0, 0)
-    col[len(a.vertices):] = (0, 0, 255)
+    col[len(a.vertices) :] = (0, 0, 255)
     out = render_mesh(V, F, K_SMALL, np.eye(3), (0, 0, 300.0), H_SMALL, W_SMALL, vertex_colors=col)
     ref, rf = raycast(V, F, K_SMALL, np.eye(3), (0, 0, 300.0), H_SMALL, W_SMALL)
     rgb = out.rgb[0].numpy()
@@ -348,20 +350,20 @@ def test_mesh_partly_behind_camera_is_clipped():
     box.apply_translation((-25.0, -10.0, 20.0))  # z from -80 to 120 mm
     V = np.concatenate([floor, box.vertices])
     F = np.concatenate([ff, box.faces + 4])
-    I = np.eye(3)
-    out = render_mesh(V, F, K_SMALL, I, np.zeros(3), H_SMALL, W_SMALL, dtype=torch.float64)
-    ref, _ = raycast(V, F, K_SMALL, I, np.zeros(3), H_SMALL, W_SMALL)
+    eye3 = np.eye(3)
+    out = render_mesh(V, F, K_SMALL, eye3, np.zeros(3), H_SMALL, W_SMALL, dtype=torch.float64)
+    ref, _ = raycast(V, F, K_SMALL, eye3, np.zeros(3), H_SMALL, W_SMALL)
     d = out.depth[0].numpy()
     assert ((d > 0) == (ref > 0)).mean() > 0.995
     both = (d > 0) & (ref > 0)
     assert np.abs(d[both] - ref[both]).max() < 1e-6
     assert d.max() <= 2000 + 1e-6 and (d[d > 0] >= 1.0).all()
     # entirely behind the camera: nothing
-    behind = render_mesh(V, F, K_SMALL, I, np.array([0.0, 0.0, -2500.0]), H_SMALL, W_SMALL)
+    behind = render_mesh(V, F, K_SMALL, eye3, np.array([0.0, 0.0, -2500.0]), H_SMALL, W_SMALL)
     assert not behind.mask.any()
     # a larger near plane cuts more
-    far_near = render_mesh(V, F, K_SMALL, I, np.zeros(3), H_SMALL, W_SMALL, near=150.0, dtype=torch.float64)
-    ref2, _ = raycast(V, F, K_SMALL, I, np.zeros(3), H_SMALL, W_SMALL, near=150.0)
+    far_near = render_mesh(V, F, K_SMALL, eye3, np.zeros(3), H_SMALL, W_SMALL, near=150.0, dtype=torch.float64)
+    ref2, _ = raycast(V, F, K_SMALL, eye3, np.zeros(3), H_SMALL, W_SMALL, near=150.0)
     d2 = far_near.depth[0].numpy()
     assert ((d2 > 0) == (ref2 > 0)).mean() > 0.995 and (d2[d2 > 0] >= 150.0).all()
 
@@ -375,8 +377,7 @@ def test_big_faces_batched_match_raycast():
     R = np.stack([look_at((0, 0, 400.0), (0, 0, 0))[0], look_at((120.0, -80, 380), (0, 0, 0))[0]])
     t = np.stack([look_at((0, 0, 400.0), (0, 0, 0))[1], look_at((120.0, -80, 380), (0, 0, 0))[1]])
     out = render_mesh(V, F, K_SMALL, R, t, H_SMALL, W_SMALL, dtype=torch.float64, return_face_id=True)
-    tiny = render_mesh(V, F, K_SMALL, R, t, H_SMALL, W_SMALL, dtype=torch.float64, return_face_id=True,
-                       max_pairs=1)
+    tiny = render_mesh(V, F, K_SMALL, R, t, H_SMALL, W_SMALL, dtype=torch.float64, return_face_id=True, max_pairs=1)
     assert torch.equal(out.depth, tiny.depth) and torch.equal(out.face_id, tiny.face_id)
     for b in range(2):
         ref, rf = raycast(V, F, K_SMALL, R[b], t[b], H_SMALL, W_SMALL)
@@ -408,8 +409,15 @@ def test_prepared_mesh_and_render_depth():
     b = render_depth(V, F, K_SMALL, R, t, H_SMALL, W_SMALL, dtype=torch.float64)
     assert torch.equal(a.depth, b)
     # torch inputs work too and keep float64 by default
-    c = render_mesh(torch.as_tensor(V), torch.as_tensor(F), torch.as_tensor(K_SMALL), torch.as_tensor(R),
-                    torch.as_tensor(t), H_SMALL, W_SMALL)
+    c = render_mesh(
+        torch.as_tensor(V),
+        torch.as_tensor(F),
+        torch.as_tensor(K_SMALL),
+        torch.as_tensor(R),
+        torch.as_tensor(t),
+        H_SMALL,
+        W_SMALL,
+    )
     assert c.depth.dtype == torch.float64 and torch.equal(c.depth, a.depth)
 
 
@@ -461,8 +469,16 @@ def test_cuda_matches_cpu():
     R, t = poses(3, seed=8)
     C = np.abs(np.sin(V / 17.0))
     cpu = render_mesh(V, F, K_SMALL, R, t, H_SMALL, W_SMALL, vertex_colors=C, dtype=torch.float64)
-    gpu = render_mesh(torch.as_tensor(V, device="cuda"), torch.as_tensor(F, device="cuda"), K_SMALL, R, t,
-                      H_SMALL, W_SMALL, vertex_colors=C)
+    gpu = render_mesh(
+        torch.as_tensor(V, device="cuda"),
+        torch.as_tensor(F, device="cuda"),
+        K_SMALL,
+        R,
+        t,
+        H_SMALL,
+        W_SMALL,
+        vertex_colors=C,
+    )
     assert gpu.depth.device.type == "cuda"
     assert torch.equal(gpu.mask.cpu(), cpu.mask)
     assert torch.allclose(gpu.depth.cpu(), cpu.depth, atol=1e-9)
@@ -482,8 +498,7 @@ def _joint_render(ds, scene, im, offset):
     best = torch.full((480, 640), float("inf"), dtype=torch.float64)
     for g in scene.gt[im]:
         m = ds.model(g.obj_id)
-        d = render_mesh(m.vertices, m.faces, K, g.R, g.t, 480, 640, pixel_offset=offset,
-                        dtype=torch.float64).depth[0]
+        d = render_mesh(m.vertices, m.faces, K, g.R, g.t, 480, 640, pixel_offset=offset, dtype=torch.float64).depth[0]
         best = torch.where(d > 0, torch.minimum(best, d), best)
     return torch.where(torch.isfinite(best), best, torch.zeros_like(best)).numpy()
 

@@ -1,4 +1,5 @@
 """The run over BOP targets: detection selection, skips, determinism, interruption + resume, CLI."""
+
 from __future__ import annotations
 
 import json
@@ -23,7 +24,7 @@ K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
 
 def _patch(gt_id):
     m = np.zeros((H, W), bool)
-    m[4 + 14 * gt_id: 14 + 14 * gt_id, 6 + 8 * gt_id: 18 + 8 * gt_id] = True
+    m[4 + 14 * gt_id : 14 + 14 * gt_id, 6 + 8 * gt_id : 18 + 8 * gt_id] = True
     return m
 
 
@@ -42,10 +43,16 @@ def write_split(root: Path, split: str, images: dict[int, list[int]], seed=0):
             m = _patch(k)
             depth[m] = 400 + 50 * k
             iio.imwrite(d / "mask_visib" / f"{im_id:06d}_{k:06d}.png", (m * 255).astype(np.uint8))
-            gt[str(im_id)].append({"obj_id": obj_id, "cam_R_m2c": np.eye(3).reshape(-1).tolist(),
-                                   "cam_t_m2c": [0.0, 0.0, 400.0 + 50 * k]})
-            info[str(im_id)].append({"visib_fract": 0.9 - 0.2 * k, "px_count_visib": int(m.sum()),
-                                     "bbox_visib": [6 + 8 * k, 4 + 14 * k, 12, 10]})
+            gt[str(im_id)].append(
+                {"obj_id": obj_id, "cam_R_m2c": np.eye(3).reshape(-1).tolist(), "cam_t_m2c": [0.0, 0.0, 400.0 + 50 * k]}
+            )
+            info[str(im_id)].append(
+                {
+                    "visib_fract": 0.9 - 0.2 * k,
+                    "px_count_visib": int(m.sum()),
+                    "bbox_visib": [6 + 8 * k, 4 + 14 * k, 12, 10],
+                }
+            )
         iio.imwrite(d / "rgb" / f"{im_id:06d}.png", rng.integers(0, 255, (H, W, 3), dtype=np.uint8))
         iio.imwrite(d / "depth" / f"{im_id:06d}.png", depth)
     (d / "scene_camera.json").write_text(json.dumps(cam))
@@ -63,7 +70,9 @@ def syn(tmp_path):
     test_images = {0: [1, 2], 1: [2, 1], 2: [1, 3], 3: [1, 2]}
     write_split(root, "test", test_images)
     write_split(root, "train", {10: [1, 2]}, seed=1)
-    targets = [{"scene_id": 1, "im_id": i, "obj_id": o, "inst_count": 1} for i, objs in test_images.items() for o in objs]
+    targets = [
+        {"scene_id": 1, "im_id": i, "obj_id": o, "inst_count": 1} for i, objs in test_images.items() for o in objs
+    ]
     (root / "test_targets_bop19.json").write_text(json.dumps(targets))
     dets = []
     for im_id, objs in test_images.items():
@@ -102,8 +111,13 @@ class FakeEstimator:
         import cv2
 
         R = cv2.Rodrigues(w)[0]
-        return types.SimpleNamespace(R=R, t=t, score=float(w.sum()), n_hypotheses=1,
-                                     timings={"projection": 0.001, "refinement": 0.002, "scoring": 0.003})
+        return types.SimpleNamespace(
+            R=R,
+            t=t,
+            score=float(w.sum()),
+            n_hypotheses=1,
+            timings={"projection": 0.001, "refinement": 0.002, "scoring": 0.003},
+        )
 
 
 class FrameProvider(ReferenceProvider):
@@ -119,8 +133,18 @@ def _run(syn, out, estimator=None, detections=None, **kw):
     keys = sorted({(t.scene_id, t.im_id) for t in ds.targets()})
     refs = FrameProvider("auto", ds, exclude_images=keys)
     kw.setdefault("per_object", 1)  # these tests pin the inst_count selection (K = 1); test_detection_task: K > 1
-    return runmod.run(ds, dets, refs, estimator or FakeEstimator(), out, progress=False, seed=3,
-                      fingerprint={"mode": "fake"}, log=lambda *a: None, **kw)
+    return runmod.run(
+        ds,
+        dets,
+        refs,
+        estimator or FakeEstimator(),
+        out,
+        progress=False,
+        seed=3,
+        fingerprint={"mode": "fake"},
+        log=lambda *a: None,
+        **kw,
+    )
 
 
 def _rows(path):
@@ -135,10 +159,11 @@ def test_selection_and_reported_skips(syn):
     # detection is empty -> skipped, obj 1 had none; image 2 unusable; image 3: obj 1 no depth, obj 2 ok
     assert [(r[1], r[2]) for r in rows] == [(0, 1), (0, 2), (3, 2)]
     # the CSV score: det_score ** 3 * clip(pose_score, 0, 1) (run.scoring); both parts in the cache
-    cached = sorted((r["im_id"], e["obj_id"], e["det_score"], e["pose_score"]) for r in res.records.values()
-                    for e in r["estimates"])
+    cached = sorted(
+        (r["im_id"], e["obj_id"], e["det_score"], e["pose_score"]) for r in res.records.values() for e in r["estimates"]
+    )
     assert [c[2] for c in cached] == pytest.approx([0.9, 0.8, 0.8])
-    assert [r[3] for r in rows] == pytest.approx([d ** 3 * min(max(p, 0.0), 1.0) for *_, d, p in cached], abs=1e-6)
+    assert [r[3] for r in rows] == pytest.approx([d**3 * min(max(p, 0.0), 1.0) for *_, d, p in cached], abs=1e-6)
     t0 = np.array(rows[0][5])
     np.testing.assert_allclose(t0, [(11.5 - 31.5) * 4.0, (8.5 - 23.5) * 4.0, 400.0])  # mask centre at 400 mm
     reasons = {(s["im_id"], s["obj_id"]): s["reason"] for s in res.skips}
@@ -196,8 +221,16 @@ def test_truncated_cache_line_is_ignored_and_other_settings_refused(syn):
     assert len(_rows(out)) == 4
     ds = BopDataset("syn", syn.bop)
     with pytest.raises(BopInputError, match="other settings.*mode: 'fake' -> 'other'"):
-        runmod.run(ds, "gt", FrameProvider("auto", ds), FakeEstimator(), out, progress=False,
-                   fingerprint={"mode": "other"}, log=lambda *a: None)
+        runmod.run(
+            ds,
+            "gt",
+            FrameProvider("auto", ds),
+            FakeEstimator(),
+            out,
+            progress=False,
+            fingerprint={"mode": "other"},
+            log=lambda *a: None,
+        )
 
 
 def test_gt_detections_oracle(syn):
@@ -206,7 +239,7 @@ def test_gt_detections_oracle(syn):
     assert len(rows) == 7  # every target except object 3 (no reference)
     first = min(res.records.items())[1]["estimates"][0]
     assert first["det_score"] == pytest.approx(0.9)  # detection score = visib_fract
-    assert rows[0][3] == pytest.approx(0.9 ** 3 * min(first["pose_score"], 1.0), abs=1e-6)
+    assert rows[0][3] == pytest.approx(0.9**3 * min(first["pose_score"], 1.0), abs=1e-6)
 
 
 def test_select_detections_and_images():
@@ -232,9 +265,26 @@ def test_cli_end_to_end_with_the_method(syn):
     outs = []
     for name in ("x", "y"):
         out = syn.tmp / name / "oneviewall_syn-test.csv"
-        rc = main(["run", "--dataset", "syn", "--bop-path", str(syn.bop), "--detections", str(syn.dets),
-                   "--references", "auto", "--mode", "lightweight", "--out", str(out), "--quiet",
-                   "--detections-per-object", "1"])
+        rc = main(
+            [
+                "run",
+                "--dataset",
+                "syn",
+                "--bop-path",
+                str(syn.bop),
+                "--detections",
+                str(syn.dets),
+                "--references",
+                "auto",
+                "--mode",
+                "lightweight",
+                "--out",
+                str(out),
+                "--quiet",
+                "--detections-per-object",
+                "1",
+            ]
+        )
         assert rc == 0
         outs.append(_rows(out))
     assert outs[0] == outs[1] and [(r[1], r[2]) for r in outs[0]] == [(0, 1), (0, 2), (2, 1), (3, 2)]

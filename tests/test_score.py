@@ -1,5 +1,6 @@
 """bop_oneviewall.score: the geometric scorer ranks the true pose first and its terms react as
 designed (synthetic renders)."""
+
 import numpy as np
 import pytest
 import torch
@@ -11,7 +12,6 @@ from bop_oneviewall.score import Scorer, make_scorer
 from bop_oneviewall.score.geometric import GeometricScorer
 
 from synthetic_objects import K_QUERY as K_Q, symmetric_query
-
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,5 @@
 """BOP19 CSV writer / reader / validator and the ``check`` command."""
+
 from __future__ import annotations
 
 import math
@@ -8,8 +9,16 @@ import pytest
 
 from bop_toolkit_adapter.cli import main as cli_main
 from bop_toolkit_adapter.errors import BopInputError
-from bop_toolkit_adapter.submission import (HEADER, Estimate, average_time_per_image, parse_result_filename,
-                                            read_csv, result_filename, validate_csv, write_csv)
+from bop_toolkit_adapter.submission import (
+    HEADER,
+    Estimate,
+    average_time_per_image,
+    parse_result_filename,
+    read_csv,
+    result_filename,
+    validate_csv,
+    write_csv,
+)
 
 ROT = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 GOOD = "2,3,1,0.5,1 0 0 0 1 0 0 0 1,10 20 800,0.25"
@@ -29,8 +38,11 @@ def test_round_trip_is_exact_and_atomic(tmp_path):
     rng = np.random.default_rng(0)
     R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     R *= np.sign(np.linalg.det(R))
-    ests = [Estimate(2, 3, 1, 0.1 + 1e-17, R, np.array([1 / 3, -2.5e-7, 812.123456789012]), 0.123456789),
-            Estimate(2, 3, 5, 0.9, ROT, [0, 0, 1000], 0.1234567891), _est(im_id=4, time=-1.0)]
+    ests = [
+        Estimate(2, 3, 1, 0.1 + 1e-17, R, np.array([1 / 3, -2.5e-7, 812.123456789012]), 0.123456789),
+        Estimate(2, 3, 5, 0.9, ROT, [0, 0, 1000], 0.1234567891),
+        _est(im_id=4, time=-1.0),
+    ]
     path = write_csv(tmp_path / "my-method_lmo-test.csv", ests)
     text = path.read_text()
     assert text.startswith(HEADER + "\n") and text.endswith("\n") and text.count("\n") == 4
@@ -60,10 +72,20 @@ def test_writer_refuses_bad_input(tmp_path):
 
 def test_file_names():
     assert parse_result_filename("oneviewall_lmo-test.csv") == {
-        "method": "oneviewall", "dataset": "lmo", "split": "test", "split_type": None, "id": None}
+        "method": "oneviewall",
+        "dataset": "lmo",
+        "split": "test",
+        "split_type": None,
+        "id": None,
+    }
     d = parse_result_filename("/x/cnos-fastsammegapose_tless-test-primesense_16ab01bd-f020.csv")
     assert (d["method"], d["dataset"], d["split"], d["split_type"], d["id"]) == (
-        "cnos-fastsammegapose", "tless", "test", "primesense", "16ab01bd-f020")
+        "cnos-fastsammegapose",
+        "tless",
+        "test",
+        "primesense",
+        "16ab01bd-f020",
+    )
     for bad in ("one_view_lmo-test.csv", "oneviewall-lmo-test.csv", "oneviewall_lmo.csv", "oneviewall_lmo-test.txt"):
         with pytest.raises(BopInputError):
             parse_result_filename(bad)
@@ -102,7 +124,7 @@ def test_validator_reports_each_problem_with_its_line(tmp_path, kind):
     assert probs[0].line == 3 and fragment in probs[0].message and probs[0].field == fld
     assert probs[0].format(path).startswith(f"{path}:3: error")
     if kind not in ("obj", "time"):  # the reader (no dataset) fails on the same line
-        with pytest.raises(BopInputError, match=rf"m_lmo-test.csv:3: "):
+        with pytest.raises(BopInputError, match=r"m_lmo-test.csv:3: "):
             read_csv(path)
 
 

@@ -1,5 +1,6 @@
 """train/: synthetic pairs, the paper's losses, the training loop (loss goes down, resume is exact,
 checkpoints load as learned modules), the train CLI."""
+
 from __future__ import annotations
 
 import math
@@ -7,7 +8,7 @@ import math
 import pytest
 import torch
 
-from bop_oneviewall.geometry import rotation_angle_deg, so3_exp, so3_log
+from bop_oneviewall.geometry import rotation_angle_deg, so3_exp
 from bop_oneviewall.refine.learned import ROT_NORMALIZER_RAD, LearnedRefiner
 from bop_oneviewall.score.learned import LearnedScorer
 from bop_oneviewall.train.losses import conf_loss, pose_energy, refine_loss
@@ -17,11 +18,13 @@ from bop_oneviewall.weights import load_network
 from bop_oneviewall.errors import BopInputError
 
 torch.set_num_threads(1)
-SMALL = dict(n_meshes=4, width=0.125, objects_per_step=2, hyp_per_object=2, n_val=2, height=120, width_px=160,
-             focal_px=190.0)
+SMALL = dict(
+    n_meshes=4, width=0.125, objects_per_step=2, hyp_per_object=2, n_val=2, height=120, width_px=160, focal_px=190.0
+)
 
 
 # ---------------------------------------------------------------- losses
+
 
 def test_refine_loss_is_zero_for_the_exact_update_and_grows_with_error():
     g = torch.Generator().manual_seed(0)
@@ -64,6 +67,7 @@ def test_pose_energy_units():
 
 
 # ---------------------------------------------------------------- synthetic pairs
+
 
 def test_sample_is_deterministic_and_perturbations_bounded():
     mesh = procedural_meshes(3, seed=1)[2]
@@ -114,6 +118,7 @@ def test_held_out_meshes_are_disjoint():
 
 # ---------------------------------------------------------------- training loop
 
+
 def test_short_cpu_training_reduces_the_loss(tmp_path):
     """20 CPU steps (small-width refiner, Adam) over a pool of 2 synthetic batches: the training loss
     falls well below its start (the untrained, zero-initialised refiner = 'leave the pose as is')."""
@@ -131,8 +136,9 @@ def test_short_cpu_training_reduces_the_loss(tmp_path):
     # the run folder is a weights folder for the learned refiner
     ref = LearnedRefiner.from_weights(tmp_path, "cpu")
     assert ref.net.width == 0.125 and not ref.net.training
-    ev = evaluate_refiner(ref.net, split_meshes(cfg)[1], n_samples=1, seed=0, iterations=2, hyp_per_object=2,
-                          synth=cfg.synth)
+    ev = evaluate_refiner(
+        ref.net, split_meshes(cfg)[1], n_samples=1, seed=0, iterations=2, hyp_per_object=2, synth=cfg.synth
+    )
     assert ev["rot_deg"].shape == (3, 2) and torch.isfinite(ev["trans_mm"]).all()
 
 
@@ -153,13 +159,18 @@ def test_resume_continues_exactly(tmp_path):
     dst.mkdir()
     shutil.copy(resumed["run_dir"] / "model_last.pth", dst / "model_last.pth")
     with pytest.raises(BopInputError, match="cannot resume"):
-        train(TrainConfig(out_dir=str(tmp_path / "b"), **{**common, "kind": "score"}), resume=True,
-              log=lambda *_: None)
+        train(TrainConfig(out_dir=str(tmp_path / "b"), **{**common, "kind": "score"}), resume=True, log=lambda *_: None)
 
 
 def test_score_training_step_and_checkpoint(tmp_path):
-    cfg = TrainConfig(kind="score", out_dir=str(tmp_path), steps=2, val_every=2, lr=1e-3,
-                      **{**SMALL, "hyp_per_object": 4, "objects_per_step": 1})
+    cfg = TrainConfig(
+        kind="score",
+        out_dir=str(tmp_path),
+        steps=2,
+        val_every=2,
+        lr=1e-3,
+        **{**SMALL, "hyp_per_object": 4, "objects_per_step": 1},
+    )
     res = train(cfg, log=lambda *_: None)
     h = res["history"]
     # step 0: validation only; steps 1 and 2: a training loss each, step 2 also validated
@@ -177,8 +188,26 @@ def test_score_training_step_and_checkpoint(tmp_path):
 def test_train_cli(tmp_path, capsys):
     from bop_toolkit_adapter.cli import main
 
-    rc = main(["train", "refine", "--out", str(tmp_path), "--steps", "1", "--val-every", "1", "--n-meshes", "3",
-               "--objects-per-step", "1", "--hyp-per-object", "1", "--n-val", "1"])
+    rc = main(
+        [
+            "train",
+            "refine",
+            "--out",
+            str(tmp_path),
+            "--steps",
+            "1",
+            "--val-every",
+            "1",
+            "--n-meshes",
+            "3",
+            "--objects-per-step",
+            "1",
+            "--hyp-per-object",
+            "1",
+            "--n-val",
+            "1",
+        ]
+    )
     assert rc == 0
     assert (tmp_path / "oneviewall-refine-w0.125" / "model_best.pth").is_file()
     assert "checkpoints in" in capsys.readouterr().out

@@ -1,4 +1,5 @@
 """bop_oneviewall.windows: box convention, the working window, nearest resampling, dilation."""
+
 import pytest
 import torch
 

@@ -1,5 +1,6 @@
 """Local workers (``--workers N``): same CSV at any width, a killed worker loses nothing, an image
 failing on every try is a skip, Ctrl-C keeps the finished images; engine choice and flags."""
+
 from __future__ import annotations
 
 import json
@@ -18,7 +19,7 @@ import pytest
 from bop_toolkit_adapter import run as runmod
 from bop_toolkit_adapter.cli import main
 from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.engine import (EstimatorFactory, InProcessEngine, LocalEngine, available_cores, make_engine)
+from bop_toolkit_adapter.engine import EstimatorFactory, InProcessEngine, LocalEngine, available_cores, make_engine
 from bop_toolkit_adapter.engine.book import SceneQueue
 from bop_toolkit_adapter.engine.worker import FAILED_PREFIX, check_paths
 from bop_toolkit_adapter.errors import BopInputError
@@ -36,9 +37,27 @@ def csv_rows(path) -> list[str]:
 
 
 def cli_run(mini, out: Path, *extra) -> Path:
-    rc = main(["run", "--dataset", "mini", "--bop-path", str(mini.bop_path), "--detections", str(mini.detections),
-               "--references", "auto", "--mode", "lightweight", "--max-images", str(N_IMAGES), "--out", str(out),
-               "--quiet", *extra])
+    rc = main(
+        [
+            "run",
+            "--dataset",
+            "mini",
+            "--bop-path",
+            str(mini.bop_path),
+            "--detections",
+            str(mini.detections),
+            "--references",
+            "auto",
+            "--mode",
+            "lightweight",
+            "--max-images",
+            str(N_IMAGES),
+            "--out",
+            str(out),
+            "--quiet",
+            *extra,
+        ]
+    )
     assert rc == 0
     return out
 
@@ -62,8 +81,10 @@ def test_same_csv_with_one_and_two_workers(mini_split, clean_run, tmp_path):
     assert len(mem) == 2 and sum(m["images"] for m in mem.values()) == N_IMAGES
     assert all(50 < m["peak_rss_mb"] < 4000 for m in mem.values())  # a torch process: 100s of MiB
     # the cache holds every image once
-    keys = [tuple(json.loads(ln)[k] for k in ("scene_id", "im_id"))
-            for ln in runmod.cache_path(out).read_text().splitlines()[1:]]
+    keys = [
+        tuple(json.loads(ln)[k] for k in ("scene_id", "im_id"))
+        for ln in runmod.cache_path(out).read_text().splitlines()[1:]
+    ]
     assert len(keys) == len(set(keys)) == N_IMAGES
 
 
@@ -97,8 +118,19 @@ def _api_run(mini, out, estimator, engine, dataset=None):
         tb.setdefault((t.scene_id, t.im_id), {})[t.obj_id] = t.inst_count
     keys = runmod.select_images(tb, None, N_IMAGES)
     refs = ReferenceProvider("auto", ds, exclude_images=keys, bbox_sizes_px=runmod.bbox_sizes_by_object(dets, ds, keys))
-    return runmod.run(ds, dets, refs, estimator, out, max_images=N_IMAGES, progress=False, seed=0,
-                      fingerprint={"mode": "lightweight"}, log=lambda *a: None, engine=engine)
+    return runmod.run(
+        ds,
+        dets,
+        refs,
+        estimator,
+        out,
+        max_images=N_IMAGES,
+        progress=False,
+        seed=0,
+        fingerprint={"mode": "lightweight"},
+        log=lambda *a: None,
+        engine=engine,
+    )
 
 
 class MarkedDataset(BopDataset):
@@ -114,6 +146,7 @@ class MarkedDataset(BopDataset):
                 im = _rgb(im_id).copy()
                 im[0, 0, 0] = im_id
                 return im
+
             sc.rgb, sc._marked = marked, True
         return sc
 
@@ -134,8 +167,10 @@ def test_killed_worker_loses_nothing(mini_split, clean_run, tmp_path):
     s = engine.summary
     assert s["worker_deaths"] == 1 and s["retried"] == 1 and s["failed"] == 0
     assert any("killed by SIGKILL" in e and "image 1/2" in e for e in s["events"])
-    keys = [tuple(json.loads(ln)[k] for k in ("scene_id", "im_id"))
-            for ln in runmod.cache_path(out).read_text().splitlines()[1:]]
+    keys = [
+        tuple(json.loads(ln)[k] for k in ("scene_id", "im_id"))
+        for ln in runmod.cache_path(out).read_text().splitlines()[1:]
+    ]
     assert len(keys) == len(set(keys)) == N_IMAGES  # nothing lost, nothing duplicated
     assert res.n_images == N_IMAGES and not res.skips
 
@@ -195,11 +230,32 @@ def test_ctrl_c_stops_workers_and_keeps_finished_images(mini_split, clean_run, t
     """The CLI in its own process group, SIGINT to the group (what a terminal's Ctrl-C does) once
     two images are cached; then the same command resumes to the clean run's CSV."""
     out = tmp_path / "oneviewall_mini-test.csv"
-    cmd = [sys.executable, "-m", "bop_toolkit_adapter.cli", "run", "--dataset", "mini", "--bop-path",
-           str(mini_split.bop_path), "--detections", str(mini_split.detections), "--references", "auto", "--mode",
-           "lightweight", "--max-images", str(N_IMAGES), "--out", str(out), "--quiet", "--workers", "2"]
-    proc = subprocess.Popen(cmd, cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "bop_toolkit_adapter.cli",
+        "run",
+        "--dataset",
+        "mini",
+        "--bop-path",
+        str(mini_split.bop_path),
+        "--detections",
+        str(mini_split.detections),
+        "--references",
+        "auto",
+        "--mode",
+        "lightweight",
+        "--max-images",
+        str(N_IMAGES),
+        "--out",
+        str(out),
+        "--quiet",
+        "--workers",
+        "2",
+    ]
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     cache = runmod.cache_path(out)
     t0 = time.monotonic()
     while (not cache.is_file() or len(cache.read_text().splitlines()) < 3) and time.monotonic() - t0 < 120:
@@ -253,8 +309,23 @@ def test_make_eval_passes_the_engine_flags_on():
 
     if shutil.which("make") is None:
         pytest.skip("make is not installed")
-    r = subprocess.run(["make", "-n", "eval", "DATASET=mini", "BOP_PATH=x", "DETECTIONS=gt", "WORKERS=2", "ENGINE=ray",
-                        "ADDRESS=10.0.0.1:6379", "THREADS=1"], cwd=REPO, capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            "make",
+            "-n",
+            "eval",
+            "DATASET=mini",
+            "BOP_PATH=x",
+            "DETECTIONS=gt",
+            "WORKERS=2",
+            "ENGINE=ray",
+            "ADDRESS=10.0.0.1:6379",
+            "THREADS=1",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     cmd = r.stdout.replace("\\\n", " ")
     assert "--threads 1" in cmd and "--workers 2 --engine ray --address 10.0.0.1:6379" in cmd

@@ -1,4 +1,5 @@
 """Refiners: training-free projective ICP (default) and the learned network refiner."""
+
 from ..config import PipelineConfig
 from .base import STAGES, Refiner
 from .icp import ICPRefiner

@@ -2,6 +2,7 @@
 
 Units: mm for translations; poses are object-to-camera, R (N, 3, 3), t (N, 3).
 """
+
 from __future__ import annotations
 
 from typing import Optional, Protocol, runtime_checkable
@@ -29,6 +30,6 @@ class Refiner(Protocol):
 
     stages: tuple[str, ...]
 
-    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor,
-               stage: Optional[str] = None) -> tuple[torch.Tensor, torch.Tensor]:
-        ...
+    def refine(
+        self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, stage: Optional[str] = None
+    ) -> tuple[torch.Tensor, torch.Tensor]: ...

@@ -26,6 +26,7 @@ hypothesis from the previous frame.
 
 Units: mm; poses object-to-camera; R (N, 3, 3), t (N, 3).
 """
+
 from __future__ import annotations
 
 import math
@@ -45,9 +46,15 @@ class ICPRefiner:
     #: the pipeline prunes hypotheses between "coarse" and "fine", polishes the best few, tracks
     stages: tuple[str, ...] = ("coarse", "fine", "polish", "track")
 
-    def __init__(self, config, point_to_point_weight: float | None = None, visibility_frac: float | None = None,
-                 max_step_deg: float | None = None, mask_dilation_px: int | None = None,
-                 search_px: tuple | None = None):
+    def __init__(
+        self,
+        config,
+        point_to_point_weight: float | None = None,
+        visibility_frac: float | None = None,
+        max_step_deg: float | None = None,
+        mask_dilation_px: int | None = None,
+        search_px: tuple | None = None,
+    ):
         """Constants from ``config`` (a PipelineConfig, fields ``icp_*``); an argument given here
         overrides its field."""
         self.config = config
@@ -58,31 +65,65 @@ class ICPRefiner:
         self.search_px = config_value(config, search_px, "icp_search_stride_px")
 
     # -- the Refiner protocol -------------------------------------------------------------
-    def refine(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor,
-               stage: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def refine(
+        self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, stage: str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Refine N poses. ``stage``: "coarse", "fine", "polish", "track" (fine, then
         track_polish_steps polish steps) or None / "full" (coarse then fine)."""
         cfg = self.config
         stage = stage or "full"
         if stage in ("coarse", "full"):
-            R, t = self.run(ctx, R, t, cfg.coarse_steps, *cfg.coarse_radius, size=cfg.coarse_size,
-                            n_points=cfg.coarse_points, search_px=self.search_px[0],
-                            search_last=cfg.icp_coarse_search_last_steps)
+            R, t = self.run(
+                ctx,
+                R,
+                t,
+                cfg.coarse_steps,
+                *cfg.coarse_radius,
+                size=cfg.coarse_size,
+                n_points=cfg.coarse_points,
+                search_px=self.search_px[0],
+                search_last=cfg.icp_coarse_search_last_steps,
+            )
         if stage in ("fine", "full"):
-            R, t = self.run(ctx, R, t, cfg.fine_steps, *cfg.fine_radius, size=None, n_points=cfg.fine_points,
-                            search_px=self.search_px[1])
+            R, t = self.run(
+                ctx,
+                R,
+                t,
+                cfg.fine_steps,
+                *cfg.fine_radius,
+                size=None,
+                n_points=cfg.fine_points,
+                search_px=self.search_px[1],
+            )
         if stage in ("polish", "track"):
             steps = cfg.polish_steps if stage == "polish" else cfg.track_polish_steps
             if stage == "track":
-                R, t = self.run(ctx, R, t, cfg.fine_steps, *cfg.fine_radius, size=None, n_points=cfg.fine_points,
-                                search_px=self.search_px[1])
-            R, t = self.run(ctx, R, t, steps, *cfg.polish_radius, size=None, n_points=None,
-                            search_px=self.search_px[1])
+                R, t = self.run(
+                    ctx,
+                    R,
+                    t,
+                    cfg.fine_steps,
+                    *cfg.fine_radius,
+                    size=None,
+                    n_points=cfg.fine_points,
+                    search_px=self.search_px[1],
+                )
+            R, t = self.run(ctx, R, t, steps, *cfg.polish_radius, size=None, n_points=None, search_px=self.search_px[1])
         return R, t
 
-    def run(self, ctx: QueryContext, R, t, steps: int, radius_start: float, radius_end: float,
-            size: int | None = None, n_points: int | None = None, search_px: int = 0,
-            search_last: int | None = None):
+    def run(
+        self,
+        ctx: QueryContext,
+        R,
+        t,
+        steps: int,
+        radius_start: float,
+        radius_end: float,
+        size: int | None = None,
+        n_points: int | None = None,
+        search_px: int = 0,
+        search_last: int | None = None,
+    ):
         """``steps`` Gauss-Newton steps, trimming radius from radius_start * D to radius_end * D
         (geometric), in the crop view of side ``size`` px with ``n_points`` reference points;
         the local search (stride ``search_px``) in the last ``search_last`` steps (None = all)."""
@@ -130,7 +171,7 @@ class ICPRefiner:
             Xc = torch.where(real[:, None], X - centre, X)
             G = torch.nn.functional.pad(Xc.reshape(Hp, Wp, 3).permute(2, 0, 1), (sp, sp, sp, sp), value=1e6)
             o = (-sp, 0, sp)
-            shifted = [G[:, sp + dv: sp + dv + Hp, sp + du: sp + du + Wp] for dv in o for du in o]  # (3, Hp, Wp) each
+            shifted = [G[:, sp + dv : sp + dv + Hp, sp + du : sp + du + Wp] for dv in o for du in o]  # (3, Hp, Wp) each
             Xn = torch.stack(shifted, 0).permute(2, 3, 0, 1).reshape(Hp * Wp, 9, 3).contiguous()
             Xsq = (Xn * Xn).sum(-1)
             offs = torch.tensor([dv * Wp + du for dv in o for du in o], device=X.device)
@@ -145,8 +186,9 @@ class ICPRefiner:
         cam = transform_points(pts, R, t)  # (N,P,3)
         # splat z-buffer read at each point's own pixel (no full (N,h,w) image needed)
         cfg = self.config
-        zpix, u, v, inb = zbuffer_at_points(cam, view.K, h, w, kernel_lambda=cfg.splat_lambda,
-                                            near_mm=cfg.splat_near_mm)
+        zpix, u, v, inb = zbuffer_at_points(
+            cam, view.K, h, w, kernel_lambda=cfg.splat_lambda, near_mm=cfg.splat_near_mm
+        )
         vis = inb & (cam[..., 2] <= zpix + max(cfg.icp_visibility_min_mm, self.visibility_frac * ctx.size_mm))
         u = u.clamp(-1, w)
         v = v.clamp(-1, h)
@@ -203,8 +245,9 @@ class ICPRefiner:
             eye = torch.eye(3, dtype=R.dtype, device=R.device)
             tr = torch.diagonal(dd, dim1=1, dim2=2).sum(-1)
             Sx = skew(swd)
-            A_pt = torch.cat([torch.cat([tr[:, None, None] * eye - dd, Sx], 2),
-                              torch.cat([-Sx, sw[:, None, None] * eye], 2)], 1)
+            A_pt = torch.cat(
+                [torch.cat([tr[:, None, None] * eye - dd, Sx], 2), torch.cat([-Sx, sw[:, None, None] * eye], 2)], 1
+            )
             dxr = -(de.reshape(-1, 9) @ basis.T)  # sum w d x r: (de_12 - de_21, de_20 - de_02, de_01 - de_10)
             A = A + A_pt
             b = b + torch.cat([dxr, swr], 1)

@@ -14,6 +14,7 @@ centre), as FoundationPose centres its meshes; poses are converted in and out, s
 reference's own object frame. On CUDA the network runs under autocast (fp16 by default, bf16 on
 request); outputs are cast back to float32 before the update.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -48,8 +49,14 @@ def autocast_context(device: torch.device, amp: Optional[str]):
     return torch.autocast("cuda", dtype=dtype)
 
 
-def batch_size_for(n: int, device: torch.device, amp: Optional[str], width: float = 1.0,
-                   memory_budget_mb: float = MEMORY_BUDGET_MB, max_batch: Optional[int] = None) -> int:
+def batch_size_for(
+    n: int,
+    device: torch.device,
+    amp: Optional[str],
+    width: float = 1.0,
+    memory_budget_mb: float = MEMORY_BUDGET_MB,
+    max_batch: Optional[int] = None,
+) -> int:
     """Pairs per network batch: as many as fit ``memory_budget_mb`` (and the free CUDA memory),
     at least 1, at most n. Batching by memory: N = 240 runs in several batches when it must."""
     if max_batch is not None:
@@ -69,8 +76,9 @@ def chunks(n: int, size: int) -> Iterator[slice]:
         yield slice(s, min(n, s + size))
 
 
-def apply_update(R: torch.Tensor, t: torch.Tensor, trans: torch.Tensor, rot: torch.Tensor,
-                 diameter_mm) -> tuple[torch.Tensor, torch.Tensor]:
+def apply_update(
+    R: torch.Tensor, t: torch.Tensor, trans: torch.Tensor, rot: torch.Tensor, diameter_mm
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The checkpoint's update rule. R (N,3,3), t (N,3) mm, raw outputs trans/rot (N,3):
     t' = t + trans * D/2; R' = Rodrigues(tanh(rot) * 20deg)^T @ R."""
     D = torch.as_tensor(diameter_mm, dtype=t.dtype, device=t.device).reshape(-1, 1)
@@ -99,8 +107,14 @@ class LearnedModule:
 
     kind = ""
 
-    def __init__(self, net: torch.nn.Module, crop_ratio: Optional[float] = None, amp: Optional[str] = "fp16",
-                 memory_budget_mb: float = MEMORY_BUDGET_MB, max_batch: Optional[int] = None):
+    def __init__(
+        self,
+        net: torch.nn.Module,
+        crop_ratio: Optional[float] = None,
+        amp: Optional[str] = "fp16",
+        memory_budget_mb: float = MEMORY_BUDGET_MB,
+        max_batch: Optional[int] = None,
+    ):
         self.net = net.eval()
         self.crop_ratio = float(crop_ratio if crop_ratio is not None else getattr(net, "crop_ratio", CROP_RATIO))
         self.amp = amp
@@ -153,9 +167,15 @@ class LearnedRefiner(LearnedModule):
     #: one call refines everything (no coarse / fine stages; see refine.base.Refiner)
     stages: tuple[str, ...] = ()
 
-    def __init__(self, net, iterations: int = ITERATIONS, crop_ratio: Optional[float] = None,
-                 amp: Optional[str] = "fp16", memory_budget_mb: float = MEMORY_BUDGET_MB,
-                 max_batch: Optional[int] = None):
+    def __init__(
+        self,
+        net,
+        iterations: int = ITERATIONS,
+        crop_ratio: Optional[float] = None,
+        amp: Optional[str] = "fp16",
+        memory_budget_mb: float = MEMORY_BUDGET_MB,
+        max_batch: Optional[int] = None,
+    ):
         """``net``: a RefineNet, or a PipelineConfig (then the weights are loaded from its
         ``weights_dir`` onto its ``device`` and ``iterations`` is taken from it; this is what
         ``refine.make_refiner`` calls)."""
@@ -167,8 +187,20 @@ class LearnedRefiner(LearnedModule):
         self.iterations = int(iterations)
 
     @torch.no_grad()
-    def refine_arrays(self, *, points_obj, colors, rgb, xyz_map, K, diameter_mm, R, t,
-                      center_obj=None, iterations: Optional[int] = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def refine_arrays(
+        self,
+        *,
+        points_obj,
+        colors,
+        rgb,
+        xyz_map,
+        K,
+        diameter_mm,
+        R,
+        t,
+        center_obj=None,
+        iterations: Optional[int] = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Refine N poses (R (N,3,3), t (N,3) mm) against one query.
 
         points_obj (P,3) mm / colors (P,3) [0,1]: (mirror-fused) reference points in the object frame;
@@ -185,18 +217,28 @@ class LearnedRefiner(LearnedModule):
         for _ in range(self.iterations if iterations is None else int(iterations)):
             R_new, t_new = torch.empty_like(R), torch.empty_like(t)
             for sl in chunks(n, bs):
-                A, B = make_pair_inputs(pts, col, rgb, xyz_map, K, diameter_mm, R[sl], t[sl],
-                                        crop_ratio=self.crop_ratio, z_min_mm=Z_MIN_REFINE_MM,
-                                        out_size=int(getattr(self.net, "crop_size", CROP_SIZE)))
+                A, B = make_pair_inputs(
+                    pts,
+                    col,
+                    rgb,
+                    xyz_map,
+                    K,
+                    diameter_mm,
+                    R[sl],
+                    t[sl],
+                    crop_ratio=self.crop_ratio,
+                    z_min_mm=Z_MIN_REFINE_MM,
+                    out_size=int(getattr(self.net, "crop_size", CROP_SIZE)),
+                )
                 with autocast_context(dev, self.amp):
                     out = self.net(A, B)
-                R_new[sl], t_new[sl] = apply_update(R[sl], t[sl], out["trans"].float(), out["rot"].float(),
-                                                    diameter_mm)
+                R_new[sl], t_new[sl] = apply_update(R[sl], t[sl], out["trans"].float(), out["rot"].float(), diameter_mm)
             R, t = R_new, t_new
         return R, from_centered(R, t, c)
 
-    def refine(self, ctx, R: torch.Tensor, t: torch.Tensor,
-               stage: Optional[str] = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def refine(
+        self, ctx, R: torch.Tensor, t: torch.Tensor, stage: Optional[str] = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Refiner protocol: ``ctx`` is the pipeline's QueryContext (see :func:`context_arrays`);
         ``self.iterations`` network updates. This refiner has no stages (``stage`` must be None)."""
         if stage is not None:

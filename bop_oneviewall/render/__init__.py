@@ -43,6 +43,7 @@ Speed (CPU, one thread, LM-O 640x480 at GT poses; ``benchmarks/bench_render.py``
 render for obj 1 (11.7k faces) and 6 ms for obj 5 (45.7k faces); batched calls cost the same per pose.
 Results are bit-identical whatever the batch size or chunking (the same elementwise operations).
 """
+
 from .api import DEFAULT_NEAR_MM, render_depth, render_mesh
 from .mesh import PreparedMesh, RenderOutput, prepare_mesh
 

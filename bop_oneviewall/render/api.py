@@ -1,5 +1,6 @@
 """``render_mesh`` / ``render_depth``: argument checks, batching of poses into chunks, CPU threads;
 the rasterisation itself is :mod:`bop_oneviewall.render.raster`."""
+
 from __future__ import annotations
 
 from typing import Optional
@@ -14,11 +15,29 @@ from .raster import render_chunk
 DEFAULT_NEAR_MM = 1.0
 
 
-def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_colors=None, uv=None,
-                texture=None, pixel_offset: float = 0.5, bbox=None, near: float = DEFAULT_NEAR_MM,
-                device=None, dtype: Optional[torch.dtype] = None, return_face_id: bool = False,
-                max_pairs: int = 1 << 21, max_faces_per_chunk: int = 1 << 16,
-                cpu_threads: Optional[int] = 1, subpixel_bits: Optional[int] = None) -> RenderOutput:
+def render_mesh(
+    vertices,
+    faces,
+    K,
+    R,
+    t,
+    height: int,
+    width: int,
+    *,
+    vertex_colors=None,
+    uv=None,
+    texture=None,
+    pixel_offset: float = 0.5,
+    bbox=None,
+    near: float = DEFAULT_NEAR_MM,
+    device=None,
+    dtype: Optional[torch.dtype] = None,
+    return_face_id: bool = False,
+    max_pairs: int = 1 << 21,
+    max_faces_per_chunk: int = 1 << 16,
+    cpu_threads: Optional[int] = 1,
+    subpixel_bits: Optional[int] = None,
+) -> RenderOutput:
     """Rasterise a triangle mesh under B poses (see the module docstring for all conventions).
 
     Args:
@@ -63,14 +82,20 @@ def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_col
         raise BopInputError(f"render_mesh: image size must be positive, got height={height} width={width}")
     if isinstance(vertices, PreparedMesh):
         mesh = vertices
-        if device is not None and torch.device(device) != mesh.vertices.device or (
-                dtype is not None and dtype != mesh.vertices.dtype):
-            raise BopInputError("render_mesh: a PreparedMesh renders on its own device/dtype; prepare it "
-                                "with the wanted device= and dtype=")
+        if (
+            device is not None
+            and torch.device(device) != mesh.vertices.device
+            or (dtype is not None and dtype != mesh.vertices.dtype)
+        ):
+            raise BopInputError(
+                "render_mesh: a PreparedMesh renders on its own device/dtype; prepare it "
+                "with the wanted device= and dtype="
+            )
     else:
         dev0 = torch.device(device) if device is not None else first_device(vertices, faces, R, t, K)
-        mesh = prepare_mesh(vertices, faces, vertex_colors=vertex_colors, uv=uv, texture=texture,
-                            device=dev0, dtype=dtype)
+        mesh = prepare_mesh(
+            vertices, faces, vertex_colors=vertex_colors, uv=uv, texture=texture, device=dev0, dtype=dtype
+        )
     verts, fcsT = mesh.vertices, mesh.faces_t
     dev, dt = verts.device, verts.dtype
     nF = fcsT.shape[1]
@@ -92,9 +117,24 @@ def render_mesh(vertices, faces, K, R, t, height: int, width: int, *, vertex_col
         with _cpu_threads(dev, cpu_threads):
             for b0 in range(0, B, bc):
                 b1 = min(B, b0 + bc)
-                render_chunk(mesh, Kc[b0:b1], Kinv[b0:b1], Rt[b0:b1], tt[b0:b1],
-                             None if winn is None else winn[b0:b1], b0, H, W, float(pixel_offset), float(near),
-                             depth, rgb, face_out, int(max_pairs), subpixel_bits)
+                render_chunk(
+                    mesh,
+                    Kc[b0:b1],
+                    Kinv[b0:b1],
+                    Rt[b0:b1],
+                    tt[b0:b1],
+                    None if winn is None else winn[b0:b1],
+                    b0,
+                    H,
+                    W,
+                    float(pixel_offset),
+                    float(near),
+                    depth,
+                    rgb,
+                    face_out,
+                    int(max_pairs),
+                    subpixel_bits,
+                )
 
     return RenderOutput(
         depth=depth.view(B, H, W),
@@ -122,16 +162,29 @@ def _poses(R, t, K, dev, dt):
     if Kc.shape != (B, 3, 3):
         raise BopInputError(f"render_mesh: field 'K' must have shape (3, 3) or ({B}, 3, 3), got {Kc.shape}")
     Kc = np.array(Kc, dtype=np.float64).reshape(B, 9)  # writable copy
-    if (not np.isfinite(Kc).all() or (Kc[:, 0] == 0).any() or (Kc[:, 4] == 0).any()
-            or (Kc[:, [3, 6, 7]] != 0).any() or (Kc[:, 8] != 1).any()):
-        raise BopInputError("render_mesh: field 'K' must be a finite pinhole matrix [[fx, s, cx], [0, fy, cy], "
-                            "[0, 0, 1]] with non-zero fx, fy")
+    if (
+        not np.isfinite(Kc).all()
+        or (Kc[:, 0] == 0).any()
+        or (Kc[:, 4] == 0).any()
+        or (Kc[:, [3, 6, 7]] != 0).any()
+        or (Kc[:, 8] != 1).any()
+    ):
+        raise BopInputError(
+            "render_mesh: field 'K' must be a finite pinhole matrix [[fx, s, cx], [0, fy, cy], "
+            "[0, 0, 1]] with non-zero fx, fy"
+        )
     if not (np.isfinite(Rn).all() and np.isfinite(tn).all()):
         raise BopInputError("render_mesh: fields 'R' and 't' must be finite")
-    Rt = R.to(device=dev, dtype=dt).reshape(B, 3, 3) if isinstance(R, torch.Tensor) else \
-        torch.as_tensor(Rn, dtype=dt, device=dev)
-    tt = t.to(device=dev, dtype=dt).reshape(B, 3) if isinstance(t, torch.Tensor) else \
-        torch.as_tensor(tn, dtype=dt, device=dev)
+    Rt = (
+        R.to(device=dev, dtype=dt).reshape(B, 3, 3)
+        if isinstance(R, torch.Tensor)
+        else torch.as_tensor(Rn, dtype=dt, device=dev)
+    )
+    tt = (
+        t.to(device=dev, dtype=dt).reshape(B, 3)
+        if isinstance(t, torch.Tensor)
+        else torch.as_tensor(tn, dtype=dt, device=dev)
+    )
     return Rt, tt, Kc
 
 
@@ -145,8 +198,7 @@ def _windows(bbox, B: int, H: int, W: int, dev):
             bb = bb[None].expand(B, 4)
         check_shape(bb, (B, 4), "bbox")
         bb = bb.round().to(torch.int64)
-        win = torch.stack([bb[:, 0].clamp(0, W), bb[:, 1].clamp(0, H), bb[:, 2].clamp(0, W),
-                           bb[:, 3].clamp(0, H)], 1)
+        win = torch.stack([bb[:, 0].clamp(0, W), bb[:, 1].clamp(0, H), bb[:, 2].clamp(0, W), bb[:, 3].clamp(0, H)], 1)
     return win
 
 

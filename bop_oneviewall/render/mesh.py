@@ -1,6 +1,7 @@
 """Mesh input of :mod:`bop_oneviewall.render`: validation and conversion (:func:`prepare_mesh`,
 :class:`PreparedMesh`) and the output container :class:`RenderOutput`. Bad input raises
 BopInputError naming the field."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,8 +22,7 @@ class RenderOutput:
     face_id: (B,H,W) int64 index of the visible face, -1 = empty; only with ``return_face_id=True``.
     """
 
-    def __init__(self, depth: torch.Tensor, rgb: Optional[torch.Tensor] = None,
-                 face_id: Optional[torch.Tensor] = None):
+    def __init__(self, depth: torch.Tensor, rgb: Optional[torch.Tensor] = None, face_id: Optional[torch.Tensor] = None):
         self.depth = depth
         self.rgb = rgb
         self.face_id = face_id
@@ -35,8 +35,10 @@ class RenderOutput:
         return self._mask
 
     def __repr__(self) -> str:
-        return (f"RenderOutput(depth={tuple(self.depth.shape)}, rgb={self.rgb is not None}, "
-                f"face_id={self.face_id is not None}, device={self.depth.device})")
+        return (
+            f"RenderOutput(depth={tuple(self.depth.shape)}, rgb={self.rgb is not None}, "
+            f"face_id={self.face_id is not None}, device={self.depth.device})"
+        )
 
 
 @dataclass
@@ -103,11 +105,13 @@ def _default_dtype(vertices) -> torch.dtype:
 
 def _is_uint8(x) -> bool:
     return (isinstance(x, np.ndarray) and x.dtype == np.uint8) or (
-        isinstance(x, torch.Tensor) and x.dtype == torch.uint8)
+        isinstance(x, torch.Tensor) and x.dtype == torch.uint8
+    )
 
 
-def prepare_mesh(vertices, faces, *, vertex_colors=None, uv=None, texture=None, device=None,
-                 dtype: Optional[torch.dtype] = None) -> PreparedMesh:
+def prepare_mesh(
+    vertices, faces, *, vertex_colors=None, uv=None, texture=None, device=None, dtype: Optional[torch.dtype] = None
+) -> PreparedMesh:
     """Validate and convert a mesh once (for rendering it many times, e.g. in VSD).
 
     vertices (V,3) mm; faces (F,3) int; vertex_colors (V,3) in [0,1] (uint8 0..255 accepted);
@@ -124,7 +128,8 @@ def prepare_mesh(vertices, faces, *, vertex_colors=None, uv=None, texture=None, 
     if not bool(torch.isfinite(verts).all()):
         raise BopInputError("render_mesh: field 'vertices' has NaN or inf")
     if isinstance(faces, (torch.Tensor, np.ndarray)) and (
-            faces.dtype.is_floating_point if isinstance(faces, torch.Tensor) else faces.dtype.kind == "f"):
+        faces.dtype.is_floating_point if isinstance(faces, torch.Tensor) else faces.dtype.kind == "f"
+    ):
         raise BopInputError("render_mesh: field 'faces' must hold integers")
     fcs = to_tensor(faces, torch.int64, dev, "faces")
     if fcs.numel() == 0:

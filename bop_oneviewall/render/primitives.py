@@ -1,5 +1,6 @@
 """Small vectorised building blocks of the rasteriser (:mod:`bop_oneviewall.render.raster`):
 near-plane clipping, culling, chunked enumeration of candidates, bilinear texture lookup."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -130,5 +131,4 @@ def sample_texture(tex: torch.Tensor, tc: torch.Tensor) -> torch.Tensor:
     y1 = (y0 + 1).clamp(0, Ht - 1)
     x0 = x0.clamp(0, Wt - 1)
     y0 = y0.clamp(0, Ht - 1)
-    return ((tex[y0, x0] * (1 - ax) + tex[y0, x1] * ax) * (1 - ay)
-            + (tex[y1, x0] * (1 - ax) + tex[y1, x1] * ax) * ay)
+    return (tex[y0, x0] * (1 - ax) + tex[y0, x1] * ax) * (1 - ay) + (tex[y1, x0] * (1 - ax) + tex[y1, x1] * ax) * ay

@@ -12,6 +12,7 @@ output buffers, in steps (no Python loop over faces or pixels):
 
 See the package docstring for the conventions (pixel offset, near plane, tie rule, colour).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -35,7 +36,6 @@ from .primitives import (
 
 _INT64_MAX = torch.iinfo(torch.int64).max
 _LOW32 = 0xFFFFFFFF
-
 
 
 @dataclass
@@ -77,8 +77,9 @@ class _Layout:
     bend: Optional[torch.Tensor] = None
 
 
-def render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_out, rgb_out, face_out,
-                  max_pairs, subpixel_bits=None):
+def render_chunk(
+    mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_out, rgb_out, face_out, max_pairs, subpixel_bits=None
+):
     """Render poses b_base .. b_base + Bc - 1 of ``mesh`` into the flat outputs (see render_mesh).
 
     Kl, Kinvl: (Bc,9) float64 numpy (row-major K and its inverse); R (Bc,3,3); t (Bc,3) mm;
@@ -105,8 +106,7 @@ def render_chunk(mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_o
     lay = _zbuffer_layout(tris, pxlo, pylo, nx, ny, ox, oy, R.shape[0])
     Tf = _triangle_table(tris)
     zbuf = _rasterise(Tf, tris, lay, pxlo, pylo, nx, ny, ox, oy, max_pairs)
-    _resolve(mesh, zbuf, lay, tris.tb is None, cam, Kinvl, b_base, H, W, offset, near, depth_out, rgb_out,
-             face_out)
+    _resolve(mesh, zbuf, lay, tris.tb is None, cam, Kinvl, b_base, H, W, offset, near, depth_out, rgb_out, face_out)
 
 
 def _project(mesh, Kl, R, t, offset, ox, oy):
@@ -222,12 +222,19 @@ def _clip_crossing(tris: _Tris, cidx, cam, fidx, nF, kc, wlo, whi, wsel, near) -
     clo, chi = (wlo, whi) if wsel is None else wsel(cb)
     c_xlo, c_xhi, c_ylo, c_yhi, c_area2, ckeep = cull(cX, cY, clo, chi)
     ck = nonzero_1d(ckeep & torch.isfinite(c_area2))
-    xlo, xhi, ylo, yhi, area2 = (torch.cat([a, b.index_select(0, ck)]) for a, b in
-                                 zip((tris.xlo, tris.xhi, tris.ylo, tris.yhi, tris.area2),
-                                     (c_xlo, c_xhi, c_ylo, c_yhi, c_area2)))
+    xlo, xhi, ylo, yhi, area2 = (
+        torch.cat([a, b.index_select(0, ck)])
+        for a, b in zip((tris.xlo, tris.xhi, tris.ylo, tris.yhi, tris.area2), (c_xlo, c_xhi, c_ylo, c_yhi, c_area2))
+    )
     return _Tris(
-        X3=torch.cat([tris.X3, cX.index_select(1, ck)], 1), Y3=torch.cat([tris.Y3, cY.index_select(1, ck)], 1),
-        IZ3=torch.cat([tris.IZ3, cIZ.index_select(1, ck)], 1), xlo=xlo, xhi=xhi, ylo=ylo, yhi=yhi, area2=area2,
+        X3=torch.cat([tris.X3, cX.index_select(1, ck)], 1),
+        Y3=torch.cat([tris.Y3, cY.index_select(1, ck)], 1),
+        IZ3=torch.cat([tris.IZ3, cIZ.index_select(1, ck)], 1),
+        xlo=xlo,
+        xhi=xhi,
+        ylo=ylo,
+        yhi=yhi,
+        area2=area2,
         tb=torch.cat([tris.tb if tris.tb is not None else torch.zeros_like(tris.tf), cb.index_select(0, ck)]),
         tf=torch.cat([tris.tf, cf.index_select(0, ck)]),
     )
@@ -250,9 +257,16 @@ def _zbuffer_layout(tris: _Tris, pxlo, pylo, nx, ny, ox, oy, Bc) -> _Layout:
     bsize = bww * (by1 - by0).clamp_min(0)
     bend = bsize.cumsum(0)
     bstart = bend - bsize
-    return _Layout(zsize=int(bend[-1]), stride=bww.index_select(0, tb),
-                   pix_base=(bstart - by0 * bww - bx0).index_select(0, tb),
-                   bx0=bx0, by0=by0, bww=bww, bstart=bstart, bend=bend)
+    return _Layout(
+        zsize=int(bend[-1]),
+        stride=bww.index_select(0, tb),
+        pix_base=(bstart - by0 * bww - bx0).index_select(0, tb),
+        bx0=bx0,
+        by0=by0,
+        bww=bww,
+        bstart=bstart,
+        bend=bend,
+    )
 
 
 def _triangle_table(tris: _Tris) -> torch.Tensor:
@@ -332,8 +346,14 @@ def _rasterise(Tf, tris: _Tris, lay: _Layout, pxlo, pylo, nx, ny, ox, oy, max_pa
             dy = torch.div(k, nxi, rounding_mode="floor")
             py = pylo.index_select(0, g) + dy
             px = pxlo.index_select(0, g) + (k - dy * nxi)
-            _ztest(zbuf, Tf.index_select(1, g), tf.index_select(0, g), (px - ox).to(dt), (py - oy).to(dt),
-                   _flat_index(lay, single, g, px, py))
+            _ztest(
+                zbuf,
+                Tf.index_select(1, g),
+                tf.index_select(0, g),
+                (px - ox).to(dt),
+                (py - oy).to(dt),
+                _flat_index(lay, single, g, px, py),
+            )
     # pass 3: big triangles in tiles of TILE x TILE samples: the table row is gathered once per
     # tile and broadcast over its samples (samples past the triangle's box are clamped onto its
     # last row/column: duplicates of real candidates, harmless for the min)
@@ -355,13 +375,20 @@ def _rasterise(Tf, tris: _Tris, lay: _Layout, pxlo, pylo, nx, ny, ox, oy, max_pa
             x_last = (x0 + bnx.index_select(0, ti) - 1)[:, None]
             px = torch.minimum((x0 + (k - ky * txi) * TILE)[:, None] + ddx, x_last)
             py = torch.minimum((y0 + ky * TILE)[:, None] + ddy, (y0 + bny.index_select(0, ti) - 1)[:, None])
-            _ztest(zbuf, Tbig.index_select(0, ti).t()[:, :, None], tf.index_select(0, g)[:, None],
-                   (px - ox).to(dt), (py - oy).to(dt), _flat_index(lay, single, g, px, py, tile=True))
+            _ztest(
+                zbuf,
+                Tbig.index_select(0, ti).t()[:, :, None],
+                tf.index_select(0, g)[:, None],
+                (px - ox).to(dt),
+                (py - oy).to(dt),
+                _flat_index(lay, single, g, px, py, tile=True),
+            )
     return zbuf
 
 
-def _resolve(mesh, zbuf, lay: _Layout, single: bool, cam, Kinvl, b_base, H, W, offset, near, depth_out, rgb_out,
-             face_out) -> None:
+def _resolve(
+    mesh, zbuf, lay: _Layout, single: bool, cam, Kinvl, b_base, H, W, offset, near, depth_out, rgb_out, face_out
+) -> None:
     """Winners: exact depth (pixel ray / face plane in camera space) and barycentric colour, written
     into the flat outputs."""
     won = nonzero_1d(zbuf != _INT64_MAX)
@@ -434,8 +461,8 @@ def _colour(mesh, vid, a, e1, e2, rx, rY, z) -> torch.Tensor:
     w = torch.stack([1 - w1 - w2, w1, w2], 1).clamp(0, 1)
     w = w / w.sum(1, keepdim=True).clamp_min(1e-12)
     if mesh.colors is not None:
-        col = sum(mesh.colors.index_select(0, vid[i]) * w[:, i:i + 1] for i in range(3))
+        col = sum(mesh.colors.index_select(0, vid[i]) * w[:, i : i + 1] for i in range(3))
     else:
-        tc = sum(mesh.uv.index_select(0, vid[i]) * w[:, i:i + 1] for i in range(3))  # (N,2)
+        tc = sum(mesh.uv.index_select(0, vid[i]) * w[:, i : i + 1] for i in range(3))  # (N,2)
         col = sample_texture(mesh.texture, tc)
     return col.clamp(0, 1)

@@ -1,4 +1,5 @@
 """Scorers: training-free geometric consistency (default) and the learned network scorer."""
+
 from ..config import PipelineConfig
 from .base import Scorer
 from .geometric import GeometricScorer

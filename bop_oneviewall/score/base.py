@@ -1,4 +1,5 @@
 """The interface every scorer implements (training-free geometric and the learned network)."""
+
 from __future__ import annotations
 
 from typing import Optional, Protocol, runtime_checkable
@@ -21,6 +22,11 @@ class Scorer(Protocol):
     resolution (the learned one, 160 px network crops) ignores them.
     """
 
-    def score(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, size: Optional[int] = None,
-              n_points: Optional[int] = None) -> torch.Tensor:
-        ...
+    def score(
+        self,
+        ctx: QueryContext,
+        R: torch.Tensor,
+        t: torch.Tensor,
+        size: Optional[int] = None,
+        n_points: Optional[int] = None,
+    ) -> torch.Tensor: ...

@@ -16,6 +16,7 @@ score = inlier - w_violation * violation - w_outside * outside + w_color * colou
 (weights: PipelineConfig.score_w_violation 1.0, score_w_outside 0.5, score_w_color 0.3; the colour
 term is weighted by the inlier fraction so that a few well-coloured pixels cannot win).
 """
+
 from __future__ import annotations
 
 import torch
@@ -29,9 +30,15 @@ from ..windows import dilate
 class GeometricScorer:
     """Scorer protocol implementation (see the module docstring) configured by a PipelineConfig."""
 
-    def __init__(self, config, w_violation: float | None = None, w_outside: float | None = None,
-                 w_color: float | None = None, min_inlier_mm: float | None = None,
-                 mask_dilation_px: int | None = None):
+    def __init__(
+        self,
+        config,
+        w_violation: float | None = None,
+        w_outside: float | None = None,
+        w_color: float | None = None,
+        min_inlier_mm: float | None = None,
+        mask_dilation_px: int | None = None,
+    ):
         """Constants from ``config`` (fields ``score_*``); an argument given here overrides its field."""
         self.config = config
         self.w_violation = config_value(config, w_violation, "score_w_violation")
@@ -40,16 +47,23 @@ class GeometricScorer:
         self.min_inlier_mm = config_value(config, min_inlier_mm, "score_min_inlier_mm")
         self.mask_dilation_px = config_value(config, mask_dilation_px, "score_mask_dilation_px")
 
-    def terms(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, size: int | None = None,
-              n_points: int | None = None) -> dict:
+    def terms(
+        self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, size: int | None = None, n_points: int | None = None
+    ) -> dict:
         """Per-hypothesis terms {inlier, violation, outside, color, iou} (N,) each, in the crop
         view of side ``size`` px with ``n_points`` reference points (default: the working crop,
         all points)."""
         view = ctx.view(size)
         pts, cols, is_mir = ctx.subset(n_points)
         h, w = view.hw
-        zp, V, idx = splat_depth(transform_points(pts, R, t), view.K, h, w, kernel_lambda=self.config.splat_lambda,
-                                 near_mm=self.config.splat_near_mm)
+        zp, V, idx = splat_depth(
+            transform_points(pts, R, t),
+            view.K,
+            h,
+            w,
+            kernel_lambda=self.config.splat_lambda,
+            near_mm=self.config.splat_near_mm,
+        )
         zq = view.depth_mm
         Q = zq > 0
         M = view.mask
@@ -100,10 +114,15 @@ class GeometricScorer:
         return ctx.extras[key]
 
     def combine(self, terms: dict) -> torch.Tensor:
-        return (terms["inlier"] - self.w_violation * terms["violation"] - self.w_outside * terms["outside"]
-                + self.w_color * terms["color"] * terms["inlier"])
+        return (
+            terms["inlier"]
+            - self.w_violation * terms["violation"]
+            - self.w_outside * terms["outside"]
+            + self.w_color * terms["color"] * terms["inlier"]
+        )
 
-    def score(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, size: int | None = None,
-              n_points: int | None = None) -> torch.Tensor:
+    def score(
+        self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, size: int | None = None, n_points: int | None = None
+    ) -> torch.Tensor:
         """(N,) higher = better."""
         return self.combine(self.terms(ctx, R, t, size, n_points))

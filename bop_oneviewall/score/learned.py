@@ -8,6 +8,7 @@ above the rest, in the order of the second pass, and keep the first-pass order b
 Inputs as for the refiner (:mod:`bop_oneviewall.crops`), but XYZ pixels with camera z < 100 mm are
 invalid (the scorer's training threshold, 0.1 m).
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -38,9 +39,15 @@ class LearnedScorer(LearnedModule):
 
     kind = "score"
 
-    def __init__(self, net: torch.nn.Module, crop_ratio: Optional[float] = None, amp: Optional[str] = "fp16",
-                 memory_budget_mb: float = MEMORY_BUDGET_MB, max_batch: Optional[int] = None,
-                 rescore_above: int = RESCORE_ABOVE):
+    def __init__(
+        self,
+        net: torch.nn.Module,
+        crop_ratio: Optional[float] = None,
+        amp: Optional[str] = "fp16",
+        memory_budget_mb: float = MEMORY_BUDGET_MB,
+        max_batch: Optional[int] = None,
+        rescore_above: int = RESCORE_ABOVE,
+    ):
         """``net``: a ScoreNet, or a PipelineConfig (weights from its ``weights_dir`` onto its
         ``device``; what ``score.make_scorer`` calls)."""
         if not isinstance(net, torch.nn.Module):  # a PipelineConfig
@@ -51,14 +58,25 @@ class LearnedScorer(LearnedModule):
     def _features(self, pts, col, rgb, xyz_map, K, D, R, t) -> torch.Tensor:
         dev = self.device
         n = R.shape[0]
-        bs = batch_size_for(n, dev, self.amp, float(getattr(self.net, "width", 1.0)),
-                            self.memory_budget_mb, self.max_batch)
+        bs = batch_size_for(
+            n, dev, self.amp, float(getattr(self.net, "width", 1.0)), self.memory_budget_mb, self.max_batch
+        )
         self.last_batch_size = bs
         feats = []
         for sl in chunks(n, bs):
-            A, B = make_pair_inputs(pts, col, rgb, xyz_map, K, D, R[sl], t[sl], crop_ratio=self.crop_ratio,
-                                    z_min_mm=Z_MIN_SCORE_MM,
-                                    out_size=int(getattr(self.net, "crop_size", CROP_SIZE)))
+            A, B = make_pair_inputs(
+                pts,
+                col,
+                rgb,
+                xyz_map,
+                K,
+                D,
+                R[sl],
+                t[sl],
+                crop_ratio=self.crop_ratio,
+                z_min_mm=Z_MIN_SCORE_MM,
+                out_size=int(getattr(self.net, "crop_size", CROP_SIZE)),
+            )
             with autocast_context(dev, self.amp):
                 feats.append(self.net.extract_feat(A, B))
         return torch.cat(feats, 0)
@@ -68,8 +86,7 @@ class LearnedScorer(LearnedModule):
             return self.net.group_logits(feat, feat.shape[0]).float().reshape(-1)
 
     @torch.no_grad()
-    def score_arrays(self, *, points_obj, colors, rgb, xyz_map, K, diameter_mm, R, t,
-                     center_obj=None) -> torch.Tensor:
+    def score_arrays(self, *, points_obj, colors, rgb, xyz_map, K, diameter_mm, R, t, center_obj=None) -> torch.Tensor:
         """Scores (N,) of N poses against one query (arguments as LearnedRefiner.refine_arrays)."""
         pts, col, rgb, xyz_map, K, R, t, _ = self.prepare_inputs(points_obj, colors, rgb, xyz_map, K, R, t, center_obj)
         feat = self._features(pts, col, rgb, xyz_map, K, diameter_mm, R, t)

@@ -10,6 +10,7 @@
 FoundationPose layout (GPU recommended); the default 0.125 is the small CPU variant, saved under
 ``oneviewall-<kind>-w0.125/``. The output folder is a valid ``--weights-dir``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,8 +23,12 @@ from .loop import TrainConfig, evaluate_and_plot, train
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("train", help="train the learned refiner / scorer on synthetic pairs",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "train",
+        help="train the learned refiner / scorer on synthetic pairs",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = p.add_subparsers(dest="train_command", required=True)
     d = TrainConfig()
     for kind in ("refine", "score"):
@@ -34,16 +39,24 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         q.add_argument("--width", type=float, default=d.width, help="width multiplier: 1 = FoundationPose layout")
         q.add_argument("--steps", type=int, default=d.steps)
         q.add_argument("--objects-per-step", type=int, default=d.objects_per_step)
-        q.add_argument("--hyp-per-object", type=int, default=d.hyp_per_object if kind == "refine" else 8,
-                       help="hypotheses per object (the scorer's group size)")
+        q.add_argument(
+            "--hyp-per-object",
+            type=int,
+            default=d.hyp_per_object if kind == "refine" else 8,
+            help="hypotheses per object (the scorer's group size)",
+        )
         q.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (paper: 1e-4)")
         q.add_argument("--seed", type=int, default=d.seed)
         q.add_argument("--val-every", type=int, default=d.val_every)
         q.add_argument("--n-val", type=int, default=d.n_val, help="held-out validation samples")
         q.add_argument("--rot-deg", type=float, default=d.rot_deg, help="max rotation perturbation, degrees")
         q.add_argument("--trans-frac", type=float, default=d.trans_frac, help="max translation perturbation / D")
-        q.add_argument("--crop-size", type=int, default=d.crop_size,
-                       help="network crop side (160 = checkpoint layout; smaller only for small widths)")
+        q.add_argument(
+            "--crop-size",
+            type=int,
+            default=d.crop_size,
+            help="network crop side (160 = checkpoint layout; smaller only for small widths)",
+        )
         q.add_argument("--device", default=d.device)
         q.add_argument("--threads", type=int, default=None, help="torch CPU threads")
         q.add_argument("--resume", action="store_true", help="continue from <run>/model_last.pth")
@@ -57,19 +70,36 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     e.add_argument("--iterations", type=int, default=3)
     e.add_argument("--out", default="results/training")
     e.add_argument("--device", default="cpu")
-    f = sub.add_parser("fixture-weights", help="write the FoundationPose-format fixture's stand-in weights "
-                       "as a weights folder (random weights: for end-to-end checks only)")
+    f = sub.add_parser(
+        "fixture-weights",
+        help="write the FoundationPose-format fixture's stand-in weights "
+        "as a weights folder (random weights: for end-to-end checks only)",
+    )
     f.add_argument("--fixture", required=True)
     f.add_argument("--out", required=True)
     return p
 
 
 def config_from_args(args) -> TrainConfig:
-    kw = dict(kind=args.train_kind, out_dir=args.out, meshes=args.meshes, n_meshes=args.n_meshes, width=args.width,
-              steps=args.steps, objects_per_step=args.objects_per_step, hyp_per_object=args.hyp_per_object,
-              lr=args.lr, seed=args.seed, val_every=args.val_every, n_val=args.n_val, device=args.device,
-              rot_deg=args.rot_deg, trans_frac=args.trans_frac, num_threads=args.threads,
-              crop_size=args.crop_size)
+    kw = dict(
+        kind=args.train_kind,
+        out_dir=args.out,
+        meshes=args.meshes,
+        n_meshes=args.n_meshes,
+        width=args.width,
+        steps=args.steps,
+        objects_per_step=args.objects_per_step,
+        hyp_per_object=args.hyp_per_object,
+        lr=args.lr,
+        seed=args.seed,
+        val_every=args.val_every,
+        n_val=args.n_val,
+        device=args.device,
+        rot_deg=args.rot_deg,
+        trans_frac=args.trans_frac,
+        num_threads=args.threads,
+        crop_size=args.crop_size,
+    )
     names = {f.name for f in fields(TrainConfig)}
     return TrainConfig(**{k: v for k, v in kw.items() if k in names})
 
@@ -82,9 +112,16 @@ def main(args) -> int:
         print(f"checkpoints in {res['run_dir']} (best validation loss {res['best_val']:.4f}, step {res['step']})")
         return 0
     if cmd == "eval-refine":
-        summary = evaluate_and_plot(args.weights, out_dir=args.out, meshes=args.meshes, n_meshes=args.n_meshes,
-                                    seed=args.seed, n_samples=args.samples, iterations=args.iterations,
-                                    device=args.device)
+        summary = evaluate_and_plot(
+            args.weights,
+            out_dir=args.out,
+            meshes=args.meshes,
+            n_meshes=args.n_meshes,
+            seed=args.seed,
+            n_samples=args.samples,
+            iterations=args.iterations,
+            device=args.device,
+        )
         print(json.dumps(summary, indent=1))
         return 0
     if cmd == "fixture-weights":

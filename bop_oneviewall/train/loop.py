@@ -17,6 +17,7 @@ seeded by (seed, step, j), so a resumed run sees the same data and, with torch s
 the same dropout: resuming gives the same weights as an uninterrupted run (on one device).
 Validation uses held-out meshes (never drawn for training) at fixed seeds.
 """
+
 from __future__ import annotations
 
 import json
@@ -92,8 +93,13 @@ class TrainConfig:
 
     @property
     def synth(self) -> SynthConfig:
-        return SynthConfig(height=self.height, width=self.width_px, focal_px=self.focal_px, rot_deg=self.rot_deg,
-                           trans_frac=self.trans_frac)
+        return SynthConfig(
+            height=self.height,
+            width=self.width_px,
+            focal_px=self.focal_px,
+            rot_deg=self.rot_deg,
+            trans_frac=self.trans_frac,
+        )
 
     @property
     def run_dir(self) -> Path:
@@ -139,9 +145,19 @@ def _batch(cfg: TrainConfig, meshes: list[Mesh], step: int, device, val: bool = 
         tc = to_centered(R, t, c)
         tgc = to_centered(s.R_gt[None], s.t_gt[None], c).expand_as(tc)
         with torch.no_grad():
-            A, B = make_pair_inputs(pts, s.colors.to(device), s.rgb.to(device), s.xyz.to(device), s.K.to(device),
-                                    s.size_mm, R.to(device), tc.to(device), crop_ratio=cfg.crop_ratio, z_min_mm=z_min,
-                                    out_size=cfg.crop_size)
+            A, B = make_pair_inputs(
+                pts,
+                s.colors.to(device),
+                s.rgb.to(device),
+                s.xyz.to(device),
+                s.K.to(device),
+                s.size_mm,
+                R.to(device),
+                tc.to(device),
+                crop_ratio=cfg.crop_ratio,
+                z_min_mm=z_min,
+                out_size=cfg.crop_size,
+            )
         out["A"].append(A)
         out["B"].append(B)
         out["R"].append(R)
@@ -254,8 +270,15 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         with open(run / "log.jsonl", "a") as f:
             f.write(json.dumps(rec) + "\n")
         if "val_loss" in rec:  # checkpoint for --resume at every validation
-            save_checkpoint(last, net, cfg.kind, step=step, optimizer=opt.state_dict(),
-                            history=json.dumps(history), best_val=best_val)
+            save_checkpoint(
+                last,
+                net,
+                cfg.kind,
+                step=step,
+                optimizer=opt.state_dict(),
+                history=json.dumps(history),
+                best_val=best_val,
+            )
     if history:
         _plot(history, run / "learning_curve.png", f"{cfg.kind} (width {cfg.width:g})")
     return {"run_dir": run, "history": history, "best_val": best_val, "step": max(start, cfg.steps)}
@@ -269,14 +292,31 @@ def validation_loss(net, cfg: TrainConfig, val_batch) -> float:
 
 def _write_config(cfg: TrainConfig, run: Path) -> None:
     d = asdict(cfg)
-    d.update({"c_in": 6, "use_BN": True, "normalize_xyz": True, "rot_rep": "axis_angle", "rot_normalizer_deg": 20.0,
-              "input_resize": [160, 160], "trans_normalizer": "D/2"})
+    d.update(
+        {
+            "c_in": 6,
+            "use_BN": True,
+            "normalize_xyz": True,
+            "rot_rep": "axis_angle",
+            "rot_normalizer_deg": 20.0,
+            "input_resize": [160, 160],
+            "trans_normalizer": "D/2",
+        }
+    )
     atomic_write_text(run / "config.yml", yaml.safe_dump(d, sort_keys=False))
 
 
 @torch.no_grad()
-def evaluate_refiner(net, meshes: list[Mesh], n_samples: int, seed: int, iterations: int = 3,
-                     hyp_per_object: int = 4, synth: SynthConfig = SynthConfig(), device="cpu") -> dict:
+def evaluate_refiner(
+    net,
+    meshes: list[Mesh],
+    n_samples: int,
+    seed: int,
+    iterations: int = 3,
+    hyp_per_object: int = 4,
+    synth: SynthConfig = SynthConfig(),
+    device="cpu",
+) -> dict:
     """Pose error of held-out synthetic hypotheses before and after each of ``iterations`` refinement
     iterations. Returns {"rot_deg": (iterations+1, M), "trans_mm": (...), "trans_frac_D": (...)}
     (row 0 = the starting perturbation)."""
@@ -291,8 +331,17 @@ def evaluate_refiner(net, meshes: list[Mesh], n_samples: int, seed: int, iterati
             rows_r.append(er)
             rows_t.append(et)
             if it < iterations:
-                R, t = ref.refine_arrays(points_obj=s.points_obj, colors=s.colors, rgb=s.rgb, xyz_map=s.xyz, K=s.K,
-                                         diameter_mm=s.size_mm, R=R, t=t, center_obj=s.center_obj)
+                R, t = ref.refine_arrays(
+                    points_obj=s.points_obj,
+                    colors=s.colors,
+                    rgb=s.rgb,
+                    xyz_map=s.xyz,
+                    K=s.K,
+                    diameter_mm=s.size_mm,
+                    R=R,
+                    t=t,
+                    center_obj=s.center_obj,
+                )
         rot.append(torch.stack(rows_r))
         tra.append(torch.stack(rows_t))
         frac.append(torch.stack(rows_t) / s.mesh_diameter_mm)
@@ -300,8 +349,14 @@ def evaluate_refiner(net, meshes: list[Mesh], n_samples: int, seed: int, iterati
 
 
 @torch.no_grad()
-def evaluate_icp(meshes: list[Mesh], n_samples: int, seed: int, hyp_per_object: int = 4,
-                 synth: SynthConfig = SynthConfig(), config=None) -> dict:
+def evaluate_icp(
+    meshes: list[Mesh],
+    n_samples: int,
+    seed: int,
+    hyp_per_object: int = 4,
+    synth: SynthConfig = SynthConfig(),
+    config=None,
+) -> dict:
     """The training-free refiner (refine/icp.py) on the same held-out samples as :func:`evaluate_refiner`:
     {"rot_deg": (2, M), "trans_mm": (2, M)} (start, after its full schedule)."""
     config = config or PipelineConfig(device="cpu")
@@ -322,9 +377,18 @@ def _summ(x: torch.Tensor) -> dict:
     return {"median": round(float(x.median()), 3), "mean": round(float(x.mean()), 3)}
 
 
-def evaluate_and_plot(weights, out_dir="results/training", meshes=None, n_meshes: int = 24, seed: int = 0,
-                      n_samples: int = 16, iterations: int = 3, device="cpu", hyp_per_object: int = 4,
-                      with_icp: bool = True) -> dict:
+def evaluate_and_plot(
+    weights,
+    out_dir="results/training",
+    meshes=None,
+    n_meshes: int = 24,
+    seed: int = 0,
+    n_samples: int = 16,
+    iterations: int = 3,
+    device="cpu",
+    hyp_per_object: int = 4,
+    with_icp: bool = True,
+) -> dict:
     """Held-out evaluation of a trained refiner (the validation meshes of a run with the same
     ``meshes`` / ``n_meshes`` / ``seed``): median/mean rotation (deg) and translation (mm) error at the
     start and after each iteration, the fraction of hypotheses whose error dropped, and the
@@ -341,7 +405,8 @@ def evaluate_and_plot(weights, out_dir="results/training", meshes=None, n_meshes
     summary = {
         "checkpoint": str(resolve_checkpoint("refine", weights)),
         "width": float(getattr(net, "width", 1.0)),
-        "held_out_meshes": [m.name for m in val_meshes], "n_hypotheses": int(ev["rot_deg"].shape[1]),
+        "held_out_meshes": [m.name for m in val_meshes],
+        "n_hypotheses": int(ev["rot_deg"].shape[1]),
         "iterations": iterations,
         "rot_deg": [_summ(r) for r in ev["rot_deg"]],
         "trans_mm": [_summ(r) for r in ev["trans_mm"]],
@@ -353,8 +418,10 @@ def evaluate_and_plot(weights, out_dir="results/training", meshes=None, n_meshes
     if with_icp:
         try:
             icp = evaluate_icp(val_meshes, n_samples, seed, hyp_per_object, cfg.synth)
-            summary["icp"] = {"rot_deg": [_summ(r) for r in icp["rot_deg"]],
-                              "trans_mm": [_summ(r) for r in icp["trans_mm"]]}
+            summary["icp"] = {
+                "rot_deg": [_summ(r) for r in icp["rot_deg"]],
+                "trans_mm": [_summ(r) for r in icp["trans_mm"]],
+            }
         except (ImportError, NotImplementedError, AttributeError) as e:  # ICP not available
             summary["icp"] = f"not measured ({type(e).__name__}: {e})"
     out = Path(out_dir)
@@ -368,8 +435,12 @@ def evaluate_and_plot(weights, out_dir="results/training", meshes=None, n_meshes
         ax.fill_between(its, q1, q3, alpha=0.25)
         ax.plot(its, med, "o-", label=f"learned (w {summary['width']:g}), median + IQR")
         if icp is not None:
-            ax.plot([0, iterations], icp[key].median(dim=1).values, "s--",
-                    label="training-free ICP (start, after its own schedule), median")
+            ax.plot(
+                [0, iterations],
+                icp[key].median(dim=1).values,
+                "s--",
+                label="training-free ICP (start, after its own schedule), median",
+            )
         ax.set_xlabel("refinement iteration (0 = start)")
         ax.set_ylabel(lab)
         ax.set_xticks(its)

@@ -7,6 +7,7 @@ L_refine = E[ ||dt - dt*||_2 + ||dR - dR*||_F ],   dR* = R* R^T,  dt* = t* - t
 L_conf = - sum_n p*_n log p_n,  p* = softmax(-E_n / sigma),  p = softmax(s_n) over a query's hypotheses,
     E_n = ||log(R* R_n^T)||_2 (radians) + ||t_n - t*||_2 / D (unitless: translation error in diameters).
 """
+
 from __future__ import annotations
 
 import torch
@@ -33,8 +34,15 @@ def refine_targets(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: t
     return R_gt @ R.transpose(-1, -2), t_gt - t
 
 
-def refine_loss(trans: torch.Tensor, rot: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
-                R_gt: torch.Tensor, t_gt: torch.Tensor, diameter_mm) -> torch.Tensor:
+def refine_loss(
+    trans: torch.Tensor,
+    rot: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    diameter_mm,
+) -> torch.Tensor:
     """L_refine (scalar) from raw network outputs trans/rot (N,3) at hypotheses (R, t) with GT (R_gt, t_gt)."""
     dR_star, dt_star = refine_targets(R, t, R_gt, t_gt)
     half = torch.as_tensor(diameter_mm, dtype=trans.dtype, device=trans.device).reshape(-1, 1) / 2

@@ -15,6 +15,7 @@ file at all. Every mesh is centred on its bounding-box centre and scaled to a di
 Everything is deterministic given the seed (one torch.Generator per sample, derived from
 ``(seed, index)``), so a resumed run sees the same data.
 """
+
 from __future__ import annotations
 
 import math
@@ -63,8 +64,15 @@ def _diameter(v: torch.Tensor) -> float:
     return float((v.max(0).values - v.min(0).values).norm())
 
 
-def normalize_mesh(vertices, faces, colors=None, *, diameter_mm: Optional[float] = None, name: str = "",
-                   g: Optional[torch.Generator] = None) -> Mesh:
+def normalize_mesh(
+    vertices,
+    faces,
+    colors=None,
+    *,
+    diameter_mm: Optional[float] = None,
+    name: str = "",
+    g: Optional[torch.Generator] = None,
+) -> Mesh:
     """Centre on the bbox centre, optionally rescale to ``diameter_mm``, add colours if missing."""
     v = torch.as_tensor(np.asarray(vertices), dtype=torch.float32)
     f = torch.as_tensor(np.asarray(faces), dtype=torch.long)
@@ -109,8 +117,9 @@ def procedural_meshes(n: int, seed: int = 0, diameter_range=(80.0, 220.0)) -> li
     return out
 
 
-def load_mesh_folder(folder, limit: Optional[int] = None, seed: int = 0, diameter_range=(80.0, 250.0),
-                     keep_scale: Optional[bool] = None) -> list[Mesh]:
+def load_mesh_folder(
+    folder, limit: Optional[int] = None, seed: int = 0, diameter_range=(80.0, 250.0), keep_scale: Optional[bool] = None
+) -> list[Mesh]:
     """Meshes below ``folder`` (sorted paths). Units: kept when the mesh looks like mm (diameter
     10..1000) or ``keep_scale``; otherwise rescaled to a random diameter in ``diameter_range`` mm.
     Raises BopInputError when the folder holds no readable mesh."""
@@ -138,8 +147,11 @@ def load_mesh_folder(folder, limit: Optional[int] = None, seed: int = 0, diamete
         v = np.asarray(m.vertices, dtype=np.float32)
         d0 = float(np.linalg.norm(v.max(0) - v.min(0)))
         mm_like = 10.0 <= d0 <= 1000.0 if keep_scale is None else keep_scale
-        d = None if mm_like else float(diameter_range[0] + (diameter_range[1] - diameter_range[0])
-                                       * torch.rand(1, generator=g))
+        d = (
+            None
+            if mm_like
+            else float(diameter_range[0] + (diameter_range[1] - diameter_range[0]) * torch.rand(1, generator=g))
+        )
         out.append(normalize_mesh(v, np.asarray(m.faces), colors, diameter_mm=d, name=p.stem, g=g))
     if not out:
         raise BopInputError(f"no readable mesh ({', '.join(MESH_SUFFIXES)}) below the folder", path=folder)
@@ -151,14 +163,25 @@ def random_rotations(n: int, g: torch.Generator) -> torch.Tensor:
     q = torch.randn(n, 4, generator=g)
     q = q / q.norm(dim=1, keepdim=True)
     w, x, y, z = q.unbind(1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1).reshape(n, 3, 3)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - z * w),
+            2 * (x * z + y * w),
+            2 * (x * y + z * w),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - x * w),
+            2 * (x * z - y * w),
+            2 * (y * z + x * w),
+            1 - 2 * (x * x + y * y),
+        ],
+        1,
+    ).reshape(n, 3, 3)
 
 
-def perturb(R: torch.Tensor, t: torch.Tensor, n: int, g: torch.Generator, rot_deg: float, trans_frac: float,
-            diameter_mm: float) -> tuple[torch.Tensor, torch.Tensor]:
+def perturb(
+    R: torch.Tensor, t: torch.Tensor, n: int, g: torch.Generator, rot_deg: float, trans_frac: float, diameter_mm: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """n hypotheses around (R (3,3), t (3,)): rotation about a random axis by an angle uniform in
     [0, rot_deg] (applied on the left, camera frame), translation offset of norm uniform in
     [0, trans_frac * D] mm in a random direction."""
@@ -219,16 +242,31 @@ def _pose_in_view(g, cfg: SynthConfig, diameter: float, K: torch.Tensor):
     return R, t
 
 
-def make_sample(mesh: Mesh, n_hyp: int, seed: int, cfg: SynthConfig = SynthConfig(),
-                rot_deg: Optional[float] = None, trans_frac: Optional[float] = None) -> Sample:
+def make_sample(
+    mesh: Mesh,
+    n_hyp: int,
+    seed: int,
+    cfg: SynthConfig = SynthConfig(),
+    rot_deg: Optional[float] = None,
+    trans_frac: Optional[float] = None,
+) -> Sample:
     """Render reference + query of ``mesh`` and draw ``n_hyp`` hypotheses (deterministic in ``seed``)."""
     g = torch.Generator().manual_seed(int(seed))
     H, W = cfg.height, cfg.width
     K = torch.tensor([[cfg.focal_px, 0, (W - 1) / 2], [0, cfg.focal_px, (H - 1) / 2], [0, 0, 1]], dtype=torch.float32)
     Rr, tr = _pose_in_view(g, cfg, mesh.diameter_mm, K)
     Rq, tq = _pose_in_view(g, cfg, mesh.diameter_mm, K)
-    out = render_mesh(mesh.vertices, mesh.faces, K, torch.stack([Rr, Rq]), torch.stack([tr, tq]), H, W,
-                      vertex_colors=mesh.colors, pixel_offset=0.0)
+    out = render_mesh(
+        mesh.vertices,
+        mesh.faces,
+        K,
+        torch.stack([Rr, Rq]),
+        torch.stack([tr, tq]),
+        H,
+        W,
+        vertex_colors=mesh.colors,
+        pixel_offset=0.0,
+    )
     if int(out.mask[0].sum()) < 50 or int(out.mask[1].sum()) < 50:
         # degenerate view (object nearly out of the image): retry with another seed
         return make_sample(mesh, n_hyp, seed + 7919, cfg, rot_deg, trans_frac)
@@ -254,8 +292,23 @@ def make_sample(mesh: Mesh, n_hyp: int, seed: int, cfg: SynthConfig = SynthConfi
     rd = cfg.rot_deg if rot_deg is None else rot_deg
     tf = cfg.trans_frac if trans_frac is None else trans_frac
     R, t = perturb(Rq, tq, n_hyp, g, rd, tf, mesh.diameter_mm)
-    return Sample(pts, col, ref.center_obj, float(ref.size_mm), rgb_q, xyz, K, Rq, tq, R, t, mesh.diameter_mm,
-                  mask=out.mask[1].clone(), depth_mm=depth_q, reference=ref)
+    return Sample(
+        pts,
+        col,
+        ref.center_obj,
+        float(ref.size_mm),
+        rgb_q,
+        xyz,
+        K,
+        Rq,
+        tq,
+        R,
+        t,
+        mesh.diameter_mm,
+        mask=out.mask[1].clone(),
+        depth_mm=depth_q,
+        reference=ref,
+    )
 
 
 def pose_errors(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor):

@@ -7,6 +7,7 @@ tasks and yields (key, record) as images finish; the driver writes the cache and
 ``--threads`` (torch threads per worker, default 1 in every engine so results do not depend on the
 engine or the width).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,26 +17,59 @@ from .book import MAX_TRIES, EngineSummary
 from .local import InProcessEngine, LocalEngine, available_cores
 from .worker import EstimatorFactory, ImageWorker, WorkerSpec
 
-__all__ = ["EstimatorFactory", "EngineSummary", "ImageWorker", "InProcessEngine", "LocalEngine", "MAX_TRIES",
-           "WorkerSpec", "add_arguments", "available_cores", "make_engine"]
+__all__ = [
+    "EstimatorFactory",
+    "EngineSummary",
+    "ImageWorker",
+    "InProcessEngine",
+    "LocalEngine",
+    "MAX_TRIES",
+    "WorkerSpec",
+    "add_arguments",
+    "available_cores",
+    "make_engine",
+]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The engine flags of ``bop-oneviewall run`` (and the eval driver)."""
-    p.add_argument("--workers", type=int, default=None,
-                   help="worker processes on this machine (default: the cores this process may use; 1 = in this "
-                        "process). Same CSV at any width.")
-    p.add_argument("--engine", default="local", choices=["local", "ray"],
-                   help="local processes, or a Ray cluster (pip install -e '.[ray]')")
-    p.add_argument("--address", default=None,
-                   help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray instance for the run)")
-    p.add_argument("--num-workers", type=int, default=None,
-                   help="Ray workers (default: --workers if given, else as many as the cluster's CPUs / GPUs allow)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes on this machine (default: the cores this process may use; 1 = in this "
+        "process). Same CSV at any width.",
+    )
+    p.add_argument(
+        "--engine",
+        default="local",
+        choices=["local", "ray"],
+        help="local processes, or a Ray cluster (pip install -e '.[ray]')",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray instance for the run)",
+    )
+    p.add_argument(
+        "--num-workers",
+        type=int,
+        default=None,
+        help="Ray workers (default: --workers if given, else as many as the cluster's CPUs / GPUs allow)",
+    )
     p.add_argument("--cpus-per-worker", type=float, default=1.0, help="Ray: CPUs reserved per worker")
-    p.add_argument("--gpus-per-worker", type=float, default=0.0,
-                   help="Ray: GPUs per worker, fractional (0.25 = four workers share a GPU)")
-    p.add_argument("--max-tries", type=int, default=MAX_TRIES,
-                   help="tries per image when a worker dies or errors, before it is reported as a skip")
+    p.add_argument(
+        "--gpus-per-worker",
+        type=float,
+        default=0.0,
+        help="Ray: GPUs per worker, fractional (0.25 = four workers share a GPU)",
+    )
+    p.add_argument(
+        "--max-tries",
+        type=int,
+        default=MAX_TRIES,
+        help="tries per image when a worker dies or errors, before it is reported as a skip",
+    )
 
 
 def make_engine(args, log=print, n_images: int | None = None):
@@ -47,8 +81,15 @@ def make_engine(args, log=print, n_images: int | None = None):
         from .ray_engine import RayEngine
 
         n = getattr(args, "num_workers", None) or getattr(args, "workers", None)
-        return RayEngine(getattr(args, "address", None), n, getattr(args, "cpus_per_worker", 1.0),
-                         getattr(args, "gpus_per_worker", 0.0), threads, tries, log)
+        return RayEngine(
+            getattr(args, "address", None),
+            n,
+            getattr(args, "cpus_per_worker", 1.0),
+            getattr(args, "gpus_per_worker", 0.0),
+            threads,
+            tries,
+            log,
+        )
     workers = getattr(args, "workers", None)
     if workers is not None and workers < 1:
         raise BopInputError(f"--workers must be >= 1 (got {workers})")

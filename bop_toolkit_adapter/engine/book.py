@@ -1,5 +1,6 @@
 """Book-keeping shared by the engines: the pending images grouped by scene, the tries of each image,
 what is done (each image is yielded once), and the summary the run reports (``_run.json``)."""
+
 from __future__ import annotations
 
 import time
@@ -17,8 +18,19 @@ class EngineSummary(dict):
     until the first worker could take an image)."""
 
     def __init__(self, name: str, workers: int, threads, **kw):
-        super().__init__(name=name, workers=workers, threads=threads, retried=0, failed=0, worker_deaths=0,
-                         events=[], memory_mb={}, startup_s=None, wall_s=None, **kw)
+        super().__init__(
+            name=name,
+            workers=workers,
+            threads=threads,
+            retried=0,
+            failed=0,
+            worker_deaths=0,
+            events=[],
+            memory_mb={},
+            startup_s=None,
+            wall_s=None,
+            **kw,
+        )
         self._t0 = None
 
     def start(self):
@@ -74,7 +86,6 @@ class SceneQueue:
         return self.by_scene[scene].popleft()
 
 
-
 class Book:
     """Tasks of a run and their state. ``finished``/``failed_try`` return the (key, record) pairs to
     yield: a key is yielded once; an image whose tries are all used up yields its failed record."""
@@ -100,11 +111,14 @@ class Book:
         self.tries[key] = self.tries.get(key, 0) + 1
         if self.tries[key] >= self.max_tries:
             self.summary["failed"] += 1
-            self.summary.event(f"image {key[0]}/{key[1]} failed on every try ({self.tries[key]}); reported in "
-                               f"_skips.md: {why}", self.log)
+            self.summary.event(
+                f"image {key[0]}/{key[1]} failed on every try ({self.tries[key]}); reported in _skips.md: {why}",
+                self.log,
+            )
             return self.finished(key, failed_record(key, self.tries[key], why))
         self.summary["retried"] += 1
-        self.summary.event(f"image {key[0]}/{key[1]}: {why}; retried (try {self.tries[key] + 1} of "
-                           f"{self.max_tries})", self.log)
+        self.summary.event(
+            f"image {key[0]}/{key[1]}: {why}; retried (try {self.tries[key] + 1} of {self.max_tries})", self.log
+        )
         self.queue.push_front((key, dets))
         return []

@@ -12,6 +12,7 @@ at most one worker and yielded once.
 Images are fed one at a time per worker, grouped by scene: a free worker takes the next image of
 the scene it worked on, else of a scene no other worker is on (the scene's files stay in its cache).
 """
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -57,8 +58,9 @@ class InProcessEngine:
                     out = worker.safe_call(key, dets)
                     if out[0] == "done":
                         break
-                    self.summary.event(f"image {key[0]}/{key[1]} failed (try {attempt} of {self.max_tries}): "
-                                       f"{out[1]}", self.log)
+                    self.summary.event(
+                        f"image {key[0]}/{key[1]} failed (try {attempt} of {self.max_tries}): {out[1]}", self.log
+                    )
                     self.summary["retried"] += attempt < self.max_tries
                 if out[0] == "done":
                     n_done = self.summary["memory_mb"].get("driver", {}).get("images", 0) + 1
@@ -134,8 +136,9 @@ class LocalEngine:
 
     name = "local"
 
-    def __init__(self, workers: int, threads: int | None = 1, max_tries: int = MAX_TRIES, log=print,
-                 start_method: str = "spawn"):
+    def __init__(
+        self, workers: int, threads: int | None = 1, max_tries: int = MAX_TRIES, log=print, start_method: str = "spawn"
+    ):
         self.workers = max(1, int(workers))
         self.threads, self.max_tries, self.log = threads, max_tries, log
         self.ctx = mp.get_context(start_method)
@@ -146,8 +149,9 @@ class LocalEngine:
 
     def _start(self, spec_bytes: bytes) -> _Slot:
         parent, child = self.ctx.Pipe()
-        proc = self.ctx.Process(target=_worker_main, args=(child, spec_bytes), daemon=True,
-                                name=f"bop-oneviewall-worker-{self._next_wid}")
+        proc = self.ctx.Process(
+            target=_worker_main, args=(child, spec_bytes), daemon=True, name=f"bop-oneviewall-worker-{self._next_wid}"
+        )
         try:  # the child inherits SIG_IGN for SIGINT across exec, so Ctrl-C never hits it mid-start
             old = signal.signal(signal.SIGINT, signal.SIG_IGN)
         except ValueError:  # not the main thread
@@ -195,8 +199,10 @@ class LocalEngine:
                         yield from self._died(slot, book)
                 while len(slots) < n and len(book.queue):
                     if respawns_left <= 0:
-                        raise BopInputError(f"local workers keep dying ({self.summary['worker_deaths']} deaths: "
-                                            f"{'; '.join(self.summary['events'][-3:])})")
+                        raise BopInputError(
+                            f"local workers keep dying ({self.summary['worker_deaths']} deaths: "
+                            f"{'; '.join(self.summary['events'][-3:])})"
+                        )
                     respawns_left -= 1
                     slots.append(self._start(spec_bytes))
         finally:

@@ -15,6 +15,7 @@ see it stops the run with an error naming the path and the node.
 Address: ``--address``, else ``$RAY_ADDRESS``, else a local Ray instance started for the run (and
 stopped after it). Ray is an optional dependency: ``pip install -e .[ray]``.
 """
+
 from __future__ import annotations
 
 import math
@@ -67,17 +68,31 @@ class RayEngine:
 
     name = "ray"
 
-    def __init__(self, address: str | None = None, num_workers: int | None = None, cpus_per_worker: float = 1.0,
-                 gpus_per_worker: float = 0.0, threads: int | None = 1, max_tries: int = MAX_TRIES, log=print,
-                 start_timeout_s: float = 600.0):
+    def __init__(
+        self,
+        address: str | None = None,
+        num_workers: int | None = None,
+        cpus_per_worker: float = 1.0,
+        gpus_per_worker: float = 0.0,
+        threads: int | None = 1,
+        max_tries: int = MAX_TRIES,
+        log=print,
+        start_timeout_s: float = 600.0,
+    ):
         import_ray()
         self.address = address or os.environ.get("RAY_ADDRESS") or None
         self.num_workers = num_workers
         self.cpus, self.gpus = float(cpus_per_worker), float(gpus_per_worker or 0.0)
         self.threads, self.max_tries, self.log = threads, max_tries, log
         self.start_timeout_s = start_timeout_s
-        self.summary = EngineSummary(self.name, num_workers or 0, threads, address=self.address or "local",
-                                     cpus_per_worker=self.cpus, gpus_per_worker=self.gpus)
+        self.summary = EngineSummary(
+            self.name,
+            num_workers or 0,
+            threads,
+            address=self.address or "local",
+            cpus_per_worker=self.cpus,
+            gpus_per_worker=self.gpus,
+        )
 
     def _width(self, ray) -> int:
         res = ray.cluster_resources()
@@ -106,8 +121,10 @@ class RayEngine:
         try:
             n = min(self.num_workers or self._width(ray), len(tasks))
             self.summary["workers"] = n
-            self.log(f"ray: {n} workers ({self.cpus:g} CPU, {self.gpus:g} GPU each) on "
-                     f"{len(ray.nodes())} node(s) at {self.address or 'a local instance'}")
+            self.log(
+                f"ray: {n} workers ({self.cpus:g} CPU, {self.gpus:g} GPU each) on "
+                f"{len(ray.nodes())} node(s) at {self.address or 'a local instance'}"
+            )
             yield from self._loop(ray, ray.put(spec), n, Book(tasks, self.summary, self.max_tries, self.log))
         finally:
             self.summary.stop()
@@ -117,8 +134,9 @@ class RayEngine:
     def _loop(self, ray, spec_ref, n: int, book: Book) -> Iterator[tuple]:
         from ray.exceptions import RayActorError
 
-        actor_cls = ray.remote(RayImageWorker).options(num_cpus=self.cpus, num_gpus=self.gpus, max_restarts=0,
-                                                       max_task_retries=0)
+        actor_cls = ray.remote(RayImageWorker).options(
+            num_cpus=self.cpus, num_gpus=self.gpus, max_restarts=0, max_task_retries=0
+        )
         actors: dict[int, dict] = {}  # aid -> {"handle", "name", "task", "last_scene", "n"}
         refs: dict = {}  # ObjectRef -> (aid, "info" | "run")
         next_aid, respawns_left, t_start = 0, 2 * n + self.max_tries, time.monotonic()
@@ -126,8 +144,14 @@ class RayEngine:
         def start():
             nonlocal next_aid
             h = actor_cls.remote(spec_ref)
-            actors[next_aid] = {"handle": h, "name": f"actor {next_aid}", "task": None, "last_scene": None,
-                                "n": 0, "ready": False}
+            actors[next_aid] = {
+                "handle": h,
+                "name": f"actor {next_aid}",
+                "task": None,
+                "last_scene": None,
+                "n": 0,
+                "ready": False,
+            }
             refs[h.info.remote()] = (next_aid, "info")
             next_aid += 1
 
@@ -140,8 +164,10 @@ class RayEngine:
                 if not ready:
                     waited = time.monotonic() - t_start
                     if not any(a["ready"] for a in actors.values()) and waited > self.start_timeout_s:
-                        raise BopInputError(f"no Ray worker started in {self.start_timeout_s:.0f} s: the cluster "
-                                            f"lacks {self.cpus:g} CPU / {self.gpus:g} GPU per worker free")
+                        raise BopInputError(
+                            f"no Ray worker started in {self.start_timeout_s:.0f} s: the cluster "
+                            f"lacks {self.cpus:g} CPU / {self.gpus:g} GPU per worker free"
+                        )
                     continue
                 aid, kind = refs.pop(ready[0])
                 a = actors[aid]
@@ -157,7 +183,9 @@ class RayEngine:
                         yield from book.failed_try(*a["task"], f"{why} while on it")
                     if len(book.queue) or not book.complete:
                         if respawns_left <= 0:
-                            raise BopInputError(f"Ray workers keep dying: {'; '.join(self.summary['events'][-3:])}")
+                            raise BopInputError(
+                                f"Ray workers keep dying: {'; '.join(self.summary['events'][-3:])}"
+                            ) from None
                         respawns_left -= 1
                         start()
                     continue

@@ -11,6 +11,7 @@ Same result at any width: every detection's torch RNG is reseeded from (seed, sc
 rank) by ``process_image``, and every worker, whatever the engine, runs with the same number of torch
 intra-op threads (``threads``, default 1), so which worker gets an image changes nothing.
 """
+
 from __future__ import annotations
 
 import os
@@ -75,8 +76,11 @@ def check_paths(paths: list[str]) -> None:
     the dataset must be at the same path on every node (shared storage)."""
     for p in paths:
         if not Path(p).exists():
-            raise BopInputError(f"not found on node {socket.gethostname()}: every node must see the dataset and "
-                                f"references at the same path (shared storage, e.g. BOP_PATH on NFS)", p)
+            raise BopInputError(
+                f"not found on node {socket.gethostname()}: every node must see the dataset and "
+                f"references at the same path (shared storage, e.g. BOP_PATH on NFS)",
+                p,
+            )
 
 
 def prefetch_references(references, tasks) -> None:
@@ -120,8 +124,14 @@ def memory_mb() -> dict[str, float]:
 def failed_record(key, tries: int, why: str) -> dict:
     """The record of an image that failed on every try: no estimate, one image-level skip. The
     driver reports it but does not cache it (a resumed run tries it again)."""
-    return {"scene_id": int(key[0]), "im_id": int(key[1]), "time": 0.0, "estimates": [], "failed": True,
-            "skips": [{"obj_id": None, "reason": f"{FAILED_PREFIX}{tries} tries; last: {why}"}]}
+    return {
+        "scene_id": int(key[0]),
+        "im_id": int(key[1]),
+        "time": 0.0,
+        "estimates": [],
+        "failed": True,
+        "skips": [{"obj_id": None, "reason": f"{FAILED_PREFIX}{tries} tries; last: {why}"}],
+    }
 
 
 def set_threads(threads: int | None) -> int:
@@ -152,8 +162,9 @@ class ImageWorker:
         for d in dets:
             if hasattr(d, "_scene") and d._scene is None:
                 d._scene = ds.scene(d.scene_id)
-        return self.spec.process(ds, int(key[0]), int(key[1]), dets, self.spec.references, self.estimator,
-                                 self.spec.seed)
+        return self.spec.process(
+            ds, int(key[0]), int(key[1]), dets, self.spec.references, self.estimator, self.spec.seed
+        )
 
     def safe_call(self, key, dets) -> tuple:
         """("done", record, memory) or ("error", "Type: message", traceback text); never raises an

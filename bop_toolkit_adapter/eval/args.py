@@ -12,7 +12,8 @@ def add_scoring_inputs(p: argparse.ArgumentParser, targets_default: str) -> argp
     p.add_argument("--results", required=True, metavar="FILE.csv")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--split", default="test")
-    p.add_argument("--targets", default=targets_default, metavar="FILE",
-                   help="targets file name inside the dataset folder")
+    p.add_argument(
+        "--targets", default=targets_default, metavar="FILE", help="targets file name inside the dataset folder"
+    )
     p.add_argument("--device", default=None, help="torch device (default cpu)")
     return p

@@ -1,5 +1,6 @@
 """Thresholds and names of the BOP19 protocol, built exactly as the toolkit builds them
 (scripts/eval_bop19_pose.py: np.arange floats, e.g. 0.15000000000000002)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,7 +17,22 @@ ALL_ERRORS = ("vsd", "mssd", "mspd", "ad", "add", "adi")
 DEFAULT_ERRORS = ("vsd", "mssd", "mspd", "ad")
 
 OBJECT_NAMES = {
-    "lm": {1: "ape", 2: "benchvise", 3: "bowl", 4: "camera", 5: "can", 6: "cat", 7: "cup", 8: "driller",
-           9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher", 13: "iron", 14: "lamp", 15: "phone"},
+    "lm": {
+        1: "ape",
+        2: "benchvise",
+        3: "bowl",
+        4: "camera",
+        5: "can",
+        6: "cat",
+        7: "cup",
+        8: "driller",
+        9: "duck",
+        10: "eggbox",
+        11: "glue",
+        12: "holepuncher",
+        13: "iron",
+        14: "lamp",
+        15: "phone",
+    },
 }
 OBJECT_NAMES["lmo"] = {k: v for k, v in OBJECT_NAMES["lm"].items() if k in (1, 5, 6, 8, 9, 10, 11, 12)}

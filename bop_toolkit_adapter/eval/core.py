@@ -6,6 +6,7 @@ plus eval_calc_errors.py / eval_calc_scores.py for ad, add, adi at 0.1 x diamete
 ``workers`` processes by :mod:`.parallel`), matching and recalls (:mod:`.scoring`). Also reported:
 ADD(-S) AUC over 0-10 cm, per-object and per-scene breakdowns, timings and peak memory.
 """
+
 from __future__ import annotations
 
 import resource
@@ -29,13 +30,25 @@ def _memory_mb(workers_mem: dict) -> dict:
     """Peak memory in MB: the main process, the largest worker, and the total estimate = main + each
     worker's growth above the pages it shares with the main process after the fork."""
     main = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux reports KiB
-    return {"main": round(main, 1), "largest_worker": round(workers_mem["largest_worker"] / 2**20, 1),
-            "total_estimate": round(main + workers_mem["workers_growth"] / 2**20, 1)}
+    return {
+        "main": round(main, 1),
+        "largest_worker": round(workers_mem["largest_worker"] / 2**20, 1),
+        "total_estimate": round(main + workers_mem["workers_growth"] / 2**20, 1),
+    }
 
 
-def evaluate(dataset: BopDataset, estimates_or_csv, out_dir=None, *, targets_filename: str = "test_targets_bop19.json",
-             errors: Sequence[str] = DEFAULT_ERRORS, device=None, progress: bool = True,
-             method: str | None = None, workers: int = 1) -> dict:
+def evaluate(
+    dataset: BopDataset,
+    estimates_or_csv,
+    out_dir=None,
+    *,
+    targets_filename: str = "test_targets_bop19.json",
+    errors: Sequence[str] = DEFAULT_ERRORS,
+    device=None,
+    progress: bool = True,
+    method: str | None = None,
+    workers: int = 1,
+) -> dict:
     """Score estimates (a CSV path or a list of :class:`~..submission.Estimate`) with the BOP19
     protocol; returns the scores dict (toolkit keys ``bop19_average_recall[_vsd|_mssd|_mspd]``,
     ``bop19_average_time_per_image``, plus ``add_s_0.1d`` / ``add_0.1d`` / ``adi_0.1d`` (as asked by
@@ -51,8 +64,7 @@ def evaluate(dataset: BopDataset, estimates_or_csv, out_dir=None, *, targets_fil
     ests, csv_path = load_estimates(estimates_or_csv)
     groups, pairs = build_groups(dataset, ests, dataset.targets(targets_filename))
     timings["loading"] += time.perf_counter() - t_all
-    err, timings, mem = parallel_errors(dataset, pairs, errors, device, max(1, int(workers)), progress,
-                                                timings)
+    err, timings, mem = parallel_errors(dataset, pairs, errors, device, max(1, int(workers)), progress, timings)
     t0 = time.perf_counter()
     sc = score_errors(dataset, groups, pairs, err, errors)
     timings["matching"] += time.perf_counter() - t0
@@ -64,22 +76,24 @@ def evaluate(dataset: BopDataset, estimates_or_csv, out_dir=None, *, targets_fil
     scores.update(sc["extra"])
     timings["total"] = time.perf_counter() - t_all
     n_skipped = int(timings.pop("vsd_skipped_pairs", 0))
-    scores.update({
-        "dataset": dataset.name,
-        "split": dataset.split_name,
-        "method": method or (csv_path.stem.split("_")[0] if csv_path is not None else None),
-        "results_file": str(csv_path) if csv_path is not None else None,
-        "n_targets": sc["n_targets"],
-        "n_estimates": len(ests),
-        "n_estimates_scored": int(sum(len(g.est_idx) for g in groups)),
-        "n_vsd_pairs_not_rendered": n_skipped,
-        "workers": max(1, int(workers)),
-        "per_object": sc["per_object"],
-        "per_scene": sc["per_scene"],
-        "recalls": {k: [float(x) for x in v] for k, v in sc["recalls"].items()},
-        "timings_s": {k: round(float(v), 4) for k, v in timings.items()},
-        "peak_rss_mb": _memory_mb(mem),
-    })
+    scores.update(
+        {
+            "dataset": dataset.name,
+            "split": dataset.split_name,
+            "method": method or (csv_path.stem.split("_")[0] if csv_path is not None else None),
+            "results_file": str(csv_path) if csv_path is not None else None,
+            "n_targets": sc["n_targets"],
+            "n_estimates": len(ests),
+            "n_estimates_scored": int(sum(len(g.est_idx) for g in groups)),
+            "n_vsd_pairs_not_rendered": n_skipped,
+            "workers": max(1, int(workers)),
+            "per_object": sc["per_object"],
+            "per_scene": sc["per_scene"],
+            "recalls": {k: [float(x) for x in v] for k, v in sc["recalls"].items()},
+            "timings_s": {k: round(float(v), 4) for k, v in timings.items()},
+            "peak_rss_mb": _memory_mb(mem),
+        }
+    )
     if out_dir is not None:
         write_outputs(scores, out_dir)
     return scores

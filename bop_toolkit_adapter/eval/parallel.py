@@ -6,6 +6,7 @@ worker (a forked process, one torch thread) computes the raw errors of its part 
 arrays and does the matching alone. A pair's errors depend on that pair only, so the scores are the
 same for every N. Without ``fork`` (not Linux / macOS) or for N = 1 everything runs in-process.
 """
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -51,8 +52,15 @@ def _worker(idx: np.ndarray):
     return idx, err, dict(timings), peak, max(0, peak - start)
 
 
-def parallel_errors(dataset: BopDataset, pairs: Pairs, errors: Sequence[str], device=None, workers: int = 1,
-                    progress: bool = False, timings: dict | None = None):
+def parallel_errors(
+    dataset: BopDataset,
+    pairs: Pairs,
+    errors: Sequence[str],
+    device=None,
+    workers: int = 1,
+    progress: bool = False,
+    timings: dict | None = None,
+):
     """Raw errors of all pairs ({name: (P,) / (P, n_tau)}), computed by ``workers`` processes split by
     image; returns (errors, timings summed over the workers, {"largest_worker": peak RSS in bytes of
     the largest worker, "workers_growth": the sum over the workers of their peak RSS above what they

@@ -4,6 +4,7 @@ dataset's symmetric objects, else ADD), ADD and ADI (mm); VSD (per tau) from :mo
 MSSD / ADD / ADI are +inf when ||te - tg|| >= diameter (the toolkit's ``spheres_overlap``); VSD is 1
 when the projected bounding spheres do not overlap (``overlapping_sphere_projections``) or when the
 toolkit's renderer draws nothing of the estimate (:func:`~..metrics.vsd.renders_empty`)."""
+
 from __future__ import annotations
 
 import math
@@ -51,14 +52,19 @@ def _object_errors(dataset: BopDataset, pairs: Pairs, obj_id: int, sel: np.ndarr
         with_inf(lambda a, b, c, d: perr.mssd(a, b, c, d, pts, sR, st), "mssd")
     if "mspd" in errors:
         t1 = time.perf_counter()
-        Kp = torch.as_tensor(np.stack([dataset.scene(s).K(i) for s, i in zip(pairs.scene[sel], pairs.im[sel])]),
-                             device=dev)
+        Kp = torch.as_tensor(
+            np.stack([dataset.scene(s).K(i) for s, i in zip(pairs.scene[sel], pairs.im[sel])]), device=dev
+        )
         err["mspd"][sel] = perr.mspd(Re, te, Rg, tg, Kp, pts, sR, st).cpu().numpy()
         timings["mspd"] += time.perf_counter() - t1
     if "ad" in errors:
         # exact below the AUC range: most ADD(-S) errors are, so no approximate pre-test
-        with_inf((lambda a, b, c, d: perr.adi(a, b, c, d, pts)) if symmetric else
-                 (lambda a, b, c, d: perr.add(a, b, c, d, pts)), "ad")
+        with_inf(
+            (lambda a, b, c, d: perr.adi(a, b, c, d, pts))
+            if symmetric
+            else (lambda a, b, c, d: perr.add(a, b, c, d, pts)),
+            "ad",
+        )
     if "add" in errors:
         with_inf(lambda a, b, c, d: perr.add(a, b, c, d, pts), "add")
     if "adi" in errors:
@@ -79,8 +85,14 @@ def vsd_candidates(dataset: BopDataset, pairs: Pairs) -> np.ndarray:
     return ov
 
 
-def compute_errors(dataset: BopDataset, pairs: Pairs, errors: Sequence[str], device=None, progress: bool = False,
-                   timings: dict | None = None) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+def compute_errors(
+    dataset: BopDataset,
+    pairs: Pairs,
+    errors: Sequence[str],
+    device=None,
+    progress: bool = False,
+    timings: dict | None = None,
+) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     """Raw errors of every pair: {name: (P,) or (P, n_tau) for "vsd"} and per-stage seconds.
 
     Each pair's errors depend on that pair alone (renders and windows are per pair), so any split of
@@ -89,7 +101,7 @@ def compute_errors(dataset: BopDataset, pairs: Pairs, errors: Sequence[str], dev
     timings = timings if timings is not None else defaultdict(float)
     P = len(pairs)
     err = {name: np.full(P, np.inf) for name in errors if name != "vsd"}
-    for obj_id in (np.unique(pairs.obj) if P else []):
+    for obj_id in np.unique(pairs.obj) if P else []:
         _object_errors(dataset, pairs, int(obj_id), np.nonzero(pairs.obj == obj_id)[0], errors, dev, err, timings)
     if "vsd" in errors:
         v = np.ones((P, len(VSD_TAUS)))

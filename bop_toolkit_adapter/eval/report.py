@@ -1,6 +1,7 @@
 """Outputs of a scoring run: ``scores_bop19.json`` (the toolkit's keys plus ours), ``summary.md``
 (headline scores, per object, per scene) and ``per_object_recall.png``, all written atomically
 through :mod:`bop_oneviewall.io`."""
+
 from __future__ import annotations
 
 import json
@@ -17,27 +18,53 @@ def _f(x, digits=4):
 
 def summary_markdown(scores: dict) -> str:
     """A readable Markdown summary: headline scores, then one row per object."""
-    lines = [f"# BOP19 scores: {scores.get('method') or 'results'} on {scores.get('dataset')} ({scores.get('split')})",
-             "", f"Results file: `{scores.get('results_file')}`; {scores.get('n_estimates')} estimates, "
-                 f"{scores.get('n_estimates_scored')} scored against {scores.get('n_targets')} targets.", "",
-             "| AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S)-0.1d | ADD(-S) AUC 0-10 cm | time / image (s) |",
-             "|---|---|---|---|---|---|---|",
-             "| " + " | ".join(_f(scores.get(k)) for k in (
-                 "bop19_average_recall_vsd", "bop19_average_recall_mssd", "bop19_average_recall_mspd",
-                 "bop19_average_recall", "add_s_0.1d", "add_s_auc")) +
-             f" | {_f(scores.get('bop19_average_time_per_image'), 3)} |", "",
-             "## Per object", "",
-             "| obj_id | name | targets | AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S)-0.1d | ADD(-S) AUC |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# BOP19 scores: {scores.get('method') or 'results'} on {scores.get('dataset')} ({scores.get('split')})",
+        "",
+        f"Results file: `{scores.get('results_file')}`; {scores.get('n_estimates')} estimates, "
+        f"{scores.get('n_estimates_scored')} scored against {scores.get('n_targets')} targets.",
+        "",
+        "| AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S)-0.1d | ADD(-S) AUC 0-10 cm | time / image (s) |",
+        "|---|---|---|---|---|---|---|",
+        "| "
+        + " | ".join(
+            _f(scores.get(k))
+            for k in (
+                "bop19_average_recall_vsd",
+                "bop19_average_recall_mssd",
+                "bop19_average_recall_mspd",
+                "bop19_average_recall",
+                "add_s_0.1d",
+                "add_s_auc",
+            )
+        )
+        + f" | {_f(scores.get('bop19_average_time_per_image'), 3)} |",
+        "",
+        "## Per object",
+        "",
+        "| obj_id | name | targets | AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S)-0.1d | ADD(-S) AUC |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for o, d in scores.get("per_object", {}).items():
-        lines.append(f"| {o} | {d.get('name') or ''} | {d.get('n_targets')} | " + " | ".join(
-            _f(d.get(k)) for k in ("AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "add_s_0.1d", "add_s_auc")) + " |")
+        lines.append(
+            f"| {o} | {d.get('name') or ''} | {d.get('n_targets')} | "
+            + " | ".join(_f(d.get(k)) for k in ("AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "add_s_0.1d", "add_s_auc"))
+            + " |"
+        )
     if len(scores.get("per_scene", {})) > 1:
-        lines += ["", "## Per scene", "", "| scene | AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S)-0.1d |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Per scene",
+            "",
+            "| scene | AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S)-0.1d |",
+            "|---|---|---|---|---|---|",
+        ]
         for s, d in scores["per_scene"].items():
-            lines.append(f"| {s} | " + " | ".join(_f(d.get(k)) for k in ("AR_VSD", "AR_MSSD", "AR_MSPD", "AR",
-                                                                            "add_s_0.1d")) + " |")
+            lines.append(
+                f"| {s} | "
+                + " | ".join(_f(d.get(k)) for k in ("AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "add_s_0.1d"))
+                + " |"
+            )
     t = scores.get("timings_s", {})
     if t:
         lines += ["", "Scoring time (s): " + ", ".join(f"{k} {v:.2f}" for k, v in t.items())]
@@ -58,14 +85,20 @@ def plot_per_object(scores: dict, path) -> None:
     w = 0.8 / max(len(keys), 1)
     fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(per) + 2), 4.0), dpi=100)
     for j, k in enumerate(keys):
-        ax.bar(x + (j - (len(keys) - 1) / 2) * w, [d.get(k, 0.0) or 0.0 for d in per.values()], w,
-               label=k.replace("add_s_0.1d", "ADD(-S)-0.1d"))
+        ax.bar(
+            x + (j - (len(keys) - 1) / 2) * w,
+            [d.get(k, 0.0) or 0.0 for d in per.values()],
+            w,
+            label=k.replace("add_s_0.1d", "ADD(-S)-0.1d"),
+        )
     ax.set_xticks(x)
     ax.set_xticklabels(labels, fontsize=8)
     ax.set_ylim(0, 1)
     ax.set_ylabel("recall")
-    ax.set_title(f"{scores.get('method') or 'results'} on {scores.get('dataset')}: AR "
-                 f"{_f(scores.get('bop19_average_recall'), 3)}")
+    ax.set_title(
+        f"{scores.get('method') or 'results'} on {scores.get('dataset')}: AR "
+        f"{_f(scores.get('bop19_average_recall'), 3)}"
+    )
     ax.legend(fontsize=7, ncol=len(keys), loc="upper center", bbox_to_anchor=(0.5, -0.15))
     fig.tight_layout()
     try:
@@ -80,8 +113,7 @@ def write_outputs(scores: dict, out_dir) -> dict[str, Path]:
     (each atomically, through bop_oneviewall.io); returns their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"scores": out / "scores_bop19.json", "summary": out / "summary.md",
-             "plot": out / "per_object_recall.png"}
+    paths = {"scores": out / "scores_bop19.json", "summary": out / "summary.md", "plot": out / "per_object_recall.png"}
     atomic_write_text(paths["scores"], json.dumps(scores, indent=2) + "\n")
     atomic_write_text(paths["summary"], summary_markdown(scores))
     plot_per_object(scores, paths["plot"])

@@ -4,6 +4,7 @@ multiplied by 640 / image width; greedy matching per group at every threshold (p
 correct = error strictly below the threshold); recall = matched valid GTs / all valid GTs pooled over
 the dataset (per object and per scene: the same ratio on their GTs); AR_e = mean recall over that
 error's thresholds (and taus for VSD); AR = mean of AR_VSD, AR_MSSD, AR_MSPD."""
+
 from __future__ import annotations
 
 from collections import defaultdict
@@ -14,7 +15,15 @@ import numpy as np
 from ..dataset import BopDataset
 from ..metrics.matching import greedy_match
 from ..metrics.recall import auc_recall_curve, recalls
-from .constants import AD_THRESHOLD, AUC_MAX_MM, MSPD_THRESHOLDS, MSSD_THRESHOLDS, OBJECT_NAMES, VSD_TAUS, VSD_THRESHOLDS
+from .constants import (
+    AD_THRESHOLD,
+    AUC_MAX_MM,
+    MSPD_THRESHOLDS,
+    MSSD_THRESHOLDS,
+    OBJECT_NAMES,
+    VSD_TAUS,
+    VSD_THRESHOLDS,
+)
 from .selection import Group, Pairs, to_group_array
 
 
@@ -56,8 +65,9 @@ def _mean3(d: dict) -> dict:
     return d
 
 
-def score_errors(dataset: BopDataset, groups: list[Group], pairs: Pairs, err: dict[str, np.ndarray],
-                 errors: Sequence[str]) -> dict:
+def score_errors(
+    dataset: BopDataset, groups: list[Group], pairs: Pairs, err: dict[str, np.ndarray], errors: Sequence[str]
+) -> dict:
     """Scores from raw errors: {"ar": {error: AR}, "recalls": {error: (T,)}, "extra": {add_s_0.1d,
     add_0.1d, adi_0.1d, add_s_auc}, "per_object": {...}, "per_scene": {...}}."""
     W, _ = dataset.params.im_size
@@ -86,8 +96,9 @@ def score_errors(dataset: BopDataset, groups: list[Group], pairs: Pairs, err: di
             for k, v in per_s.items():
                 per_scene[k][key] = float(v[0])
     if "ad" in errors:
-        auc, auc_o = auc_recall_curve(to_group_array(groups, pairs, err["ad"]), score.n_valid, AUC_MAX_MM,
-                                      keys=score.g_obj)
+        auc, auc_o = auc_recall_curve(
+            to_group_array(groups, pairs, err["ad"]), score.n_valid, AUC_MAX_MM, keys=score.g_obj
+        )
         extra["add_s_auc"] = auc
         for k, v in auc_o.items():
             per_obj[k]["add_s_auc"] = v
@@ -95,8 +106,15 @@ def score_errors(dataset: BopDataset, groups: list[Group], pairs: Pairs, err: di
     n_t_obj = defaultdict(int)
     for g, n in zip(score.g_obj, score.n_valid):
         n_t_obj[int(g)] += int(n)
-    per_object = {str(o): {"name": names.get(int(o)), "n_targets": n_t_obj[int(o)], **_mean3(per_obj[o])}
-                  for o in sorted(per_obj)}
+    per_object = {
+        str(o): {"name": names.get(int(o)), "n_targets": n_t_obj[int(o)], **_mean3(per_obj[o])} for o in sorted(per_obj)
+    }
     per_scene_out = {str(s): _mean3(per_scene[s]) for s in sorted(per_scene)}
-    return {"ar": ar, "recalls": rec, "extra": extra, "per_object": per_object, "per_scene": per_scene_out,
-            "n_targets": int(score.n_valid.sum())}
+    return {
+        "ar": ar,
+        "recalls": rec,
+        "extra": extra,
+        "per_object": per_object,
+        "per_scene": per_scene_out,
+        "n_targets": int(score.n_valid.sum()),
+    }

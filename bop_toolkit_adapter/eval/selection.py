@@ -9,6 +9,7 @@ is paired with every valid GT of its object in the image; a group's GT columns f
 which the toolkit's matching visits them (gt_id as JSON keys, sorted as strings), so that equal errors
 resolve as they do there.
 """
+
 from __future__ import annotations
 
 from collections import defaultdict
@@ -70,8 +71,9 @@ def image_gts(dataset: BopDataset, scene_id: int, im_id: int):
         raise BopInputError(f"image {im_id} is a target but has no ground truth", scene.dir / "scene_gt.json")
     for g in gts:
         if g.visib_fract is None:
-            raise BopInputError(f"image {im_id}, instance {g.gt_id}: missing 'visib_fract'",
-                                scene.dir / "scene_gt_info.json")
+            raise BopInputError(
+                f"image {im_id}, instance {g.gt_id}: missing 'visib_fract'", scene.dir / "scene_gt_info.json"
+            )
     return gts
 
 
@@ -94,8 +96,9 @@ def build_groups(dataset: BopDataset, ests: list[Estimate], targets) -> tuple[li
             kept = [cand[j] for j in top_estimates([ests[c].score for c in cand], count)]
             gi = len(groups)
             groups.append(Group(scene_id, im_id, obj_id, kept, gt_ids))
-            rows += [(gi, k, m, ei, obj_id, scene_id, im_id, g) for k, ei in enumerate(kept)
-                     for m, g in enumerate(gt_ids)]
+            rows += [
+                (gi, k, m, ei, obj_id, scene_id, im_id, g) for k, ei in enumerate(kept) for m, g in enumerate(gt_ids)
+            ]
     return groups, _pairs(dataset, ests, rows)
 
 
@@ -106,9 +109,13 @@ def _pairs(dataset: BopDataset, ests: list[Estimate], rows: list[tuple]) -> Pair
         z33, z3 = np.zeros((0, 3, 3)), np.zeros((0, 3))
         return Pairs(*(a[:, i] for i in range(8)), z33, z3, z33.copy(), z3.copy())
     gt = [dataset.scene(s).gt[i][g] for s, i, g in a[:, 5:8]]
-    return Pairs(*(a[:, i] for i in range(8)),
-                 np.stack([ests[i].R for i in a[:, 3]]), np.stack([ests[i].t for i in a[:, 3]]),
-                 np.stack([g.R for g in gt]), np.stack([g.t for g in gt]))
+    return Pairs(
+        *(a[:, i] for i in range(8)),
+        np.stack([ests[i].R for i in a[:, 3]]),
+        np.stack([ests[i].t for i in a[:, 3]]),
+        np.stack([g.R for g in gt]),
+        np.stack([g.t for g in gt]),
+    )
 
 
 def subset(pairs: Pairs, idx: np.ndarray) -> Pairs:

@@ -10,6 +10,7 @@ render, and an estimate whose VSD provably exceeds every threshold is not render
 Each pair's errors depend on that pair only (windows are cropped per pair, the renders are
 bit-identical whatever the batch), which is what makes a split by image exact.
 """
+
 from __future__ import annotations
 
 import time
@@ -24,8 +25,17 @@ from bop_oneviewall.render import DEFAULT_NEAR_MM, render_mesh
 
 from ..dataset import BopDataset
 from ..errors import BopInputError
-from ..metrics.vsd import (aabb_corners, clip_planes, crop_windows, depth_buffer_16, hull_points, local_window,
-                           projected_bboxes, union_boxes, vsd_from_distances)
+from ..metrics.vsd import (
+    aabb_corners,
+    clip_planes,
+    crop_windows,
+    depth_buffer_16,
+    hull_points,
+    local_window,
+    projected_bboxes,
+    union_boxes,
+    vsd_from_distances,
+)
 from .constants import VSD_TAUS
 from .selection import Pairs
 
@@ -56,8 +66,14 @@ class RenderCache:
 
     @staticmethod
     def key(model_path, R, t, K, H, W) -> tuple:
-        return (str(model_path), np.asarray(R, np.float64).tobytes(), np.asarray(t, np.float64).tobytes(),
-                np.asarray(K, np.float64).tobytes(), int(H), int(W))
+        return (
+            str(model_path),
+            np.asarray(R, np.float64).tobytes(),
+            np.asarray(t, np.float64).tobytes(),
+            np.asarray(K, np.float64).tobytes(),
+            int(H),
+            int(W),
+        )
 
     def get(self, key):
         v = self.items.get(key)
@@ -100,10 +116,14 @@ def _object(dataset: BopDataset, obj_id: int, device) -> _Object:
     path = str(dataset.models_dir(True) / f"obj_{obj_id:06d}.ply")
     if path not in _HULLS:
         _HULLS[path] = hull_points(model.vertices)
-    return _Object(path, torch.as_tensor(model.vertices, dtype=RENDER_DTYPE, device=device),
-                   torch.as_tensor(model.faces, device=device),
-                   torch.as_tensor(_HULLS[path], device=device), aabb_corners(model.vertices),
-                   float(dataset.models_info[obj_id].diameter))
+    return _Object(
+        path,
+        torch.as_tensor(model.vertices, dtype=RENDER_DTYPE, device=device),
+        torch.as_tensor(model.faces, device=device),
+        torch.as_tensor(_HULLS[path], device=device),
+        aabb_corners(model.vertices),
+        float(dataset.models_info[obj_id].diameter),
+    )
 
 
 @dataclass
@@ -123,13 +143,18 @@ def _load_block(dataset: BopDataset, block: list[tuple[int, int]], device) -> _B
         sc = dataset.scene(s)
         d = sc.depth_mm(i)
         if d.shape != (H, W):
-            raise BopInputError(f"depth image {i} is {d.shape[1]}x{d.shape[0]}, dataset image size {W}x{H}",
-                                sc.dir / "depth")
+            raise BopInputError(
+                f"depth image {i} is {d.shape[1]}x{d.shape[0]}, dataset image size {W}x{H}", sc.dir / "depth"
+            )
         depth.append(d)
         Ks.append(sc.K(i))
     K_np = np.stack(Ks)
-    return _Block(torch.as_tensor(np.stack(depth), device=device), torch.as_tensor(K_np, dtype=torch.float64,
-                  device=device), K_np, {key: n for n, key in enumerate(block)})
+    return _Block(
+        torch.as_tensor(np.stack(depth), device=device),
+        torch.as_tensor(K_np, dtype=torch.float64, device=device),
+        K_np,
+        {key: n for n, key in enumerate(block)},
+    )
 
 
 def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
@@ -150,9 +175,20 @@ def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
     for s in range(0, len(R_t), RENDER_CHUNK):
         sl = slice(s, s + RENDER_CHUNK)
         near = float(min(DEFAULT_NEAR_MM, 0.5 * zmin[sl].min())) if zmin[sl].min() > 0 else DEFAULT_NEAR_MM
-        rend = render_mesh(obj.verts, obj.faces, K[sl], R_t[sl].to(RENDER_DTYPE), t_t[sl].to(RENDER_DTYPE), H, W,
-                           pixel_offset=0.5, bbox=boxes[sl] if RENDER_BBOX else None, near=near,
-                           dtype=RENDER_DTYPE, subpixel_bits=SUBPIXEL_BITS).depth
+        rend = render_mesh(
+            obj.verts,
+            obj.faces,
+            K[sl],
+            R_t[sl].to(RENDER_DTYPE),
+            t_t[sl].to(RENDER_DTYPE),
+            H,
+            W,
+            pixel_offset=0.5,
+            bbox=boxes[sl] if RENDER_BBOX else None,
+            near=near,
+            dtype=RENDER_DTYPE,
+            subpixel_bits=SUBPIXEL_BITS,
+        ).depth
         crop = crop_windows(rend.to(torch.float64), torch.arange(rend.shape[0], device=dev), boxes[sl])
         if TOOLKIT_DEPTH_BUFFER:  # on the crops only (0 stays 0): the full images cost 10x more
             crop = depth_buffer_16(crop, *clip_planes(obj.corners, R_t[sl].cpu().numpy(), t_t[sl].cpu().numpy()))
@@ -168,7 +204,7 @@ def _stack_crops(crops: list[torch.Tensor], device) -> torch.Tensor:
     out = torch.zeros((sum(c.shape[0] for c in crops), h, w), dtype=torch.float64, device=device)
     n = 0
     for c in crops:
-        out[n:n + c.shape[0], : c.shape[1], : c.shape[2]] = c.to(device)
+        out[n : n + c.shape[0], : c.shape[1], : c.shape[2]] = c.to(device)
         n += c.shape[0]
     return out
 
@@ -181,8 +217,7 @@ def _gt_sources(obj: _Object, pairs: Pairs, po: np.ndarray, im_of: np.ndarray, b
     gt_inv = np.array([uniq[k] for k in keys], dtype=np.int64)
     first = np.zeros(len(uniq), dtype=np.int64)
     first[gt_inv[::-1]] = np.arange(len(po))[::-1]
-    ckeys = [GT_RENDER_CACHE.key(obj.path, pairs.R_g[po[f]], pairs.t_g[po[f]], blk.K_np[im_of[f]], H, W)
-             for f in first]
+    ckeys = [GT_RENDER_CACHE.key(obj.path, pairs.R_g[po[f]], pairs.t_g[po[f]], blk.K_np[im_of[f]], H, W) for f in first]
     cached = [GT_RENDER_CACHE.get(k) for k in ckeys]
     todo = [n for n, c in enumerate(cached) if c is None]
     if todo:
@@ -201,8 +236,9 @@ def _idx(a: np.ndarray, blk: _Block) -> torch.Tensor:
     return torch.as_tensor(np.asarray(a, dtype=np.int64), device=blk.K.device)
 
 
-def hopeless_pairs(gt_crops, gt_boxes, first_gt, gt_inv, blk: _Block, im_of, obj: _Object, R_e, t_e, delta: float,
-                   H: int, W: int) -> np.ndarray:
+def hopeless_pairs(
+    gt_crops, gt_boxes, first_gt, gt_inv, blk: _Block, im_of, obj: _Object, R_e, t_e, delta: float, H: int, W: int
+) -> np.ndarray:
     """(P,) bool: pairs whose VSD exceeds 0.55 for every tau, proven without rendering the estimate.
 
     The intersection of the two visible masks lies inside the GT's visible mask and inside the
@@ -244,7 +280,7 @@ def pixel_rays(K: torch.Tensor, win: torch.Tensor, Hc: int, Wc: int):
 def dist(depth: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor) -> torch.Tensor:
     """The toolkit's depth_im_to_dist_im_fast: sqrt((fx d)^2 + (fy d)^2 + d^2) in float64 (mm)."""
     d = depth.to(torch.float64)
-    return torch.sqrt((fx * d) ** 2 + (fy * d) ** 2 + d ** 2)
+    return torch.sqrt((fx * d) ** 2 + (fy * d) ** 2 + d**2)
 
 
 def _pair_errors(src, src_box, ie, ig, im, blk: _Block, delta: float, diameter: float) -> np.ndarray:
@@ -268,34 +304,40 @@ def _pair_errors(src, src_box, ie, ig, im, blk: _Block, delta: float, diameter: 
         d_gt = crop_windows(src, ig[b], wb, origin)
         d_test = crop_windows(blk.depth, im_t[b], wb)
         fx, fy = pixel_rays(blk.K[im_t[b]], wb, d_est.shape[1], d_est.shape[2])
-        e = vsd_from_distances(dist(d_test, fx, fy), dist(d_est, fx, fy), dist(d_gt, fx, fy), delta, VSD_TAUS,
-                               np.full(len(b), diameter))
+        e = vsd_from_distances(
+            dist(d_test, fx, fy), dist(d_est, fx, fy), dist(d_gt, fx, fy), delta, VSD_TAUS, np.full(len(b), diameter)
+        )
         out[order[start:stop]] = e.cpu().numpy()
         start = stop
     return out
 
 
-def _object_block(obj: _Object, pairs: Pairs, po: np.ndarray, blk: _Block, delta: float, H: int, W: int,
-                  timings) -> np.ndarray:
+def _object_block(
+    obj: _Object, pairs: Pairs, po: np.ndarray, blk: _Block, delta: float, H: int, W: int, timings
+) -> np.ndarray:
     """VSD (len(po), n_tau) of the pairs ``po`` (one object, images of one block)."""
     t1 = time.perf_counter()
     im_of = np.array([blk.index[(int(pairs.scene[p]), int(pairs.im[p]))] for p in po], dtype=np.int64)
     gt_crops, gt_boxes, first_gt, gt_inv = _gt_sources(obj, pairs, po, im_of, blk, H, W)
     out = np.ones((len(po), len(VSD_TAUS)))
     # estimates identical to their pair's GT reuse that GT render
-    same = np.array([np.array_equal(pairs.R_e[p], pairs.R_g[p]) and np.array_equal(pairs.t_e[p], pairs.t_g[p])
-                     for p in po], dtype=bool)
+    same = np.array(
+        [np.array_equal(pairs.R_e[p], pairs.R_g[p]) and np.array_equal(pairs.t_e[p], pairs.t_g[p]) for p in po],
+        dtype=bool,
+    )
     need = ~same
     if need.any() and SKIP_HOPELESS:  # cannot be correct at any threshold: not rendered, error 1
-        need &= ~hopeless_pairs(gt_crops, gt_boxes, first_gt, gt_inv, blk, im_of, obj, pairs.R_e[po],
-                                pairs.t_e[po], delta, H, W)
+        need &= ~hopeless_pairs(
+            gt_crops, gt_boxes, first_gt, gt_inv, blk, im_of, obj, pairs.R_e[po], pairs.t_e[po], delta, H, W
+        )
         timings["vsd_skipped_pairs"] += int((~same & ~need).sum())
     est_ids = np.unique(pairs.est[po[need]]) if need.any() else np.zeros(0, np.int64)
     est_pos = {int(e): n for n, e in enumerate(est_ids)}
     first_est = np.array([np.nonzero((pairs.est[po] == e) & need)[0][0] for e in est_ids], dtype=np.int64)
     if len(first_est):
-        est_crops, est_boxes = render_crops(obj, pairs.R_e[po[first_est]], pairs.t_e[po[first_est]],
-                                            blk.K[_idx(im_of[first_est], blk)], H, W)
+        est_crops, est_boxes = render_crops(
+            obj, pairs.R_e[po[first_est]], pairs.t_e[po[first_est]], blk.K[_idx(im_of[first_est], blk)], H, W
+        )
     else:
         est_crops = torch.zeros((0, 1, 1), dtype=torch.float64, device=gt_crops.device)
         est_boxes = torch.zeros((0, 4), dtype=torch.int64, device=gt_crops.device)
@@ -313,8 +355,15 @@ def _object_block(obj: _Object, pairs: Pairs, po: np.ndarray, blk: _Block, delta
     return out
 
 
-def vsd_errors(dataset: BopDataset, pairs: Pairs, sel: np.ndarray, device, timings, progress: bool = False,
-               images_per_block: int = 8) -> np.ndarray:
+def vsd_errors(
+    dataset: BopDataset,
+    pairs: Pairs,
+    sel: np.ndarray,
+    device,
+    timings,
+    progress: bool = False,
+    images_per_block: int = 8,
+) -> np.ndarray:
     """VSD errors (len(sel), n_tau) of the pairs ``sel`` (bounding-sphere projections overlap and the
     estimate is drawable), in blocks of ``images_per_block`` images, per object."""
     out = np.ones((len(sel), len(VSD_TAUS)))
@@ -326,7 +375,7 @@ def vsd_errors(dataset: BopDataset, pairs: Pairs, sel: np.ndarray, device, timin
     for j, p in enumerate(sel):
         pos_of[(int(pairs.scene[p]), int(pairs.im[p]))].append(j)
     images = sorted(pos_of)
-    blocks = [images[i:i + images_per_block] for i in range(0, len(images), images_per_block)]
+    blocks = [images[i : i + images_per_block] for i in range(0, len(images), images_per_block)]
     objects: dict[int, _Object] = {}
     for block in tqdm(blocks, desc="VSD", unit="block", disable=not progress, leave=False):
         t0 = time.perf_counter()

@@ -17,6 +17,7 @@ Sources (thodan/bop_toolkit, commit cea62d6): ``bop_toolkit_lib/pose_matching.py
   interpolated area: the mean over recall levels r in {0, 0.01, ..., 1} of the largest precision
   at a recall >= r (0 where there is none).
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -12,6 +12,7 @@ Symmetries are ``sym_R`` (S, 3, 3), ``sym_t`` (S, 3) mm from :mod:`.symmetries`.
 - re (deg): arccos((tr(Re Rg^-1) - 1) / 2);  te (mm): ||tg - te||.
 The toolkit sets MSSD / ADD / ADI to infinity when ||te - tg|| >= diameter: see :func:`spheres_overlap`.
 """
+
 from __future__ import annotations
 
 import math
@@ -149,7 +150,8 @@ def adi(R_e, t_e, R_g, t_g, pts, device=None, max_error_mm: float | None = None)
 
     CPU: one exact k-d tree of the model per call, queried with the GT-posed vertices taken into each
     estimate's model frame (q = Re^T (Rg p + tg - te): the same distances, the tree built once
-    instead of once per pair; the search is bounded by each point's distance to its own vertex). CUDA: chunked exact brute force. With ``max_error_mm``, errors proven
+    instead of once per pair; the search is bounded by each point's distance to its own vertex).
+    CUDA: chunked exact brute force. With ``max_error_mm``, errors proven
     to be >= it (by a bounding-sphere lower bound) are returned as +inf:
     every threshold below ``max_error_mm`` classifies them as the exact value would."""
     R_e, t_e, R_g, t_g, pts = _prep(R_e, t_e, R_g, t_g, pts, device)
@@ -158,14 +160,15 @@ def adi(R_e, t_e, R_g, t_g, pts, device=None, max_error_mm: float | None = None)
     if n == 0:
         return out
     if pts.device.type == "cpu":
-        out[:] = torch.as_tensor(_adi_tree(R_e.numpy(), t_e.numpy(), R_g.numpy(), t_g.numpy(), pts.numpy(),
-                                           max_error_mm))
+        out[:] = torch.as_tensor(
+            _adi_tree(R_e.numpy(), t_e.numpy(), R_g.numpy(), t_g.numpy(), pts.numpy(), max_error_mm)
+        )
         return out
     est = pts @ R_e.transpose(1, 2) + t_e[:, None]  # (n, V, 3)
     gt = pts @ R_g.transpose(1, 2) + t_g[:, None]
     block = max(1, CHUNK_ELEMS // V)
     for i in range(n):  # per pair: a (block x V) distance tile at a time
-        mins = torch.cat([torch.cdist(gt[i, s:s + block], est[i]).amin(dim=-1) for s in range(0, V, block)])
+        mins = torch.cat([torch.cdist(gt[i, s : s + block], est[i]).amin(dim=-1) for s in range(0, V, block)])
         out[i] = mins.mean()
     return out
 

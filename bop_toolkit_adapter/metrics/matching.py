@@ -8,6 +8,7 @@ largest visib_fract (ties in gt_id order). Matching: estimates in that order eac
 still-unmatched valid GT with the smallest error strictly below the threshold (ties: the first
 GT column, which :mod:`..eval.selection` orders as the toolkit visits them).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -2,6 +2,7 @@
 recall = matched valid GTs / all valid GTs, pooled over the whole dataset; per object and per
 scene the same ratio restricted to their GTs (0 where a key has no valid GT); AR = mean recall
 over the thresholds. Also the ADD(-S) area under the accuracy-threshold curve (0-10 cm)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -33,8 +34,13 @@ def recalls(matched: np.ndarray, n_valid: np.ndarray, keys: np.ndarray | None = 
     return pooled, per
 
 
-def auc_recall_curve(errors_mm: np.ndarray, n_valid: np.ndarray, max_threshold_mm: float = 100.0,
-                     n_steps: int = 1000, keys: np.ndarray | None = None):
+def auc_recall_curve(
+    errors_mm: np.ndarray,
+    n_valid: np.ndarray,
+    max_threshold_mm: float = 100.0,
+    n_steps: int = 1000,
+    keys: np.ndarray | None = None,
+):
     """Area under the recall-vs-threshold curve for thresholds 0..``max_threshold_mm`` (the ADD(-S)
     AUC of 0-10 cm that papers report, PoseCNN style), normalised to [0, 1].
 

@@ -3,6 +3,7 @@
 each continuous symmetry {axis, offset (mm)} discretised into ``ceil(pi / max_sym_disc_step)``
 rotations (angle step 2 pi / n, t = -R offset + offset); discrete and continuous combine as
 R = Rc Rd, t = Rc td + tc (continuous index fastest)."""
+
 from __future__ import annotations
 
 import math

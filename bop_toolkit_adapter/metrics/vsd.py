@@ -17,6 +17,7 @@ Definitions (all lengths mm):
 Only the union of the two poses' projected bounding boxes matters (outside it both renders are
 empty), so every pair is evaluated on that window, windows padded to a common size per batch.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -71,8 +72,15 @@ def projected_bboxes(pts, R, t, K, height: int, width: int, margin: int = 2) -> 
     v = K[:, 1, 1, None] * P[..., 1] / zs + K[:, 1, 2, None]
     lo_u, hi_u = u.amin(-1), u.amax(-1)
     lo_v, hi_v = v.amin(-1), v.amax(-1)
-    box = torch.stack([torch.floor(lo_u) - margin, torch.floor(lo_v) - margin,
-                       torch.ceil(hi_u) + 1 + margin, torch.ceil(hi_v) + 1 + margin], -1)
+    box = torch.stack(
+        [
+            torch.floor(lo_u) - margin,
+            torch.floor(lo_v) - margin,
+            torch.ceil(hi_u) + 1 + margin,
+            torch.ceil(hi_v) + 1 + margin,
+        ],
+        -1,
+    )
     box = box.clamp(-1e6, 1e6).to(torch.int64)
     full = torch.tensor([0, 0, width, height], dtype=torch.int64, device=dev).expand_as(box)
     box = torch.where((z <= 0).any(-1, keepdim=True), full, box)
@@ -89,14 +97,26 @@ def union_boxes(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Smallest half-open window containing both (B, 4) windows (an empty one is ignored)."""
     ea = (a[:, 2] <= a[:, 0]) | (a[:, 3] <= a[:, 1])
     eb = (b[:, 2] <= b[:, 0]) | (b[:, 3] <= b[:, 1])
-    u = torch.stack([torch.minimum(a[:, 0], b[:, 0]), torch.minimum(a[:, 1], b[:, 1]),
-                     torch.maximum(a[:, 2], b[:, 2]), torch.maximum(a[:, 3], b[:, 3])], -1)
+    u = torch.stack(
+        [
+            torch.minimum(a[:, 0], b[:, 0]),
+            torch.minimum(a[:, 1], b[:, 1]),
+            torch.maximum(a[:, 2], b[:, 2]),
+            torch.maximum(a[:, 3], b[:, 3]),
+        ],
+        -1,
+    )
     u = torch.where(ea[:, None], b, u)
     return torch.where((eb & ~ea)[:, None], a, u)
 
 
-def crop_windows(images: torch.Tensor, index: torch.Tensor, win: torch.Tensor, origin: torch.Tensor | None = None,
-                 shape: tuple[int, int] | None = None) -> torch.Tensor:
+def crop_windows(
+    images: torch.Tensor,
+    index: torch.Tensor,
+    win: torch.Tensor,
+    origin: torch.Tensor | None = None,
+    shape: tuple[int, int] | None = None,
+) -> torch.Tensor:
     """Gather windows from a stack of images, padded with 0.
 
     :param images: (N, h, w) source images; pixel (y, x) of the source is image pixel
@@ -125,8 +145,9 @@ def crop_windows(images: torch.Tensor, index: torch.Tensor, win: torch.Tensor, o
     return torch.where(ok, vals, torch.zeros((), dtype=vals.dtype, device=dev))
 
 
-def vsd_from_distances(dist_test: torch.Tensor, dist_est: torch.Tensor, dist_gt: torch.Tensor, delta: float,
-                       taus, diameters) -> torch.Tensor:
+def vsd_from_distances(
+    dist_test: torch.Tensor, dist_est: torch.Tensor, dist_gt: torch.Tensor, delta: float, taus, diameters
+) -> torch.Tensor:
     """VSD for B pairs from windows of the three distance maps: the toolkit's ``pose_error.vsd`` with
     ``visibility.estimate_visib_mask_gt`` / ``estimate_visib_mask_est`` (bop19 mode) and the step cost.
 

@@ -46,15 +46,42 @@ objects), ``scene`` (resting poses, cameras), ``render`` (objects + plane, shadi
 :mod:`bop_toolkit_adapter.detection_sim`), ``files`` (BOP JSON layout, PLY, PNG), ``generate``
 (``make_mini``, atomic publication), ``cli`` (``bop-oneviewall make-mini``).
 """
+
 from __future__ import annotations
 
 from .cli import add_parser, main
-from .constants import (DATASET_NAME, DETECTIONS_NAME, GENERATOR_VERSION, HARD_DETECTIONS_NAME, IM_HEIGHT, IM_WIDTH, MINI_K,
-                        N_TEST_IMAGES, N_TRAIN_IMAGES, VISIB_TARGET_MIN)
+from .constants import (
+    DATASET_NAME,
+    DETECTIONS_NAME,
+    GENERATOR_VERSION,
+    HARD_DETECTIONS_NAME,
+    IM_HEIGHT,
+    IM_WIDTH,
+    MINI_K,
+    N_TEST_IMAGES,
+    N_TRAIN_IMAGES,
+    VISIB_TARGET_MIN,
+)
 from .files import write_ply
 from .generate import MiniSplit, make_mini
 from .meshes import MiniObject, make_objects
 
-__all__ = ["MiniObject", "MiniSplit", "make_objects", "make_mini", "add_parser", "main",
-           "IM_WIDTH", "IM_HEIGHT", "MINI_K", "DATASET_NAME", "DETECTIONS_NAME", "GENERATOR_VERSION",
-           "HARD_DETECTIONS_NAME", "N_TEST_IMAGES", "N_TRAIN_IMAGES", "VISIB_TARGET_MIN", "write_ply"]
+__all__ = [
+    "MiniObject",
+    "MiniSplit",
+    "make_objects",
+    "make_mini",
+    "add_parser",
+    "main",
+    "IM_WIDTH",
+    "IM_HEIGHT",
+    "MINI_K",
+    "DATASET_NAME",
+    "DETECTIONS_NAME",
+    "GENERATOR_VERSION",
+    "HARD_DETECTIONS_NAME",
+    "N_TEST_IMAGES",
+    "N_TRAIN_IMAGES",
+    "VISIB_TARGET_MIN",
+    "write_ply",
+]

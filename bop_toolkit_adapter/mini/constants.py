@@ -1,4 +1,5 @@
 """Fixed facts of the mini-split: names, image size, camera, counts, sensor constants (mm)."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,6 @@
 """Writing the BOP files of the mini-split: JSON in the BOP layout, binary PLY models, models_info,
 PNG images and masks, one scene folder."""
+
 from __future__ import annotations
 
 import json
@@ -54,13 +55,22 @@ def _models_info(objects):
     info = {}
     for o in objects:
         lo, hi = o.vertices.min(0), o.vertices.max(0)
-        d = {"diameter": o.diameter, "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
-             "size_x": float(hi[0] - lo[0]), "size_y": float(hi[1] - lo[1]), "size_z": float(hi[2] - lo[2])}
+        d = {
+            "diameter": o.diameter,
+            "min_x": float(lo[0]),
+            "min_y": float(lo[1]),
+            "min_z": float(lo[2]),
+            "size_x": float(hi[0] - lo[0]),
+            "size_y": float(hi[1] - lo[1]),
+            "size_z": float(hi[2] - lo[2]),
+        }
         if o.symmetries_discrete:
             d["symmetries_discrete"] = [list(map(float, s)) for s in o.symmetries_discrete]
         if o.symmetries_continuous:
-            d["symmetries_continuous"] = [{"axis": list(map(float, s["axis"])), "offset": list(map(float, s["offset"]))}
-                                          for s in o.symmetries_continuous]
+            d["symmetries_continuous"] = [
+                {"axis": list(map(float, s["axis"])), "offset": list(map(float, s["offset"]))}
+                for s in o.symmetries_continuous
+            ]
         info[str(o.obj_id)] = d
     return info
 

@@ -1,5 +1,6 @@
 """``make_mini``: generate the whole mini-split (objects, scenes, renders, detections, files) and
 publish it atomically (written under a temporary name, renamed when complete)."""
+
 from __future__ import annotations
 
 import math
@@ -13,13 +14,24 @@ import torch
 
 from ..detections import write_detections
 from ..errors import BopInputError
-from .constants import (DATASET_NAME, DETECTIONS_NAME, GENERATOR_VERSION, IM_HEIGHT, IM_WIDTH, MINI_K,
-                        HARD_DETECTIONS_NAME, N_TEST_IMAGES, N_TRAIN_IMAGES, VISIB_TARGET_MIN)
+from .constants import (
+    DATASET_NAME,
+    DETECTIONS_NAME,
+    GENERATOR_VERSION,
+    HARD_DETECTIONS_NAME,
+    IM_HEIGHT,
+    IM_WIDTH,
+    MINI_K,
+    N_TEST_IMAGES,
+    N_TRAIN_IMAGES,
+    VISIB_TARGET_MIN,
+)
 from .files import _models_info, _write_json, _write_scene, write_ply
 from .meshes import make_objects
 from .render import _render_scene
 from .scene import _place_objects, _sample_cameras
-from .simulated_detections import _simulate_detections, hard_detections as _hard_detections
+from .simulated_detections import _simulate_detections
+from .simulated_detections import hard_detections as _hard_detections
 
 
 @dataclass(frozen=True)
@@ -63,7 +75,9 @@ def _generate(objects, seed: int, n_test: int, n_train: int, scene_id: int):
         test_cams = _sample_cameras(test_pl, rng, n_test, (30.0, 60.0), (500.0, 800.0), 4, K, W, H)
         test_imgs = _render_scene(test_pl, test_cams, K, W, H, [int(seed), 1])
         rng_t = np.random.default_rng([int(seed), 2])
-        ring = [(150.0 * math.cos(a), 150.0 * math.sin(a)) for a in np.arange(len(objects)) * 2 * math.pi / len(objects)]
+        ring = [
+            (150.0 * math.cos(a), 150.0 * math.sin(a)) for a in np.arange(len(objects)) * 2 * math.pi / len(objects)
+        ]
         train_pl = _place_objects(objects, rng_t, 0.0, 4.0, fixed_xy=ring, down_first=True)
         train_cams = _sample_cameras(train_pl, rng_t, n_train, (35.0, 55.0), (550.0, 700.0), 4, K, W, H, separate=True)
         train_imgs = _render_scene(train_pl, train_cams, K, W, H, [int(seed), 3])
@@ -81,8 +95,9 @@ def _targets(test_imgs, scene_id: int) -> list[dict]:
         for gt, info in zip(img.gts, img.info):
             if info["visib_fract"] >= VISIB_TARGET_MIN:
                 count[gt["obj_id"]] = count.get(gt["obj_id"], 0) + 1
-        targets += [{"im_id": im_id, "inst_count": c, "obj_id": o, "scene_id": scene_id}
-                    for o, c in sorted(count.items())]
+        targets += [
+            {"im_id": im_id, "inst_count": c, "obj_id": o, "scene_id": scene_id} for o, c in sorted(count.items())
+        ]
     return targets
 
 
@@ -90,12 +105,29 @@ def write_dataset_files(root: Path, objects, seed: int, extra_params: dict) -> N
     """The dataset-level files of a mini layout: camera.json, dataset_params.json (``extra_params``
     last), models/ and models_eval/ (PLY + models_info.json)."""
     K, W, H = MINI_K, IM_WIDTH, IM_HEIGHT
-    _write_json(root / "camera.json", {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": 1.0,
-                                       "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": H, "width": W})
-    _write_json(root / "dataset_params.json", {
-        "obj_ids": [o.obj_id for o in objects], "im_size": [W, H], "vsd_delta_mm": 15.0,
-        "symmetric_obj_ids": [o.obj_id for o in objects if o.symmetries_discrete or o.symmetries_continuous],
-        "seed": int(seed), **extra_params})
+    _write_json(
+        root / "camera.json",
+        {
+            "cx": float(K[0, 2]),
+            "cy": float(K[1, 2]),
+            "depth_scale": 1.0,
+            "fx": float(K[0, 0]),
+            "fy": float(K[1, 1]),
+            "height": H,
+            "width": W,
+        },
+    )
+    _write_json(
+        root / "dataset_params.json",
+        {
+            "obj_ids": [o.obj_id for o in objects],
+            "im_size": [W, H],
+            "vsd_delta_mm": 15.0,
+            "symmetric_obj_ids": [o.obj_id for o in objects if o.symmetries_discrete or o.symmetries_continuous],
+            "seed": int(seed),
+            **extra_params,
+        },
+    )
     minfo = _models_info(objects)
     for folder in ("models", "models_eval"):
         for o in objects:
@@ -113,8 +145,9 @@ def _write_dataset(root: Path, objects, test_imgs, train_imgs, seed: int, scene_
     return targets
 
 
-def make_mini(out_dir, seed: int = 0, *, n_test: int = N_TEST_IMAGES, n_train: int = N_TRAIN_IMAGES,
-              hard_detections: bool = False) -> MiniSplit:
+def make_mini(
+    out_dir, seed: int = 0, *, n_test: int = N_TEST_IMAGES, n_train: int = N_TRAIN_IMAGES, hard_detections: bool = False
+) -> MiniSplit:
     """Generate the mini BOP dataset under ``out_dir`` (see the package docstring). Deterministic:
     the same ``seed`` gives byte-identical files. Replaces an existing ``out_dir/mini`` and
     ``out_dir/detections/sim-cnos_mini-test.json`` only once the new ones are complete.

@@ -17,6 +17,7 @@ first rest side, "down": on its last), cameras 450-650 mm away at 20-65 deg elev
 rendered and noised as the test images. Deterministic per seed (the test scene, detections and
 models are those of ``make_mini(seed)``); published atomically like make_mini.
 """
+
 from __future__ import annotations
 
 import os
@@ -65,8 +66,9 @@ def make_mini_h3(out_dir, seed: int = 0, *, n_test: int = 8, n_frames: int = 6) 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        onboarding = {(o.obj_id, s): _onboarding_images(o, i, seed, n_frames) for o in objects
-                      for i, s in enumerate(SIDES)}
+        onboarding = {
+            (o.obj_id, s): _onboarding_images(o, i, seed, n_frames) for o in objects for i, s in enumerate(SIDES)
+        }
     finally:
         torch.set_num_threads(threads)
     tmp = out_dir / f".make-mini-h3-tmp-{os.getpid()}"
@@ -80,8 +82,9 @@ def make_mini_h3(out_dir, seed: int = 0, *, n_test: int = 8, n_frames: int = 6) 
             _write_scene(root / "onboarding_static" / onboarding_folder_name(obj_id, side), imgs)
         targets = _targets(test_imgs, scene_id)
         _write_json(root / "test_targets_bop19.json", targets)
-        _write_json(root / "test_targets_bop24.json",
-                    [{"im_id": i, "scene_id": scene_id} for i in range(len(test_imgs))])
+        _write_json(
+            root / "test_targets_bop24.json", [{"im_id": i, "scene_id": scene_id} for i in range(len(test_imgs))]
+        )
         write_detections(tmp / "detections" / H3_DETECTIONS_NAME, dets)
         final_root = out_dir / H3_DATASET_NAME
         if final_root.exists():
@@ -94,4 +97,3 @@ def make_mini_h3(out_dir, seed: int = 0, *, n_test: int = 8, n_frames: int = 6) 
         if tmp.exists():
             shutil.rmtree(tmp)
     return MiniSplit(out_dir, final_root, final_det, len(test_imgs), len(targets), len(dets))
-

@@ -1,6 +1,7 @@
 """The four mini-split object meshes (mm, vertex colours, normals, BOP symmetries), independent of
 the seed: a truncated cone (continuous symmetry), a box with a ridge (Rz(180 deg) only), an L-shape and a
 capsule with a box (no symmetry)."""
+
 from __future__ import annotations
 
 import math
@@ -57,9 +58,14 @@ def _frustum(r_bottom, r_top, height, sections=48, rings=12):
     ang = 2 * np.pi * np.arange(sections) / sections
     zs = np.linspace(-height / 2, height / 2, rings + 1)
     rs = np.linspace(r_bottom, r_top, rings + 1)
-    side = np.stack([np.repeat(rs, sections) * np.tile(np.cos(ang), rings + 1),
-                     np.repeat(rs, sections) * np.tile(np.sin(ang), rings + 1),
-                     np.repeat(zs, sections)], 1)
+    side = np.stack(
+        [
+            np.repeat(rs, sections) * np.tile(np.cos(ang), rings + 1),
+            np.repeat(rs, sections) * np.tile(np.sin(ang), rings + 1),
+            np.repeat(zs, sections),
+        ],
+        1,
+    )
     # caps: concentric rings towards the centre so the colour has vertices to vary on
     cap_rings = 4
     caps, cap_idx = [], []
@@ -83,7 +89,7 @@ def _frustum(r_bottom, r_top, height, sections=48, rings=12):
         a, b = i * sections + j, i * sections + jn
         c, d = (i + 1) * sections + jn, (i + 1) * sections + j
         faces += [np.stack([a, b, c], 1), np.stack([a, c, d], 1)]
-    for (idx, sign), outer in zip(cap_idx, (np.arange(sections), rings * sections + np.arange(sections))):
+    for (idx, _sign), outer in zip(cap_idx, (np.arange(sections), rings * sections + np.arange(sections))):
         ring_list = [outer] + idx[:-1]
         for r0, r1 in zip(ring_list[:-1], ring_list[1:]):
             tri1 = np.stack([r0[j], r1[j], r0[jn]], 1)
@@ -146,22 +152,40 @@ def make_objects() -> list[MiniObject]:
         return np.where(cap[:, None], capc, base)
 
     v, f = _frustum(40.0, 25.0, 100.0)
-    objs.append(_finish(1, "cone", v, f, cone_color, max_edge=10.0,
-                        symmetries_continuous=[{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
-                        rest_down=((0.0, 0.0, -1.0), (0.0, 0.0, 1.0))))
+    objs.append(
+        _finish(
+            1,
+            "cone",
+            v,
+            f,
+            cone_color,
+            max_edge=10.0,
+            symmetries_continuous=[{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
+            rest_down=((0.0, 0.0, -1.0), (0.0, 0.0, 1.0)),
+        )
+    )
 
     # 2: box with a ridge, symmetric under Rz(180) only; colour invariant under (x,y) -> (-x,-y)
     def box_color(v, u):
         xy = v[:, 0] * v[:, 1] / (60.0 * 35.0)
-        return np.stack([0.5 + 0.4 * np.tanh(3 * xy), 0.2 + 0.6 * u[:, 2],
-                         0.45 + 0.35 * np.cos(4 * np.pi * v[:, 0] / 120.0)], 1)
+        return np.stack(
+            [0.5 + 0.4 * np.tanh(3 * xy), 0.2 + 0.6 * u[:, 2], 0.45 + 0.35 * np.cos(4 * np.pi * v[:, 0] / 120.0)], 1
+        )
 
     v, f = _concat([_box([120, 70, 35], [0, 0, -7.5]), _box([60, 30, 15], [0, 0, 17.5])])
     rz = np.eye(4)
     rz[:3, :3] = np.round(_rz(180.0)) + 0.0  # + 0.0: no negative zeros in the file
-    objs.append(_finish(2, "ridge-box", v, f, box_color,
-                        symmetries_discrete=[rz.reshape(-1).tolist()],
-                        rest_down=((0.0, 0.0, -1.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0))))
+    objs.append(
+        _finish(
+            2,
+            "ridge-box",
+            v,
+            f,
+            box_color,
+            symmetries_discrete=[rz.reshape(-1).tolist()],
+            rest_down=((0.0, 0.0, -1.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0)),
+        )
+    )
 
     # 3: L-shape, asymmetric; colour = position
     def l_color(v, u):

@@ -1,6 +1,7 @@
 """Rendering of one scene: the objects (one batched :func:`bop_oneviewall.render.render_mesh` call
 per object for all cameras), the analytic support plane, flat Lambertian shading, masks, visible
 masks and the GT info entries; the sensor noise is :mod:`.sensor`'s."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -56,9 +57,20 @@ def _render_objects(placements, Rw, tw, K, W, H):
         R = Rw @ p.R_m2w  # (B,3,3) model-to-camera
         t = np.einsum("bij,j->bi", Rw, p.t_m2w) + tw
         poses.append((R, t))
-        out = render_mesh(torch.as_tensor(p.obj.vertices), torch.as_tensor(p.obj.faces), torch.as_tensor(K),
-                          torch.as_tensor(R), torch.as_tensor(t), H, W, vertex_colors=torch.as_tensor(p.obj.colors),
-                          pixel_offset=0.5, device="cpu", dtype=torch.float64, return_face_id=True)
+        out = render_mesh(
+            torch.as_tensor(p.obj.vertices),
+            torch.as_tensor(p.obj.faces),
+            torch.as_tensor(K),
+            torch.as_tensor(R),
+            torch.as_tensor(t),
+            H,
+            W,
+            vertex_colors=torch.as_tensor(p.obj.colors),
+            pixel_offset=0.5,
+            device="cpu",
+            dtype=torch.float64,
+            return_face_id=True,
+        )
         depth = out.depth.numpy()
         fid = out.face_id.numpy()
         # flat shading: the visible face's normal in the camera frame
@@ -123,18 +135,24 @@ def _render_scene(placements, cams, K, W, H, rng_seed, light_w=(0.35, -0.45, 0.8
             visib_b.append(mv)
             n_all = int(m.sum())
             n_vis = int(mv.sum())
-            info.append({
-                "bbox_obj": _calc_bbox(m),
-                "bbox_visib": _calc_bbox(mv),
-                "px_count_all": n_all,
-                "px_count_valid": int((m & (depth_u16 > 0)).sum()),
-                "px_count_visib": n_vis,
-                "visib_fract": float(n_vis / n_all) if n_all > 0 else 0.0,
-            })
+            info.append(
+                {
+                    "bbox_obj": _calc_bbox(m),
+                    "bbox_visib": _calc_bbox(mv),
+                    "px_count_all": n_all,
+                    "px_count_valid": int((m & (depth_u16 > 0)).sum()),
+                    "px_count_visib": n_vis,
+                    "visib_fract": float(n_vis / n_all) if n_all > 0 else 0.0,
+                }
+            )
             R, t = poses[i][0][b], poses[i][1][b]
             gts.append({"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": t.tolist(), "obj_id": p.obj.obj_id})
-        cam = {"cam_K": K.reshape(-1).tolist(), "depth_scale": 1.0,
-               "cam_R_w2c": Rb.reshape(-1).tolist(), "cam_t_w2c": tb.tolist()}
+        cam = {
+            "cam_K": K.reshape(-1).tolist(),
+            "depth_scale": 1.0,
+            "cam_R_w2c": Rb.reshape(-1).tolist(),
+            "cam_t_w2c": tb.tolist(),
+        }
         images.append(_ImageGT(rgb, depth_u16, masks_b, visib_b, info, gts, cam))
     return images
 

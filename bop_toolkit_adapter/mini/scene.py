@@ -1,6 +1,7 @@
 """Scene placement: resting poses of the objects on the support plane (world z = 0, non-intersecting
 footprints, rejection sampling) and camera poses that see every object (optionally with the objects'
 projections apart). Everything draws from the caller's seeded generator."""
+
 from __future__ import annotations
 
 import math

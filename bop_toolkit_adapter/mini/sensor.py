@@ -6,6 +6,7 @@ Depth: a Kinect-v1-like model (after Khoshelham & Elberink 2012, axial noise gro
 dropped with probability 0.5, 1 % of the pixels dropped at random, nothing beyond 4 m.
 RGB: additive Gaussian noise (sigma 2.5 / 255), rounded and clipped to uint8.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,15 +24,16 @@ def kinect_depth(z: np.ndarray, is_obj: np.ndarray, rng: np.random.Generator) ->
     """(H, W) uint16 depth in mm from the noise-free z-buffer ``z`` (mm, 0 = nothing); ``is_obj``
     (H, W) bool marks object pixels (the discontinuity drop-out only applies where one is involved)."""
     H, W = z.shape
-    sigma = 1.425e-6 * z ** 2  # mm (1.425e-3 z^2 with z in m)
+    sigma = 1.425e-6 * z**2  # mm (1.425e-3 z^2 with z in m)
     zn = np.round(z + rng.normal(0.0, 1.0, z.shape) * sigma)
     zn[z <= 0] = 0
     zf = np.where(z > 0, z, 1e4)
     edge = np.zeros((H, W), bool)
     for axis in (0, 1):
         jump = np.abs(np.diff(zf, axis=axis)) > DISCONTINUITY_MM
-        involves = np.logical_or(np.take(is_obj, range(0, zf.shape[axis] - 1), axis),
-                                 np.take(is_obj, range(1, zf.shape[axis]), axis))
+        involves = np.logical_or(
+            np.take(is_obj, range(0, zf.shape[axis] - 1), axis), np.take(is_obj, range(1, zf.shape[axis]), axis)
+        )
         e = jump & involves
         if axis == 0:
             edge[:-1] |= e

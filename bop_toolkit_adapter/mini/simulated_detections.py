@@ -5,6 +5,7 @@
   probability 0.15, one low-score false positive in every other image.
 - ``hard-cnos`` (``make_mini(..., hard_detections=True)``): :mod:`bop_toolkit_adapter.detection_sim`.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -63,12 +64,15 @@ def _simulate_detections(images, scene_id, obj_ids, rng):
     return dets
 
 
-def hard_detections(images, scene_id: int, obj_ids, seed: int, params: HardCnosParams | None = None
-                    ) -> list[SimDetection]:
+def hard_detections(
+    images, scene_id: int, obj_ids, seed: int, params: HardCnosParams | None = None
+) -> list[SimDetection]:
     """hard-cnos detections of the rendered test images (``images``: the render's image records)."""
     out: list[SimDetection] = []
     for im_id, img in enumerate(images):
-        gts = [GtMask(int(gt["obj_id"]), j, float(info["visib_fract"]), mv)
-               for j, (gt, info, mv) in enumerate(zip(img.gts, img.info, img.masks_visib))]
+        gts = [
+            GtMask(int(gt["obj_id"]), j, float(info["visib_fract"]), mv)
+            for j, (gt, info, mv) in enumerate(zip(img.gts, img.info, img.masks_visib))
+        ]
         out += simulate_image(scene_id, im_id, gts, obj_ids, seed, params)
     return out

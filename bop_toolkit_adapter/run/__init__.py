@@ -46,41 +46,42 @@ visib_fract) with the method's pose score, det_score ** 3 * clip(pose_score, 0, 
 Determinism: the torch RNG is reseeded before each detection from (seed, scene, image, object,
 rank), so a resumed run gives the same CSV as an uninterrupted one.
 """
+
 from __future__ import annotations
 
 from ..runcache import CACHE_VERSION, CacheWriter, cache_path, read_cache  # noqa: F401  (re-exported)
 from .cli import (  # noqa: F401
-                  _sigterm_as_interrupt,
-                  add_arguments,
-                  add_parser,
-                  check_numeric_args,
-                  main,
-                  run_from_args,
-                  run_provenance,
-                  summary_line,
+    _sigterm_as_interrupt,
+    add_arguments,
+    add_parser,
+    check_numeric_args,
+    main,
+    run_from_args,
+    run_provenance,
+    summary_line,
 )
 from .config import make_config, make_estimator  # noqa: F401
 from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE, _CacheWriter, _exclusive_output, run  # noqa: F401
 from .process import _estimation_skip, _seed_for, process_image  # noqa: F401
 from .records import (  # noqa: F401
-                  RunResult,
-                  _reason_class,
-                  _rejected_in,
-                  _resumable_records,
-                  _write_outputs,
-                  check_run_csv,
-                  records_to_estimates,
+    RunResult,
+    _reason_class,
+    _rejected_in,
+    _resumable_records,
+    _write_outputs,
+    check_run_csv,
+    records_to_estimates,
 )
 from .scoring import DEFAULT_DETECTIONS_PER_OBJECT, calibrated_pose_score, combined_score  # noqa: F401
 from .selection import (  # noqa: F401
-                  TASKS,
-                  GtDetection,
-                  bbox_sizes_by_object,
-                  gt_detections,
-                  image_keys,
-                  load_detections_arg,
-                  parse_images,
-                  select_all_detections,
-                  select_detections,
-                  select_images,
+    TASKS,
+    GtDetection,
+    bbox_sizes_by_object,
+    gt_detections,
+    image_keys,
+    load_detections_arg,
+    parse_images,
+    select_all_detections,
+    select_detections,
+    select_images,
 )

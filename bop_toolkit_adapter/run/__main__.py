@@ -1,4 +1,5 @@
 """``python -m bop_toolkit_adapter.run ...`` = ``bop-oneviewall run ...``."""
+
 import sys
 
 from ..cli import main as cli_main

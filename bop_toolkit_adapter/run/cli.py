@@ -1,6 +1,7 @@
 """``bop-oneviewall run`` from the command line: the options (:func:`add_arguments`), the
 provenance fingerprint, the run from parsed arguments (:func:`run_from_args`, also used by
 eval_driver and regress) and the exit status (:func:`main`)."""
+
 from __future__ import annotations
 
 import argparse
@@ -43,15 +44,23 @@ def run_provenance(args, dataset: BopDataset, detections, references, config, ke
     if detections == "gt":
         det = "gt"
     else:
-        det = {"sha256": getattr(detections, "sha256", None) or sha256_file(args.detections),
-               "n_entries": len(detections) + len(getattr(detections, "rejected", []) or [])}
+        det = {
+            "sha256": getattr(detections, "sha256", None) or sha256_file(args.detections),
+            "n_entries": len(detections) + len(getattr(detections, "rejected", []) or []),
+        }
     device = getattr(config, "device", None) or ("cuda" if torch.cuda.is_available() else "cpu")
-    inputs = {"detections": det, "references": references_record(args.references, references, dataset),
-              "dataset": dataset_files(dataset, keys)}
+    inputs = {
+        "detections": det,
+        "references": references_record(args.references, references, dataset),
+        "dataset": dataset_files(dataset, keys),
+    }
     if getattr(args, "weights", None):
         inputs["weights"] = folder_hashes(args.weights)
-    return {"code": {**code_version(), "torch": torch.__version__, "numpy": np.__version__, "device": str(device)},
-            "config": config_record(config), "inputs": inputs}
+    return {
+        "code": {**code_version(), "torch": torch.__version__, "numpy": np.__version__, "device": str(device)},
+        "config": config_record(config),
+        "inputs": inputs,
+    }
 
 
 def run_from_args(args, log=print) -> RunResult:
@@ -66,8 +75,12 @@ def run_from_args(args, log=print) -> RunResult:
 
 def check_numeric_args(args) -> None:
     """Options that must be positive, refused before any work (not a traceback from torch later)."""
-    for name, flag in (("threads", "--threads"), ("ref_distance_mm", "--ref-distance-mm"),
-                       ("detections_per_object", "--detections-per-object"), ("max_per_image", "--max-per-image")):
+    for name, flag in (
+        ("threads", "--threads"),
+        ("ref_distance_mm", "--ref-distance-mm"),
+        ("detections_per_object", "--detections-per-object"),
+        ("max_per_image", "--max-per-image"),
+    ):
         v = getattr(args, name, None)
         if v is not None and not (np.isfinite(v) and v > 0):
             raise BopInputError(f"{flag} must be a positive number, got {v}")
@@ -78,101 +91,186 @@ def _run_from_args(args, log=print) -> RunResult:
     torch.set_num_threads(int(getattr(args, "threads", None) or 1))  # the workers' count too: same result any width
     dataset = BopDataset(args.dataset, args.bop_path, split=args.split)
     if not dataset.split_dir.is_dir():
-        raise BopInputError(f"split '{dataset.split_name}' not found (pass --split; the evaluated images live "
-                            f"in <dataset>/<split>/)", dataset.split_dir)
+        raise BopInputError(
+            f"split '{dataset.split_name}' not found (pass --split; the evaluated images live in <dataset>/<split>/)",
+            dataset.split_dir,
+        )
     detections = load_detections_arg(args.detections)
     task = getattr(args, "task", "target")
     targets_by_image = image_keys(dataset, task)
     images = parse_images(args.images)
     keys = select_images(targets_by_image, images, args.max_images)
     pruning = getattr(args, "upright_pruning", "auto")
-    config = make_config(mode=args.mode, refiner=args.refiner, scorer=args.scorer, mirror_fusion=args.mirror_fusion,
-                         device=args.device, seed=args.seed, weights_dir=args.weights,
-                         refine=getattr(args, "refine", "on") == "on",
-                         **({} if pruning == "auto" else {"upright_pruning": pruning == "on"}))
-    references = ReferenceProvider(args.references, dataset, exclude_images=keys, ref_split=args.ref_split,
-                                   bbox_sizes_px=bbox_sizes_by_object(detections, dataset, keys),
-                                   render_distance_mm=args.ref_distance_mm, device=args.device)
+    config = make_config(
+        mode=args.mode,
+        refiner=args.refiner,
+        scorer=args.scorer,
+        mirror_fusion=args.mirror_fusion,
+        device=args.device,
+        seed=args.seed,
+        weights_dir=args.weights,
+        refine=getattr(args, "refine", "on") == "on",
+        **({} if pruning == "auto" else {"upright_pruning": pruning == "on"}),
+    )
+    references = ReferenceProvider(
+        args.references,
+        dataset,
+        exclude_images=keys,
+        ref_split=args.ref_split,
+        bbox_sizes_px=bbox_sizes_by_object(detections, dataset, keys),
+        render_distance_mm=args.ref_distance_mm,
+        device=args.device,
+    )
     estimator = EstimatorFactory(_package().make_estimator, (config,))  # built where the images are estimated
     engine = make_engine(args, log=log, n_images=len(keys))
     fingerprint = {
-        "dataset": args.dataset, "split": dataset.split_name, "bop_path": str(Path(dataset.bop_path).resolve()),
+        "dataset": args.dataset,
+        "split": dataset.split_name,
+        "bop_path": str(Path(dataset.bop_path).resolve()),
         "detections": args.detections if args.detections == "gt" else str(Path(args.detections).resolve()),
         "references": args.references if not Path(args.references).exists() else str(Path(args.references).resolve()),
-        "ref_split": args.ref_split, "ref_distance_mm": args.ref_distance_mm,
-        "mode": args.mode, "refiner": args.refiner, "scorer": args.scorer, "mirror_fusion": args.mirror_fusion,
-        "upright_pruning": pruning, **_selection_settings(args),
-        "weights": str(args.weights) if args.weights else None, "seed": args.seed,
+        "ref_split": args.ref_split,
+        "ref_distance_mm": args.ref_distance_mm,
+        "mode": args.mode,
+        "refiner": args.refiner,
+        "scorer": args.scorer,
+        "mirror_fusion": args.mirror_fusion,
+        "upright_pruning": pruning,
+        **_selection_settings(args),
+        "weights": str(args.weights) if args.weights else None,
+        "seed": args.seed,
         # intra-op threads change float reductions, so they are part of the result's identity (workers are not)
         "threads": int(getattr(args, "threads", None) or 1),
         **run_provenance(args, dataset, detections, references, config, sorted(targets_by_image)),
     }
     log(f"references: {references.describe()}; {len(keys)} images; mode {args.mode}")
-    return _package().run(dataset, detections, references, estimator, args.out, images=images,
-                          max_images=args.max_images, resume=not args.no_resume, progress=not args.quiet,
-                          seed=args.seed, fingerprint=fingerprint, log=log, engine=engine,
-                          **_selection_kwargs(args))
+    return _package().run(
+        dataset,
+        detections,
+        references,
+        estimator,
+        args.out,
+        images=images,
+        max_images=args.max_images,
+        resume=not args.no_resume,
+        progress=not args.quiet,
+        seed=args.seed,
+        fingerprint=fingerprint,
+        log=log,
+        engine=engine,
+        **_selection_kwargs(args),
+    )
 
 
 def _selection_kwargs(args) -> dict:
     """run()'s task and detection-selection arguments from parsed arguments (defaults for an
     ``args`` made by an older caller)."""
-    return {"task": getattr(args, "task", "target"),
-            "per_object": getattr(args, "detections_per_object", DEFAULT_DETECTIONS_PER_OBJECT),
-            "score_floor": getattr(args, "score_floor", DEFAULT_SCORE_FLOOR),
-            "max_per_image": getattr(args, "max_per_image", MAX_PER_IMAGE)}
+    return {
+        "task": getattr(args, "task", "target"),
+        "per_object": getattr(args, "detections_per_object", DEFAULT_DETECTIONS_PER_OBJECT),
+        "score_floor": getattr(args, "score_floor", DEFAULT_SCORE_FLOOR),
+        "max_per_image": getattr(args, "max_per_image", MAX_PER_IMAGE),
+    }
 
 
 def _selection_settings(args) -> dict:
     """The fingerprint fields of the selection and of the CSV score (a change refuses a resume)."""
     kw = _selection_kwargs(args)
-    return {"task": kw["task"], "detections_per_object": kw["per_object"], "score_formula": SCORE_FORMULA,
-            **({"score_floor": kw["score_floor"], "max_per_image": kw["max_per_image"]}
-               if kw["task"] == "detection" else {})}
+    return {
+        "task": kw["task"],
+        "detections_per_object": kw["per_object"],
+        "score_formula": SCORE_FORMULA,
+        **(
+            {"score_floor": kw["score_floor"], "max_per_image": kw["max_per_image"]}
+            if kw["task"] == "detection"
+            else {}
+        ),
+    }
 
 
 def add_arguments(p: argparse.ArgumentParser):
     p.add_argument("--dataset", required=True, help="BOP dataset name (lmo, ycbv, ...; or a mini-split's name)")
     p.add_argument("--bop-path", default=None, help="folder holding <dataset>/ (default: $BOP_PATH)")
     p.add_argument("--split", default="test")
-    p.add_argument("--detections", required=True, help="BOP 2D detection JSON (e.g. CNOS default detections), "
-                                                       "or 'gt' = GT visible masks (oracle, for debugging)")
-    p.add_argument("--references", default="auto",
-                   help="folder of obj_XXXXXX/ single frames | 'rendered' | references JSON file | 'auto' "
-                        "(most visible instance in --ref-split, never an evaluated image) | auto:SPLIT | "
-                        "onboarding[:OBJ=FOLDER:IM_ID,...] (BOP-H3 onboarding folders, frame picked per object)")
-    p.add_argument("--ref-split", default=None,
-                   help="split for --references auto (default: train, train_pbr, train_real, val, else the "
-                        "evaluated split minus its evaluated images)")
-    p.add_argument("--ref-distance-mm", type=float, default=None,
-                   help="camera distance of rendered references (default: from the detections' box size)")
+    p.add_argument(
+        "--detections",
+        required=True,
+        help="BOP 2D detection JSON (e.g. CNOS default detections), or 'gt' = GT visible masks (oracle, for debugging)",
+    )
+    p.add_argument(
+        "--references",
+        default="auto",
+        help="folder of obj_XXXXXX/ single frames | 'rendered' | references JSON file | 'auto' "
+        "(most visible instance in --ref-split, never an evaluated image) | auto:SPLIT | "
+        "onboarding[:OBJ=FOLDER:IM_ID,...] (BOP-H3 onboarding folders, frame picked per object)",
+    )
+    p.add_argument(
+        "--ref-split",
+        default=None,
+        help="split for --references auto (default: train, train_pbr, train_real, val, else the "
+        "evaluated split minus its evaluated images)",
+    )
+    p.add_argument(
+        "--ref-distance-mm",
+        type=float,
+        default=None,
+        help="camera distance of rendered references (default: from the detections' box size)",
+    )
     p.add_argument("--mode", default="standard", choices=MODE_CHOICES)
-    p.add_argument("--refine", default="on", choices=ON_OFF,
-                   help="off = score the unrefined hypotheses (PipelineConfig.refine False; for ablations)")
+    p.add_argument(
+        "--refine",
+        default="on",
+        choices=ON_OFF,
+        help="off = score the unrefined hypotheses (PipelineConfig.refine False; for ablations)",
+    )
     p.add_argument("--refiner", default="icp", choices=REFINER_CHOICES)
     p.add_argument("--scorer", default="geometric", choices=SCORER_CHOICES)
     p.add_argument("--weights", default=None, help="folder with learned refiner/scorer weights")
     p.add_argument("--mirror-fusion", default="auto", choices=MIRROR_FUSION_CHOICES)
-    p.add_argument("--upright-pruning", default="auto", choices=("auto",) + ON_OFF,
-                   help="keep only views from above (object-frame height >= 0.35); auto = the mode's default "
-                        "(lightweight: on; standard, full: off)")
+    p.add_argument(
+        "--upright-pruning",
+        default="auto",
+        choices=("auto",) + ON_OFF,
+        help="keep only views from above (object-frame height >= 0.35); auto = the mode's default "
+        "(lightweight: on; standard, full: off)",
+    )
     p.add_argument("--device", default=None, help="torch device (default: the method's default)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch CPU threads per worker (default 1 in every engine: parallelism is across images, "
-                        "and results do not depend on the width)")
-    p.add_argument("--task", default="target", choices=TASKS,
-                   help="target = the BOP19 targets (per target object its best detections); detection = the "
-                        "BOP 2024 6D detection task (every detection above --score-floor, images of "
-                        "test_targets_bop24.json or all images of the split, at most --max-per-image rows)")
-    p.add_argument("--detections-per-object", type=int, default=DEFAULT_DETECTIONS_PER_OBJECT, metavar="K",
-                   help="target task: estimate the K best-scored detections of each target object (at least its "
-                        f"inst_count); the CSV score ranks them (default {DEFAULT_DETECTIONS_PER_OBJECT})")
-    p.add_argument("--score-floor", type=float, default=DEFAULT_SCORE_FLOOR,
-                   help=f"detection task: skip detections scored below (default {DEFAULT_SCORE_FLOOR})")
-    p.add_argument("--max-per-image", type=int, default=MAX_PER_IMAGE,
-                   help=f"detection task: estimates kept per image, best combined score first "
-                        f"(default {MAX_PER_IMAGE})")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads per worker (default 1 in every engine: parallelism is across images, "
+        "and results do not depend on the width)",
+    )
+    p.add_argument(
+        "--task",
+        default="target",
+        choices=TASKS,
+        help="target = the BOP19 targets (per target object its best detections); detection = the "
+        "BOP 2024 6D detection task (every detection above --score-floor, images of "
+        "test_targets_bop24.json or all images of the split, at most --max-per-image rows)",
+    )
+    p.add_argument(
+        "--detections-per-object",
+        type=int,
+        default=DEFAULT_DETECTIONS_PER_OBJECT,
+        metavar="K",
+        help="target task: estimate the K best-scored detections of each target object (at least its "
+        f"inst_count); the CSV score ranks them (default {DEFAULT_DETECTIONS_PER_OBJECT})",
+    )
+    p.add_argument(
+        "--score-floor",
+        type=float,
+        default=DEFAULT_SCORE_FLOOR,
+        help=f"detection task: skip detections scored below (default {DEFAULT_SCORE_FLOOR})",
+    )
+    p.add_argument(
+        "--max-per-image",
+        type=int,
+        default=MAX_PER_IMAGE,
+        help=f"detection task: estimates kept per image, best combined score first (default {MAX_PER_IMAGE})",
+    )
     add_engine_arguments(p)
     p.add_argument("--max-images", type=int, default=None, help="only the first N target images (sorted)")
     p.add_argument("--images", default=None, help="comma-separated image ids or scene/image, e.g. 3,2/5")
@@ -183,8 +281,12 @@ def add_arguments(p: argparse.ArgumentParser):
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("run", help="run OneViewAll over the BOP19 targets of a dataset -> results CSV",
-                              description=_package().__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "run",
+        help="run OneViewAll over the BOP19 targets of a dataset -> results CSV",
+        description=_package().__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     return add_arguments(p)
 
 
@@ -195,8 +297,10 @@ def summary_line(res: RunResult) -> str:
         counts["no detection"] += len(res.no_detection)
     skips = ", ".join(f"{r} {c}" for r, c in counts.most_common()) or "none"
     stem = Path(res.out_csv).with_name(Path(res.out_csv).stem)
-    return (f"run: {res.n_estimates} estimates on {res.n_images} images in {res.elapsed_s:.1f} s; skipped: {skips} "
-            f"(see {stem}_skips.md); wrote {res.out_csv}")
+    return (
+        f"run: {res.n_estimates} estimates on {res.n_images} images in {res.elapsed_s:.1f} s; skipped: {skips} "
+        f"(see {stem}_skips.md); wrote {res.out_csv}"
+    )
 
 
 def _sigterm_as_interrupt():
@@ -219,20 +323,27 @@ def main(args) -> int:
     try:
         res = run_from_args(args)
     except OSError as exc:  # an output or input the checks could not foresee (disk full, ...)
-        raise BopInputError(f"{exc.strerror or exc}; finished images are kept in the run cache, run the same "
-                            f"command again to resume", getattr(exc, "filename", None)) from None
+        raise BopInputError(
+            f"{exc.strerror or exc}; finished images are kept in the run cache, run the same command again to resume",
+            getattr(exc, "filename", None),
+        ) from None
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
     print(summary_line(res))
     if res.n_estimates == 0:
-        print(f"error: nothing was estimated ({res.n_images} images); the reasons are in "
-              f"{Path(res.out_csv).with_name(Path(res.out_csv).stem)}_skips.md", file=sys.stderr)
+        print(
+            f"error: nothing was estimated ({res.n_images} images); the reasons are in "
+            f"{Path(res.out_csv).with_name(Path(res.out_csv).stem)}_skips.md",
+            file=sys.stderr,
+        )
         return 1
     if res.problems:
         for p in res.problems[:20]:
             print(p.format(res.out_csv), file=sys.stderr)
-        print(f"error: {res.out_csv} fails the BOP19 check ({len(res.problems)} error(s)); it must not be submitted",
-              file=sys.stderr)
+        print(
+            f"error: {res.out_csv} fails the BOP19 check ({len(res.problems)} error(s)); it must not be submitted",
+            file=sys.stderr,
+        )
         return 1
     return 0

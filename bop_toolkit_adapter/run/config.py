@@ -4,6 +4,7 @@ The choices of ``--mode`` / ``--refiner`` / ``--scorer`` / ``--mirror-fusion`` a
 (bop_oneviewall.config ``MODES``, ``REFINERS``, ``SCORERS``, ``MIRROR_FUSION``), so that a mode or a
 refiner registered there is a CLI choice without an edit here.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -22,8 +23,16 @@ MIRROR_FUSION_CHOICES = tuple(MIRROR_FUSION)
 ON_OFF = ("on", "off")
 
 
-def make_config(mode: str = "standard", refiner: str = "icp", scorer: str = "geometric", mirror_fusion: str = "auto",
-                device: str | None = None, seed: int = 0, weights_dir=None, **extra) -> PipelineConfig:
+def make_config(
+    mode: str = "standard",
+    refiner: str = "icp",
+    scorer: str = "geometric",
+    mirror_fusion: str = "auto",
+    device: str | None = None,
+    seed: int = 0,
+    weights_dir=None,
+    **extra,
+) -> PipelineConfig:
     """bop_oneviewall.config.PipelineConfig from CLI values; ``extra``: further PipelineConfig
     fields (``refine``, ``upright_pruning``, ...). An unknown field is a BopInputError."""
     values = dict(mode=mode, refiner=refiner, scorer=scorer, mirror_fusion=mirror_fusion, seed=seed, **extra)

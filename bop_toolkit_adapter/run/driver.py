@@ -1,6 +1,7 @@
 """The run over the targets of a dataset (:func:`run`): images and detections selected, the run
 cache resumed, the images estimated by an engine as they finish, the outputs written; wrapped by
 the output checks and the lock (:func:`_exclusive_output`)."""
+
 from __future__ import annotations
 
 import functools
@@ -72,11 +73,26 @@ def _exclusive_output(fn):
 
 
 @_exclusive_output
-def run(dataset: BopDataset, detections, references, estimator, out_csv, *, images=None,
-        max_images: int | None = None, resume: bool = True, progress: bool = True, seed: int = 0,
-        fingerprint: dict | None = None, log=print, engine=None,
-        per_object: int | None = DEFAULT_DETECTIONS_PER_OBJECT, task: str = "target",
-        score_floor: float = DEFAULT_SCORE_FLOOR, max_per_image: int = MAX_PER_IMAGE) -> RunResult:
+def run(
+    dataset: BopDataset,
+    detections,
+    references,
+    estimator,
+    out_csv,
+    *,
+    images=None,
+    max_images: int | None = None,
+    resume: bool = True,
+    progress: bool = True,
+    seed: int = 0,
+    fingerprint: dict | None = None,
+    log=print,
+    engine=None,
+    per_object: int | None = DEFAULT_DETECTIONS_PER_OBJECT,
+    task: str = "target",
+    score_floor: float = DEFAULT_SCORE_FLOOR,
+    max_per_image: int = MAX_PER_IMAGE,
+) -> RunResult:
     """Run ``estimator`` (``.estimate(reference, rgb, depth_mm, K, mask, bbox=)`` -> PoseEstimate) over the
     BOP19 targets of ``dataset`` (``task`` "target": per target object its ``per_object`` best
     detections, at least inst_count) or the 6D detection task's images (``task`` "detection": every
@@ -102,8 +118,10 @@ def run(dataset: BopDataset, detections, references, estimator, out_csv, *, imag
     writer = _CacheWriter(cpath, fingerprint, fresh=not resume or not records)
     selected_all, no_detection = _plan(dataset, detections, keys, targets_by_image, task, per_object, score_floor)
     cap = max_per_image if task == "detection" else None
-    extra = {"references": references.describe() if hasattr(references, "describe") else str(references),
-             "images": [list(k) for k in keys]}
+    extra = {
+        "references": references.describe() if hasattr(references, "describe") else str(references),
+        "images": [list(k) for k in keys],
+    }
     engine = engine or InProcessEngine(threads=None, log=log)
     extra["engine"] = engine.summary  # filled in as the run goes
     spec = WorkerSpec(dataset, references, estimator, process_image, seed, threads=engine.threads)
@@ -128,16 +146,25 @@ def run(dataset: BopDataset, detections, references, estimator, out_csv, *, imag
         writer.close()
         records.update(writer.appended)  # an image written to the cache counts, even if Ctrl-C came right after
         done = {k: records[k] for k in keys if k in records}
-        _write_outputs(out_csv, done, [n for n in no_detection if (n["scene_id"], n["im_id"]) in done],
-                       fingerprint, {**extra, "interrupted": True}, rejected, cap)
+        _write_outputs(
+            out_csv,
+            done,
+            [n for n in no_detection if (n["scene_id"], n["im_id"]) in done],
+            fingerprint,
+            {**extra, "interrupted": True},
+            rejected,
+            cap,
+        )
         log(f"interrupted: {len(done)} of {len(keys)} images written to {out_csv}; run again to resume")
         raise
     writer.close()
     done = {k: records[k] for k in keys}
-    extra["references_used"] = {str(o): f.source for o, f in sorted(getattr(references, "_frames", {}).items())
-                                if f is not None}
+    extra["references_used"] = {
+        str(o): f.source for o, f in sorted(getattr(references, "_frames", {}).items()) if f is not None
+    }
     summary_path = _write_outputs(out_csv, done, no_detection, fingerprint, extra, rejected, cap)
     skips = [{"scene_id": r["scene_id"], "im_id": r["im_id"], **s} for r in done.values() for s in r["skips"]]
     skips += rejected
-    return RunResult(out_csv, len(done), sum(len(r["estimates"]) for r in done.values()), skips, no_detection, done,
-                     summary_path)
+    return RunResult(
+        out_csv, len(done), sum(len(r["estimates"]) for r in done.values()), skips, no_detection, done, summary_path
+    )

@@ -1,6 +1,7 @@
 """Estimating one image: the selected detections of one image -> its cache record (poses, pose
 scores, per-detection skips with their reasons, the image's time). The same function runs in every
 engine (bop_toolkit_adapter.engine: in-process, local workers, Ray)."""
+
 from __future__ import annotations
 
 import time
@@ -22,7 +23,7 @@ def _np(x):
 
 
 def _seed_for(seed: int, scene_id: int, im_id: int, obj_id: int, rank: int) -> int:
-    return (int(seed) * 1_000_003 + scene_id * 7_919_777 + im_id * 10_007 + obj_id * 101 + rank) % (2 ** 31)
+    return (int(seed) * 1_000_003 + scene_id * 7_919_777 + im_id * 10_007 + obj_id * 101 + rank) % (2**31)
 
 
 def _load_image(dataset: BopDataset, scene_id: int, im_id: int, rec: dict):
@@ -37,8 +38,9 @@ def _load_image(dataset: BopDataset, scene_id: int, im_id: int, rec: dict):
         rec["skips"].append({"obj_id": None, "reason": f"image unusable: {exc}"})
         return None
     if rgb.shape[:2] != depth.shape[:2]:
-        rec["skips"].append({"obj_id": None,
-                             "reason": f"rgb {rgb.shape[:2]} and depth {depth.shape[:2]} differ in size"})
+        rec["skips"].append(
+            {"obj_id": None, "reason": f"rgb {rgb.shape[:2]} and depth {depth.shape[:2]} differ in size"}
+        )
         return None
     return rgb, depth, K
 
@@ -69,8 +71,9 @@ def _usable(det, references, depth: np.ndarray):
     return ref, mask
 
 
-def process_image(dataset: BopDataset, scene_id: int, im_id: int, dets: list, references, estimator,
-                  seed: int = 0) -> dict:
+def process_image(
+    dataset: BopDataset, scene_id: int, im_id: int, dets: list, references, estimator, seed: int = 0
+) -> dict:
     """Estimate the selected detections ``dets`` of one image. Returns the cache record:
     {scene_id, im_id, time, estimates: [...], skips: [{obj_id, reason}]}. Each estimate holds the
     detector's score (``det_score``), the method's (``pose_score``) and the CSV score
@@ -96,23 +99,37 @@ def process_image(dataset: BopDataset, scene_id: int, im_id: int, dets: list, re
         try:
             est = estimator.estimate(ref, rgb, depth, K, mask, bbox=tuple(det.bbox) if det.bbox is not None else None)
         except (BopInputError, RuntimeError, ValueError, FloatingPointError, IndexError) as exc:
-            rec["skips"].append({"obj_id": obj_id, "rank": rank, "score": float(det.score),
-                                 "reason": _estimation_skip(exc)})  # costs this detection only
+            rec["skips"].append(
+                {"obj_id": obj_id, "rank": rank, "score": float(det.score), "reason": _estimation_skip(exc)}
+            )  # costs this detection only
             continue
         dt = time.perf_counter() - t0
         est_time += dt
         R, t = _np(est.R).reshape(3, 3), _np(est.t).reshape(3)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
-            rec["skips"].append({"obj_id": obj_id, "rank": rank, "score": float(det.score),
-                                 "reason": "estimation returned a non-finite pose"})
+            rec["skips"].append(
+                {
+                    "obj_id": obj_id,
+                    "rank": rank,
+                    "score": float(det.score),
+                    "reason": "estimation returned a non-finite pose",
+                }
+            )
             continue
-        rec["estimates"].append({
-            "obj_id": obj_id, "rank": rank, "score": combined_score(det.score, est.score),
-            "det_score": float(det.score), "pose_score": float(est.score),
-            "R": R.reshape(-1).tolist(), "t": t.tolist(), "wall_s": dt,
-            "timings": {k: float(v) for k, v in (getattr(est, "timings", None) or {}).items()},
-            "n_hypotheses": int(getattr(est, "n_hypotheses", 0) or 0),
-        })
+        rec["estimates"].append(
+            {
+                "obj_id": obj_id,
+                "rank": rank,
+                "score": combined_score(det.score, est.score),
+                "det_score": float(det.score),
+                "pose_score": float(est.score),
+                "R": R.reshape(-1).tolist(),
+                "t": t.tolist(),
+                "wall_s": dt,
+                "timings": {k: float(v) for k, v in (getattr(est, "timings", None) or {}).items()},
+                "n_hypotheses": int(getattr(est, "n_hypotheses", 0) or 0),
+            }
+        )
     # the detector's time for the image (one value per image in CNOS files; -1 = unknown -> 0)
     det_time = max([float(getattr(d, "time", 0.0) or 0.0) for d in dets] + [0.0])
     rec["time"] = est_time + det_time

@@ -1,6 +1,7 @@
 """The records of a run and what is written from them: cache records -> CSV estimates, the
 ``_skips.json`` / ``_skips.md`` / ``_run.json`` files (each atomic, bop_oneviewall.io), the resumable
 records of a cache, the refused detection entries as skips, and the final check of the CSV."""
+
 from __future__ import annotations
 
 import json
@@ -44,46 +45,83 @@ def records_to_estimates(records: dict, max_per_image: int | None = None) -> lis
             kept = sorted(range(len(ests)), key=lambda i: (-ests[i]["score"], i))[:max_per_image]
             ests = [ests[i] for i in sorted(kept)]
         for e in ests:
-            out.append(Estimate(rec["scene_id"], rec["im_id"], e["obj_id"], e["score"],
-                                np.asarray(e["R"], np.float64).reshape(3, 3), np.asarray(e["t"], np.float64),
-                                float(rec["time"])))
+            out.append(
+                Estimate(
+                    rec["scene_id"],
+                    rec["im_id"],
+                    e["obj_id"],
+                    e["score"],
+                    np.asarray(e["R"], np.float64).reshape(3, 3),
+                    np.asarray(e["t"], np.float64),
+                    float(rec["time"]),
+                )
+            )
     return out
 
 
-def _write_outputs(out_csv: Path, records: dict, no_detection: list[dict], fingerprint: dict, extra: dict,
-                   rejected: list[dict] = (), max_per_image: int | None = None) -> Path:
+def _write_outputs(
+    out_csv: Path,
+    records: dict,
+    no_detection: list[dict],
+    fingerprint: dict,
+    extra: dict,
+    rejected: list[dict] = (),
+    max_per_image: int | None = None,
+) -> Path:
     """The CSV, ``_skips.json``/``_skips.md`` (image and detection skips, then the detection-file
     entries that were refused, ``rejected``) and ``_run.json``, each atomic. A failed write is a
     BopInputError that says the finished images are kept in the cache."""
     try:
-        return _write_outputs_unchecked(out_csv, records, no_detection, fingerprint, extra, list(rejected),
-                                        max_per_image)
+        return _write_outputs_unchecked(
+            out_csv, records, no_detection, fingerprint, extra, list(rejected), max_per_image
+        )
     except OSError as exc:
-        raise BopInputError(f"cannot write the results ({exc.strerror or exc}); the finished images are kept in "
-                            f"{cache_path(out_csv)}: fix the output folder and run the same command again",
-                            getattr(exc, "filename", None) or out_csv) from None
+        raise BopInputError(
+            f"cannot write the results ({exc.strerror or exc}); the finished images are kept in "
+            f"{cache_path(out_csv)}: fix the output folder and run the same command again",
+            getattr(exc, "filename", None) or out_csv,
+        ) from None
 
 
-def _write_outputs_unchecked(out_csv: Path, records: dict, no_detection: list[dict], fingerprint: dict,
-                             extra: dict, rejected: list[dict], max_per_image: int | None = None) -> Path:
+def _write_outputs_unchecked(
+    out_csv: Path,
+    records: dict,
+    no_detection: list[dict],
+    fingerprint: dict,
+    extra: dict,
+    rejected: list[dict],
+    max_per_image: int | None = None,
+) -> Path:
     out_csv = Path(out_csv)
     out_csv.parent.mkdir(parents=True, exist_ok=True)
     write_csv(out_csv, records_to_estimates(records, max_per_image))
-    skips = [{"scene_id": r["scene_id"], "im_id": r["im_id"], **s} for k in sorted(records) for r in [records[k]]
-             for s in r["skips"]] + rejected
+    skips = [
+        {"scene_id": r["scene_id"], "im_id": r["im_id"], **s}
+        for k in sorted(records)
+        for r in [records[k]]
+        for s in r["skips"]
+    ] + rejected
     stem = out_csv.with_name(out_csv.stem)
     by_reason = Counter(_reason_class(s["reason"]) for s in skips)
-    atomic_write_text(Path(f"{stem}_skips.json"), json.dumps(
-        {"skips": skips, "no_detection": no_detection, "counts": dict(by_reason)}, indent=1))
-    lines = [f"# Skipped inputs of {out_csv.name}", "",
-             f"{len(skips)} detections/images skipped, {len(no_detection)} target objects without a detection.", ""]
+    atomic_write_text(
+        Path(f"{stem}_skips.json"),
+        json.dumps({"skips": skips, "no_detection": no_detection, "counts": dict(by_reason)}, indent=1),
+    )
+    lines = [
+        f"# Skipped inputs of {out_csv.name}",
+        "",
+        f"{len(skips)} detections/images skipped, {len(no_detection)} target objects without a detection.",
+        "",
+    ]
     if by_reason:
         lines += ["| reason | count |", "|---|---|"] + [f"| {r} | {c} |" for r, c in by_reason.most_common()] + [""]
     if skips:
         dash = lambda v: v if v is not None else "-"  # noqa: E731
         lines += ["| scene | image | object | reason |", "|---|---|---|---|"]
-        lines += [f"| {dash(s['scene_id'])} | {dash(s['im_id'])} | {dash(s['obj_id'])} | "
-                  f"{s['reason'].replace('|', '/')} |" for s in skips]
+        lines += [
+            f"| {dash(s['scene_id'])} | {dash(s['im_id'])} | {dash(s['obj_id'])} | {s['reason'].replace('|', '/')} |"
+            for s in skips
+        ]
     atomic_write_text(Path(f"{stem}_skips.md"), "\n".join(lines) + "\n")
     timings = defaultdict(list)
     for r in records.values():
@@ -91,11 +129,15 @@ def _write_outputs_unchecked(out_csv: Path, records: dict, no_detection: list[di
             timings["total"].append(e["wall_s"])
             for k, v in e["timings"].items():
                 timings[k].append(v)
-    summary = {"run": fingerprint, "n_images": len(records),
-               "n_estimates": sum(len(r["estimates"]) for r in records.values()),
-               "n_skipped": len(skips), "n_targets_without_detection": len(no_detection),
-               "median_s_per_detection": {k: float(np.median(v)) for k, v in timings.items()},
-               **extra}
+    summary = {
+        "run": fingerprint,
+        "n_images": len(records),
+        "n_estimates": sum(len(r["estimates"]) for r in records.values()),
+        "n_skipped": len(skips),
+        "n_targets_without_detection": len(no_detection),
+        "median_s_per_detection": {k: float(np.median(v)) for k, v in timings.items()},
+        **extra,
+    }
     path = Path(f"{stem}_run.json")
     atomic_write_text(path, json.dumps(summary, indent=1))
     return path
@@ -103,9 +145,21 @@ def _write_outputs_unchecked(out_csv: Path, records: dict, no_detection: list[di
 
 def _reason_class(reason: str) -> str:
     """The class of a skip reason (the counts of ``_skips.json`` / the summary line)."""
-    for key in ("bad detection entry", "image unusable", "no reference", "reference unusable", "bad mask", "no mask",
-                "empty mask", "no valid depth", "estimation refused", "estimation failed", "non-finite",
-                "differ in size", "mask is"):
+    for key in (
+        "bad detection entry",
+        "image unusable",
+        "no reference",
+        "reference unusable",
+        "bad mask",
+        "no mask",
+        "empty mask",
+        "no valid depth",
+        "estimation refused",
+        "estimation failed",
+        "non-finite",
+        "differ in size",
+        "mask is",
+    ):
         if key in reason:
             return key
     return reason[:40]
@@ -122,8 +176,10 @@ def _resumable_records(cpath: Path, fingerprint: dict, dataset: BopDataset, keys
         except BopInputError:
             now = None
         if now != records[key]["inputs"]:
-            log(f"warning: the image files of scene {key[0]} image {key[1]} changed since they were estimated; "
-                f"recomputing that image")
+            log(
+                f"warning: the image files of scene {key[0]} image {key[1]} changed since they were estimated; "
+                f"recomputing that image"
+            )
             del records[key]
     return records
 
@@ -136,8 +192,14 @@ def _rejected_in(detections, keys) -> list[dict]:
     for r in getattr(detections, "rejected", None) or []:
         key = (r.get("scene_id"), r.get("im_id"))
         if None in key or key in wanted:
-            out.append({"scene_id": key[0], "im_id": key[1], "obj_id": r.get("obj_id"),
-                        "reason": f"bad detection entry: {r['reason']}"})
+            out.append(
+                {
+                    "scene_id": key[0],
+                    "im_id": key[1],
+                    "obj_id": r.get("obj_id"),
+                    "reason": f"bad detection entry: {r['reason']}",
+                }
+            )
     return out
 
 

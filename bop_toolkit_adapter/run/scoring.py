@@ -17,6 +17,7 @@ instance (d 0.67, p 0.38); 3 keeps every choice of the mild set. The toolkit kee
 ``inst_count`` best-scored estimates per target (BOP19) or ranks all of them (BOP24), so this score
 is what picks among the K detections of an object.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -45,4 +46,4 @@ def combined_score(det_score: float, pose_score: float) -> float:
         (0.3645, 0.0, 0.125)
     """
     d = float(np.clip(float(det_score), 0.0, 1.0))
-    return d ** DET_EXPONENT * calibrated_pose_score(pose_score)
+    return d**DET_EXPONENT * calibrated_pose_score(pose_score)

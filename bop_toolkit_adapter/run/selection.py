@@ -1,6 +1,7 @@
 """What a run estimates: the images (``--images`` / ``--max-images`` over the targets), the
 detections of each image (per target object its best-scored ones, or the GT oracle), and the
 ``--detections`` argument."""
+
 from __future__ import annotations
 
 from collections import defaultdict
@@ -125,8 +126,9 @@ def gt_detections(dataset: BopDataset, scene_id: int, im_id: int, targets: dict[
     for g in scene.gt.get(im_id, []):
         if targets is None or g.obj_id in targets:
             vf = float(g.visib_fract) if g.visib_fract is not None else 1.0
-            out.append(GtDetection(scene_id, im_id, g.obj_id, vf, tuple(g.bbox_visib or (0, 0, 0, 0)), 0.0,
-                                   g.gt_id, scene))
+            out.append(
+                GtDetection(scene_id, im_id, g.obj_id, vf, tuple(g.bbox_visib or (0, 0, 0, 0)), 0.0, g.gt_id, scene)
+            )
     return out
 
 
