@@ -3,7 +3,7 @@
 That command (run, check, evaluate, make-mini, train, ...) lives in the BOP adapter,
 :mod:`bop_toolkit_adapter.cli`. This entry point hands over to it lazily, at run time: it is the
 only place of the core that names the adapter, and no method module imports it (so
-``import bop_oneviewall`` and every core module work without the adapter; tests/test_layering.py
+``import bop_oneviewall`` and every core module work without the adapter; tests/core/test_layering.py
 allows exactly this one import).
 """
 

@@ -31,6 +31,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from bop_oneviewall.io import atomic_write_json
+
 from .errors import BopInputError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -221,10 +223,7 @@ def write_baseline(path: Path, results: dict, old: dict | None, tolerance: float
         "'tolerance' below. Rewrite only deliberately (--update).",
         "suites": suites,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
+    atomic_write_json(path, data)
 
 
 def main(argv=None) -> int:

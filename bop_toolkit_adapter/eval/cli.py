@@ -14,7 +14,7 @@ from ..errors import BopInputError
 from ..eval_bop24 import main_bop24
 from ..submission import parse_result_filename, validate_csv
 from .args import add_scoring_inputs
-from .constants import ALL_ERRORS, DEFAULT_ERRORS
+from .constants import ALL_ERRORS, DEFAULT_ERRORS, HEADLINE_KEYS
 from .core import evaluate
 from .parallel import default_workers
 
@@ -105,15 +105,7 @@ def main(args) -> int:
         progress=not args.no_progress,
         workers=workers,
     )
-    for k in (
-        "bop19_average_recall_vsd",
-        "bop19_average_recall_mssd",
-        "bop19_average_recall_mspd",
-        "bop19_average_recall",
-        "add_s_0.1d",
-        "add_s_auc",
-        "bop19_average_time_per_image",
-    ):
+    for k in (*HEADLINE_KEYS, "bop19_average_time_per_image"):
         if k in scores:
             print(f"{k}: {scores[k]:.4f}")
     print(f"wrote {Path(args.out) / 'scores_bop19.json'}, summary.md, per_object_recall.png")

@@ -36,3 +36,14 @@ OBJECT_NAMES = {
     },
 }
 OBJECT_NAMES["lmo"] = {k: v for k, v in OBJECT_NAMES["lm"].items() if k in (1, 5, 6, 8, 9, 10, 11, 12)}
+
+
+# the scores a summary shows first (summary.md's table, the eval command's output)
+HEADLINE_KEYS = (
+    "bop19_average_recall_vsd",
+    "bop19_average_recall_mssd",
+    "bop19_average_recall_mspd",
+    "bop19_average_recall",
+    "add_s_0.1d",
+    "add_s_auc",
+)

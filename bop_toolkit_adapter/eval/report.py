@@ -11,6 +11,8 @@ import numpy as np
 
 from bop_oneviewall.io import atomic_path, atomic_write_text
 
+from .constants import HEADLINE_KEYS
+
 
 def _f(x, digits=4):
     return "-" if x is None else f"{x:.{digits}f}"
@@ -27,17 +29,7 @@ def summary_markdown(scores: dict) -> str:
         "| AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S)-0.1d | ADD(-S) AUC 0-10 cm | time / image (s) |",
         "|---|---|---|---|---|---|---|",
         "| "
-        + " | ".join(
-            _f(scores.get(k))
-            for k in (
-                "bop19_average_recall_vsd",
-                "bop19_average_recall_mssd",
-                "bop19_average_recall_mspd",
-                "bop19_average_recall",
-                "add_s_0.1d",
-                "add_s_auc",
-            )
-        )
+        + " | ".join(_f(scores.get(k)) for k in HEADLINE_KEYS)
         + f" | {_f(scores.get('bop19_average_time_per_image'), 3)} |",
         "",
         "## Per object",

@@ -49,7 +49,8 @@ def test_matches_the_official_toolkit_on_adversarial_csvs(shared_dir, tmp_path):
     of absent objects and of non-target images (tests/bop24_fuzz.py; the toolkit's scores recorded)."""
     from bop24_fuzz import write_all
 
-    expected = json.loads((Path(__file__).parent / "data" / "bop24_fuzz_toolkit_scores.json").read_text())["results"]
+    data = Path(__file__).resolve().parents[1] / "data"
+    expected = json.loads((data / "bop24_fuzz_toolkit_scores.json").read_text())["results"]
     ds = BopDataset("lmo", shared_dir / "data" / "bop")
     paths = write_all(ds, tmp_path)
     assert sorted(p.name for p in paths) == sorted(expected)

@@ -62,7 +62,7 @@ def test_deterministic_and_seed_dependent(generated, tmp_path):
     assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["detections", "mini"]
 
 
-GOLDEN = Path(__file__).parent / "data" / "mini_seed0_sha256.json"
+GOLDEN = Path(__file__).resolve().parents[1] / "data" / "mini_seed0_sha256.json"
 
 
 def _versions() -> dict[str, str]:

@@ -23,7 +23,7 @@ from bop_toolkit_adapter import run as runmod
 
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[ray]'; make setup installs it)")
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 N_IMAGES = 6
 
 

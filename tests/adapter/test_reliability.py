@@ -28,7 +28,7 @@ from bop_toolkit_adapter.cli import main
 from bop_toolkit_adapter.runcache import cache_path
 from bop_toolkit_adapter.runlock import lock_path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 class FakeEstimator:

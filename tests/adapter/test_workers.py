@@ -25,7 +25,7 @@ from bop_toolkit_adapter.engine.worker import FAILED_PREFIX, check_paths
 from bop_toolkit_adapter.errors import BopInputError
 from bop_toolkit_adapter.references import ReferenceProvider
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 N_IMAGES = 6  # of the mini-split's 8: enough for both workers to get several images
 
 
