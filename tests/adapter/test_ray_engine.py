@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from bop_toolkit_adapter import run as runmod
+from mini_runs import csv_rows, run_args
 
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[ray]'; make setup installs it)")
 
@@ -126,34 +127,8 @@ def ray_cluster():
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def csv_rows(path) -> list[str]:
-    lines = Path(path).read_text().splitlines()
-    return [ln.rsplit(",", 1)[0] for ln in lines[1:]]
-
-
 def _cmd(mini, out: Path, *extra) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "bop_toolkit_adapter.cli",
-        "run",
-        "--dataset",
-        "mini",
-        "--bop-path",
-        str(mini.bop_path),
-        "--detections",
-        str(mini.detections),
-        "--references",
-        "auto",
-        "--mode",
-        "lightweight",
-        "--max-images",
-        str(N_IMAGES),
-        "--out",
-        str(out),
-        "--quiet",
-        *extra,
-    ]
+    return [sys.executable, "-m", "bop_toolkit_adapter.cli", *run_args(mini, out, N_IMAGES, *extra)]
 
 
 @pytest.fixture(scope="module")

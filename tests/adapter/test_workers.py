@@ -24,40 +24,14 @@ from bop_toolkit_adapter.engine.book import SceneQueue
 from bop_toolkit_adapter.engine.worker import FAILED_PREFIX, check_paths
 from bop_toolkit_adapter.errors import BopInputError
 from bop_toolkit_adapter.references import ReferenceProvider
+from mini_runs import csv_rows, run_args
 
 REPO = Path(__file__).resolve().parents[2]
 N_IMAGES = 6  # of the mini-split's 8: enough for both workers to get several images
 
 
-def csv_rows(path) -> list[str]:
-    """The CSV lines without the time column (the only one that may differ between runs)."""
-    lines = Path(path).read_text().splitlines()
-    assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time"
-    return [ln.rsplit(",", 1)[0] for ln in lines[1:]]
-
-
 def cli_run(mini, out: Path, *extra) -> Path:
-    rc = main(
-        [
-            "run",
-            "--dataset",
-            "mini",
-            "--bop-path",
-            str(mini.bop_path),
-            "--detections",
-            str(mini.detections),
-            "--references",
-            "auto",
-            "--mode",
-            "lightweight",
-            "--max-images",
-            str(N_IMAGES),
-            "--out",
-            str(out),
-            "--quiet",
-            *extra,
-        ]
-    )
+    rc = main(run_args(mini, out, N_IMAGES, *extra))
     assert rc == 0
     return out
 
