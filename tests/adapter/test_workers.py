@@ -286,6 +286,7 @@ def test_make_eval_passes_the_engine_flags_on():
     r = subprocess.run(
         [
             "make",
+            "--no-print-directory",
             "-n",
             "eval",
             "DATASET=mini",
@@ -299,6 +300,9 @@ def test_make_eval_passes_the_engine_flags_on():
         cwd=REPO,
         capture_output=True,
         text=True,
+        # Under `make test` this is a sub-make: MAKEFLAGS / MAKELEVEL from the parent would add
+        # "Entering directory" lines (and the parent's flags) to the dry run's output.
+        env={k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")},
     )
     assert r.returncode == 0, r.stderr
     cmd = r.stdout.replace("\\\n", " ")
