@@ -9,6 +9,9 @@ costs only its one image, which is retried on another worker (at most ``max_trie
 reported as a skip), and the worker is replaced. Nothing is duplicated: each image is in flight on
 at most one worker and yielded once.
 
+The workers are started ahead (``prestart``, as soon as the run knows how many images it has): they
+import torch and the method while the driver loads the detections and references, then get the spec.
+
 Images are fed one at a time per worker, grouped by scene: a free worker takes the next image of
 the scene it worked on, else of a scene no other worker is on (the scene's files stay in its cache).
 """
@@ -24,7 +27,16 @@ from typing import Iterator
 
 from ..errors import BopInputError
 from .book import MAX_TRIES, Book, EngineSummary
-from .worker import ImageWorker, WorkerSpec, failed_record, memory_mb, prefetch_references, set_threads, strip_task
+from .worker import (
+    ImageWorker,
+    WorkerSpec,
+    failed_record,
+    memory_mb,
+    prefetch_references,
+    set_threads,
+    strip_task,
+    warm_imports,
+)
 
 
 def available_cores() -> int:
@@ -44,6 +56,12 @@ class InProcessEngine:
     def __init__(self, threads: int | None = 1, max_tries: int = MAX_TRIES, log=print):
         self.threads, self.max_tries, self.log = threads, max_tries, log
         self.summary = EngineSummary(self.name, 1, threads)
+
+    def prestart(self, n_images: int | None = None) -> None:
+        """Nothing to start ahead: the method is built in this process when the images come."""
+
+    def close(self) -> None:
+        pass
 
     def imap(self, spec: WorkerSpec, tasks) -> Iterator[tuple]:
         if not tasks:  # a fully resumed run: no method to build
@@ -87,9 +105,21 @@ def worker_gpus() -> list[str]:
     return ids if len(ids) > 1 else []
 
 
-def _worker_main(conn, spec_bytes: bytes) -> None:
-    """A pool worker: build the method once, then answer (key, dets) until None/EOF."""
+def _worker_main(conn, spec_bytes: bytes | None) -> None:
+    """A pool worker: build the method once, then answer (key, dets) until None/EOF. Pre-started
+    (``spec_bytes`` None): import the method first, then wait for the spec on the pipe."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's to handle
+    if spec_bytes is None:
+        try:
+            warm_imports()
+        except Exception:  # unpickling the spec meets the same error and reports it below
+            pass
+        try:
+            spec_bytes = conn.recv()
+        except (EOFError, OSError):
+            return
+        if spec_bytes is None:  # not needed after all (a resumed run, an input error)
+            return
     try:
         worker = ImageWorker(pickle.loads(spec_bytes))
     except BaseException as exc:  # report, do not hang the driver
@@ -131,6 +161,17 @@ def _exit_text(proc) -> str:
     return f"exit code {code}"
 
 
+def _discard(slots) -> None:
+    """End pre-started workers that never got the spec: they hold nothing, so they are killed
+    (not asked to finish their imports first: an input error is reported at once)."""
+    for slot in slots:
+        if slot.proc.is_alive():
+            slot.proc.kill()
+    for slot in slots:
+        slot.proc.join(5)
+        slot.conn.close()
+
+
 class LocalEngine:
     """``--workers N``: N worker processes on this machine, each holding the method once."""
 
@@ -146,8 +187,24 @@ class LocalEngine:
         self._next_wid = 0
         self.pids: list[int] = []  # every worker process started (for tests and the log)
         self.gpus = worker_gpus()
+        self._warm: list[_Slot] = []  # started by prestart(), waiting for the spec
 
-    def _start(self, spec_bytes: bytes) -> _Slot:
+    def prestart(self, n_images: int | None = None) -> None:
+        """Start the worker processes now, without the spec: they import torch and the method while
+        the driver is still loading the dataset, detections and references (``run`` calls this as
+        soon as it knows how many images there are); ``imap`` sends them the spec. ``close()``
+        stops any that ``imap`` did not use."""
+        n = self.workers if n_images is None else min(self.workers, max(1, int(n_images)))
+        while len(self._warm) < n:
+            self._warm.append(self._start(None))
+        self.summary["prestarted"] = len(self._warm)
+
+    def close(self) -> None:
+        """Stop the pre-started workers that no image needed (a fully resumed run, an input error)."""
+        warm, self._warm = self._warm, []
+        _discard(warm)
+
+    def _start(self, spec_bytes: bytes | None) -> _Slot:
         parent, child = self.ctx.Pipe()
         proc = self.ctx.Process(
             target=_worker_main, args=(child, spec_bytes), daemon=True, name=f"bop-oneviewall-worker-{self._next_wid}"
@@ -184,7 +241,15 @@ class LocalEngine:
         n = min(self.workers, len(tasks))
         self.summary["workers"] = n
         book = Book(tasks, self.summary, self.max_tries, self.log)
-        slots = [self._start(spec_bytes) for _ in range(n)]
+        slots, unused = self._warm[:n], self._warm[n:]
+        self._warm = []
+        _discard(unused)
+        for slot in slots:  # pre-started: they read the spec once their imports are done
+            try:
+                slot.conn.send(spec_bytes)
+            except (BrokenPipeError, OSError):
+                pass  # it died: its sentinel says so and it is replaced below
+        slots += [self._start(spec_bytes) for _ in range(n - len(slots))]
         respawns_left = 2 * n + self.max_tries
         try:
             while not book.complete:

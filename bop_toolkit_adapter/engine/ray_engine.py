@@ -27,7 +27,7 @@ from typing import Iterator
 from ..errors import BopInputError
 from .book import MAX_TRIES, Book, EngineSummary
 from .local import available_cores
-from .worker import ImageWorker, WorkerSpec, prefetch_references, strip_task
+from .worker import ImageWorker, WorkerSpec, prefetch_references, strip_task, warm_imports
 
 INSTALL_HINT = "--engine ray needs Ray: pip install -e '.[ray]' (or: pip install ray)"
 
@@ -42,18 +42,28 @@ def import_ray():
 
 
 class RayImageWorker:
-    """The actor's body: an ImageWorker built once; never raises (errors are returned)."""
+    """The actor's body: created empty (it imports the method, so an actor started ahead by
+    ``RayEngine.prestart`` is warm when the spec comes), then ``setup(spec)`` builds the ImageWorker
+    once; never raises (errors are returned)."""
 
-    def __init__(self, spec: WorkerSpec):
+    def __init__(self):
         import ray
 
         self.node, self.pid = socket.gethostname(), os.getpid()
         self.node_id = ray.get_runtime_context().get_node_id()
         self.error = None
+        self.worker = None
+        try:
+            warm_imports()
+        except Exception:  # setup() meets the same error and reports it
+            pass
+
+    def setup(self, spec: WorkerSpec) -> dict:
         try:
             self.worker = ImageWorker(spec)
         except Exception as exc:  # reported by info(): a clear message instead of a dead actor
             self.error = f"worker on node {self.node} could not start: {type(exc).__name__}: {exc}"
+        return self.info()
 
     def info(self) -> dict:
         return {"node": self.node, "node_id": self.node_id, "pid": self.pid, "error": self.error}
@@ -93,6 +103,39 @@ class RayEngine:
             cpus_per_worker=self.cpus,
             gpus_per_worker=self.gpus,
         )
+        self._owns = False  # this engine started the Ray instance (and stops it)
+        self._warm: list = []  # actors started by prestart(), waiting for the spec
+
+    def _actor_cls(self, ray):
+        return ray.remote(RayImageWorker).options(
+            num_cpus=self.cpus, num_gpus=self.gpus, max_restarts=0, max_task_retries=0
+        )
+
+    def prestart(self, n_images: int | None = None) -> None:
+        """Connect (or start the local instance) and create the actors now: they import the method
+        while the driver loads its inputs; ``imap`` hands them the spec. ``close()`` ends what
+        ``imap`` did not use."""
+        ray = import_ray()
+        self._connect(ray)
+        n = self.num_workers or self._width(ray)
+        if n_images is not None:
+            n = min(n, max(1, int(n_images)))
+        cls = self._actor_cls(ray)
+        while len(self._warm) < n:
+            self._warm.append(cls.remote())
+        self.summary["prestarted"] = len(self._warm)
+
+    def close(self) -> None:
+        """Kill the pre-started actors no image needed, and stop a Ray instance this engine started."""
+        if not self._warm and not self._owns:
+            return
+        ray = import_ray()
+        for h in self._warm:
+            ray.kill(h)
+        self._warm = []
+        if self._owns:
+            self._owns = False
+            ray.shutdown()
 
     def _width(self, ray) -> int:
         res = ray.cluster_resources()
@@ -100,15 +143,24 @@ class RayEngine:
             return max(1, int(math.floor(res.get("GPU", 0.0) / self.gpus + 1e-9)))
         return max(1, int(math.floor(res.get("CPU", 1.0) / max(self.cpus, 1e-6) + 1e-9)))
 
-    def _connect(self, ray) -> bool:
-        """ray.init for this run; True when this call started (and must stop) it."""
+    def _connect(self, ray) -> None:
+        """ray.init for this run (``self._owns``: this engine started it and stops it). A local
+        instance runs its workers at the driver's priority (Ray's default ``worker_niceness`` 15
+        makes the actors yield the CPU to every other process: 15-20 % slower on a 2-core machine
+        beside Ray's own processes); a cluster's workers run as the cluster was started."""
         if ray.is_initialized():
-            return False
+            return
         if self.address:
             ray.init(address=self.address, log_to_driver=False, configure_logging=False)
         else:
-            ray.init(num_cpus=available_cores(), include_dashboard=False, log_to_driver=False, configure_logging=False)
-        return True
+            ray.init(
+                num_cpus=available_cores(),
+                include_dashboard=False,
+                log_to_driver=False,
+                configure_logging=False,
+                _system_config={"worker_niceness": 0},
+            )
+            self._owns = True
 
     def imap(self, spec: WorkerSpec, tasks) -> Iterator[tuple]:
         tasks = [strip_task(k, d) for k, d in tasks]
@@ -117,7 +169,7 @@ class RayEngine:
         ray = import_ray()
         self.summary.start()
         prefetch_references(spec.references, tasks)
-        owns = self._connect(ray)
+        self._connect(ray)
         try:
             n = min(self.num_workers or self._width(ray), len(tasks))
             self.summary["workers"] = n
@@ -128,22 +180,23 @@ class RayEngine:
             yield from self._loop(ray, ray.put(spec), n, Book(tasks, self.summary, self.max_tries, self.log))
         finally:
             self.summary.stop()
-            if owns:
-                ray.shutdown()
+            self.close()
 
     def _loop(self, ray, spec_ref, n: int, book: Book) -> Iterator[tuple]:
         from ray.exceptions import RayActorError
 
-        actor_cls = ray.remote(RayImageWorker).options(
-            num_cpus=self.cpus, num_gpus=self.gpus, max_restarts=0, max_task_retries=0
-        )
+        actor_cls = self._actor_cls(ray)
+        warm, self._warm = self._warm[:n], self._warm[n:]
+        for h in self._warm:  # more pre-started than images to do (a resumed run)
+            ray.kill(h)
+        self._warm = []
         actors: dict[int, dict] = {}  # aid -> {"handle", "name", "task", "last_scene", "n"}
         refs: dict = {}  # ObjectRef -> (aid, "info" | "run")
         next_aid, respawns_left, t_start = 0, 2 * n + self.max_tries, time.monotonic()
 
-        def start():
+        def start(h=None):
             nonlocal next_aid
-            h = actor_cls.remote(spec_ref)
+            h = h or actor_cls.remote()
             actors[next_aid] = {
                 "handle": h,
                 "name": f"actor {next_aid}",
@@ -152,11 +205,11 @@ class RayEngine:
                 "n": 0,
                 "ready": False,
             }
-            refs[h.info.remote()] = (next_aid, "info")
+            refs[h.setup.remote(spec_ref)] = (next_aid, "info")
             next_aid += 1
 
-        for _ in range(n):
-            start()
+        for i in range(n):
+            start(warm[i] if i < len(warm) else None)
         try:
             while not book.complete:
                 self._feed(actors, refs, book)

@@ -134,6 +134,16 @@ def failed_record(key, tries: int, why: str) -> dict:
     }
 
 
+def warm_imports() -> None:
+    """Import what a worker needs (torch, the method, the per-image code) before its spec arrives: a
+    pre-started worker (``engine.prestart()``) does this while the driver still loads the dataset,
+    detections and references, so the import time is not added to the run's start-up."""
+    import torch  # noqa: F401
+
+    import bop_oneviewall.pipeline  # noqa: F401
+    import bop_toolkit_adapter.run  # noqa: F401
+
+
 def set_threads(threads: int | None) -> int:
     """Set torch's intra-op threads (None: unchanged); returns the previous value."""
     import torch

@@ -95,7 +95,6 @@ def _run_from_args(args, log=print) -> RunResult:
             f"split '{dataset.split_name}' not found (pass --split; the evaluated images live in <dataset>/<split>/)",
             dataset.split_dir,
         )
-    detections = load_detections_arg(args.detections)
     task = getattr(args, "task", "target")
     targets_by_image = image_keys(dataset, task)
     images = parse_images(args.images)
@@ -112,6 +111,19 @@ def _run_from_args(args, log=print) -> RunResult:
         refine=getattr(args, "refine", "on") == "on",
         **({} if pruning == "auto" else {"upright_pruning": pruning == "on"}),
     )
+    # the workers start now and import the method while this process loads the detections and
+    # references and hashes the inputs (engine.prestart); close() ends any the run did not use
+    engine = make_engine(args, log=log, n_images=len(keys))
+    try:
+        engine.prestart(len(keys))
+        return _run_with_engine(args, log, dataset, config, targets_by_image, images, keys, engine)
+    finally:
+        engine.close()
+
+
+def _run_with_engine(args, log, dataset, config, targets_by_image, images, keys, engine) -> RunResult:
+    detections = load_detections_arg(args.detections)
+    pruning = getattr(args, "upright_pruning", "auto")
     references = ReferenceProvider(
         args.references,
         dataset,
@@ -122,7 +134,6 @@ def _run_from_args(args, log=print) -> RunResult:
         device=args.device,
     )
     estimator = EstimatorFactory(_package().make_estimator, (config,))  # built where the images are estimated
-    engine = make_engine(args, log=log, n_images=len(keys))
     fingerprint = {
         "dataset": args.dataset,
         "split": dataset.split_name,

@@ -153,6 +153,7 @@ def test_ray_cluster_run_gives_the_same_csv(ray_cluster, mini_split, clean_csv, 
     assert csv_rows(out) == csv_rows(clean_csv)
     eng = json.loads(out.with_name("oneviewall_mini-test_run.json").read_text())["engine"]
     assert eng["name"] == "ray" and eng["workers"] == 2 and eng["address"] == address
+    assert eng["prestarted"] == 2  # the actors were created before the inputs were loaded
     node_ids = {name.split("node ")[1].split(",")[0] for name in eng["memory_mb"]}
     assert len(node_ids) == 2  # one actor on each node (1 CPU each)
     assert sum(m["images"] for m in eng["memory_mb"].values()) == N_IMAGES

@@ -51,6 +51,7 @@ def test_same_csv_with_one_and_two_workers(mini_split, clean_run, tmp_path):
     summary = json.loads(out.with_name("oneviewall_mini-test_run.json").read_text())
     eng = summary["engine"]
     assert eng["name"] == "local" and eng["workers"] == 2 and eng["threads"] == 1 and eng["worker_deaths"] == 0
+    assert eng["prestarted"] == 2  # started before the detections and references were loaded
     mem = eng["memory_mb"]
     assert len(mem) == 2 and sum(m["images"] for m in mem.values()) == N_IMAGES
     assert all(50 < m["peak_rss_mb"] < 4000 for m in mem.values())  # a torch process: 100s of MiB
@@ -147,6 +148,54 @@ def test_killed_worker_loses_nothing(mini_split, clean_run, tmp_path):
     ]
     assert len(keys) == len(set(keys)) == N_IMAGES  # nothing lost, nothing duplicated
     assert res.n_images == N_IMAGES and not res.skips
+
+
+def test_prestarted_workers_take_the_run(mini_split, clean_run, tmp_path):
+    """engine.prestart (what the CLI does before loading detections and references): the run uses
+    those processes (no new ones), gives the clean run's CSV, and ends them."""
+    engine = LocalEngine(2, threads=1, log=lambda *a: None)
+    engine.prestart(N_IMAGES)
+    started = list(engine.pids)
+    assert len(started) == 2 and engine.summary["prestarted"] == 2
+    out = tmp_path / "p" / "oneviewall_mini-test.csv"
+    _api_run(mini_split, out, EstimatorFactory(runmod.make_estimator, (_config(),)), engine)
+    engine.close()
+    assert engine.pids == started  # the pre-started workers did the images
+    assert csv_rows(out) == csv_rows(clean_run)
+    assert sum(m["images"] for m in engine.summary["memory_mb"].values()) == N_IMAGES
+    assert not any(_alive(pid) for pid in started)
+
+
+def test_prestarted_worker_killed_before_the_spec_is_replaced(mini_split, clean_run, tmp_path):
+    engine = LocalEngine(2, threads=1, log=lambda *a: None)
+    engine.prestart(N_IMAGES)
+    os.kill(engine.pids[0], signal.SIGKILL)
+    out = tmp_path / "pk" / "oneviewall_mini-test.csv"
+    res = _api_run(mini_split, out, EstimatorFactory(runmod.make_estimator, (_config(),)), engine)
+    assert len(engine.pids) == 3 and engine.summary["worker_deaths"] == 1  # replaced, nothing retried
+    assert csv_rows(out) == csv_rows(clean_run) and not res.skips
+
+
+def test_prestarted_workers_end_when_no_image_needs_them(tmp_path):
+    """A fully resumed run or an input error after prestart: close() ends the waiting workers at once."""
+    engine = LocalEngine(3, threads=1, log=lambda *a: None)
+    engine.prestart(2)  # capped by the images
+    assert len(engine.pids) == 2
+    engine.close()
+    assert not any(_alive(pid) for pid in engine.pids)
+    engine.close()  # twice is harmless
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie not yet reaped by its parent counts as ended
+    try:
+        return Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
 
 
 def test_image_failing_every_try_is_reported_not_fatal(mini_split, clean_run, tmp_path):
@@ -339,3 +388,17 @@ def test_scene_queue_keeps_workers_on_their_scene():
     q.push_front(((2, 0), []))  # a retried image comes first
     assert q.take(2, {1, 2})[0] == (2, 0)
     assert len(q) == 6
+
+
+def test_input_error_after_prestart_leaves_no_worker(mini_split, tmp_path, capsys):
+    """The workers start before the detections are read; a bad detections file is still the
+    usual one-line error, and the pre-started workers are gone when it is reported."""
+    import multiprocessing as mp
+
+    bad = tmp_path / "dets.json"
+    bad.write_text("[{not json")
+    args = run_args(mini_split, tmp_path / "oneviewall_mini-test.csv", N_IMAGES, "--workers", "2")
+    args[args.index("--detections") + 1] = str(bad)
+    assert main(args) == 2
+    assert "dets.json:1: invalid JSON" in capsys.readouterr().err
+    assert mp.active_children() == []
