@@ -76,6 +76,7 @@ regress:
 
 bench:
 	$(PYTHON) benchmarks/bench_pipeline.py
+	$(PYTHON) benchmarks/bench_topk.py
 
 bench-eval:
 	$(PYTHON) benchmarks/bench_eval.py

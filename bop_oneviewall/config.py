@@ -152,6 +152,12 @@ class PipelineConfig:
     polish_radius: tuple = (0.1, 0.03)
     #: tracking (one hypothesis from the previous pose): fine stage, then this many polish steps.
     track_polish_steps: int = 12
+    #: ``estimate_many``: detections of one object in one image whose hypotheses share one batched
+    #: refiner / scorer pass (more are done in passes of this many; 1 = one detection per pass).
+    #: None = by device: 8 on CUDA (fewer, larger kernels), 1 on the CPU, where the larger tensors
+    #: of a stacked pass run slower than one pass per detection (results/bench_topk.md: 0.83x with
+    #: 1 thread, 0.92x with 2). The poses are the same either way.
+    max_batch_detections: Optional[int] = None
     #: inlier threshold of the scorer's depth residual, as a fraction of D (and at least 5 mm).
     score_inlier_frac: float = 0.05
     #: move the initial translation from the visible surface toward the centre by this fraction
@@ -220,6 +226,8 @@ class PipelineConfig:
             raise BopInputError(f"refiner: unknown {self.refiner!r}; expected one of {REFINERS}")
         if self.scorer not in SCORERS:
             raise BopInputError(f"scorer: unknown {self.scorer!r}; expected one of {SCORERS}")
+        if self.max_batch_detections is not None and int(self.max_batch_detections) < 1:
+            raise BopInputError(f"max_batch_detections: must be >= 1 or None, got {self.max_batch_detections}")
         if self.mirror_fusion not in MIRROR_FUSION:
             raise BopInputError(f"mirror_fusion: unknown {self.mirror_fusion!r}; expected one of {MIRROR_FUSION}")
         if not isinstance(self.refine, bool):

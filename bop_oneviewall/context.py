@@ -1,5 +1,7 @@
 """The QueryContext: everything refiners and scorers know about one (reference, query detection)
-pair, on one device, and :func:`build_context`, which validates a query and builds it.
+pair, on one device, and :func:`build_context`, which validates a query and builds it;
+:func:`stack_contexts` stacks the contexts of several detections of one object in one image, so
+that the hypotheses of all of them go through the same batched refiner and scorer calls.
 
 Units: mm for points, depth and translations; pixels for images. Poses are object-to-camera.
 """
@@ -55,6 +57,13 @@ class QueryContext:
         (h, w, 3) mm, crop_mask (h, w) bool, crop_rgb (h, w, 3) float [0, 1], crop_normals
         (h, w, 3) unit query normals (0 where unknown).
     config: the PipelineConfig; generator: a seeded torch.Generator (CPU).
+
+    Stacked (``groups`` = G, from :func:`stack_contexts`): G detections of the same object in the
+    same image. The full-image fields and the reference points are shared; ``mask`` is (G, H, W),
+    ``bbox``, ``crop_box`` and ``crop_scale`` are G-tuples, and every ``crop_*`` tensor has a
+    leading G. Hypotheses are laid out detection-major with the same count n per detection
+    (hypothesis i belongs to detection i // n); :meth:`per_hypothesis` gives each hypothesis its
+    detection's tensor. ``groups`` None: one detection, no leading dimension.
     """
 
     reference: Any
@@ -79,11 +88,42 @@ class QueryContext:
     config: Any = None
     generator: Optional[torch.Generator] = None
     extras: dict = field(default_factory=dict)
+    groups: Optional[int] = None
+
+    def per_hypothesis(self, x: torch.Tensor, n: int) -> torch.Tensor:
+        """A per-detection tensor for ``n`` hypotheses: one detection's x (...) -> (1, ...), which
+        broadcasts against (n, ...); stacked x (G, ...) -> (n, ...), hypothesis i taking its
+        detection's (i // (n / G)). Example:
+
+            >>> ctx = QueryContext(*[None] * 19, groups=2)
+            >>> ctx.per_hypothesis(torch.tensor([10, 20]), 4).tolist()
+            [10, 10, 20, 20]
+        """
+        if self.groups is None:
+            return x[None]
+        if n % self.groups:
+            raise ValueError(f"{n} hypotheses do not split evenly over {self.groups} detections")
+        return x.repeat_interleave(n // self.groups, 0)
 
     def view(self, size: int | None = None) -> CropView:
-        """The working window resampled to size x size (default: the context's crop), cached."""
-        size = int(size or self.crop_depth_mm.shape[0])
+        """The working window resampled to size x size (default: the context's crop), cached.
+        Stacked contexts: each detection's window, stacked (leading G)."""
+        size = int(size or self.crop_depth_mm.shape[-2])
         key = ("view", size)
+        if key not in self.extras and self.groups is not None:
+            if size == self.crop_depth_mm.shape[-2]:
+                self.extras[key] = CropView(
+                    size,
+                    self.crop_K,
+                    self.crop_depth_mm,
+                    self.crop_xyz,
+                    self.crop_mask,
+                    self.crop_normals,
+                    self.crop_rgb,
+                )
+            else:
+                views = [self.extras["members"][g].view(size) for g in range(self.groups)]
+                self.extras[key] = CropView(size, *(torch.stack([getattr(v, f) for v in views]) for f in _VIEW_TENSORS))
         if key not in self.extras:
             if size == self.crop_depth_mm.shape[0]:
                 v = CropView(
@@ -145,6 +185,51 @@ class QueryContext:
         if K is None:
             K, (height, width) = self.crop_K, self.crop_hw
         return splat(transform_points(self.points_obj, R, t), self.colors, K, height, width)
+
+
+#: the tensor fields of a CropView, in its constructor's order (after ``size``)
+_VIEW_TENSORS = ("K", "depth_mm", "xyz", "mask", "normals", "rgb")
+
+
+def stack_contexts(ctxs: list[QueryContext]) -> QueryContext:
+    """One stacked QueryContext (``groups`` = len(ctxs)) from the contexts of several detections of
+    the same reference object in the same query image (same config): the full image and the
+    reference points are taken from the first (they must be the same), the per-detection fields
+    are stacked. Raises ValueError when the contexts do not share the image or the reference."""
+    if not ctxs:
+        raise ValueError("stack_contexts: no context")
+    c0 = ctxs[0]
+    for c in ctxs[1:]:
+        if c.depth_mm.shape != c0.depth_mm.shape or not torch.equal(c.points_obj, c0.points_obj):
+            raise ValueError("stack_contexts: the contexts must share the query image and the reference points")
+        if c.crop_depth_mm.shape != c0.crop_depth_mm.shape:
+            raise ValueError("stack_contexts: the working crops differ in size")
+    out = QueryContext(
+        reference=c0.reference,
+        rgb=c0.rgb,
+        depth_mm=c0.depth_mm,
+        xyz=c0.xyz,
+        K=c0.K,
+        mask=torch.stack([c.mask for c in ctxs]),
+        bbox=tuple(c.bbox for c in ctxs),
+        points_obj=c0.points_obj,
+        colors=c0.colors,
+        is_mirrored=c0.is_mirrored,
+        size_mm=c0.size_mm,
+        crop_box=tuple(c.crop_box for c in ctxs),
+        crop_scale=tuple(c.crop_scale for c in ctxs),
+        crop_K=torch.stack([c.crop_K for c in ctxs]),
+        crop_depth_mm=torch.stack([c.crop_depth_mm for c in ctxs]),
+        crop_xyz=torch.stack([c.crop_xyz for c in ctxs]),
+        crop_mask=torch.stack([c.crop_mask for c in ctxs]),
+        crop_rgb=torch.stack([c.crop_rgb for c in ctxs]),
+        crop_normals=torch.stack([c.crop_normals for c in ctxs]),
+        config=c0.config,
+        generator=c0.generator,
+        groups=len(ctxs),
+    )
+    out.extras["members"] = list(ctxs)  # their own views at other sizes (the coarse stage), stacked on use
+    return out
 
 
 def build_context(

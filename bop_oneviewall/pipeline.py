@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from .config import PipelineConfig, default_device
-from .context import QueryContext, build_context
+from .context import QueryContext, build_context, stack_contexts
 from .errors import BopInputError
 from .geometry import ArrayLike, DeviceLike, as_tensor
 from .hypotheses import guess_translation, mode_hypotheses
@@ -126,15 +126,17 @@ class OneViewAll:
         """Refine all hypotheses. A refiner with the stages "coarse" and "fine" (the ICP) runs its
         coarse stage on all N, the scorer (at ``coarse_size`` px, ``coarse_points`` points) keeps
         max(keep_min, ceil(keep_frac N)), and the fine stage refines those; a refiner without
-        stages (the learned one) refines all N in one call."""
+        stages (the learned one) refines all N in one call. A stacked context (``ctx.groups``):
+        N per detection, kept per detection."""
         cfg = self.config
         if not self._has_stage("coarse", "fine"):
             return self.refiner.refine(ctx, R, t)
         R, t = self.refiner.refine(ctx, R, t, stage="coarse")
-        n_keep = max(cfg.keep_min, int(np.ceil(cfg.keep_frac * R.shape[0])))
-        if n_keep < R.shape[0]:
+        n_per = R.shape[0] // (ctx.groups or 1)
+        n_keep = max(cfg.keep_min, int(np.ceil(cfg.keep_frac * n_per)))
+        if n_keep < n_per:
             s = self.scorer.score(ctx, R, t, size=cfg.coarse_size, n_points=cfg.coarse_points)
-            keep = torch.topk(s, n_keep).indices.sort().values
+            keep = _top(ctx, s, n_keep, sort=True)
             R, t = R[keep], t[keep]
         return self.refiner.refine(ctx, R, t, stage="fine")
 
@@ -155,11 +157,59 @@ class OneViewAll:
         detection), bbox (x, y, w, h) optional (default: the mask's box). Raises BopInputError
         when the mask is empty or has no valid depth (the BOP runner reports and skips).
         """
-        dev = self.device
         t0 = time.perf_counter()
         ctx = self.context(reference, rgb, depth_mm, K, mask, bbox)
         R, t = self.initial_poses(ctx)
-        n_hyp = int(R.shape[0])
+        return self._solve(ctx, R, t, t0, keep_all)[0]
+
+    @torch.no_grad()
+    def estimate_many(
+        self,
+        reference: Reference,
+        rgb: ArrayLike,
+        depth_mm: ArrayLike,
+        K: ArrayLike,
+        masks,
+        bboxes=None,
+    ) -> list[PoseEstimate]:
+        """Poses of several detections of the reference's object in one query frame (the top-K
+        detections of an object, or every detection of it in the 6D detection task): the
+        hypotheses of all of them go through the same batched refiner and scorer calls (a stacked
+        QueryContext; ``config.max_batch_detections`` detections per pass, by default 8 on CUDA and
+        1 on the CPU, where one pass per detection is faster). One PoseEstimate per
+        mask, in order; each is what :meth:`estimate` gives for that detection alone (to float
+        rounding of the batched kernels). ``timings``: the pass's, split evenly over its detections.
+
+        masks: sequence of (H, W) bool; bboxes: sequence of (x, y, w, h) or None (each: the mask's
+        box). Raises BopInputError as :meth:`estimate` does for any of them.
+        """
+        masks = list(masks)
+        bboxes = list(bboxes) if bboxes is not None else [None] * len(masks)
+        if len(bboxes) != len(masks):
+            raise BopInputError(f"estimate_many: {len(masks)} masks but {len(bboxes)} boxes")
+        dev = self.device
+        rgb_t = rgb if isinstance(rgb, torch.Tensor) else as_tensor(rgb, dtype=torch.uint8, device=dev)
+        depth_t, K_t = as_tensor(depth_mm, device=dev), as_tensor(K, device=dev)  # converted once for all
+        out: list[PoseEstimate] = []
+        step = self.config.max_batch_detections or (8 if dev.type == "cuda" else 1)
+        for i in range(0, len(masks), step):
+            t0 = time.perf_counter()
+            part = zip(masks[i : i + step], bboxes[i : i + step])
+            ctxs = [self.context(reference, rgb_t, depth_t, K_t, m, b) for m, b in part]
+            poses = [self.initial_poses(c) for c in ctxs]
+            if len(ctxs) == 1:
+                out += self._solve(ctxs[0], *poses[0], t0)
+                continue
+            ctx = stack_contexts(ctxs)
+            out += self._solve(ctx, torch.cat([p[0] for p in poses]), torch.cat([p[1] for p in poses]), t0)
+        return out
+
+    def _solve(self, ctx: QueryContext, R, t, t0: float, keep_all: bool = False) -> list[PoseEstimate]:
+        """Refine, score, polish and pick the best of the initial hypotheses (R (N,3,3), t (N,3));
+        one PoseEstimate per detection of ``ctx`` (a stacked context: N / G per detection)."""
+        dev = self.device
+        G = ctx.groups or 1
+        n_hyp = int(R.shape[0]) // G
         _sync(dev)
         t1 = time.perf_counter()
         if self.config.refine:
@@ -168,25 +218,28 @@ class OneViewAll:
         t2 = time.perf_counter()
         s = self.scorer.score(ctx, R, t)
         if self.config.refine and self._has_stage("polish") and self.config.polish_k > 0:
-            # polish the best few and re-score them
-            top = torch.topk(s, min(self.config.polish_k, s.shape[0])).indices
+            # polish the best few (of each detection) and re-score them
+            top = _top(ctx, s, min(self.config.polish_k, s.shape[0] // G))
             Rp, tp = self.refiner.refine(ctx, R[top], t[top], stage="polish")
             sp = self.scorer.score(ctx, Rp, tp)
             R, t, s = R.clone(), t.clone(), s.clone()
             R[top], t[top], s[top] = Rp, tp, sp
-        best = int(torch.argmax(s))
+        if ctx.groups is None:
+            best = [int(torch.argmax(s))]
+        else:
+            n = s.shape[0] // G
+            best = (s.reshape(G, n).argmax(1) + torch.arange(G, device=s.device) * n).tolist()
         _sync(dev)
         t3 = time.perf_counter()
-        est = PoseEstimate(
-            R=R[best].double().cpu().numpy(),
-            t=t[best].double().cpu().numpy(),
-            score=float(s[best]),
-            timings={"projection": t1 - t0, "refinement": t2 - t1, "scoring": t3 - t2},
-            n_hypotheses=n_hyp,
-        )
-        if keep_all:
-            est.R_all, est.t_all, est.scores_all = R.cpu().numpy(), t.cpu().numpy(), s.cpu().numpy()
-        return est
+        timings = {"projection": (t1 - t0) / G, "refinement": (t2 - t1) / G, "scoring": (t3 - t2) / G}
+        Rb, tb, sb = R[best].double().cpu().numpy(), t[best].double().cpu().numpy(), s[best].cpu()
+        out = [
+            PoseEstimate(R=Rb[j], t=tb[j], score=float(sb[j]), timings=dict(timings), n_hypotheses=n_hyp)
+            for j in range(len(best))
+        ]
+        if keep_all and ctx.groups is None:
+            out[0].R_all, out[0].t_all, out[0].scores_all = R.cpu().numpy(), t.cpu().numpy(), s.cpu().numpy()
+        return out
 
     @torch.no_grad()
     def track(
@@ -245,3 +298,18 @@ class OneViewAll:
         if not bool(m.any()):
             raise BopInputError("tracking: the previous pose projects outside the image")
         return m
+
+
+def _top(ctx: QueryContext, s: torch.Tensor, k: int, sort: bool = False) -> torch.Tensor:
+    """Indices of the ``k`` best scores ``s`` (N,): of all N for one detection, of each detection's
+    N / G for a stacked context (detection-major, so the kept set is laid out as before).
+    ``sort``: in index order (within each detection)."""
+    if ctx.groups is None:
+        top = torch.topk(s, k).indices
+        return top.sort().values if sort else top
+    G = ctx.groups
+    n = s.shape[0] // G
+    top = torch.topk(s.reshape(G, n), k, dim=1).indices
+    if sort:
+        top = top.sort(1).values
+    return (top + torch.arange(G, device=s.device)[:, None] * n).reshape(-1)

@@ -56,7 +56,8 @@ def sample_crop(img: torch.Tensor, x0: float, y0: float, scale: float, size: int
 
 
 def dilate(mask: torch.Tensor, radius: int) -> torch.Tensor:
-    """Binary dilation of (H, W) bool with a (2r+1)^2 square (radius r px; r <= 0: unchanged).
+    """Binary dilation of (..., H, W) bool with a (2r+1)^2 square (radius r px; r <= 0: unchanged);
+    leading dimensions (stacked detections) are dilated independently.
 
     Example:
         >>> m = torch.zeros(5, 5, dtype=torch.bool); m[2, 2] = True
@@ -65,5 +66,5 @@ def dilate(mask: torch.Tensor, radius: int) -> torch.Tensor:
     """
     if radius <= 0:
         return mask
-    m = mask[None, None].float()
-    return torch.nn.functional.max_pool2d(m, 2 * radius + 1, stride=1, padding=radius)[0, 0] > 0
+    m = mask.reshape(-1, 1, *mask.shape[-2:]).float()
+    return (torch.nn.functional.max_pool2d(m, 2 * radius + 1, stride=1, padding=radius) > 0).reshape(mask.shape)

@@ -99,10 +99,13 @@ def cited_rows() -> list[str]:
     return rows
 
 
-# (detections, K, config): the same 20 images, standard mode with pruning, real LINEMOD references
+# (detections, K, config): the same 20 images (the held-out rows: 20 others and a new draw of the hard
+# detections), standard mode with pruning, real LINEMOD references
 K_ROWS = [("sim-cnos (../shared)", "1", "sim-k1-standard-on20"), ("sim-cnos (../shared)", "3 (default)", "real-standard-on20"),
           ("hard-cnos (detection_sim, seed 0)", "1", "hard-k1-standard-on20"),
-          ("hard-cnos (detection_sim, seed 0)", "3 (default)", "hard-standard-on20")]
+          ("hard-cnos (detection_sim, seed 0)", "3 (default)", "hard-standard-on20"),
+          ("held out: hard-cnos seed 1, 20 other images", "1", "heldout-hard1-k1"),
+          ("held out: hard-cnos seed 1, 20 other images", "3 (default)", "heldout-hard1")]
 BOP24_KEYS = ("bop24_mAP", "bop24_mAP_mssd", "bop24_mAP_mssd_mm", "bop24_mAP_mspd")
 
 

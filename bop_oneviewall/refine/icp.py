@@ -146,8 +146,10 @@ class ICPRefiner:
         if key not in ctx.extras:
             far = torch.full_like(view.xyz, 1e6)
             X = torch.where(region[..., None], view.xyz, far)
-            X = torch.nn.functional.pad(X.permute(2, 0, 1), (pad, pad, pad, pad), value=1e6).permute(1, 2, 0)
-            Nn = torch.nn.functional.pad(view.normals.permute(2, 0, 1), (pad, pad, pad, pad)).permute(1, 2, 0)
+            # channels first for the padding of the two pixel axes; stacked views: one padded grid
+            # per detection, flattened one after the other (detection g at offset g (h+2p)(w+2p))
+            X = torch.nn.functional.pad(X.movedim(-1, -3), (pad, pad, pad, pad), value=1e6).movedim(-3, -1)
+            Nn = torch.nn.functional.pad(view.normals.movedim(-1, -3), (pad, pad, pad, pad)).movedim(-3, -1)
             ctx.extras[key] = (X.reshape(-1, 3).contiguous(), Nn.reshape(-1, 3).contiguous())
         return ctx.extras[key]
 
@@ -166,29 +168,39 @@ class ICPRefiner:
             X, _ = self._padded(ctx, view, region, pad)
             h, w = view.hw
             Hp, Wp = h + 2 * pad, w + 2 * pad
-            real = X[:, 2] < 1e5
-            centre = X[real].mean(0) if bool(real.any()) else torch.zeros(3, dtype=X.dtype, device=X.device)
-            Xc = torch.where(real[:, None], X - centre, X)
-            G = torch.nn.functional.pad(Xc.reshape(Hp, Wp, 3).permute(2, 0, 1), (sp, sp, sp, sp), value=1e6)
             o = (-sp, 0, sp)
-            shifted = [G[:, sp + dv : sp + dv + Hp, sp + du : sp + du + Wp] for dv in o for du in o]  # (3, Hp, Wp) each
-            Xn = torch.stack(shifted, 0).permute(2, 3, 0, 1).reshape(Hp * Wp, 9, 3).contiguous()
-            Xsq = (Xn * Xn).sum(-1)
             offs = torch.tensor([dv * Wp + du for dv in o for du in o], device=X.device)
-            # one row of 36 floats per pixel: the 9 centred candidates (27) and their |x|^2 (9)
-            ctx.extras[key] = (torch.cat([Xn.reshape(-1, 27), Xsq], 1).contiguous(), centre, offs)
+            # one table per detection (stacked views: G tables one after the other, G centres)
+            parts = [self._neighbourhood_table(Xg, Hp, Wp, sp) for Xg in X.reshape(-1, Hp * Wp, 3)]
+            table = torch.cat([p[0] for p in parts], 0) if len(parts) > 1 else parts[0][0]
+            centre = torch.stack([p[1] for p in parts]) if ctx.groups is not None else parts[0][1]
+            ctx.extras[key] = (table, centre, offs)
         return ctx.extras[key]
+
+    @staticmethod
+    def _neighbourhood_table(X, Hp: int, Wp: int, sp: int):
+        """(table (Hp Wp, 36), centre (3,)) of one detection's padded query points X (Hp Wp, 3)."""
+        real = X[:, 2] < 1e5
+        centre = X[real].mean(0) if bool(real.any()) else torch.zeros(3, dtype=X.dtype, device=X.device)
+        Xc = torch.where(real[:, None], X - centre, X)
+        G = torch.nn.functional.pad(Xc.reshape(Hp, Wp, 3).permute(2, 0, 1), (sp, sp, sp, sp), value=1e6)
+        o = (-sp, 0, sp)
+        shifted = [G[:, sp + dv : sp + dv + Hp, sp + du : sp + du + Wp] for dv in o for du in o]  # (3, Hp, Wp) each
+        Xn = torch.stack(shifted, 0).permute(2, 3, 0, 1).reshape(Hp * Wp, 9, 3).contiguous()
+        Xsq = (Xn * Xn).sum(-1)
+        # one row of 36 floats per pixel: the 9 centred candidates (27) and their |x|^2 (9)
+        return torch.cat([Xn.reshape(-1, 27), Xsq], 1).contiguous(), centre
 
     def associate(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
         """Pairs at the current poses: (cam (N,P,3) mm, q (N,P,3) mm, nq (N,P,3), weight (N,P),
         Tukey weight, 0 = no pair)."""
         h, w = view.hw
+        N = R.shape[0]
         cam = transform_points(pts, R, t)  # (N,P,3)
         # splat z-buffer read at each point's own pixel (no full (N,h,w) image needed)
         cfg = self.config
-        zpix, u, v, inb = zbuffer_at_points(
-            cam, view.K, h, w, kernel_lambda=cfg.splat_lambda, near_mm=cfg.splat_near_mm
-        )
+        K = view.K if ctx.groups is None else ctx.per_hypothesis(view.K, N)  # (3,3) | (N,3,3)
+        zpix, u, v, inb = zbuffer_at_points(cam, K, h, w, kernel_lambda=cfg.splat_lambda, near_mm=cfg.splat_near_mm)
         vis = inb & (cam[..., 2] <= zpix + max(cfg.icp_visibility_min_mm, self.visibility_frac * ctx.size_mm))
         u = u.clamp(-1, w)
         v = v.clamp(-1, h)
@@ -199,12 +211,17 @@ class ICPRefiner:
         X, Nn = self._padded(ctx, view, region, pad)
         Wp = w + 2 * pad
         base = (v + pad) * Wp + (u + pad)  # (N,P), valid for u, v in [-1, w] x [-1, h]
+        if ctx.groups is not None:  # each hypothesis reads its own detection's padded grid
+            grid = torch.arange(ctx.groups, device=base.device) * ((h + 2 * pad) * Wp)
+            base = base + ctx.per_hypothesis(grid, N)[:, None]
         if sp <= 0:
             bpix = base
             q = X[bpix]
             dist = norm3(cam - q)
         else:
             table, centre, offs = self._neighbourhoods(ctx, view, region, sp)
+            if ctx.groups is not None:
+                centre = ctx.per_hypothesis(centre, N)[:, None, :]  # (N,1,3)
             rows = table.index_select(0, base.reshape(-1)).reshape(*base.shape, 36)
             cand = rows[..., :27].reshape(*base.shape, 9, 3)  # (N,P,9,3), centred
             camc = cam - centre

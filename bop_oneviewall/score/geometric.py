@@ -52,58 +52,73 @@ class GeometricScorer:
     ) -> dict:
         """Per-hypothesis terms {inlier, violation, outside, color, iou} (N,) each, in the crop
         view of side ``size`` px with ``n_points`` reference points (default: the working crop,
-        all points)."""
+        all points). A stacked context (``ctx.groups``): each hypothesis against its own detection."""
         view = ctx.view(size)
         pts, cols, is_mir = ctx.subset(n_points)
         h, w = view.hw
+        N = R.shape[0]
         zp, V, idx = splat_depth(
             transform_points(pts, R, t),
-            view.K,
+            view.K if ctx.groups is None else ctx.per_hypothesis(view.K, N),
             h,
             w,
             kernel_lambda=self.config.splat_lambda,
             near_mm=self.config.splat_near_mm,
         )
-        zq = view.depth_mm
+        # Layout (G, n, h, w): G detections (1 for an unstacked context) of n hypotheses each; the
+        # query's images are per detection, (G, 1, h, w), and broadcast over its hypotheses (no copy)
+        G = ctx.groups or 1
+        n = N // G
+
+        def hyp(x):  # (N, h, w, ...) -> (G, n, h, w, ...)
+            return x.reshape(G, n, *x.shape[1:])
+
+        def det(x):  # (h, w, ...) or (G, h, w, ...) -> (G, 1, h, w, ...)
+            return x.reshape(G, 1, *x.shape[(0 if ctx.groups is None else 1) :])
+
+        zp, V, idx = hyp(zp), hyp(V), hyp(idx)
+        zq = det(view.depth_mm)
         Q = zq > 0
-        M = view.mask
-        Md = self._dilated(ctx, view)
+        M = det(view.mask)
+        Md = det(self._dilated(ctx, view))
         tau = max(self.min_inlier_mm, self.config.score_inlier_frac * ctx.size_mm)
-        res = zp - zq[None]
-        both = V & Q[None]
-        inl = both & (res.abs() < tau) & M[None]
-        n_obs = (M & Q).sum().clamp_min(1).to(zp.dtype)
-        n_proj = V.sum((1, 2)).clamp_min(1).to(zp.dtype)
-        n_inl = inl.sum((1, 2))
+        res = zp - zq
+        both = V & Q
+        inl = both & (res.abs() < tau) & M
+        px = (-2, -1)  # the pixel axes
+        n_obs = (M & Q).sum(px).clamp_min(1).to(zp.dtype)  # (G, 1): detection pixels with depth
+        n_proj = V.sum(px).clamp_min(1).to(zp.dtype)
+        n_inl = inl.sum(px)
         inlier = n_inl / n_obs
         # in front of the nearest observed surface of the 3x3 neighbourhood (a 1-px shift at an
         # occluding edge is not a violation)
         zq_inf = torch.where(Q, zq, torch.full_like(zq, float("inf")))
-        zq_min = -torch.nn.functional.max_pool2d(-zq_inf[None, None], 3, stride=1, padding=1)[0, 0]
-        violation = (both & (zp < zq_min[None] - tau)).sum((1, 2)) / n_proj
+        zq_min = -torch.nn.functional.max_pool2d(-zq_inf.reshape(G, 1, h, w), 3, stride=1, padding=1).reshape(zq.shape)
+        violation = (both & (zp < zq_min - tau)).sum(px) / n_proj
         # outside the detection and not hidden behind observed stuff nearer than the projection
-        outside = (V & ~Md[None] & ~(Q[None] & (res > tau))).sum((1, 2)) / n_proj
+        outside = (V & ~Md & ~(Q & (res > tau))).sum(px) / n_proj
         # colour: mirrored points carry grey, compare with the query's grey there; the mean
         # colour difference over the inlier set of each hypothesis is removed (= removing each
         # image's mean colour there). Only inlier pixels count, so the winners' colours need no
         # masking elsewhere.
-        qc = view.rgb
+        qc = det(view.rgb)  # (G, 1, h, w, 3)
         flat = idx.reshape(-1)
-        pc = cols.index_select(0, flat).reshape(*idx.shape, 3)  # (N,h,w,3)
+        pc = cols.index_select(0, flat).reshape(*idx.shape, 3)  # (G, n, h, w, 3)
         if bool(is_mir.any()):
             qgrey = qc.mean(-1, keepdim=True).expand_as(qc)
-            qcol = torch.where(is_mir.index_select(0, flat).reshape(idx.shape)[..., None], qgrey[None], qc[None])
+            qcol = torch.where(is_mir.index_select(0, flat).reshape(idx.shape)[..., None], qgrey, qc)
             diff = pc - qcol
         else:
-            diff = pc - qc[None]
+            diff = pc - qc
         m_in = inl.to(zp.dtype)
         n_in = n_inl.clamp_min(1).to(zp.dtype)
-        d_mean = (diff * m_in[..., None]).sum((1, 2)) / n_in[:, None]  # (N,3)
-        err = (diff - d_mean[:, None, None]).abs().mean(-1)
-        color = 1 - (err * m_in).sum((1, 2)) / n_in
+        d_mean = (diff * m_in[..., None]).sum((2, 3)) / n_in[..., None]  # (G, n, 3)
+        err = (diff - d_mean[:, :, None, None]).abs().mean(-1)
+        color = 1 - (err * m_in).sum(px) / n_in
         color = torch.where(n_inl > 0, color, torch.zeros_like(color))
-        union = (V | M[None]).sum((1, 2)).clamp_min(1).to(zp.dtype)
-        iou = (V & M[None]).sum((1, 2)) / union
+        union = (V | M).sum(px).clamp_min(1).to(zp.dtype)
+        iou = (V & M).sum(px) / union
+        inlier, violation, outside, color, iou = (x.reshape(N) for x in (inlier, violation, outside, color, iou))
         return {"inlier": inlier, "violation": violation, "outside": outside, "color": color, "iou": iou}
 
     def _dilated(self, ctx: QueryContext, view) -> torch.Tensor:

@@ -86,17 +86,26 @@ class LearnedScorer(LearnedModule):
             return self.net.group_logits(feat, feat.shape[0]).float().reshape(-1)
 
     @torch.no_grad()
-    def score_arrays(self, *, points_obj, colors, rgb, xyz_map, K, diameter_mm, R, t, center_obj=None) -> torch.Tensor:
-        """Scores (N,) of N poses against one query (arguments as LearnedRefiner.refine_arrays)."""
+    def score_arrays(
+        self, *, points_obj, colors, rgb, xyz_map, K, diameter_mm, R, t, center_obj=None, groups=None
+    ) -> torch.Tensor:
+        """Scores (N,) of N poses against one query (arguments as LearnedRefiner.refine_arrays).
+        ``groups`` G: the N poses are G detections' hypotheses, N / G each, detection-major; the
+        features of all N come from the same batches, the hierarchical comparison (the group
+        network) is made within each detection."""
         pts, col, rgb, xyz_map, K, R, t, _ = self.prepare_inputs(points_obj, colors, rgb, xyz_map, K, R, t, center_obj)
         feat = self._features(pts, col, rgb, xyz_map, K, diameter_mm, R, t)
-        return rescore_top_half(feat, self._group, self.rescore_above)
+        if not groups:
+            return rescore_top_half(feat, self._group, self.rescore_above)
+        n = feat.shape[0] // int(groups)
+        return torch.cat([rescore_top_half(f, self._group, self.rescore_above) for f in feat.split(n)])
 
     def score(self, ctx, R, t, size: Optional[int] = None, n_points: Optional[int] = None) -> torch.Tensor:
         """Scorer protocol. ``size`` / ``n_points`` are ignored: the network's input is its own
-        fixed-size crop of every hypothesis, built from all fused reference points."""
+        fixed-size crop of every hypothesis, built from all fused reference points (full query
+        image, so a stacked context's detections share it)."""
         a = context_arrays(ctx, self.device)
-        return self.score_arrays(R=R, t=t, **a)
+        return self.score_arrays(R=R, t=t, groups=getattr(ctx, "groups", None), **a)
 
 
 def rescore_top_half(feat: torch.Tensor, group_fn, rescore_above: int = RESCORE_ABOVE) -> torch.Tensor:

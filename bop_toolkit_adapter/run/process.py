@@ -85,25 +85,29 @@ def process_image(
     rgb, depth, K = image
     est_time = 0.0
     ranks = Counter()
+    prepared = []  # (det, obj_id, rank, (reference, mask) or the reason it cannot be estimated)
+    usable_by_obj: dict[int, list] = {}  # obj_id -> [(det, rank, reference, mask)], detector order
     for det in dets:
         obj_id = int(det.obj_id)
         rank = ranks[obj_id]
         ranks[obj_id] += 1
         usable = _usable(det, references, depth)
+        prepared.append((det, obj_id, rank, usable))
+        if not isinstance(usable, str):
+            usable_by_obj.setdefault(obj_id, []).append((det, rank, *usable))
+    results = {}  # (obj_id, rank) -> (PoseEstimate | Exception, wall s)
+    for obj_id, group in usable_by_obj.items():
+        results.update(_estimate_object(estimator, group, rgb, depth, K, seed, scene_id, im_id, obj_id))
+    for det, obj_id, rank, usable in prepared:  # the record in the detector's order, as before
         if isinstance(usable, str):
             rec["skips"].append({"obj_id": obj_id, "rank": rank, "score": float(det.score), "reason": usable})
             continue
-        ref, mask = usable
-        torch.manual_seed(_seed_for(seed, scene_id, im_id, obj_id, rank))
-        t0 = time.perf_counter()
-        try:
-            est = estimator.estimate(ref, rgb, depth, K, mask, bbox=tuple(det.bbox) if det.bbox is not None else None)
-        except (BopInputError, RuntimeError, ValueError, FloatingPointError, IndexError) as exc:
+        est, dt = results[(obj_id, rank)]
+        if isinstance(est, Exception):
             rec["skips"].append(
-                {"obj_id": obj_id, "rank": rank, "score": float(det.score), "reason": _estimation_skip(exc)}
+                {"obj_id": obj_id, "rank": rank, "score": float(det.score), "reason": _estimation_skip(est)}
             )  # costs this detection only
             continue
-        dt = time.perf_counter() - t0
         est_time += dt
         R, t = _np(est.R).reshape(3, 3), _np(est.t).reshape(3)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
@@ -134,6 +138,45 @@ def process_image(
     det_time = max([float(getattr(d, "time", 0.0) or 0.0) for d in dets] + [0.0])
     rec["time"] = est_time + det_time
     return rec
+
+
+#: what an estimator may raise on one detection: reported as that detection's skip, the run goes on
+ESTIMATION_ERRORS = (BopInputError, RuntimeError, ValueError, FloatingPointError, IndexError)
+
+
+def _estimate_object(estimator, group: list, rgb, depth, K, seed: int, scene_id: int, im_id: int, obj_id: int):
+    """The detections of one object in one image, [(det, rank, reference, mask)]: one batched
+    ``estimator.estimate_many`` call when the estimator has it and there are several (their
+    hypotheses share the refiner and scorer passes), else one ``estimate`` per detection. A batched
+    call that fails is redone one detection at a time, so a bad detection costs only itself.
+    Returns {(obj_id, rank): (PoseEstimate or the exception, wall s)}; the torch RNG is seeded per
+    detection (by its rank; the batch by its first) so results do not depend on the worker."""
+    out = {}
+    many = getattr(estimator, "estimate_many", None)
+    if many is not None and len(group) > 1:
+        ref = group[0][2]
+        torch.manual_seed(_seed_for(seed, scene_id, im_id, obj_id, group[0][1]))
+        t0 = time.perf_counter()
+        try:
+            ests = many(ref, rgb, depth, K, [g[3] for g in group], [_bbox(g[0]) for g in group])
+        except ESTIMATION_ERRORS:
+            ests = None  # redone one by one below, each failure reported for its detection
+        if ests is not None:
+            dt = (time.perf_counter() - t0) / len(group)
+            return {(obj_id, g[1]): (e, dt) for g, e in zip(group, ests)}
+    for det, rank, ref, mask in group:
+        torch.manual_seed(_seed_for(seed, scene_id, im_id, obj_id, rank))
+        t0 = time.perf_counter()
+        try:
+            est = estimator.estimate(ref, rgb, depth, K, mask, bbox=_bbox(det))
+        except ESTIMATION_ERRORS as exc:
+            est = exc
+        out[(obj_id, rank)] = (est, time.perf_counter() - t0)
+    return out
+
+
+def _bbox(det):
+    return tuple(det.bbox) if det.bbox is not None else None
 
 
 def _estimation_skip(exc: Exception) -> str:

@@ -15,6 +15,9 @@ HARD=work_dirs/hard-cnos_lmo-test.json    # harder CNOS-like detections, generat
 REAL=../shared/data/references/linemod_real
 IMAGES10=3,102,224,368,494,615,750,808,909,1069      # every 10th dev image (72 targets, all 4 scene groups)
 IMAGES20=3,61,102,162,224,283,368,438,494,543,615,691,750,770,808,867,909,972,1069,1144  # every 5th dev image
+# 20 other dev images (none of IMAGES20, on which the score combination was chosen): the held-out check
+HELDOUT20=39,79,126,207,263,342,425,476,529,589,652,736,762,794,840,902,956,1038,1107,1176
+HARD1=work_dirs/hard-cnos-seed1_lmo-test.json  # hard-cnos drawn again (seed 1)
 WORKERS=${WORKERS:-$(nproc)}
 D=results/lmo-dev
 
@@ -31,6 +34,10 @@ run() {  # name, then eval_driver arguments
 
 hard() {  # the hard-cnos detections of the LM-O split (made once; a few seconds)
   [ -f $HARD ] || $PY -m bop_toolkit_adapter.detection_sim --dataset lmo --bop-path $BOP --out $HARD --seed 0
+}
+
+hard1() {
+  [ -f $HARD1 ] || $PY -m bop_toolkit_adapter.detection_sim --dataset lmo --bop-path $BOP --out $HARD1 --seed 1
 }
 
 config() {
@@ -59,10 +66,12 @@ config() {
     hard-k1-standard-on20)  hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --detections-per-object 1 ;;
     task-detection-sim-on20)  run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --task detection ;;
     task-detection-hard-on20) hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --task detection ;;
+    heldout-hard1-k1)       hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --detections-per-object 1 ;;
+    heldout-hard1)          hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac
 }
 
-ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight real-standard-on20 rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 modes-on10-lightweight modes-on10-standard full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight sim-k1-standard-on20 hard-standard-on20 hard-k1-standard-on20 task-detection-sim-on20 task-detection-hard-on20"
+ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight real-standard-on20 rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 modes-on10-lightweight modes-on10-standard full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight sim-k1-standard-on20 hard-standard-on20 hard-k1-standard-on20 task-detection-sim-on20 task-detection-hard-on20 heldout-hard1-k1 heldout-hard1"
 for c in ${@:-$ALL}; do config $c; done
 $PY $D/summarize.py

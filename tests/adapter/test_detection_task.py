@@ -164,3 +164,74 @@ def test_select_detections_k_at_least_inst_count():
     sel, _ = runmod.select_detections(dets, {1: 1}, per_object=None)
     assert [d.score for d in sel] == [0.9]
     assert [d.score for d in runmod.select_all_detections(dets, 0.5)] == [0.9, 0.7, 0.5]
+
+
+class BatchingOracle(OracleEstimator):
+    """The oracle with ``estimate_many`` (what OneViewAll offers): records the size of each call;
+    ``fail_batch``: the batched call raises; ``bad_mask_area``: estimate() raises on that mask."""
+
+    def __init__(self, dataset, fail_batch=False, bad_area=None):
+        super().__init__(dataset)
+        self.batches, self.fail_batch, self.bad_area = [], fail_batch, bad_area
+
+    def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None):
+        if self.bad_area is not None and int(np.asarray(mask).sum()) == self.bad_area:
+            raise RuntimeError("this detection breaks the estimator")
+        return super().estimate(reference, rgb, depth_mm, K, mask, bbox)
+
+    def estimate_many(self, reference, rgb, depth_mm, K, masks, bboxes=None):
+        self.batches.append(len(masks))
+        if self.fail_batch:
+            raise RuntimeError("the batched pass failed")
+        return [super(BatchingOracle, self).estimate(reference, rgb, depth_mm, K, m) for m in masks]
+
+
+def _image_with_k_detections(mini, k=3):
+    dets = load_detections(mini.dets)
+    targets = {}
+    for t in mini.ds.targets():
+        targets.setdefault((t.scene_id, t.im_id), {})[t.obj_id] = t.inst_count
+    for key in sorted(targets):
+        sel, _ = runmod.select_detections([d for d in dets if (d.scene_id, d.im_id) == key], targets[key], k)
+        counts = {}
+        for d in sel:
+            counts[d.obj_id] = counts.get(d.obj_id, 0) + 1
+        if max(counts.values(), default=0) > 1:
+            return key, sel
+    raise AssertionError("no image of the mini-split has several detections of one object")
+
+
+def _strip(rec):
+    return [{k: v for k, v in e.items() if k not in ("wall_s", "timings")} for e in rec["estimates"]], rec["skips"]
+
+
+def test_process_image_batches_the_detections_of_an_object(mini):
+    """process_image hands an object's detections to estimate_many in one call; the record is
+    the one of one estimate() per detection (the detector's order, ranks, scores)."""
+    key, dets = _image_with_k_detections(mini)
+    refs = ReferenceProvider("auto", mini.ds)
+    plain = runmod.process_image(mini.ds, *key, dets, refs, OracleEstimator(mini.ds))
+    est = BatchingOracle(mini.ds)
+    batched = runmod.process_image(mini.ds, *key, dets, refs, est)
+    counts = {}
+    for d in dets:
+        counts[d.obj_id] = counts.get(d.obj_id, 0) + 1
+    # one call per object with several detections, holding all of them; single ones go alone
+    assert sorted(est.batches) == sorted(n for n in counts.values() if n > 1) and max(est.batches) > 1
+    assert _strip(batched) == _strip(plain) and len(plain["estimates"]) == len(dets)
+
+
+def test_failed_batch_is_redone_one_detection_at_a_time(mini):
+    """A batched call that raises is redone per detection: the one bad detection is a skip with its
+    reason, every other detection is estimated."""
+    key, dets = _image_with_k_detections(mini)
+    refs = ReferenceProvider("auto", mini.ds)
+    counts = {}
+    for d in dets:
+        counts[d.obj_id] = counts.get(d.obj_id, 0) + 1
+    bad = next(d for d in dets if counts[d.obj_id] > 1)
+    est = BatchingOracle(mini.ds, fail_batch=True, bad_area=int(np.asarray(bad.mask).sum()))
+    rec = runmod.process_image(mini.ds, *key, dets, refs, est)
+    assert est.batches and len(rec["estimates"]) == len(dets) - 1
+    (skip,) = rec["skips"]
+    assert skip["obj_id"] == bad.obj_id and "this detection breaks the estimator" in skip["reason"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -293,6 +294,29 @@ def test_pipeline_estimate_with_learned_modules(tmp_path):
     ctx = ova.context(s.reference, s.rgb, s.depth_mm, s.K, s.mask)
     a = context_arrays(ctx, torch.device("cpu"))
     assert a["points_obj"].shape == ctx.points_obj.shape and a["diameter_mm"] == pytest.approx(ctx.size_mm)
+
+
+def test_pipeline_estimate_many_with_learned_modules(tmp_path):
+    """Several detections through the learned refiner and scorer in one stacked pass: the network
+    crops of all hypotheses share the batches, the hierarchical scoring stays within each
+    detection, so every detection gets what estimate() gives it alone."""
+    from bop_oneviewall.config import PipelineConfig
+    from bop_oneviewall.pipeline import OneViewAll
+
+    _write_small_weights(tmp_path)
+    s = _synthetic_query(3)
+    cfg = dict(mode="lightweight", refiner="learned", scorer="learned", weights_dir=str(tmp_path), device="cpu")
+    ova = OneViewAll(PipelineConfig(**cfg, iterations=1, max_batch_detections=8))
+    m = np.asarray(s.mask, bool)
+    ys, xs = np.nonzero(m)
+    partial = m & (np.arange(m.shape[1])[None] < np.median(xs))
+    masks = [m, partial]
+    one = [ova.estimate(s.reference, s.rgb, s.depth_mm, s.K, k) for k in masks]
+    many = ova.estimate_many(s.reference, s.rgb, s.depth_mm, s.K, masks)
+    for a, b in zip(one, many):
+        np.testing.assert_allclose(b.R, a.R, atol=1e-5)
+        np.testing.assert_allclose(b.t, a.t, atol=1e-3)
+        assert b.score == pytest.approx(a.score, abs=1e-5)
 
 
 @pytest.mark.shared

@@ -58,3 +58,63 @@ def test_bad_inputs_raise_bop_input_error(data):
         PipelineConfig(mode="huge")
     with pytest.raises(BopInputError, match="refiner"):
         PipelineConfig(refiner="magic")
+
+
+def _three_masks(mask):
+    """The true detection, a partial one (its left 60 %) and a dilated, shifted one: three
+    detections of one object in one image, as top-K detection keeps them."""
+    ys, xs = np.nonzero(mask)
+    partial = mask & (np.arange(mask.shape[1])[None] < xs.min() + 0.6 * (xs.max() - xs.min()))
+    shifted = np.zeros_like(mask)
+    shifted[ys.min() + 4 : ys.max() + 8, xs.min() + 6 : xs.max() + 10] = True
+    return [mask, partial, shifted]
+
+
+@pytest.mark.parametrize("mode", ["lightweight", "standard"])
+def test_estimate_many_equals_one_call_per_detection(data, mode, monkeypatch):
+    """The hypotheses of several detections in one batched pass (stacked contexts, per-detection
+    pruning, polish and selection) give each detection what estimate() gives it alone."""
+    import bop_oneviewall.pipeline as pipeline_mod
+
+    stacked = []
+    real_stack = pipeline_mod.stack_contexts
+    monkeypatch.setattr(pipeline_mod, "stack_contexts", lambda c: stacked.append(len(c)) or real_stack(c))
+    ref, (rgb, depth, mask), Rq, tq = data
+    masks = _three_masks(mask)
+    m = OneViewAll(PipelineConfig(mode=mode, device="cpu", max_batch_detections=8))
+    one = [m.estimate(ref, rgb, depth, K_Q, k) for k in masks]
+    many = m.estimate_many(ref, rgb, depth, K_Q, masks)
+    assert len(many) == 3 and stacked == [3]  # one pass of three
+    for a, b in zip(one, many):  # on the CPU bit for bit (every hypothesis is computed independently)
+        assert b.n_hypotheses == a.n_hypotheses
+        assert np.array_equal(b.R, a.R) and np.array_equal(b.t, a.t) and b.score == a.score
+    # the poses differ between the detections (they are not one result copied)
+    assert np.linalg.norm(one[0].t - one[2].t) > 0.5 or one[0].score != one[2].score
+    # the true detection is found (the batched path is not only consistent but right; standard
+    # mode, as test_estimate_finds_the_pose: lightweight's 14 hypotheses miss this object)
+    if mode == "standard":
+        assert float(rotation_angle_deg(torch.as_tensor(many[0].R), torch.as_tensor(Rq))) < 2.0
+        assert np.linalg.norm(many[0].t - tq) < 3.0
+    # passes of at most two detections (3 = 2 + 1): the same results
+    m2 = OneViewAll(PipelineConfig(mode=mode, device="cpu", max_batch_detections=2))
+    for a, b in zip(many, m2.estimate_many(ref, rgb, depth, K_Q, masks)):
+        assert np.array_equal(b.R, a.R) and np.array_equal(b.t, a.t)
+    assert stacked == [3, 2]  # the second call: a pass of two, then one detection alone
+    # the CPU default: one pass per detection (measured faster there), the same poses
+    auto = OneViewAll(PipelineConfig(mode=mode, device="cpu")).estimate_many(ref, rgb, depth, K_Q, masks)
+    assert stacked == [3, 2] and all(np.array_equal(a.t, b.t) for a, b in zip(many, auto))
+
+
+def test_estimate_many_edge_cases(data):
+    ref, (rgb, depth, mask), _, _ = data
+    m = OneViewAll(PipelineConfig(mode="lightweight", device="cpu", max_batch_detections=8))
+    assert m.estimate_many(ref, rgb, depth, K_Q, []) == []
+    one = m.estimate_many(ref, rgb, depth, K_Q, [mask])[0]
+    ref_est = m.estimate(ref, rgb, depth, K_Q, mask)
+    assert np.array_equal(one.R, ref_est.R) and one.score == ref_est.score
+    with pytest.raises(BopInputError, match="empty"):
+        m.estimate_many(ref, rgb, depth, K_Q, [mask, np.zeros_like(mask)])
+    with pytest.raises(BopInputError, match="max_batch_detections"):
+        PipelineConfig(max_batch_detections=0)
+    with pytest.raises(BopInputError, match="2 masks but 1 boxes"):
+        m.estimate_many(ref, rgb, depth, K_Q, [mask, mask], bboxes=[None])

@@ -1,0 +1,164 @@
+"""Benchmark: the top-K detections of an object estimated one call each vs in one batched call
+(``OneViewAll.estimate_many``: the hypotheses of all K detections in the same refiner and scorer
+passes), on the images of the 6D-localization runs (``make bench`` runs it).
+
+    python benchmarks/bench_topk.py [--images 6] [--k 3] [--mode standard] [--threads 1]
+                                    [--detections FILE] [--device cpu] [--out results/bench_topk.md]
+
+Data: LM-O dev (../shared) with its simulated CNOS detections (``--detections``: another file, for
+instance the hard-cnos simulation that results/lmo-dev/run_matrix.sh writes) and the real LINEMOD
+references; else the generated mini-split. For every target object of the first ``--images`` images with at least two
+of its ``--k`` best detections usable, both ways are timed (one warm-up first, median of 3 rounds
+in alternation) and their poses compared (they must be identical on the CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bop_oneviewall.config import PipelineConfig  # noqa: E402
+from bop_oneviewall.io import atomic_write_text  # noqa: E402
+from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
+from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.detections import load_detections  # noqa: E402
+from bop_toolkit_adapter.references import ReferenceProvider  # noqa: E402
+from bop_toolkit_adapter.run import select_detections  # noqa: E402
+
+SHARED = REPO.parent / "shared"
+
+
+def groups(args):
+    """[(label, reference, rgb, depth, K, [mask...], [bbox...])]: the usable top-K detections of
+    each target object with two or more, and a description of the data."""
+    if (SHARED / "data" / "bop" / "lmo").is_dir():
+        bop = SHARED / "data" / "bop"
+        ds = BopDataset("lmo", bop)
+        det_path = Path(args.detections or bop / "detections" / "sim-cnos_lmo-test.json")
+        dets = load_detections(det_path)
+        refs = ReferenceProvider(str(SHARED / "data" / "references" / "linemod_real"), ds)
+        desc = f"LM-O dev (../shared), detections {det_path.name}, real LINEMOD references"
+    else:
+        from bop_toolkit_adapter.mini import make_mini
+
+        m = make_mini(Path(tempfile.mkdtemp(prefix="bench_topk_")), seed=0)
+        ds = BopDataset("mini", m.bop_path)
+        dets = load_detections(m.detections)
+        refs = ReferenceProvider("auto", ds)
+        desc = "generated mini-split (seed 0)"
+    targets = defaultdict(dict)
+    for tg in ds.targets():
+        targets[(tg.scene_id, tg.im_id)][tg.obj_id] = tg.inst_count
+    by_image = defaultdict(list)
+    for d in dets:
+        by_image[(d.scene_id, d.im_id)].append(d)
+    out = []
+    for key in sorted(targets)[: args.images]:
+        sel, _ = select_detections(by_image.get(key, []), targets[key], args.k)
+        scene = ds.scene(key[0])
+        rgb, depth, K = scene.rgb(key[1]), scene.depth_mm(key[1]), scene.K(key[1])
+        per_obj = defaultdict(list)
+        for d in sel:
+            if d.mask is not None and (d.mask & (depth > 0)).any():
+                per_obj[int(d.obj_id)].append(d)
+        for obj_id, ds_ in sorted(per_obj.items()):
+            ref = refs.get(obj_id)
+            if ref is None or len(ds_) < 2:
+                continue
+            out.append(
+                (
+                    f"{key[0]}/{key[1]} obj {obj_id}",
+                    ref,
+                    rgb,
+                    depth,
+                    K,
+                    [d.mask for d in ds_],
+                    [tuple(d.bbox) for d in ds_],
+                )
+            )
+    return out, desc
+
+
+def _same(a, b) -> bool:
+    return np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and a.score == b.score
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--images", type=int, default=6)
+    p.add_argument("--k", type=int, default=3)
+    p.add_argument("--mode", default="standard")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--detections", default=None, help="LM-O detections file (default: the simulated CNOS ones)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--out", type=Path, default=REPO / "results" / "bench_topk.md")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    items, desc = groups(args)
+    if not items:
+        raise SystemExit("no object with two or more usable detections in these images")
+    m = OneViewAll(PipelineConfig(mode=args.mode, device=args.device))
+    mb = OneViewAll(PipelineConfig(mode=args.mode, device=args.device, max_batch_detections=8))
+    _label, ref, rgb, depth, K, masks, boxes = items[0]
+    mb.estimate_many(ref, rgb, depth, K, masks, boxes)  # warm-up
+    t_one, t_auto, t_many, same = [], [], [], True
+    for _ in range(args.rounds):
+        a = c = b = 0.0
+        for _label, ref, rgb, depth, K, masks, boxes in items:
+            t0 = time.perf_counter()
+            one = [m.estimate(ref, rgb, depth, K, mk, bbox=bx) for mk, bx in zip(masks, boxes)]
+            t1 = time.perf_counter()
+            auto = m.estimate_many(ref, rgb, depth, K, masks, boxes)
+            t2 = time.perf_counter()
+            many = mb.estimate_many(ref, rgb, depth, K, masks, boxes)
+            t3 = time.perf_counter()
+            a, c, b = a + (t1 - t0), c + (t2 - t1), b + (t3 - t2)
+            same &= all(_same(x, y) and _same(x, z) for x, y, z in zip(one, many, auto))
+        t_one.append(a)
+        t_auto.append(c)
+        t_many.append(b)
+    n_det = sum(len(it[5]) for it in items)
+    one_s, auto_s, many_s = statistics.median(t_one), statistics.median(t_auto), statistics.median(t_many)
+    sizes = sorted(len(it[5]) for it in items)
+    cmd = f"python benchmarks/bench_topk.py --images {args.images} --k {args.k} --mode {args.mode}"
+    cmd += f" --threads {args.threads}"
+    cmd += (f" --detections {args.detections}" if args.detections else "") + f" --device {args.device}"
+    text = "\n".join(
+        [
+            f"# Top-K detections: one call each vs one batched call ({args.mode}, K = {args.k})",
+            "",
+            f"`{cmd}`; {desc}; torch {torch.__version__}, {args.threads} thread(s), device {args.device}; "
+            f"median of {args.rounds} rounds.",
+            "",
+            "| objects | detections | detections per object | one `estimate` each (s) | `estimate_many`, "
+            f"default on {args.device} (s) | `estimate_many`, one stacked pass (s) | stacked vs one each "
+            "| identical poses and scores |",
+            "|---|---|---|---|---|---|---|---|",
+            f"| {len(items)} | {n_det} | {min(sizes)}-{max(sizes)} | {one_s:.2f} | {auto_s:.2f} | {many_s:.2f} | "
+            f"{one_s / many_s:.2f}x | {'yes' if same else 'NO'} |",
+            "",
+            "One stacked pass: `max_batch_detections=8` (the CUDA default); the CPU default is one pass per",
+            "detection (`max_batch_detections` None -> 1 on the CPU), chosen by this measurement.",
+            "",
+        ]
+    )
+    atomic_write_text(args.out, text)
+    print(text)
+    print(f"wrote {args.out}")
+    return 0 if same else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
