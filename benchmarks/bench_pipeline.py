@@ -42,23 +42,29 @@ from bop_toolkit_adapter.run import select_detections  # noqa: E402
 SHARED = Path(os.environ.get("BOP_ONEVIEWALL_SHARED", REPO.parent / "shared")).resolve()
 
 
-def load_inputs(data: str, n: int):
-    """[(reference, rgb, depth_mm, K, mask, bbox, label)] for n detections, and a description."""
-
+def dataset_inputs(data: str, detections=None):
+    """(dataset, detections, reference provider, description) of the benchmarks: LM-O dev
+    (``data`` "lmo": ../shared, the simulated CNOS detections or the file ``detections``, the real
+    LINEMOD references) or the generated mini-split (its detections, references from its train split)."""
     if data == "lmo":
         bop = SHARED / "data" / "bop"
         ds = BopDataset("lmo", bop)
-        dets = load_detections(bop / "detections" / "sim-cnos_lmo-test.json")
+        det_path = Path(detections or bop / "detections" / "sim-cnos_lmo-test.json")
+        dets = load_detections(det_path)
         refs = ReferenceProvider(str(SHARED / "data" / "references" / "linemod_real"), ds)
-        desc = "LM-O dev (../shared), simulated CNOS detections, real LINEMOD references"
-    else:
-        from bop_toolkit_adapter.mini import make_mini
+        what = "simulated CNOS detections" if detections is None else f"detections {det_path.name}"
+        return ds, dets, refs, f"LM-O dev (../shared), {what}, real LINEMOD references"
+    from bop_toolkit_adapter.mini import make_mini
 
-        m = make_mini(Path(tempfile.mkdtemp(prefix="bench_mini_")), seed=0)
-        ds = BopDataset("mini", m.bop_path)
-        dets = load_detections(m.detections)
-        refs = ReferenceProvider("auto", ds)
-        desc = "generated mini-split (seed 0), its simulated detections, references from its train split"
+    m = make_mini(Path(tempfile.mkdtemp(prefix="bench_mini_")), seed=0)
+    ds = BopDataset("mini", m.bop_path)
+    desc = "generated mini-split (seed 0), its simulated detections, references from its train split"
+    return ds, load_detections(m.detections), ReferenceProvider("auto", ds), desc
+
+
+def load_inputs(data: str, n: int):
+    """[(reference, rgb, depth_mm, K, mask, bbox, label)] for n detections, and a description."""
+    ds, dets, refs, desc = dataset_inputs(data)
     targets = defaultdict(dict)
     for tg in ds.targets():
         targets[(tg.scene_id, tg.im_id)][tg.obj_id] = 1

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -28,12 +27,11 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench_pipeline import dataset_inputs  # noqa: E402  (the same inputs as the pipeline benchmark)
+
 from bop_oneviewall.config import PipelineConfig  # noqa: E402
 from bop_oneviewall.io import atomic_write_text  # noqa: E402
 from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
-from bop_toolkit_adapter.detections import load_detections  # noqa: E402
-from bop_toolkit_adapter.references import ReferenceProvider  # noqa: E402
 from bop_toolkit_adapter.run import select_detections  # noqa: E402
 
 SHARED = REPO.parent / "shared"
@@ -42,21 +40,8 @@ SHARED = REPO.parent / "shared"
 def groups(args):
     """[(label, reference, rgb, depth, K, [mask...], [bbox...])]: the usable top-K detections of
     each target object with two or more, and a description of the data."""
-    if (SHARED / "data" / "bop" / "lmo").is_dir():
-        bop = SHARED / "data" / "bop"
-        ds = BopDataset("lmo", bop)
-        det_path = Path(args.detections or bop / "detections" / "sim-cnos_lmo-test.json")
-        dets = load_detections(det_path)
-        refs = ReferenceProvider(str(SHARED / "data" / "references" / "linemod_real"), ds)
-        desc = f"LM-O dev (../shared), detections {det_path.name}, real LINEMOD references"
-    else:
-        from bop_toolkit_adapter.mini import make_mini
-
-        m = make_mini(Path(tempfile.mkdtemp(prefix="bench_topk_")), seed=0)
-        ds = BopDataset("mini", m.bop_path)
-        dets = load_detections(m.detections)
-        refs = ReferenceProvider("auto", ds)
-        desc = "generated mini-split (seed 0)"
+    data = "lmo" if (SHARED / "data" / "bop" / "lmo").is_dir() else "mini"
+    ds, dets, refs, desc = dataset_inputs(data, args.detections if data == "lmo" else None)
     targets = defaultdict(dict)
     for tg in ds.targets():
         targets[(tg.scene_id, tg.im_id)][tg.obj_id] = tg.inst_count

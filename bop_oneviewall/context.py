@@ -110,22 +110,8 @@ class QueryContext:
         Stacked contexts: each detection's window, stacked (leading G)."""
         size = int(size or self.crop_depth_mm.shape[-2])
         key = ("view", size)
-        if key not in self.extras and self.groups is not None:
-            if size == self.crop_depth_mm.shape[-2]:
-                self.extras[key] = CropView(
-                    size,
-                    self.crop_K,
-                    self.crop_depth_mm,
-                    self.crop_xyz,
-                    self.crop_mask,
-                    self.crop_normals,
-                    self.crop_rgb,
-                )
-            else:
-                views = [self.extras["members"][g].view(size) for g in range(self.groups)]
-                self.extras[key] = CropView(size, *(torch.stack([getattr(v, f) for v in views]) for f in _VIEW_TENSORS))
         if key not in self.extras:
-            if size == self.crop_depth_mm.shape[0]:
+            if size == self.crop_depth_mm.shape[-2]:
                 v = CropView(
                     size,
                     self.crop_K,
@@ -135,6 +121,9 @@ class QueryContext:
                     self.crop_normals,
                     self.crop_rgb,
                 )
+            elif self.groups is not None:  # each detection's own view, stacked
+                views = [self.extras["members"][g].view(size) for g in range(self.groups)]
+                v = CropView(size, *(torch.stack([getattr(u, f) for u in views]) for f in _VIEW_TENSORS))
             else:
                 x0, y0, side = self.crop_box
                 sc = size / side
@@ -232,22 +221,10 @@ def stack_contexts(ctxs: list[QueryContext]) -> QueryContext:
     return out
 
 
-def build_context(
-    reference,
-    rgb: ArrayLike,
-    depth_mm: ArrayLike,
-    K: ArrayLike,
-    mask: ArrayLike,
-    bbox: Optional[tuple] = None,
-    config: Optional[PipelineConfig] = None,
-    device: DeviceLike = None,
-) -> QueryContext:
-    """Validate a query and build its QueryContext (fused, seeded-subsampled reference points,
-    back-projected query, working crop). Raises BopInputError on an empty mask, a mask without
-    valid depth, or mismatched shapes."""
-    config = config or PipelineConfig()
-    if device is None:
-        device = config.device or reference.points_obj.device
+def _query_tensors(rgb, depth_mm, K, mask, device):
+    """The query on ``device``, validated: (depth (H, W) mm, mask (H, W) bool, rgb (H, W, 3) uint8
+    (a grey image repeated), K (3, 3)). BopInputError on a wrong shape, an empty mask or a mask
+    without valid depth."""
     depth = as_tensor(depth_mm, device=device)
     if depth.dim() != 2:
         raise BopInputError(f"query depth must be (H, W), got {tuple(depth.shape)}")
@@ -267,7 +244,27 @@ def build_context(
         rgb_t = rgb_t[..., None].expand(H, W, 3)
     if tuple(rgb_t.shape[:2]) != (H, W):
         raise BopInputError(f"query rgb shape {tuple(rgb_t.shape)} != depth shape {(H, W)}")
-    K_t = as_tensor(K, device=depth.device).reshape(3, 3)
+    return depth, m, rgb_t, as_tensor(K, device=depth.device).reshape(3, 3)
+
+
+def build_context(
+    reference,
+    rgb: ArrayLike,
+    depth_mm: ArrayLike,
+    K: ArrayLike,
+    mask: ArrayLike,
+    bbox: Optional[tuple] = None,
+    config: Optional[PipelineConfig] = None,
+    device: DeviceLike = None,
+) -> QueryContext:
+    """Validate a query and build its QueryContext (fused, seeded-subsampled reference points,
+    back-projected query, working crop). Raises BopInputError on an empty mask, a mask without
+    valid depth, or mismatched shapes."""
+    config = config or PipelineConfig()
+    if device is None:
+        device = config.device or reference.points_obj.device
+    depth, m, rgb_t, K_t = _query_tensors(rgb, depth_mm, K, mask, device)
+    H, W = depth.shape
     if bbox is None:
         bbox = mask_bbox_xywh(m)
     bbox = tuple(float(b) for b in bbox)

@@ -71,6 +71,42 @@ def clean_reference_mask(
     return valid
 
 
+def _reference_tensors(rgb, depth_mm, mask, K, R_m2c, t_m2c, device):
+    """A reference frame's arrays on ``device``, validated: (depth (H, W) mm, mask (H, W) bool,
+    rgb (H, W, 3) uint8 (float [0, 1] scaled, grey repeated), K (3, 3), R (3, 3), t (3,) mm).
+    BopInputError on a wrong shape, an empty mask, no valid depth in it, or R not a rotation."""
+    depth = as_tensor(depth_mm, device=device)
+    dev = depth.device
+    if depth.dim() != 2:
+        raise BopInputError(f"reference depth must be (H, W), got {tuple(depth.shape)}")
+    H, W = depth.shape
+    m = as_tensor(mask, dtype=torch.bool, device=dev)
+    if m.dim() == 3:
+        m = m.any(-1)
+    if tuple(m.shape) != (H, W):
+        raise BopInputError(f"reference mask shape {tuple(m.shape)} != depth shape {(H, W)}")
+    rgb_t = as_tensor(rgb, dtype=torch.uint8, device=dev) if not isinstance(rgb, torch.Tensor) else rgb.to(dev)
+    if rgb_t.dim() == 2:
+        rgb_t = rgb_t[..., None].expand(H, W, 3)
+    if tuple(rgb_t.shape[:2]) != (H, W):
+        raise BopInputError(f"reference rgb shape {tuple(rgb_t.shape)} != depth shape {(H, W)}")
+    if rgb_t.dtype != torch.uint8:
+        if rgb_t.is_floating_point() and rgb_t.max() <= 1.0:
+            rgb_t = (rgb_t.float().clamp(0, 1) * 255).round().to(torch.uint8)
+        else:
+            rgb_t = rgb_t.clamp(0, 255).to(torch.uint8)
+    K_t = as_tensor(K, device=dev).reshape(3, 3)
+    R = as_tensor(R_m2c, device=dev).reshape(3, 3)
+    t = as_tensor(t_m2c, device=dev).reshape(3)
+    if not bool(m.any()):
+        raise BopInputError("reference mask is empty")
+    if not bool((m & (depth > 0)).any()):
+        raise BopInputError("reference has no valid depth inside the mask")
+    if abs(float(torch.det(R)) - 1) > 1e-3:
+        raise BopInputError(f"reference R_m2c is not a rotation (det {float(torch.det(R)):.4f})")
+    return depth, m, rgb_t, K_t, R, t
+
+
 @dataclass
 class Reference:
     """One RGB-D reference view of an object.
@@ -142,35 +178,7 @@ class Reference:
         cfg = config if config is not None else PipelineConfig()
         if self_check_threshold is None:
             self_check_threshold = cfg.self_check_threshold
-        depth = as_tensor(depth_mm, device=device)
-        dev = depth.device
-        if depth.dim() != 2:
-            raise BopInputError(f"reference depth must be (H, W), got {tuple(depth.shape)}")
-        H, W = depth.shape
-        m = as_tensor(mask, dtype=torch.bool, device=dev)
-        if m.dim() == 3:
-            m = m.any(-1)
-        if tuple(m.shape) != (H, W):
-            raise BopInputError(f"reference mask shape {tuple(m.shape)} != depth shape {(H, W)}")
-        rgb_t = as_tensor(rgb, dtype=torch.uint8, device=dev) if not isinstance(rgb, torch.Tensor) else rgb.to(dev)
-        if rgb_t.dim() == 2:
-            rgb_t = rgb_t[..., None].expand(H, W, 3)
-        if tuple(rgb_t.shape[:2]) != (H, W):
-            raise BopInputError(f"reference rgb shape {tuple(rgb_t.shape)} != depth shape {(H, W)}")
-        if rgb_t.dtype != torch.uint8:
-            if rgb_t.is_floating_point() and rgb_t.max() <= 1.0:
-                rgb_t = (rgb_t.float().clamp(0, 1) * 255).round().to(torch.uint8)
-            else:
-                rgb_t = rgb_t.clamp(0, 255).to(torch.uint8)
-        K_t = as_tensor(K, device=dev).reshape(3, 3)
-        R = as_tensor(R_m2c, device=dev).reshape(3, 3)
-        t = as_tensor(t_m2c, device=dev).reshape(3)
-        if not bool(m.any()):
-            raise BopInputError("reference mask is empty")
-        if not bool((m & (depth > 0)).any()):
-            raise BopInputError("reference has no valid depth inside the mask")
-        if abs(float(torch.det(R)) - 1) > 1e-3:
-            raise BopInputError(f"reference R_m2c is not a rotation (det {float(torch.det(R)):.4f})")
+        depth, m, rgb_t, K_t, R, t = _reference_tensors(rgb, depth_mm, mask, K, R_m2c, t_m2c, device)
         valid = clean_reference_mask(
             depth,
             m,

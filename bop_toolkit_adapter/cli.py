@@ -19,13 +19,17 @@ SUBCOMMANDS = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The command's parser with every sub-command (``only``: just that one, so that ``run`` does
+    not import the evaluation, mini-split and training modules: about a second per call)."""
     parser = argparse.ArgumentParser(
         prog="bop-oneviewall",
         description="OneViewAll (model-free 6D pose from one RGB-D reference view) on the BOP benchmark.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    for _name, module_name in SUBCOMMANDS.items():
+    for name, module_name in SUBCOMMANDS.items():
+        if only is not None and name != only:
+            continue
         module = importlib.import_module(module_name)  # a broken sub-command fails loudly, never vanishes
         p = module.add_parser(sub)
         p.set_defaults(_handler=module.main)
@@ -33,7 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # a known sub-command first: only its module is imported; anything else (--help, a typo) gets
+    # the full parser, which lists (and imports) every sub-command
+    parser = build_parser(argv[0] if argv and argv[0] in SUBCOMMANDS else None)
     args = parser.parse_args(argv)
     try:
         return int(args._handler(args) or 0)

@@ -20,15 +20,16 @@ Every read error names the file (and the field) that is wrong.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
-from functools import cache, cached_property, lru_cache
+from functools import cache, cached_property
 from pathlib import Path
 
 import numpy as np
 
+from .bop_files import as_matrix, read_image, read_json  # noqa: F401  (read_image re-exported)
 from .errors import BopInputError
+from .models import ModelInfo, ObjectModel, load_model_cached, load_ply, read_models_info  # noqa: F401
 
 # ---------------------------------------------------------------------------------------------
 # Per-dataset parameters (from the BOP toolkit's dataset_params, as data).
@@ -80,7 +81,7 @@ def dataset_params(name: str, root: Path | None = None) -> DatasetParams:
     if root is not None:
         path = Path(root) / "dataset_params.json"
         if path.is_file():
-            d = _read_json(path)
+            d = read_json(path)
             try:
                 return DatasetParams(
                     name=name,
@@ -101,44 +102,6 @@ def dataset_params(name: str, root: Path | None = None) -> DatasetParams:
 # ---------------------------------------------------------------------------------------------
 # Small file helpers
 # ---------------------------------------------------------------------------------------------
-
-
-def _read_json(path: Path):
-    path = Path(path)
-    if not path.is_file():
-        raise BopInputError("file not found", path)
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except json.JSONDecodeError as exc:
-        raise BopInputError(
-            f"invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})", path, exc.lineno
-        ) from None
-
-
-def read_image(path: Path) -> np.ndarray:
-    """Read an image file (png, jpg, tif) as a numpy array, keeping its dtype (uint8 / uint16)."""
-    import imageio.v3 as iio
-
-    path = Path(path)
-    if not path.is_file():
-        raise BopInputError("image not found", path)
-    try:
-        return np.asarray(iio.imread(path))
-    except Exception as exc:  # imageio raises many types for corrupt files
-        raise BopInputError(f"cannot read image ({exc})", path) from None
-
-
-def _mat(values, shape, path, field_name):
-    try:
-        a = np.asarray(values, dtype=np.float64).reshape(shape)
-    except (TypeError, ValueError):
-        raise BopInputError(f"field '{field_name}' must hold {int(np.prod(shape))} numbers", path) from None
-    if not np.all(np.isfinite(a)):
-        raise BopInputError(f"field '{field_name}' has NaN or inf", path)
-    return a
-
-
 def resolve_bop_path(bop_path: str | os.PathLike | None) -> Path:
     """Dataset root: the ``--bop-path`` argument, else the toolkit's ``BOP_PATH`` variable."""
     if bop_path is None or str(bop_path) == "":
@@ -152,106 +115,6 @@ def resolve_bop_path(bop_path: str | os.PathLike | None) -> Path:
     if not p.is_dir():
         raise BopInputError("dataset root is not a folder", p)
     return p
-
-
-# ---------------------------------------------------------------------------------------------
-# Models
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass
-class ObjectModel:
-    """A mesh in the model frame, millimetres. ``colors`` are per-vertex RGB in [0, 1] (or None);
-    ``uv`` and ``texture`` (H x W x 3 uint8) when the PLY is textured."""
-
-    obj_id: int
-    vertices: np.ndarray  # (V, 3) float32, mm
-    faces: np.ndarray  # (F, 3) int64
-    normals: np.ndarray | None = None  # (V, 3)
-    colors: np.ndarray | None = None  # (V, 3) float32 in [0, 1]
-    uv: np.ndarray | None = None  # (V, 2)
-    texture: np.ndarray | None = None  # (H, W, 3) uint8
-
-
-def load_ply(path: Path, obj_id: int = 0) -> ObjectModel:
-    """Load a BOP PLY model (binary or ASCII) with trimesh, keeping the vertex order (no merging),
-    which the ADD error relies on."""
-    import trimesh
-
-    path = Path(path)
-    if not path.is_file():
-        raise BopInputError("model not found", path)
-    try:
-        mesh = trimesh.load(path, process=False, maintain_order=True, force="mesh")
-    except Exception as exc:
-        raise BopInputError(f"cannot read PLY model ({exc})", path) from None
-    verts = np.asarray(mesh.vertices, dtype=np.float32)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    if verts.ndim != 2 or verts.shape[1] != 3 or len(verts) == 0:
-        raise BopInputError("model has no vertices", path)
-    colors = uv = texture = None
-    visual = getattr(mesh, "visual", None)
-    if visual is not None:
-        kind = getattr(visual, "kind", None)
-        if kind == "vertex":
-            vc = np.asarray(visual.vertex_colors)
-            if vc.shape[0] == len(verts):
-                colors = vc[:, :3].astype(np.float32) / 255.0
-        elif kind == "texture":
-            if getattr(visual, "uv", None) is not None:
-                uv = np.asarray(visual.uv, dtype=np.float32)
-            img = getattr(getattr(visual, "material", None), "image", None)
-            if img is not None:
-                texture = np.asarray(img.convert("RGB"))
-    normals = None
-    if "vertex_normals" in mesh._cache or getattr(mesh, "_vertex_normals", None) is not None:
-        normals = np.asarray(mesh.vertex_normals, dtype=np.float32)
-    return ObjectModel(obj_id, verts, faces, normals, colors, uv, texture)
-
-
-@dataclass(frozen=True)
-class ModelInfo:
-    """models_info.json entry: diameter (mm) and the raw symmetry annotations."""
-
-    obj_id: int
-    diameter: float
-    extent: tuple[float, float, float] | None
-    symmetries_discrete: tuple[np.ndarray, ...] = ()  # each 4x4, t in mm
-    symmetries_continuous: tuple[dict, ...] = ()  # {"axis": (3,), "offset": (3,) mm}
-
-    @property
-    def is_symmetric(self) -> bool:
-        return bool(self.symmetries_discrete or self.symmetries_continuous)
-
-
-def read_models_info(path: Path) -> dict[int, ModelInfo]:
-    data = _read_json(path)
-    if not isinstance(data, dict):
-        raise BopInputError("expected an object {obj_id: info}", path)
-    out = {}
-    for key, d in data.items():
-        try:
-            obj_id = int(key)
-            diameter = float(d["diameter"])
-        except (KeyError, TypeError, ValueError):
-            raise BopInputError(f"object '{key}': missing or bad 'diameter'", path) from None
-        extent = None
-        if all(k in d for k in ("size_x", "size_y", "size_z")):
-            extent = (float(d["size_x"]), float(d["size_y"]), float(d["size_z"]))
-        disc = tuple(_mat(s, (4, 4), path, f"{key}.symmetries_discrete") for s in d.get("symmetries_discrete", []))
-        cont = []
-        for s in d.get("symmetries_continuous", []):
-            try:
-                cont.append(
-                    {
-                        "axis": np.asarray(s["axis"], float).reshape(3),
-                        "offset": np.asarray(s.get("offset", [0, 0, 0]), float).reshape(3),
-                    }
-                )
-            except (KeyError, TypeError, ValueError):
-                raise BopInputError(f"object '{key}': bad symmetries_continuous entry", path) from None
-        out[obj_id] = ModelInfo(obj_id, diameter, extent, disc, tuple(cont))
-    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -303,7 +166,7 @@ class Scene:
         toolkit's load_cam_params reads it); without one the image is unusable, with a message
         naming the file and image."""
         path = self.dir / "scene_camera.json"
-        raw = _read_json(path)
+        raw = read_json(path)
         if not isinstance(raw, dict):
             raise BopInputError("expected an object {im_id: {cam_K, depth_scale, ...}}", path)
         out = {}
@@ -321,7 +184,7 @@ class Scene:
     def _camera_entry(self, key: str, d, path: Path) -> dict:
         if not isinstance(d, dict) or "cam_K" not in d:
             raise BopInputError(f"image {key}: missing field 'cam_K'", path)
-        K = _mat(d["cam_K"], (3, 3), path, f"{key}.cam_K")
+        K = as_matrix(d["cam_K"], (3, 3), path, f"{key}.cam_K")
         if "depth_scale" in d:
             try:
                 scale = float(d["depth_scale"])
@@ -354,9 +217,9 @@ class Scene:
         path = self.dir / "scene_gt.json"
         if not path.is_file():
             return {}
-        raw = _read_json(path)
+        raw = read_json(path)
         info_path = self.dir / "scene_gt_info.json"
-        info = _read_json(info_path) if info_path.is_file() else {}
+        info = read_json(info_path) if info_path.is_file() else {}
         out = {}
         for key, insts in raw.items():
             im_info = info.get(key, [])
@@ -366,8 +229,8 @@ class Scene:
                     obj_id = int(d["obj_id"])
                 except (KeyError, TypeError, ValueError):
                     raise BopInputError(f"image {key}, instance {gt_id}: missing 'obj_id'", path) from None
-                R = _mat(d.get("cam_R_m2c"), (3, 3), path, f"{key}[{gt_id}].cam_R_m2c")
-                t = _mat(d.get("cam_t_m2c"), (3,), path, f"{key}[{gt_id}].cam_t_m2c")
+                R = as_matrix(d.get("cam_R_m2c"), (3, 3), path, f"{key}[{gt_id}].cam_R_m2c")
+                t = as_matrix(d.get("cam_t_m2c"), (3,), path, f"{key}[{gt_id}].cam_t_m2c")
                 gi = im_info[gt_id] if gt_id < len(im_info) else {}
                 lst.append(
                     GtInstance(
@@ -473,7 +336,7 @@ class BopDataset:
         return read_models_info(self.models_dir(True) / "models_info.json")
 
     def model(self, obj_id: int, eval_models: bool = False) -> ObjectModel:
-        return _load_model_cached(str(self.models_dir(eval_models) / f"obj_{int(obj_id):06d}.ply"), int(obj_id))
+        return load_model_cached(str(self.models_dir(eval_models) / f"obj_{int(obj_id):06d}.ply"), int(obj_id))
 
     # --- scenes -------------------------------------------------------------------------------
     @cached_property
@@ -499,7 +362,7 @@ class BopDataset:
         for name in names:
             path = self.root / name
             if path.is_file():
-                d = _read_json(path)
+                d = read_json(path)
                 v = d.get("depth_scale") if isinstance(d, dict) else None
                 try:
                     return path, (float(v) if v is not None else None)
@@ -510,7 +373,7 @@ class BopDataset:
     # --- targets ------------------------------------------------------------------------------
     def targets(self, filename: str = "test_targets_bop19.json") -> list[Target]:
         path = self.root / filename
-        raw = _read_json(path)
+        raw = read_json(path)
         if not isinstance(raw, list):
             raise BopInputError("expected a list of {scene_id, im_id, obj_id, inst_count}", path)
         out = []
@@ -525,11 +388,6 @@ class BopDataset:
 
     def __repr__(self) -> str:
         return f"BopDataset({self.name!r}, root={str(self.root)!r}, split={self.split_name!r})"
-
-
-@lru_cache(maxsize=64)
-def _load_model_cached(path: str, obj_id: int) -> ObjectModel:
-    return load_ply(Path(path), obj_id)
 
 
 @dataclass

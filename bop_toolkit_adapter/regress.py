@@ -28,6 +28,7 @@ import os
 import subprocess
 import sys
 import time
+from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,59 +83,12 @@ def measure(suite: Suite, work_dir: Path, log=print) -> dict:
     "per_object": {obj: AR}, "seconds"}."""
     from .dataset import BopDataset
     from .evaluate import evaluate
-    from .run import add_arguments, run_from_args
 
     t0 = time.perf_counter()
     out = work_dir / suite.name / f"oneviewall_{suite.dataset}-test.csv"
-    argv = [
-        "--dataset",
-        suite.dataset,
-        "--bop-path",
-        str(suite.bop_path),
-        "--detections",
-        suite.detections,
-        "--references",
-        suite.references,
-        "--mode",
-        suite.mode,
-        "--out",
-        str(out),
-        "--no-resume",
-        "--quiet",
-    ]
-    if suite.max_images:
-        argv += ["--max-images", str(suite.max_images)]
-    args = add_arguments(argparse.ArgumentParser()).parse_args(argv)
-    res = run_from_args(args, log=lambda *a: None)
-    if res.n_estimates == 0 or res.problems:  # an empty or invalid CSV is no measurement
-        raise BopInputError(
-            f"suite {suite.name}: the run "
-            + (
-                "estimated nothing"
-                if res.n_estimates == 0
-                else f"wrote a CSV that fails the check ({res.problems[0].message})"
-            ),
-            out,
-        )
+    _run_suite(suite, out)
     ds = BopDataset(suite.dataset, suite.bop_path)
-    images = None
-    if suite.max_images:
-        from collections import defaultdict
-
-        from .run import select_images
-
-        tb = defaultdict(dict)
-        for tg in ds.targets():
-            tb[(tg.scene_id, tg.im_id)][tg.obj_id] = tg.inst_count
-        images = set(select_images(tb, None, suite.max_images))
-    targets_file = None
-    if images is not None:  # score only the suite's images (the other targets would count as misses)
-        targets = [
-            {"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id, "inst_count": t.inst_count}
-            for t in ds.targets()
-            if (t.scene_id, t.im_id) in images
-        ]
-        targets_file = _subset_targets(ds, targets, work_dir / suite.name)
+    targets_file = _suite_targets(ds, suite, work_dir / suite.name)
     # an absolute targets file name replaces <root>/test_targets_bop19.json (pathlib join)
     scores = evaluate(
         ds,
@@ -160,6 +114,44 @@ def measure(suite: Suite, work_dir: Path, log=print) -> dict:
         f"{res['AR_MSPD']:.4f}), ADD(-S)-0.1d {res['add_s_0.1d']:.4f}, {res['seconds']} s"
     )
     return res
+
+
+def _run_suite(suite: Suite, out: Path) -> None:
+    """``bop-oneviewall run`` of the suite into ``out``; an empty or invalid CSV is no measurement."""
+    from .run import add_arguments, run_from_args
+
+    argv = ["--dataset", suite.dataset, "--bop-path", str(suite.bop_path), "--detections", suite.detections]
+    argv += ["--references", suite.references, "--mode", suite.mode, "--out", str(out), "--no-resume", "--quiet"]
+    if suite.max_images:
+        argv += ["--max-images", str(suite.max_images)]
+    args = add_arguments(argparse.ArgumentParser()).parse_args(argv)
+    res = run_from_args(args, log=lambda *a: None)
+    if res.n_estimates == 0 or res.problems:
+        why = (
+            "estimated nothing"
+            if res.n_estimates == 0
+            else f"wrote a CSV that fails the check ({res.problems[0].message})"
+        )
+        raise BopInputError(f"suite {suite.name}: the run {why}", out)
+
+
+def _suite_targets(ds, suite: Suite, folder: Path) -> Path | None:
+    """A targets file of the suite's images only (its first ``max_images``: the other targets would
+    count as misses), or None for a suite over the whole split."""
+    if not suite.max_images:
+        return None
+    from .run import select_images
+
+    tb = defaultdict(dict)
+    for tg in ds.targets():
+        tb[(tg.scene_id, tg.im_id)][tg.obj_id] = tg.inst_count
+    images = set(select_images(tb, None, suite.max_images))
+    targets = [
+        {"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id, "inst_count": t.inst_count}
+        for t in ds.targets()
+        if (t.scene_id, t.im_id) in images
+    ]
+    return _subset_targets(ds, targets, folder)
 
 
 def _subset_targets(ds, targets, folder: Path) -> Path:

@@ -260,60 +260,22 @@ def average_time_per_image(estimates: Sequence[Estimate]) -> float:
 # ---------------------------------------------------------------------------------------------
 
 
-def validate_csv(
-    path,
-    dataset: str | None = None,
-    obj_ids: Sequence[int] | None = None,
-    image_ids: set[tuple[int, int]] | None = None,
-    check_name: bool = True,
-) -> list[Problem]:
-    """All problems of a results file, each with its line: header, field count, numbers, NaN/inf,
-    R orthonormal, obj_id known (``obj_ids`` or the named dataset's), consistent per-image time
-    (within 1e-3 s, as the toolkit), file name (METHOD without '_', DATASET matching ``dataset``),
-    and as warnings: images not in ``image_ids`` (scored as nothing), duplicated rows, negative
-    times, t_z <= 0. An empty list means the file is valid."""
-    path = Path(path)
-    problems: list[Problem] = []
-    if not path.is_file():
-        return [Problem(None, "file not found")]
-    if check_name:
-        try:
-            parts = parse_result_filename(path)
-            if dataset is not None and parts["dataset"] != dataset:
-                problems.append(
-                    Problem(
-                        None,
-                        f"file name names dataset '{parts['dataset']}', expected '{dataset}'",
-                        "error",
-                        "file name",
-                    )
-                )
-        except BopInputError as exc:
-            problems.append(Problem(None, str(exc).split(": ", 1)[-1], "error", "file name"))
-    if obj_ids is None and dataset is not None:
-        from .dataset import DATASET_PARAMS
-
-        if dataset in DATASET_PARAMS:
-            obj_ids = DATASET_PARAMS[dataset].obj_ids
-    obj_set = tuple(sorted(int(o) for o in obj_ids)) if obj_ids is not None else None
-
+def _name_problems(path: Path, dataset: str | None) -> list[Problem]:
+    """The file name's problems: not METHOD_DATASET-SPLIT.csv, or naming another dataset."""
     try:
-        with open(path, newline="") as f:
-            lines = f.read().split("\n")
-    except UnicodeDecodeError:
-        return problems + [Problem(None, "not a text file (UTF-8)")]
-    if lines and lines[-1] == "":
-        lines = lines[:-1]  # the final newline
-    if not "".join(lines).strip():
-        return problems + [Problem(None, "empty file (the toolkit rejects empty results)")]
-    first = lines[0].rstrip("\r")
-    start = 1
-    if first.strip() != HEADER:
-        if HEADER in first:
-            problems.append(Problem(1, f"header line has extra characters (expected exactly '{HEADER}')", "warning"))
-        else:
-            problems.append(Problem(1, f"missing header '{HEADER}'"))
-            start = 0
+        parts = parse_result_filename(path)
+    except BopInputError as exc:
+        return [Problem(None, str(exc).split(": ", 1)[-1], "error", "file name")]
+    if dataset is not None and parts["dataset"] != dataset:
+        what = f"file name names dataset '{parts['dataset']}', expected '{dataset}'"
+        return [Problem(None, what, "error", "file name")]
+    return []
+
+
+def _row_problems(lines: list[str], start: int, problems: list, obj_set, image_ids) -> int:
+    """Check the rows ``lines[start:]`` (line numbers from 1), appending to ``problems``: each row's
+    fields (_parse_line), one time per image, images outside ``image_ids``, duplicated rows.
+    Returns the number of rows that parsed."""
     times: dict[tuple[int, int], tuple[float, int]] = {}
     seen: dict[tuple, int] = {}
     n_rows = 0
@@ -352,6 +314,52 @@ def validate_csv(
             problems.append(Problem(line_no, f"duplicate of line {seen[row_key]}", "warning"))
         else:
             seen[row_key] = line_no
+    return n_rows
+
+
+def validate_csv(
+    path,
+    dataset: str | None = None,
+    obj_ids: Sequence[int] | None = None,
+    image_ids: set[tuple[int, int]] | None = None,
+    check_name: bool = True,
+) -> list[Problem]:
+    """All problems of a results file, each with its line: header, field count, numbers, NaN/inf,
+    R orthonormal, obj_id known (``obj_ids`` or the named dataset's), consistent per-image time
+    (within 1e-3 s, as the toolkit), file name (METHOD without '_', DATASET matching ``dataset``),
+    and as warnings: images not in ``image_ids`` (scored as nothing), duplicated rows, negative
+    times, t_z <= 0. An empty list means the file is valid."""
+    path = Path(path)
+    problems: list[Problem] = []
+    if not path.is_file():
+        return [Problem(None, "file not found")]
+    if check_name:
+        problems += _name_problems(path, dataset)
+    if obj_ids is None and dataset is not None:
+        from .dataset import DATASET_PARAMS
+
+        if dataset in DATASET_PARAMS:
+            obj_ids = DATASET_PARAMS[dataset].obj_ids
+    obj_set = tuple(sorted(int(o) for o in obj_ids)) if obj_ids is not None else None
+
+    try:
+        with open(path, newline="") as f:
+            lines = f.read().split("\n")
+    except UnicodeDecodeError:
+        return problems + [Problem(None, "not a text file (UTF-8)")]
+    if lines and lines[-1] == "":
+        lines = lines[:-1]  # the final newline
+    if not "".join(lines).strip():
+        return problems + [Problem(None, "empty file (the toolkit rejects empty results)")]
+    first = lines[0].rstrip("\r")
+    start = 1
+    if first.strip() != HEADER:
+        if HEADER in first:
+            problems.append(Problem(1, f"header line has extra characters (expected exactly '{HEADER}')", "warning"))
+        else:
+            problems.append(Problem(1, f"missing header '{HEADER}'"))
+            start = 0
+    n_rows = _row_problems(lines, start, problems, obj_set, image_ids)
     if n_rows == 0 and not any(p.severity == "error" and p.line is not None for p in problems):
         problems.append(Problem(None, "no estimates (the toolkit rejects empty results)"))
     return problems

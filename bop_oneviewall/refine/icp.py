@@ -84,7 +84,7 @@ class ICPRefiner:
                 search_px=self.search_px[0],
                 search_last=cfg.icp_coarse_search_last_steps,
             )
-        if stage in ("fine", "full"):
+        if stage in ("fine", "full", "track"):  # track: the fine stage, then polish steps
             R, t = self.run(
                 ctx,
                 R,
@@ -97,17 +97,6 @@ class ICPRefiner:
             )
         if stage in ("polish", "track"):
             steps = cfg.polish_steps if stage == "polish" else cfg.track_polish_steps
-            if stage == "track":
-                R, t = self.run(
-                    ctx,
-                    R,
-                    t,
-                    cfg.fine_steps,
-                    *cfg.fine_radius,
-                    size=None,
-                    n_points=cfg.fine_points,
-                    search_px=self.search_px[1],
-                )
             R, t = self.run(ctx, R, t, steps, *cfg.polish_radius, size=None, n_points=None, search_px=self.search_px[1])
         return R, t
 

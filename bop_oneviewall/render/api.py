@@ -15,6 +15,25 @@ from .raster import render_chunk
 DEFAULT_NEAR_MM = 1.0
 
 
+def _mesh_for(vertices, faces, vertex_colors, uv, texture, device, dtype, others) -> PreparedMesh:
+    """The PreparedMesh to render: ``vertices`` itself when it is one (on its own device and dtype,
+    which ``device`` / ``dtype`` must not contradict), else prepared from the arrays on ``device``
+    (default: the device of the first tensor among the inputs)."""
+    if isinstance(vertices, PreparedMesh):
+        if (
+            device is not None
+            and torch.device(device) != vertices.vertices.device
+            or (dtype is not None and dtype != vertices.vertices.dtype)
+        ):
+            raise BopInputError(
+                "render_mesh: a PreparedMesh renders on its own device/dtype; prepare it "
+                "with the wanted device= and dtype="
+            )
+        return vertices
+    dev0 = torch.device(device) if device is not None else first_device(vertices, faces, *others)
+    return prepare_mesh(vertices, faces, vertex_colors=vertex_colors, uv=uv, texture=texture, device=dev0, dtype=dtype)
+
+
 def render_mesh(
     vertices,
     faces,
@@ -80,22 +99,7 @@ def render_mesh(
     H, W = int(height), int(width)
     if H <= 0 or W <= 0:
         raise BopInputError(f"render_mesh: image size must be positive, got height={height} width={width}")
-    if isinstance(vertices, PreparedMesh):
-        mesh = vertices
-        if (
-            device is not None
-            and torch.device(device) != mesh.vertices.device
-            or (dtype is not None and dtype != mesh.vertices.dtype)
-        ):
-            raise BopInputError(
-                "render_mesh: a PreparedMesh renders on its own device/dtype; prepare it "
-                "with the wanted device= and dtype="
-            )
-    else:
-        dev0 = torch.device(device) if device is not None else first_device(vertices, faces, R, t, K)
-        mesh = prepare_mesh(
-            vertices, faces, vertex_colors=vertex_colors, uv=uv, texture=texture, device=dev0, dtype=dtype
-        )
+    mesh = _mesh_for(vertices, faces, vertex_colors, uv, texture, device, dtype, (R, t, K))
     verts, fcsT = mesh.vertices, mesh.faces_t
     dev, dt = verts.device, verts.dtype
     nF = fcsT.shape[1]

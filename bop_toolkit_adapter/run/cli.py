@@ -200,6 +200,21 @@ def _selection_settings(args) -> dict:
 
 
 def add_arguments(p: argparse.ArgumentParser):
+    """The options of ``bop-oneviewall run`` (also the eval driver's): inputs, method, selection,
+    engine, images and outputs."""
+    _input_arguments(p)
+    _method_arguments(p)
+    _selection_arguments(p)
+    add_engine_arguments(p)
+    p.add_argument("--max-images", type=int, default=None, help="only the first N target images (sorted)")
+    p.add_argument("--images", default=None, help="comma-separated image ids or scene/image, e.g. 3,2/5")
+    p.add_argument("--out", required=True, help="results CSV (BOP name METHOD_DATASET-SPLIT.csv)")
+    p.add_argument("--no-resume", action="store_true", help="ignore (and overwrite) the run cache next to --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _input_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", required=True, help="BOP dataset name (lmo, ycbv, ...; or a mini-split's name)")
     p.add_argument("--bop-path", default=None, help="folder holding <dataset>/ (default: $BOP_PATH)")
     p.add_argument("--split", default="test")
@@ -227,6 +242,9 @@ def add_arguments(p: argparse.ArgumentParser):
         default=None,
         help="camera distance of rendered references (default: from the detections' box size)",
     )
+
+
+def _method_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", default="standard", choices=MODE_CHOICES)
     p.add_argument(
         "--refine",
@@ -254,6 +272,9 @@ def add_arguments(p: argparse.ArgumentParser):
         help="torch CPU threads per worker (default 1 in every engine: parallelism is across images, "
         "and results do not depend on the width)",
     )
+
+
+def _selection_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--task",
         default="target",
@@ -282,13 +303,6 @@ def add_arguments(p: argparse.ArgumentParser):
         default=MAX_PER_IMAGE,
         help=f"detection task: estimates kept per image, best combined score first (default {MAX_PER_IMAGE})",
     )
-    add_engine_arguments(p)
-    p.add_argument("--max-images", type=int, default=None, help="only the first N target images (sorted)")
-    p.add_argument("--images", default=None, help="comma-separated image ids or scene/image, e.g. 3,2/5")
-    p.add_argument("--out", required=True, help="results CSV (BOP name METHOD_DATASET-SPLIT.csv)")
-    p.add_argument("--no-resume", action="store_true", help="ignore (and overwrite) the run cache next to --out")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

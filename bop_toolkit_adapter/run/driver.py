@@ -52,6 +52,28 @@ def _plan(dataset: BopDataset, detections, keys, targets_by_image: dict, task: s
     return selected, no_detection
 
 
+def _estimate_images(engine, spec, tasks: list, writer, records: dict, progress: bool, out_csv: Path) -> None:
+    """The images of ``tasks`` [(key, detections)] through ``engine``: each record, as it comes back,
+    appended to the cache (``writer``; an image that failed on every try is reported, not cached)
+    and to ``records``; one progress bar (images, estimates, skips, the engine's counters)."""
+    bar = None
+    if progress and tasks:
+        bar = tqdm(total=len(tasks), desc=f"run {out_csv.name}", unit="img", file=sys.stderr, dynamic_ncols=True)
+    n_est = n_skip = 0
+    with closing(engine.imap(spec, tasks)) as results:
+        for key, rec in results:
+            if not rec.get("failed"):
+                writer.append(rec)
+            records[key] = rec
+            n_est += len(rec["estimates"])
+            n_skip += len(rec["skips"])
+            if bar is not None:
+                bar.set_postfix(est=n_est, skipped=n_skip, **engine.summary.postfix(), refresh=False)
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+
+
 def _exclusive_output(fn):
     """Wraps :func:`run`: ``--out`` checked before any work, the outputs locked for the run
     (runlock.RunLock; a stale lock of a dead run is taken over and logged), and the CSV checked by
@@ -126,22 +148,7 @@ def run(
     extra["engine"] = engine.summary  # filled in as the run goes
     spec = WorkerSpec(dataset, references, estimator, process_image, seed, threads=engine.threads)
     try:
-        bar = None
-        if progress and todo:
-            bar = tqdm(total=len(todo), desc=f"run {out_csv.name}", unit="img", file=sys.stderr, dynamic_ncols=True)
-        n_est = n_skip = 0
-        with closing(engine.imap(spec, [(key, selected_all[key]) for key in todo])) as results:
-            for key, rec in results:
-                if not rec.get("failed"):  # an image that failed on every try is reported, not cached
-                    writer.append(rec)
-                records[key] = rec
-                n_est += len(rec["estimates"])
-                n_skip += len(rec["skips"])
-                if bar is not None:
-                    bar.set_postfix(est=n_est, skipped=n_skip, **engine.summary.postfix(), refresh=False)
-                    bar.update(1)
-        if bar is not None:
-            bar.close()
+        _estimate_images(engine, spec, [(key, selected_all[key]) for key in todo], writer, records, progress, out_csv)
     except KeyboardInterrupt:
         writer.close()
         records.update(writer.appended)  # an image written to the cache counts, even if Ctrl-C came right after
