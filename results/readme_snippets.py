@@ -135,8 +135,13 @@ def detections_k() -> str:
         n_est = json.loads(d.read_text()).get("n_estimates", "") if d.is_file() else ""
         lines.append(f"| {dets} | 20 | **{pct(b.get(BOP24_KEYS[0]))}** | "
                      + " | ".join(pct(b.get(x)) for x in BOP24_KEYS[1:]) + f" | {n_est} |")
+    sweep = LMO / "exponent_sweep.md"
+    if sweep.is_file():
+        table = [ln for ln in sweep.read_text().splitlines() if ln.startswith("|")]
+        lines += ["", "The exponent of the detector's score (`results/lmo-dev/exponent_sweep.py`: the K = 3 runs "
+                  "re-scored from their caches; AR, %; bold: the default):", "", *table]
     lines += ["", f"{STAMP} Commands: `results/lmo-dev/run_matrix.sh` (configs {', '.join(c for _, _, c in K_ROWS)}, "
-              "task-detection-sim-on20, task-detection-hard-on20)."]
+              "task-detection-sim-on20, task-detection-hard-on20), `results/lmo-dev/exponent_sweep.py`."]
     return "\n".join(lines) + "\n"
 
 

@@ -75,3 +75,4 @@ config() {
 ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight real-standard-on20 rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 modes-on10-lightweight modes-on10-standard full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight sim-k1-standard-on20 hard-standard-on20 hard-k1-standard-on20 task-detection-sim-on20 task-detection-hard-on20 heldout-hard1-k1 heldout-hard1"
 for c in ${@:-$ALL}; do config $c; done
 $PY $D/summarize.py
+$PY $D/exponent_sweep.py   # the K = 3 runs re-scored with other exponents (from their caches)
