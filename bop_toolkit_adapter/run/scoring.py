@@ -10,10 +10,12 @@ detections of one object is kept, nothing negative reaches a product).
     score = det_score ** DET_EXPONENT * clip(pose_score, 0, 1)
 
 A lower-scored detection of an object wins when its pose explains the image better by more than
-the cube of the ratio of detector scores: (d0 / d1) ** 3 < p1 / p0. The exponent was chosen on the
-LM-O dev images (issue 11's measurement, readme-issue11b): 1 (the plain product) gains as much on the
-hard detections but lets a low-scored false positive of the mild set (d 0.47, p 0.90) beat the true
-instance (d 0.67, p 0.38); 3 keeps every choice of the mild set. The toolkit keeps the
+the cube of the ratio of detector scores: (d0 / d1) ** 3 < p1 / p0. The exponent was chosen on 20
+LM-O dev images: 1 (the plain product) gains as much on the hard detections but lets a low-scored
+false positive of the mild set (d 0.47, p 0.90) beat the true instance (d 0.67, p 0.38); 3 keeps
+every choice of the mild set. results/lmo-dev/exponent_sweep.md checks it on 20 other images with
+another draw of the hard detections (e = 3 stays above K = 1 there; e = 1 would gain more there,
+and still lose the mild set). The toolkit keeps the
 ``inst_count`` best-scored estimates per target (BOP19) or ranks all of them (BOP24), so this score
 is what picks among the K detections of an object.
 """
