@@ -155,8 +155,8 @@ class PipelineConfig:
     #: ``estimate_many``: detections of one object in one image whose hypotheses share one batched
     #: refiner / scorer pass (more are done in passes of this many; 1 = one detection per pass).
     #: None = by device: 8 on CUDA (fewer, larger kernels), 1 on the CPU, where the larger tensors
-    #: of a stacked pass run slower than one pass per detection (results/bench_topk.md: 0.83x with
-    #: 1 thread, 0.92x with 2). The poses are the same either way.
+    #: of a stacked pass run slower than one pass per detection (results/bench_topk.md: 0.86x with
+    #: 1 thread; 0.92x with ``--threads 2``). The poses are the same either way.
     max_batch_detections: Optional[int] = None
     #: inlier threshold of the scorer's depth residual, as a fraction of D (and at least 5 mm).
     score_inlier_frac: float = 0.05
