@@ -36,7 +36,6 @@ from bop_oneviewall.io import atomic_write
 from .errors import BopInputError
 from .rle import (  # noqa: F401  (re-exported: the detection files' masks)
     _counts_array,
-    _decode_counts,
     _size,
     mask_bbox,
     rle_counts,

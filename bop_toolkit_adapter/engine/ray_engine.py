@@ -117,9 +117,7 @@ class RayEngine:
         ``imap`` did not use."""
         ray = import_ray()
         self._connect(ray)
-        n = self.num_workers or self._width(ray)
-        if n_images is not None:
-            n = min(n, max(1, int(n_images)))
+        n = self._n_workers(ray, n_images)
         cls = self._actor_cls(ray)
         while len(self._warm) < n:
             self._warm.append(cls.remote())
@@ -136,6 +134,11 @@ class RayEngine:
         if self._owns:
             self._owns = False
             ray.shutdown()
+
+    def _n_workers(self, ray, n_images: int | None) -> int:
+        """``num_workers``, else what the cluster holds; never more than the images."""
+        n = self.num_workers or self._width(ray)
+        return n if n_images is None else min(n, max(1, int(n_images)))
 
     def _width(self, ray) -> int:
         res = ray.cluster_resources()
@@ -171,7 +174,7 @@ class RayEngine:
         prefetch_references(spec.references, tasks)
         self._connect(ray)
         try:
-            n = min(self.num_workers or self._width(ray), len(tasks))
+            n = self._n_workers(ray, len(tasks))
             self.summary["workers"] = n
             self.log(
                 f"ray: {n} workers ({self.cpus:g} CPU, {self.gpus:g} GPU each) on "
