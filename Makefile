@@ -49,8 +49,13 @@ setup: $(PYTHON)
 	$(BIN)/pip install -e ".[test,ray]"
 	@echo "setup done: activate with 'source $(VENV)/bin/activate'"
 
+# The float-sensitive tests run a second time on other kernel paths than the machine's best (torch's
+# generic CPU kernels, numpy without its AVX2 / AVX-512 dispatch on x86-64): a test that holds only on
+# one CPU's vector path fails here, not on a user's machine.
+OTHER_KERNELS := ATEN_CPU_CAPABILITY=default $(if $(filter x86_64,$(shell uname -m)),NPY_DISABLE_CPU_FEATURES="AVX512F AVX512_SKX X86_V4 AVX2 FMA3 X86_V3",)
 test:
 	$(PYTHON) -m pytest -q $(PYTEST_ARGS)
+	$(OTHER_KERNELS) $(PYTHON) -m pytest -q -m float_sensitive -p no:cacheprovider $(PYTEST_ARGS)
 
 eval:
 	@$(PYTHON) -m bop_toolkit_adapter.eval_driver --dataset $(DATASET) --split $(SPLIT) \

@@ -36,9 +36,10 @@ object); visib_fract = px_count_visib / px_count_all; bboxes as the toolkit's ca
 ([x, y, x_max - x_min, y_max - y_min]); no object is cut by the image border, so bbox_obj is the
 full projection. Targets: instances with visib_fract >= 0.1.
 
-Everything is a function of ``seed``: the same seed gives byte-identical files (the generation
-runs on the CPU). The folder is written under a temporary name and renamed when complete, so a
-partly written dataset never looks complete.
+Everything is a function of ``seed``: the same seed gives byte-identical files on one machine, and
+across CPUs files equal within float rounding (the generation runs on the CPU). The folder is
+written under a temporary name and renamed when complete, so a partly written dataset never looks
+complete.
 
 Package layout (one job per file): ``constants`` (names, image size, camera), ``meshes`` (the four
 objects), ``scene`` (resting poses, cameras), ``render`` (objects + plane, shading, masks, GT info),

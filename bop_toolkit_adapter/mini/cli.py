@@ -17,7 +17,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description="Write DIR/mini/ (a complete BOP dataset 'mini': 4 coloured objects, one with a continuous "
         "and one with a discrete symmetry, a test and a train scene with noisy depth, masks, GT info, "
         "targets) and DIR/detections/sim-cnos_mini-test.json (simulated CNOS detections). "
-        "The same seed gives byte-identical files.",
+        "The same seed gives byte-identical files on one machine (across CPUs, equal within float rounding).",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (it will hold mini/ and detections/)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")

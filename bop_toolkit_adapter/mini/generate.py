@@ -149,7 +149,8 @@ def make_mini(
     out_dir, seed: int = 0, *, n_test: int = N_TEST_IMAGES, n_train: int = N_TRAIN_IMAGES, hard_detections: bool = False
 ) -> MiniSplit:
     """Generate the mini BOP dataset under ``out_dir`` (see the package docstring). Deterministic:
-    the same ``seed`` gives byte-identical files. Replaces an existing ``out_dir/mini`` and
+    the same ``seed`` gives byte-identical files on one machine (across CPUs: equal within float
+    rounding, see tests/mini_fingerprint.py). Replaces an existing ``out_dir/mini`` and
     ``out_dir/detections/sim-cnos_mini-test.json`` only once the new ones are complete.
 
     ``hard_detections``: also write ``detections/hard-cnos_mini-test.json``

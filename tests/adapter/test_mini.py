@@ -5,6 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import mini_fingerprint
+
 from bop_toolkit_adapter import mini
 from bop_toolkit_adapter.detection_sim import dataset_gt_masks, measure
 from bop_toolkit_adapter.mini import generate as mini_generate
@@ -62,7 +64,7 @@ def test_deterministic_and_seed_dependent(generated, tmp_path):
     assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["detections", "mini"]
 
 
-GOLDEN = Path(__file__).resolve().parents[1] / "data" / "mini_seed0_sha256.json"
+GOLDEN = Path(__file__).resolve().parents[1] / "data" / "mini_seed0_fingerprint.json"
 
 
 def _versions() -> dict[str, str]:
@@ -80,23 +82,53 @@ def _versions() -> dict[str, str]:
     }
 
 
-def test_byte_identical_to_the_recorded_output(generated):
-    """The seed-0 output is byte for byte the one recorded before the mini.py -> mini/ split. The
-    rendered files depend on float64 arithmetic of the libraries, so the comparison holds for the
-    library versions it was recorded with; elsewhere only the seed-independent model files are
-    compared (and the test says so)."""
+@pytest.mark.float_sensitive
+def test_same_output_as_recorded_on_any_cpu(generated):
+    """The seed-0 output is the recorded one: every file byte for byte or, where the CPU's vector
+    path moves the last bits of its floats, within the tolerances of tests/mini_fingerprint.py
+    (a regression guard that holds on every CPU; identity is promised on one machine only). With
+    other library versions only the model files are compared (and the test says so)."""
     golden = json.loads(GOLDEN.read_text())
-    got = _hashes(generated)
-    assert sorted(got) == sorted(golden["sha256"])  # the same files
+    got = mini_fingerprint.fingerprints(generated)
+    assert sorted(got) == sorted(golden["files"])  # the same files
+    names = sorted(got)
     if _versions() != golden["versions"]:
-        models = [k for k in golden["sha256"] if k.startswith("mini/models")]
-        assert {k: got[k] for k in models} == {k: golden["sha256"][k] for k in models}
+        names = [k for k in names if k.startswith("mini/models")]
+    bad = {k: d for k in names if (d := mini_fingerprint.differences(got[k], golden["files"][k]))}
+    first = dict(list(bad.items())[:3])
+    assert not bad, f"{len(bad)} files differ from the recorded output beyond CPU rounding: {first}"
+    if len(names) < len(got):
         pytest.skip(
             f"rendered files recorded with {golden['versions']}, this machine has {_versions()}: "
             "only the model files were compared"
         )
-    differ = sorted(k for k in got if got[k] != golden["sha256"][k])
-    assert not differ, f"{len(differ)} files differ from the recorded output, e.g. {differ[:5]}"
+
+
+def test_fingerprint_tolerates_rounding_not_changes(generated, tmp_path):
+    """The comparison above can fail: one coordinate moved by 0.1 mm is a difference, a last-bit change
+    of every float is not."""
+    src = generated / "mini" / "models" / "obj_000001.ply"
+    want = mini_fingerprint.fingerprint(src)
+    data = bytearray(src.read_bytes())
+    start = data.index(b"end_header\n") + len(b"end_header\n")
+    n_v = int(data[: start].decode().split("element vertex ")[1].split()[0])
+    vdt = np.dtype([("p", "<f4", 3), ("n", "<f4", 3), ("c", "u1", 3)])
+    v = np.frombuffer(bytes(data[start : start + n_v * vdt.itemsize]), vdt).copy()
+
+    def with_vertices(v_new, name):
+        out = tmp_path / name
+        out.write_bytes(bytes(data[:start]) + v_new.tobytes() + bytes(data[start + n_v * vdt.itemsize :]))
+        return mini_fingerprint.fingerprint(out)
+
+    ulp = v.copy()
+    ulp["p"] = np.nextafter(ulp["p"], np.float32(np.inf))  # every coordinate one float32 ulp up
+    assert mini_fingerprint.differences(with_vertices(ulp, "ulp.ply"), want) == []
+    moved = v.copy()
+    moved["p"][7, 0] += np.float32(0.1)
+    assert mini_fingerprint.differences(with_vertices(moved, "moved.ply"), want)
+    swapped = v.copy()
+    swapped["p"][[3, 4]] = swapped["p"][[4, 3]]  # same values, other places
+    assert mini_fingerprint.differences(with_vertices(swapped, "swapped.ply"), want)
 
 
 def test_hard_detections_option_changes_nothing_else(generated, tmp_path):

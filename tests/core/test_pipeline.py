@@ -70,6 +70,24 @@ def _three_masks(mask):
     return [mask, partial, shifted]
 
 
+# The stacked pass computes every hypothesis independently, but on tensors of another shape: torch's
+# float32 reductions (sums in the ICP normal equations, the scorer's means) then take another vector
+# path (AVX-512 vs AVX2 vs NEON, loop tails at other offsets), so the last bits may differ between the
+# two calls on some CPUs (measured on an AMD EPYC, AVX2: 1.2e-7 in R, 1.5e-5 mm in t). The contract is
+# "equal to float32 rounding, the same hypothesis selected": R within 1e-5, t within 1e-3 mm (a wrong
+# selection differs by degrees / millimetres), the score within 1e-5 relative.
+R_TOL, T_TOL_MM, SCORE_RTOL = 1e-5, 1e-3, 1e-5
+
+
+def _same_estimate(a, b) -> bool:
+    return (
+        np.allclose(a.R, b.R, rtol=0.0, atol=R_TOL)
+        and np.allclose(a.t, b.t, rtol=0.0, atol=T_TOL_MM)
+        and abs(a.score - b.score) <= SCORE_RTOL * max(1.0, abs(a.score))
+    )
+
+
+@pytest.mark.float_sensitive
 @pytest.mark.parametrize("mode", ["lightweight", "standard"])
 def test_estimate_many_equals_one_call_per_detection(data, mode, monkeypatch):
     """The hypotheses of several detections in one batched pass (stacked contexts, per-detection
@@ -85,9 +103,9 @@ def test_estimate_many_equals_one_call_per_detection(data, mode, monkeypatch):
     one = [m.estimate(ref, rgb, depth, K_Q, k) for k in masks]
     many = m.estimate_many(ref, rgb, depth, K_Q, masks)
     assert len(many) == 3 and stacked == [3]  # one pass of three
-    for a, b in zip(one, many):  # on the CPU bit for bit (every hypothesis is computed independently)
+    for a, b in zip(one, many):  # equal to float32 rounding (see R_TOL above)
         assert b.n_hypotheses == a.n_hypotheses
-        assert np.array_equal(b.R, a.R) and np.array_equal(b.t, a.t) and b.score == a.score
+        assert _same_estimate(a, b), (a.R - b.R, a.t - b.t, a.score - b.score)
     # the poses differ between the detections (they are not one result copied)
     assert np.linalg.norm(one[0].t - one[2].t) > 0.5 or one[0].score != one[2].score
     # the true detection is found (the batched path is not only consistent but right; standard
@@ -98,11 +116,13 @@ def test_estimate_many_equals_one_call_per_detection(data, mode, monkeypatch):
     # passes of at most two detections (3 = 2 + 1): the same results
     m2 = OneViewAll(PipelineConfig(mode=mode, device="cpu", max_batch_detections=2))
     for a, b in zip(many, m2.estimate_many(ref, rgb, depth, K_Q, masks)):
-        assert np.array_equal(b.R, a.R) and np.array_equal(b.t, a.t)
+        assert _same_estimate(a, b)
     assert stacked == [3, 2]  # the second call: a pass of two, then one detection alone
     # the CPU default: one pass per detection (measured faster there), the same poses
     auto = OneViewAll(PipelineConfig(mode=mode, device="cpu")).estimate_many(ref, rgb, depth, K_Q, masks)
-    assert stacked == [3, 2] and all(np.array_equal(a.t, b.t) for a, b in zip(many, auto))
+    assert stacked == [3, 2]
+    # one detection per pass is exactly what estimate() computes: bit for bit on any machine
+    assert all(np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and a.score == b.score for a, b in zip(one, auto))
 
 
 def test_estimate_many_edge_cases(data):
