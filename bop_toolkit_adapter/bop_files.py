@@ -37,7 +37,17 @@ def read_image(path: Path) -> np.ndarray:
     try:
         return np.asarray(iio.imread(path))
     except Exception as exc:  # imageio raises many types for corrupt files
-        raise BopInputError(f"cannot read image ({exc})", path) from None
+        raise BopInputError(f"cannot read image ({_short_error(exc)})", path) from None
+
+
+def _short_error(exc: Exception, limit: int = 200) -> str:
+    """The first line of an image reader's error, at most ``limit`` characters: a skip reason is one
+    line (imageio's may add lines of advice about plugins to install, which do not apply)."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    first = lines[0] if lines else type(exc).__name__
+    if "decompression bomb" in first.lower():  # PIL's guard against huge images
+        first = first.split(", could be decompression bomb")[0].replace("Image size", "image size")
+    return first if len(first) <= limit else first[: limit - 3] + "..."
 
 
 def as_matrix(values, shape, path, field_name: str) -> np.ndarray:

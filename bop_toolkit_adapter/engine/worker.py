@@ -23,8 +23,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..errors import BopInputError
+from ..skips import Skip, SkipReason
 
-# the first 40 characters of a skip reason name its class in _skips.json (run._reason_class)
+#: how the message of an image that failed on every try starts (its class is SkipReason.WORKER_FAILURE)
 FAILED_PREFIX = "worker failure (failed on every try): "
 
 
@@ -130,7 +131,7 @@ def failed_record(key, tries: int, why: str) -> dict:
         "time": 0.0,
         "estimates": [],
         "failed": True,
-        "skips": [{"obj_id": None, "reason": f"{FAILED_PREFIX}{tries} tries; last: {why}"}],
+        "skips": [Skip(SkipReason.WORKER_FAILURE, f"{FAILED_PREFIX}{tries} tries; last: {why}").record()],
     }
 
 

@@ -65,12 +65,13 @@ from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE, _CacheWriter, _exclusive
 from .process import _estimation_skip, _seed_for, process_image  # noqa: F401
 from .records import (  # noqa: F401
     RunResult,
-    _reason_class,
     _rejected_in,
     _resumable_records,
     _write_outputs,
     check_run_csv,
     records_to_estimates,
+    skip_class,
+    skip_counts,
 )
 from .scoring import DEFAULT_DETECTIONS_PER_OBJECT, calibrated_pose_score, combined_score  # noqa: F401
 from .selection import (  # noqa: F401

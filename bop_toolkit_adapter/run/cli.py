@@ -8,7 +8,6 @@ import argparse
 import signal
 import sys
 import threading
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -22,9 +21,10 @@ from ..fingerprint import code_version, config_record, dataset_files, folder_has
 from ..outpath import check_output_path
 from ..references import ReferenceProvider
 from ..runlock import RunLock, stale_message
+from ..skips import SkipReason
 from .config import MIRROR_FUSION_CHOICES, MODE_CHOICES, ON_OFF, REFINER_CHOICES, SCORER_CHOICES, make_config
 from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE
-from .records import RunResult, _reason_class
+from .records import RunResult, skip_counts
 from .scoring import DEFAULT_DETECTIONS_PER_OBJECT, SCORE_FORMULA
 from .selection import TASKS, bbox_sizes_by_object, image_keys, load_detections_arg, parse_images, select_images
 
@@ -317,9 +317,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def summary_line(res: RunResult) -> str:
     """One line: estimates, images, skips by reason, time, and where the outputs are."""
-    counts = Counter(_reason_class(s["reason"]) for s in res.skips)
+    counts = skip_counts(res.skips)
     if res.no_detection:
-        counts["no detection"] += len(res.no_detection)
+        counts[SkipReason.NO_DETECTION.value] += len(res.no_detection)
     skips = ", ".join(f"{r} {c}" for r, c in counts.most_common()) or "none"
     stem = Path(res.out_csv).with_name(Path(res.out_csv).stem)
     return (

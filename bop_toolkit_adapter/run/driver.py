@@ -36,9 +36,11 @@ def _plan(dataset: BopDataset, detections, keys, targets_by_image: dict, task: s
     """Per image the detections to estimate, and the target objects without any detection
     (target task only): ({key: [detection, ...]}, [{scene_id, im_id, obj_id, reason}])."""
     dets_by_image = defaultdict(list)
+    known = _known_objects(dataset)
     if detections != "gt":
         for d in detections:
-            dets_by_image[(int(d.scene_id), int(d.im_id))].append(d)
+            if known is None or int(d.obj_id) in known:  # others: reported by _rejected_in
+                dets_by_image[(int(d.scene_id), int(d.im_id))].append(d)
     selected, no_detection = {}, []
     for key in keys:
         if task == "detection":
@@ -50,6 +52,12 @@ def _plan(dataset: BopDataset, detections, keys, targets_by_image: dict, task: s
         selected[key], missing = select_detections(dets, tg, per_object)
         no_detection += [{"scene_id": key[0], "im_id": key[1], "obj_id": o, "reason": "no detection"} for o in missing]
     return selected, no_detection
+
+
+def _known_objects(dataset) -> set[int] | None:
+    """The dataset's obj_ids (None when its parameters do not say)."""
+    obj_ids = getattr(getattr(dataset, "params", None), "obj_ids", None)
+    return {int(o) for o in obj_ids} if obj_ids else None
 
 
 def _estimate_images(engine, spec, tasks: list, writer, records: dict, progress: bool, out_csv: Path) -> None:
@@ -133,7 +141,7 @@ def run(
 
     cpath = cache_path(out_csv)
     records = _resumable_records(cpath, fingerprint, dataset, keys, log) if resume else {}
-    rejected = _rejected_in(detections, keys)
+    rejected = _rejected_in(detections, keys, _known_objects(dataset), getattr(dataset, "name", None))
     todo = [k for k in keys if k not in records]
     if records and resume:
         log(f"resuming: {len(keys) - len(todo)} of {len(keys)} images already done ({cpath})")

@@ -10,9 +10,11 @@ from collections import Counter
 import numpy as np
 import torch
 
+from ..checks import intrinsics_problem
 from ..dataset import BopDataset
 from ..errors import BopInputError
 from ..fingerprint import image_hashes
+from ..skips import Skip, SkipReason
 from .scoring import combined_score
 
 
@@ -35,39 +37,48 @@ def _load_image(dataset: BopDataset, scene_id: int, im_id: int, rec: dict):
         depth = scene.depth_mm(im_id)
         K = scene.K(im_id)
     except BopInputError as exc:
-        rec["skips"].append({"obj_id": None, "reason": f"image unusable: {exc}"})
+        rec["skips"].append(Skip(SkipReason.IMAGE_UNUSABLE, f"image unusable: {exc}").record())
         return None
     if rgb.shape[:2] != depth.shape[:2]:
-        rec["skips"].append(
-            {"obj_id": None, "reason": f"rgb {rgb.shape[:2]} and depth {depth.shape[:2]} differ in size"}
-        )
+        why = f"rgb {rgb.shape[:2]} and depth {depth.shape[:2]} differ in size (scene {scene_id} image {im_id})"
+        rec["skips"].append(Skip(SkipReason.IMAGE_SIZE_MISMATCH, why).record())
+        return None
+    problem = intrinsics_problem(K, depth.shape[1], depth.shape[0])
+    if problem is not None:
+        where = f"{scene.dir / 'scene_camera.json'}: scene {scene_id} image {im_id}: field '{im_id}.cam_K'"
+        rec["skips"].append(Skip(SkipReason.BAD_INTRINSICS, f"bad intrinsics: {where}: {problem}").record())
         return None
     return rgb, depth, K
 
 
 def _usable(det, references, depth: np.ndarray):
-    """(reference, mask) of one detection, or the reason it cannot be estimated (a str)."""
+    """(reference, mask) of one detection, or the Skip (class and one-line reason) that says why it
+    cannot be estimated; a reason about the detection names its file, line and entry."""
     obj_id = int(det.obj_id)
+    src = getattr(det, "source", None)
+    at = f"{src}: " if src else ""  # the detections file, line and entry index
     try:
         ref = references.get(obj_id)
     except BopInputError as exc:
-        return f"reference unusable: {exc}"
+        return Skip(SkipReason.REFERENCE_UNUSABLE, f"reference unusable: {exc}")
     if ref is None:
         missing = getattr(references, "missing", {})
-        return f"no reference for object {obj_id}" + (f" ({missing[obj_id]})" if obj_id in missing else "")
+        why = f"no reference for object {obj_id}" + (f" ({missing[obj_id]})" if obj_id in missing else "")
+        return Skip(SkipReason.NO_REFERENCE, why)
     try:
         mask = det.mask
     except BopInputError as exc:
-        return f"bad mask: {exc}"
+        return Skip(SkipReason.BAD_MASK, f"bad mask: {exc}")
     if mask is None:
-        return "detection has no mask"
+        return Skip(SkipReason.NO_MASK, f"{at}detection has no mask")
     mask = np.asarray(mask).astype(bool)
     if mask.shape != depth.shape:
-        return f"mask is {mask.shape[1]}x{mask.shape[0]}, image is {depth.shape[1]}x{depth.shape[0]}"
+        why = f"{at}mask is {mask.shape[1]}x{mask.shape[0]}, image is {depth.shape[1]}x{depth.shape[0]}"
+        return Skip(SkipReason.MASK_SIZE_MISMATCH, why)
     if not mask.any():
-        return "empty mask"
+        return Skip(SkipReason.EMPTY_MASK, f"{at}empty mask")
     if not (mask & (depth > 0)).any():
-        return "no valid depth in the mask"
+        return Skip(SkipReason.NO_VALID_DEPTH, f"{at}no valid depth in the mask")
     return ref, mask
 
 
@@ -93,31 +104,26 @@ def process_image(
         ranks[obj_id] += 1
         usable = _usable(det, references, depth)
         prepared.append((det, obj_id, rank, usable))
-        if not isinstance(usable, str):
+        if not isinstance(usable, Skip):
             usable_by_obj.setdefault(obj_id, []).append((det, rank, *usable))
     results = {}  # (obj_id, rank) -> (PoseEstimate | Exception, wall s)
     for obj_id, group in usable_by_obj.items():
         results.update(_estimate_object(estimator, group, rgb, depth, K, seed, scene_id, im_id, obj_id))
     for det, obj_id, rank, usable in prepared:  # the record in the detector's order, as before
-        if isinstance(usable, str):
-            rec["skips"].append({"obj_id": obj_id, "rank": rank, "score": float(det.score), "reason": usable})
+        where = {"obj_id": obj_id, "rank": rank, "score": float(det.score)}
+        if isinstance(usable, Skip):
+            rec["skips"].append(Skip(usable.reason, usable.message, **where).record())
             continue
         est, dt = results[(obj_id, rank)]
         if isinstance(est, Exception):
-            rec["skips"].append(
-                {"obj_id": obj_id, "rank": rank, "score": float(det.score), "reason": _estimation_skip(est)}
-            )  # costs this detection only
+            reason, why = _estimation_skip_class(est)
+            rec["skips"].append(Skip(reason, why, **where).record())  # costs this detection only
             continue
         est_time += dt
         R, t = _np(est.R).reshape(3, 3), _np(est.t).reshape(3)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             rec["skips"].append(
-                {
-                    "obj_id": obj_id,
-                    "rank": rank,
-                    "score": float(det.score),
-                    "reason": "estimation returned a non-finite pose",
-                }
+                Skip(SkipReason.NON_FINITE_POSE, "estimation returned a non-finite pose", **where).record()
             )
             continue
         rec["estimates"].append(
@@ -181,6 +187,11 @@ def _bbox(det):
 
 def _estimation_skip(exc: Exception) -> str:
     """The skip reason of a detection the estimator refused (BopInputError) or failed on."""
+    return _estimation_skip_class(exc)[1]
+
+
+def _estimation_skip_class(exc: Exception) -> tuple[SkipReason, str]:
+    """(class, one-line reason) of a detection the estimator refused (BopInputError) or failed on."""
     if isinstance(exc, BopInputError):
-        return f"estimation refused the input: {exc}"
-    return f"estimation failed: {type(exc).__name__}: {str(exc)[:300]}"
+        return SkipReason.ESTIMATION_REFUSED, f"estimation refused the input: {exc}"
+    return SkipReason.ESTIMATION_FAILED, f"estimation failed: {type(exc).__name__}: {str(exc)[:300]}"

@@ -17,6 +17,7 @@ from ..dataset import BopDataset
 from ..errors import BopInputError
 from ..fingerprint import image_hashes
 from ..runcache import cache_path, read_cache
+from ..skips import Skip, SkipReason, one_line, reason_of
 from ..submission import Estimate, validate_csv, write_csv
 
 
@@ -102,27 +103,12 @@ def _write_outputs_unchecked(
         for s in r["skips"]
     ] + rejected
     stem = out_csv.with_name(out_csv.stem)
-    by_reason = Counter(_reason_class(s["reason"]) for s in skips)
+    by_reason = skip_counts(skips)
     atomic_write_text(
         Path(f"{stem}_skips.json"),
         json.dumps({"skips": skips, "no_detection": no_detection, "counts": dict(by_reason)}, indent=1),
     )
-    lines = [
-        f"# Skipped inputs of {out_csv.name}",
-        "",
-        f"{len(skips)} detections/images skipped, {len(no_detection)} target objects without a detection.",
-        "",
-    ]
-    if by_reason:
-        lines += ["| reason | count |", "|---|---|"] + [f"| {r} | {c} |" for r, c in by_reason.most_common()] + [""]
-    if skips:
-        dash = lambda v: v if v is not None else "-"  # noqa: E731
-        lines += ["| scene | image | object | reason |", "|---|---|---|---|"]
-        lines += [
-            f"| {dash(s['scene_id'])} | {dash(s['im_id'])} | {dash(s['obj_id'])} | {s['reason'].replace('|', '/')} |"
-            for s in skips
-        ]
-    atomic_write_text(Path(f"{stem}_skips.md"), "\n".join(lines) + "\n")
+    atomic_write_text(Path(f"{stem}_skips.md"), skips_markdown(out_csv.name, skips, no_detection, by_reason))
     timings = defaultdict(list)
     for r in records.values():
         for e in r["estimates"]:
@@ -143,26 +129,60 @@ def _write_outputs_unchecked(
     return path
 
 
-def _reason_class(reason: str) -> str:
-    """The class of a skip reason (the counts of ``_skips.json`` / the summary line)."""
-    for key in (
-        "bad detection entry",
-        "image unusable",
-        "no reference",
-        "reference unusable",
-        "bad mask",
-        "no mask",
-        "empty mask",
-        "no valid depth",
-        "estimation refused",
-        "estimation failed",
-        "non-finite",
-        "differ in size",
-        "mask is",
-    ):
-        if key in reason:
-            return key
-    return reason[:40]
+def skip_class(skip: dict) -> str:
+    """The class of a skip dict (skips.SkipReason value: its ``class`` field; a record of an older
+    cache without one is classified from the start of its message)."""
+    return reason_of(skip).value
+
+
+def skip_counts(skips: list[dict]) -> Counter:
+    """{class: count} of skip dicts (the counts of ``_skips.json`` / ``_skips.md`` / the summary line)."""
+    return Counter(skip_class(s) for s in skips)
+
+
+#: targets without a detection: at most this many images are named per object in ``_skips.md``
+NO_DETECTION_IMAGES_SHOWN = 10
+
+
+def skips_markdown(csv_name: str, skips: list[dict], no_detection: list[dict], by_reason: Counter) -> str:
+    """``_skips.md``: the counts by class, one row per skip (scene, image, object, class, one-line
+    reason), then the target objects without a detection, per object (count and the first images)."""
+    lines = [
+        f"# Skipped inputs of {csv_name}",
+        "",
+        f"{len(skips)} detections/images skipped, {len(no_detection)} target objects without a detection.",
+        "",
+    ]
+    if by_reason:
+        lines += ["| reason | count |", "|---|---|"] + [f"| {r} | {c} |" for r, c in by_reason.most_common()] + [""]
+    if skips:
+        dash = lambda v: v if v is not None else "-"  # noqa: E731
+        lines += ["| scene | image | object | reason |", "|---|---|---|---|"]
+        lines += [
+            f"| {dash(s['scene_id'])} | {dash(s['im_id'])} | {dash(s['obj_id'])} | "
+            f"{one_line(s['reason']).replace('|', '/')} |"
+            for s in skips
+        ]
+        lines.append("")
+    if no_detection:
+        per_obj = defaultdict(list)
+        for n in no_detection:
+            per_obj[n["obj_id"]].append(f"{n['scene_id']}/{n['im_id']}")
+        n_show = NO_DETECTION_IMAGES_SHOWN
+        lines += [
+            "## Target objects without a detection",
+            "",
+            f"Per object: the number of target images in which no detection of it was found, and the "
+            f"first {n_show} of them (scene/image; all are in the ``no_detection`` list of _skips.json).",
+            "",
+            "| object | images | first images |",
+            "|---|---|---|",
+        ]
+        for obj in sorted(per_obj, key=lambda o: (o is None, o)):
+            ims = per_obj[obj]
+            more = f" (+{len(ims) - n_show} more)" if len(ims) > n_show else ""
+            lines.append(f"| {obj} | {len(ims)} | {', '.join(ims[:n_show])}{more} |")
+    return "\n".join(lines).rstrip("\n") + "\n"
 
 
 def _resumable_records(cpath: Path, fingerprint: dict, dataset: BopDataset, keys, log) -> dict:
@@ -184,23 +204,37 @@ def _resumable_records(cpath: Path, fingerprint: dict, dataset: BopDataset, keys
     return records
 
 
-def _rejected_in(detections, keys) -> list[dict]:
+def _rejected_in(detections, keys, obj_ids=None, dataset_name: str | None = None) -> list[dict]:
     """Entries of the detections file that were refused (``detections.rejected``), as skips, for
-    the images of this run (and entries whose image is unknown)."""
+    the images of this run (and entries whose image is unknown); with ``obj_ids`` (the dataset's
+    objects) also the entries of those images whose category_id is none of them (class
+    ``unknown object``: the run does not use them). Each names the file, line and entry index."""
     wanted = set(keys)
     out = []
     for r in getattr(detections, "rejected", None) or []:
         key = (r.get("scene_id"), r.get("im_id"))
         if None in key or key in wanted:
-            out.append(
-                {
-                    "scene_id": key[0],
-                    "im_id": key[1],
-                    "obj_id": r.get("obj_id"),
-                    "reason": f"bad detection entry: {r['reason']}",
-                }
-            )
+            why = f"bad detection entry: {r['reason']}"
+            out.append(Skip(SkipReason.BAD_DETECTION_ENTRY, why, *key, r.get("obj_id")).record(with_image=True))
+    if obj_ids is not None and detections != "gt":
+        known = {int(o) for o in obj_ids}
+        shown = ", ".join(str(o) for o in sorted(known))
+        for d in unknown_object_detections(detections, known):
+            key = (int(d.scene_id), int(d.im_id))
+            if key in wanted:
+                why = (
+                    f"{d.source or 'detection'}: category_id {d.obj_id} is not an object of dataset "
+                    f"'{dataset_name or '?'}' (objects {shown}); entry not used"
+                )
+                out.append(Skip(SkipReason.UNKNOWN_OBJECT, why, *key, int(d.obj_id)).record(with_image=True))
     return out
+
+
+def unknown_object_detections(detections, known: set[int]) -> list:
+    """The detections whose object is not in ``known`` (the dataset's obj_ids)."""
+    if detections == "gt":
+        return []
+    return [d for d in detections if int(d.obj_id) not in known]
 
 
 def check_run_csv(out_csv: Path, dataset: BopDataset) -> list:

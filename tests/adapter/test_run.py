@@ -167,14 +167,19 @@ def test_selection_and_reported_skips(syn):
     t0 = np.array(rows[0][5])
     np.testing.assert_allclose(t0, [(11.5 - 31.5) * 4.0, (8.5 - 23.5) * 4.0, 400.0])  # mask centre at 400 mm
     reasons = {(s["im_id"], s["obj_id"]): s["reason"] for s in res.skips}
-    assert reasons[(1, 2)] == "empty mask"
-    assert reasons[(3, 1)] == "no valid depth in the mask"
+    classes = {(s["im_id"], s["obj_id"]): s["class"] for s in res.skips}
+    # a reason about a detection names the detections file, its line and the entry index
+    dets_file = str(syn.tmp / "dets.json")
+    assert reasons[(1, 2)].startswith(f"{dets_file}:") and reasons[(1, 2)].endswith(": empty mask")
+    assert reasons[(3, 1)].endswith(": no valid depth in the mask") and ": entry " in reasons[(3, 1)]
+    assert classes[(1, 2)] == "empty mask" and classes[(3, 1)] == "no valid depth"
     assert reasons[(2, None)].startswith("image unusable") and "image 2" in reasons[(2, None)]
     assert [(n["im_id"], n["obj_id"]) for n in res.no_detection] == [(1, 1)]
     rep = json.loads((syn.tmp / "out" / "fake_syn-test_skips.json").read_text())
     assert rep["counts"] == {"empty mask": 1, "no valid depth": 1, "image unusable": 1}
     md = (syn.tmp / "out" / "fake_syn-test_skips.md").read_text()
-    assert "| 1 | 3 | 1 | no valid depth in the mask |" in md
+    assert "| 1 | 3 | 1 | " in md and ": no valid depth in the mask |" in md
+    assert "| object | images | first images |" in md and "| 1 | 1 | 1/1 |" in md  # target without a detection
     # time = estimation wall time + the detector's 0.25 s, the same on every row of an image
     ests = read_csv(res.out_csv)
     assert ests[0].time == ests[1].time and 0.25 < ests[0].time < 1.0
