@@ -39,6 +39,7 @@ from bop_oneviewall.io import atomic_write_text
 from .dataset import BopDataset
 from .errors import BopInputError
 from .eval.args import add_scoring_inputs
+from .eval.publish import Staging, eval_outputs
 from .eval.selection import image_gts
 from .metrics import errors as perr
 from .metrics.detection import cap_per_image, detection_ap, greedy_match_estimates
@@ -309,11 +310,16 @@ def evaluate_bop24(
             "n_estimates_scored": len(entries),
         }
     )
-    if out_dir is not None:
+    if out_dir is not None:  # the two files as one set (eval.publish): both or neither
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "scores_bop24.json", json.dumps(scores, indent=2, sort_keys=True) + "\n")
-        atomic_write_text(out / "scores_bop24_details.json", json.dumps(details, indent=2) + "\n")
+        staging = Staging(out)
+        try:
+            atomic_write_text(staging.path("scores_bop24.json"), json.dumps(scores, indent=2, sort_keys=True) + "\n")
+            atomic_write_text(staging.path("scores_bop24_details.json"), json.dumps(details, indent=2) + "\n")
+            staging.publish()
+        finally:
+            staging.discard()
     return details
 
 
@@ -328,24 +334,35 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def main_bop24(args) -> int:
-    """Validate the CSV (as ``check``), score it, print the toolkit's keys; exit code 0.
+    """Validate the CSV (as ``check``), score it, publish the outputs into ``--out`` as one set
+    (eval.publish: the folder locked, both files or neither), print the toolkit's keys. Exit
+    status: 0 scored; 1 the CSV fails the check or nothing of it is scored (nothing written);
+    BopInputError (2) for bad input or a locked ``--out``.
 
     ``args``: the namespace of :func:`add_arguments`, or of ``bop-oneviewall eval`` (a ``--targets``
     left at the BOP19 default means ``test_targets_bop24.json``; a missing ``device`` means CPU)."""
-    from .submission import validate_csv
+    from .eval.cli import csv_problems
 
     targets = getattr(args, "targets", None)
     if not targets or targets == "test_targets_bop19.json":
         targets = "test_targets_bop24.json"
     ds = BopDataset(args.dataset, args.bop_path, split=getattr(args, "split", "test"))
-    problems = [
-        p for p in validate_csv(args.results, obj_ids=ds.params.obj_ids, check_name=False) if p.severity == "error"
-    ]
-    if problems:
-        for p in problems[:20]:
-            print(p.format(args.results))
-        raise BopInputError(f"{len(problems)} problem(s) in the results file; run 'bop-oneviewall check'", args.results)
-    scores = evaluate_bop24(ds, args.results, args.out, targets_filename=targets, device=getattr(args, "device", None))
+    if not Path(args.results).is_file():
+        raise BopInputError("results file not found", args.results)
+    with eval_outputs(args.out) as staging:
+        if csv_problems(args.results, ds):
+            return 1
+        scores = evaluate_bop24(
+            ds, args.results, staging.dir, targets_filename=targets, device=getattr(args, "device", None)
+        )
+        if not scores.get("n_estimates_scored"):
+            print(
+                f"error: nothing scored: none of the {scores.get('n_estimates')} estimates of {args.results} is in "
+                f"an image of {targets}; nothing written to {args.out}",
+                file=sys.stderr,
+            )
+            return 1
+        staging.publish()
     for k in SCORE_KEYS:
         print(f"{k}: {scores[k]:.6f}")
     print(f"wrote {Path(args.out) / 'scores_bop24.json'}")
@@ -358,11 +375,17 @@ def cli(argv: list[str] | None = None) -> int:
     args = add_arguments(argparse.ArgumentParser(prog="eval_bop24", description=__doc__.split("\n")[0])).parse_args(
         argv
     )
+    from .interrupt import sigterm_as_interrupt
+
     try:
-        return main_bop24(args)
+        with sigterm_as_interrupt():
+            return main_bop24(args)
     except BopInputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: nothing was written to {args.out}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

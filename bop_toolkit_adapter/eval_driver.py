@@ -8,6 +8,15 @@ targets, score the CSV with the bundled BOP scorers, and draw a few overlays, al
 Outputs in ``--out``: ``<method>_<dataset>-<split>.csv`` (+ its run cache, ``_skips.md``,
 ``_run.json``), the scorer's files (scores_bop19.json, tables), ``overlays/``, and ``eval.md``
 (the scores and the command that made them).
+
+Integrity (as ``run``): one eval per ``--out`` (``<out>/eval.lock``; a second is refused naming
+the first, the lock of a killed one is taken over); the scorer's files, the overlays and
+``eval.md`` are written into a hidden staging folder and published together at the end
+(eval.publish), so an eval that fails, scores nothing or is interrupted leaves no new file that
+looks final; SIGTERM ends it as Ctrl-C does (the workers are ended). Exit status: 0 scored; 1
+nothing estimated or scored, or a CSV that fails the check; 2 bad input (a --results file named for
+another dataset included, unless --allow-name-mismatch), or an unusable or locked ``--out``; 130
+interrupted (the run's finished images are kept in its cache).
 """
 
 from __future__ import annotations
@@ -19,8 +28,11 @@ import sys
 from pathlib import Path
 
 from .errors import BopInputError
+from .eval.cli import add_name_override, check_result_name, csv_problems
+from .eval.publish import eval_outputs
 from .eval_bop24 import SCORE_KEYS, evaluate_bop24
 from .fingerprint import code_version
+from .interrupt import sigterm_as_interrupt
 from .onboarding import KINDS as ONBOARDING_KINDS
 from .run import parse_images, select_images
 from .run.selection import BOP24_TARGETS, image_keys
@@ -143,7 +155,8 @@ def _score_detection_task(
     args, dataset, csv_path: Path, out_dir: Path, command: str, run_summary: dict | None, code_version: str
 ) -> int:
     """``make eval TASK=detection``: the CSV scored on the BOP 2024 6D detection task
-    (eval_bop24.evaluate_bop24: scores_bop24.json, scores_bop24_details.json), and eval.md."""
+    (eval_bop24.evaluate_bop24: scores_bop24.json, scores_bop24_details.json), and eval.md, all
+    written into ``out_dir`` (the staging folder); 1 when nothing is scored."""
     targets_file = write_bop24_targets(dataset, args.images, args.max_images, out_dir / "targets_evaluated_bop24.json")
     if targets_file:
         print(f"scoring the images that were run only ({targets_file})")
@@ -156,6 +169,12 @@ def _score_detection_task(
         max_estimates_per_image=getattr(args, "max_per_image", None),
         **kw,
     )
+    if not scores.get("n_estimates_scored"):
+        print(
+            f"error: nothing scored: no estimate of {csv_path} is in an image of the targets; not written",
+            file=sys.stderr,
+        )
+        return 1
     print(f"scores ({csv_path.name}): {bop24_score_line(scores)}")
     lines = [
         f"# {csv_path.name} (6D detection task, BOP 2024)",
@@ -183,7 +202,6 @@ def _score_detection_task(
             "",
         ]
     (out_dir / "eval.md").write_text("\n".join(lines))
-    print(f"summary: {out_dir / 'eval.md'}")
     return 0
 
 
@@ -365,6 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also write errors_per_estimate.md/.json (re, te, ADD, ADI of each estimate vs its nearest GT)",
     )
+    add_name_override(p)
     return p
 
 
@@ -377,30 +396,76 @@ def main(argv=None) -> int:
             print(f"error: {msg}", file=sys.stderr)
         return 2
     try:
-        return _main(args, command)
+        with sigterm_as_interrupt():
+            return _main(args, command)
     except BopInputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: finished images are kept; run the same command again to resume", file=sys.stderr)
+        print(
+            f"interrupted: no score was written to {args.out}; finished images are kept, run the same command "
+            f"again to resume",
+            file=sys.stderr,
+        )
         return 130
+
+
+#: what an eval publishes into --out; those of an earlier eval that this one does not write are
+#: removed when it publishes (so that the folder never mixes two evals)
+EVAL_OUTPUTS = {
+    "target": (
+        "scores_bop19.json",
+        "summary.md",
+        "per_object_recall.png",
+        "errors_per_estimate.json",
+        "errors_per_estimate.md",
+        "overlays",
+        "targets_evaluated.json",
+        "source_run.json",
+        "eval.md",
+    ),
+    "detection": (
+        "scores_bop24.json",
+        "scores_bop24_details.json",
+        "targets_evaluated_bop24.json",
+        "source_run.json",
+        "eval.md",
+    ),
+}
 
 
 def _main(args, command: str) -> int:
     from .dataset import BopDataset
-    from .submission import result_filename
 
     code_version = _code_version()  # before the run: the modules are imported now
     out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
     dataset = BopDataset(args.dataset, args.bop_path, split=args.split)
+    if args.results:
+        check_result_name(args.results, args.dataset, args.split, args.allow_name_mismatch)
+    with eval_outputs(out_dir) as staging:
+        rc = _run_and_score(args, command, dataset, out_dir, staging.dir, code_version)
+        if rc != 0:
+            return rc
+        task = "detection" if getattr(args, "task", "target") == "detection" else "target"
+        staging.publish(stale=EVAL_OUTPUTS[task])
+    print(f"summary: {out_dir / 'eval.md'}")
+    return 0
+
+
+def _run_and_score(args, command: str, dataset, out_dir: Path, stage: Path, code_version: str) -> int:
+    """The run (unless --results) into ``out_dir``, then the scores, tables, overlays and eval.md
+    into ``stage`` (published by the caller when this returns 0)."""
+    from .submission import result_filename
+
     run_summary = None
     if args.results:
         csv_path = Path(args.results)
+        if csv_problems(csv_path, dataset):
+            return 1
         src = csv_path.with_name(csv_path.stem + "_run.json")  # the run that made the CSV, if ours
         if src.is_file():
             run_summary = json.loads(src.read_text())
-            (out_dir / "source_run.json").write_text(json.dumps(run_summary, indent=1))
+            (stage / "source_run.json").write_text(json.dumps(run_summary, indent=1))
     else:
         from .run import run_from_args
 
@@ -422,27 +487,25 @@ def _main(args, command: str) -> int:
         if res.summary_path:
             run_summary = json.loads(Path(res.summary_path).read_text())
     if getattr(args, "task", "target") == "detection":
-        return _score_detection_task(args, dataset, csv_path, out_dir, command, run_summary, code_version)
-    targets_file = write_targets_subset(dataset, args.images, args.max_images, out_dir / "targets_evaluated.json")
+        return _score_detection_task(args, dataset, csv_path, stage, command, run_summary, code_version)
+    targets_file = write_targets_subset(dataset, args.images, args.max_images, stage / "targets_evaluated.json")
     if targets_file:
-        print(f"scoring the targets of the images that were run only ({targets_file})")
-    elif (out_dir / "targets_evaluated.json").is_file():  # left by an earlier subset run: not this one
-        (out_dir / "targets_evaluated.json").unlink()
-    scores = evaluate_csv(dataset, csv_path, out_dir, targets_file)
+        print(f"scoring the targets of the images that were run only ({out_dir / targets_file.name})")
+    scores = evaluate_csv(dataset, csv_path, stage, targets_file)
+    if not scores.get("n_estimates_scored"):
+        print(f"error: nothing scored: no estimate of {csv_path} is of a target; not written", file=sys.stderr)
+        return 1
     if args.errors_table:
         rows = per_estimate_errors(dataset, csv_path)
-        (out_dir / "errors_per_estimate.json").write_text(json.dumps(rows, indent=1))
-        (out_dir / "errors_per_estimate.md").write_text(
-            errors_markdown(rows, f"Per-estimate errors of {csv_path.name}")
-        )
+        (stage / "errors_per_estimate.json").write_text(json.dumps(rows, indent=1))
+        (stage / "errors_per_estimate.md").write_text(errors_markdown(rows, f"Per-estimate errors of {csv_path.name}"))
     print(f"scores ({csv_path.name}): {score_line(scores)}")
     if args.overlays > 0:
         from .overlays import write_overlays
 
-        paths = write_overlays(dataset, csv_path, out_dir / "overlays", n_images=args.overlays)
+        paths = write_overlays(dataset, csv_path, stage / "overlays", n_images=args.overlays)
         print(f"overlays: {len(paths)} images in {out_dir / 'overlays'}")
-    write_eval_md(out_dir, scores, csv_path, command, run_summary, code_version)
-    print(f"summary: {out_dir / 'eval.md'}")
+    write_eval_md(stage, scores, csv_path, command, run_summary, code_version)
     return 0
 
 

@@ -63,8 +63,11 @@ class RunLock:
     ``stale`` is the holder record of a dead process whose lock was taken over (else None).
     """
 
-    def __init__(self, out_csv: str | os.PathLike, command: str | None = None):
-        self.path = lock_path(out_csv)
+    def __init__(self, out_csv: str | os.PathLike, command: str | None = None, lock_file=None, what: str = "run"):
+        #: ``lock_file``: lock this file instead of ``<out stem>.lock`` (eval: ``<out dir>/eval.lock``);
+        #: ``what``: the command named in the refusal ("another run is writing these outputs")
+        self.path = Path(lock_file) if lock_file is not None else lock_path(out_csv)
+        self.what = what
         self.command = command if command is not None else " ".join(sys.argv)
         self.fd: int | None = None
         self.stale: dict | None = None
@@ -83,8 +86,8 @@ class RunLock:
                 holder = _read_holder(fd)
                 os.close(fd)
                 raise BopInputError(
-                    f"another run is writing these outputs: {_describe(holder)}. Wait for it to finish, stop it "
-                    f"(kill {holder.get('pid', 'PID')}), or write elsewhere with another --out",
+                    f"another {self.what} is writing these outputs: {_describe(holder)}. Wait for it to finish, stop "
+                    f"it (kill {holder.get('pid', 'PID')}), or write elsewhere with another --out",
                     self.path,
                 ) from None
             except OSError as exc:

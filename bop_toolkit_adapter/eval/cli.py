@@ -1,6 +1,10 @@
-"""``bop-oneviewall eval``: validate the CSV as ``check`` does, warn when its file name breaks the
-leaderboard's contract (``METHOD_DATASET-SPLIT[-SPLITTYPE][_ID].csv`` naming --dataset / --split),
-score it with N worker processes and write the outputs."""
+"""``bop-oneviewall eval``: refuse a CSV whose file name breaks the leaderboard's contract
+(``METHOD_DATASET-SPLIT[-SPLITTYPE][_ID].csv`` naming --dataset / --split) unless
+``--allow-name-mismatch``, validate it as ``check`` does, score it with N worker processes and
+publish the outputs into ``--out`` as one set (:mod:`.publish`: one eval per folder, all files or
+none). Exit status as ``run``: 0 scored; 1 the CSV fails the check, or no estimate of it is of a
+target (nothing scored); 2 bad input, or an unusable or locked ``--out``; 130 interrupted (Ctrl-C,
+SIGTERM: the workers are ended, nothing is published)."""
 
 from __future__ import annotations
 
@@ -12,11 +16,14 @@ import torch
 from ..dataset import BopDataset
 from ..errors import BopInputError
 from ..eval_bop24 import main_bop24
+from ..interrupt import sigterm_as_interrupt
 from ..submission import parse_result_filename, validate_csv
 from .args import add_scoring_inputs
 from .constants import ALL_ERRORS, DEFAULT_ERRORS, HEADLINE_KEYS
 from .core import evaluate
 from .parallel import default_workers
+from .publish import eval_outputs
+from .report import OUTPUT_NAMES
 
 
 def name_warnings(path, dataset: str, split: str) -> list[str]:
@@ -75,38 +82,91 @@ def add_parser(subparsers):
         "mAP (scores_bop24.json; --targets defaults to test_targets_bop24.json)",
     )
     p.add_argument("--no-progress", action="store_true")
+    add_name_override(p)
     return p
 
 
+def add_name_override(p) -> None:
+    """``--allow-name-mismatch`` (eval and the eval driver)."""
+    p.add_argument(
+        "--allow-name-mismatch",
+        action="store_true",
+        help="score a results file whose name does not name --dataset / --split (METHOD_DATASET-SPLIT.csv); "
+        "without it such a file is refused (exit 2), as 'bop-oneviewall check' refuses it, because the "
+        "leaderboard would score it against the dataset its name says",
+    )
+
+
+def check_result_name(path, dataset: str, split: str, allow: bool) -> None:
+    """Refuse (BopInputError, one line) a results file named for another dataset or split, or not
+    named METHOD_DATASET-SPLIT.csv; with ``allow`` only warn."""
+    problems = name_warnings(path, dataset, split)
+    if problems and not allow:
+        raise BopInputError(f"{problems[0]} (pass --allow-name-mismatch to score it anyway)", path)
+    for w in problems:
+        print(f"warning: {w}", file=sys.stderr)
+
+
+def csv_problems(results, dataset: BopDataset) -> int:
+    """The CSV checked as ``check`` does (the name aside): its errors printed (at most 20, each with
+    its line) and counted."""
+    problems = [
+        p for p in validate_csv(results, obj_ids=dataset.params.obj_ids, check_name=False) if p.severity == "error"
+    ]
+    for p in problems[:20]:
+        print(p.format(results), file=sys.stderr)
+    if problems:
+        print(
+            f"error: {len(problems)} problem(s) in the results file {results}; see 'bop-oneviewall check'; not scored",
+            file=sys.stderr,
+        )
+    return len(problems)
+
+
 def main(args) -> int:
-    if getattr(args, "task", "bop19") == "bop24":
-        return main_bop24(args)
+    """``bop-oneviewall eval``; the exit status of the module docstring (2 is raised to the CLI)."""
+    with sigterm_as_interrupt():
+        try:
+            check_result_name(args.results, args.dataset, args.split, getattr(args, "allow_name_mismatch", False))
+            if getattr(args, "task", "bop19") == "bop24":
+                return main_bop24(args)
+            return _main_bop19(args)
+        except KeyboardInterrupt:
+            print(f"interrupted: nothing was written to {args.out}", file=sys.stderr)
+            return 130
+
+
+def _main_bop19(args) -> int:
     if getattr(args, "threads", None):
         torch.set_num_threads(int(args.threads))
-    for w in name_warnings(args.results, args.dataset, args.split):
-        print(f"warning: {w}", file=sys.stderr)
     ds = BopDataset(args.dataset, args.bop_path, split=args.split)
-    problems = [
-        p for p in validate_csv(args.results, obj_ids=ds.params.obj_ids, check_name=False) if p.severity == "error"
-    ]
-    if problems:
-        for p in problems[:20]:
-            print(p.format(args.results))
-        raise BopInputError(f"{len(problems)} problem(s) in the results file; run 'bop-oneviewall check'", args.results)
+    if not Path(args.results).is_file():
+        raise BopInputError("results file not found", args.results)
     errors = tuple(e.strip() for e in args.errors.split(",") if e.strip())
     workers = args.workers if getattr(args, "workers", None) else default_workers()
-    scores = evaluate(
-        ds,
-        args.results,
-        args.out,
-        targets_filename=args.targets,
-        errors=errors,
-        device=args.device,
-        progress=not args.no_progress,
-        workers=workers,
-    )
+    with eval_outputs(args.out) as staging:
+        if csv_problems(args.results, ds):
+            return 1
+        scores = evaluate(
+            ds,
+            args.results,
+            staging.dir,
+            targets_filename=args.targets,
+            errors=errors,
+            device=args.device,
+            progress=not args.no_progress,
+            workers=workers,
+        )
+        if not scores.get("n_estimates_scored"):
+            print(
+                f"error: nothing scored: none of the {scores.get('n_estimates')} estimates of {args.results} is of a "
+                f"target of {args.targets}; nothing written to {args.out}",
+                file=sys.stderr,
+            )
+            return 1
+        staging.publish()
     for k in (*HEADLINE_KEYS, "bop19_average_time_per_image"):
         if k in scores:
             print(f"{k}: {scores[k]:.4f}")
-    print(f"wrote {Path(args.out) / 'scores_bop19.json'}, summary.md, per_object_recall.png")
+    print(f"wrote {Path(args.out) / OUTPUT_NAMES['scores']}, {OUTPUT_NAMES['summary']}, {OUTPUT_NAMES['plot']}")
     return 0

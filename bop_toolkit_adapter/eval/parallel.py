@@ -5,6 +5,11 @@ worker (a forked process, one torch thread) computes the raw errors of its part 
 :func:`~.pose_errors.compute_errors` and sends them back; the parent scatters them into the full
 arrays and does the matching alone. A pair's errors depend on that pair only, so the scores are the
 same for every N. Without ``fork`` (not Linux / macOS) or for N = 1 everything runs in-process.
+
+The workers end with the eval, however it ends: an error or an interrupt in the parent (Ctrl-C,
+SIGTERM turned into KeyboardInterrupt by the command) terminates the pool before it is re-raised;
+the workers ignore SIGINT (the parent handles it), take SIGTERM's default action, and on Linux the
+kernel ends them when the parent dies (``kill -9`` included): none is left orphaned.
 """
 
 from __future__ import annotations
@@ -13,13 +18,13 @@ import multiprocessing as mp
 import os
 import resource
 from collections import defaultdict
-from concurrent.futures import ProcessPoolExecutor
 from typing import Sequence
 
 import numpy as np
 import torch
 
 from ..dataset import BopDataset
+from ..interrupt import worker_signals
 from .pose_errors import compute_errors
 from .selection import Pairs, split_by_image, subset
 
@@ -41,6 +46,10 @@ def _rss_bytes() -> int:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError):  # pragma: no cover
         return 0
+
+
+def _init_worker(parent_pid: int) -> None:
+    worker_signals(parent_pid)
 
 
 def _worker(idx: np.ndarray):
@@ -75,17 +84,22 @@ def parallel_errors(
     P = len(pairs)
     err: dict[str, np.ndarray] = {}
     mem = {"largest_worker": 0, "workers_growth": 0}
+    pool = mp.get_context("fork").Pool(len(parts), initializer=_init_worker, initargs=(os.getpid(),))
     try:
-        with ProcessPoolExecutor(len(parts), mp_context=mp.get_context("fork")) as pool:
-            for idx, part, tm, peak, growth in pool.map(_worker, parts):
-                for name, v in part.items():
-                    if name not in err:
-                        err[name] = np.empty((P,) + v.shape[1:], dtype=v.dtype)
-                    err[name][idx] = v
-                for k, v in tm.items():
-                    timings[k] += v
-                mem["largest_worker"] = max(mem["largest_worker"], peak)
-                mem["workers_growth"] += growth
+        for idx, part, tm, peak, growth in pool.imap_unordered(_worker, parts):
+            for name, v in part.items():
+                if name not in err:
+                    err[name] = np.empty((P,) + v.shape[1:], dtype=v.dtype)
+                err[name][idx] = v
+            for k, v in tm.items():
+                timings[k] += v
+            mem["largest_worker"] = max(mem["largest_worker"], peak)
+            mem["workers_growth"] += growth
+        pool.close()
+    except BaseException:  # an error or an interrupt: end the workers now, then pass it on
+        pool.terminate()
+        raise
     finally:
+        pool.join()
         _STATE.clear()
     return err, timings, mem

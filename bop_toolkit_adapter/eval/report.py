@@ -1,6 +1,7 @@
 """Outputs of a scoring run: ``scores_bop19.json`` (the toolkit's keys plus ours), ``summary.md``
-(headline scores, per object, per scene) and ``per_object_recall.png``, all written atomically
-through :mod:`bop_oneviewall.io`."""
+(headline scores, per object, per scene) and ``per_object_recall.png``, written as one set: into a
+staging folder, then published together (:mod:`.publish`), so that no partial set is ever left
+under the final names."""
 
 from __future__ import annotations
 
@@ -100,13 +101,24 @@ def plot_per_object(scores: dict, path) -> None:
         plt.close(fig)
 
 
+#: the files of :func:`write_outputs`
+OUTPUT_NAMES = {"scores": "scores_bop19.json", "summary": "summary.md", "plot": "per_object_recall.png"}
+
+
 def write_outputs(scores: dict, out_dir) -> dict[str, Path]:
-    """Write ``scores_bop19.json``, ``summary.md`` and ``per_object_recall.png`` into ``out_dir``
-    (each atomically, through bop_oneviewall.io); returns their paths."""
+    """Write ``scores_bop19.json``, ``summary.md`` and ``per_object_recall.png`` into ``out_dir``,
+    all or none: written into a staging folder inside it, then published together (scores JSON
+    last); an error or an interrupt on the way leaves the folder as it was. Returns their paths."""
+    from .publish import Staging
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"scores": out / "scores_bop19.json", "summary": out / "summary.md", "plot": out / "per_object_recall.png"}
-    atomic_write_text(paths["scores"], json.dumps(scores, indent=2) + "\n")
-    atomic_write_text(paths["summary"], summary_markdown(scores))
-    plot_per_object(scores, paths["plot"])
-    return paths
+    staging = Staging(out)
+    try:
+        atomic_write_text(staging.path(OUTPUT_NAMES["scores"]), json.dumps(scores, indent=2) + "\n")
+        atomic_write_text(staging.path(OUTPUT_NAMES["summary"]), summary_markdown(scores))
+        plot_per_object(scores, staging.path(OUTPUT_NAMES["plot"]))
+        staging.publish()
+    finally:
+        staging.discard()
+    return {k: out / n for k, n in OUTPUT_NAMES.items()}

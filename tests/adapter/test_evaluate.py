@@ -172,17 +172,21 @@ def test_eval_command(synth, tmp_path, capsys):
     assert json.loads((out / "scores_bop19.json").read_text())["method"] == "gtcopy"
     bad = tmp_path / "bad_synth-test.csv"
     bad.write_text(csv.read_text().replace(",1,1.0,", ",9,1.0,", 1))
-    assert (
-        cli_main(
-            ["eval", "--dataset", "synth", "--bop-path", str(synth.bop_path), "--results", str(bad), "--out", str(out)]
-        )
-        == 2
+    before = (out / "scores_bop19.json").read_bytes()
+    capsys.readouterr()
+    # a CSV that fails the check: exit 1 (as run and check), the line named, the outputs untouched
+    rc = cli_main(
+        ["eval", "--dataset", "synth", "--bop-path", str(synth.bop_path), "--results", str(bad), "--out", str(out)]
     )
+    err = capsys.readouterr().err
+    assert rc == 1 and "bad_synth-test.csv:2: error [obj_id]" in err and "not scored" in err
+    assert (out / "scores_bop19.json").read_bytes() == before
 
 
-def test_eval_warns_when_the_file_name_breaks_the_contract(synth, tmp_path, capsys):
+def test_eval_refuses_a_file_name_that_breaks_the_contract(synth, tmp_path, capsys):
     """The leaderboard parses METHOD_DATASET-SPLIT.csv: a name that is not of that form, or names
-    another dataset or split than the one scored, is warned about on stderr (and still scored)."""
+    another dataset or split than the one scored, is refused as ``check`` refuses it (exit 2, one
+    line, nothing written); ``--allow-name-mismatch`` scores it with the warning on stderr."""
     rows = [_gt_est(0, 0), _gt_est(0, 1), _gt_est(1, 0)]
     cases = {
         "gtcopy_synth-test.csv": [],
@@ -194,29 +198,30 @@ def test_eval_warns_when_the_file_name_breaks_the_contract(synth, tmp_path, caps
     }
     for name, want in cases.items():
         csv = write_csv(tmp_path / name, rows, check_name=False)
+        out = tmp_path / f"o-{name}"
+        base = ["eval", "--dataset", "synth", "--bop-path", str(synth.bop_path), "--results", str(csv)]
+        base += ["--out", str(out), "--no-progress", "--workers", "1", "--errors", "mssd"]
         capsys.readouterr()
-        rc = cli_main(
-            [
-                "eval",
-                "--dataset",
-                "synth",
-                "--bop-path",
-                str(synth.bop_path),
-                "--results",
-                str(csv),
-                "--out",
-                str(tmp_path / "o"),
-                "--no-progress",
-                "--workers",
-                "1",
-                "--errors",
-                "mssd",
-            ]
-        )
+        rc = cli_main(base)
         err = capsys.readouterr().err
-        assert rc == 0
-        assert [w for w in want if w not in err] == [], (name, err)
-        assert ("warning:" in err) == bool(want), (name, err)
+        if not want:
+            assert rc == 0 and "warning:" not in err, (name, err)
+            continue
+        assert rc == 2, (name, err)
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and want[0] in lines[0], (name, err)
+        assert "--allow-name-mismatch" in lines[0] and name in lines[0]
+        assert not (out / "scores_bop19.json").exists()
+        rc = cli_main(base + ["--allow-name-mismatch"])
+        err = capsys.readouterr().err
+        assert rc == 0 and (out / "scores_bop19.json").is_file(), (name, err)
+        assert [w for w in want if w not in err] == [] and "warning:" in err, (name, err)
+
+
+def test_eval_help_documents_the_name_override(capsys):
+    with pytest.raises(SystemExit):
+        cli_main(["eval", "--help"])
+    assert "--allow-name-mismatch" in " ".join(capsys.readouterr().out.split())
 
 
 # ---------------------------------------------------------------------------------------------
