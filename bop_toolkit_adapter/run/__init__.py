@@ -31,10 +31,13 @@ estimated or the CSV fails the check, 2 = bad input or an unusable or locked ``-
 interrupted (finished images kept).
 
 Skips: images or detections that cannot be used (image files missing or unreadable, a bad
-scene_camera entry, no mask, empty mask, no valid depth in the mask, an object without a usable
-reference, an entry of the detections file that fails its checks) are reported, not fatal, and cost
-that entry, image or object only: ``<out stem>_skips.json`` / ``_skips.md`` list (scene, image,
-object, reason); target objects without any detection are listed there too (as ``no detection``).
+scene_camera entry, intrinsics without meaning: a focal length <= 0 or a principal point far outside
+the image, no mask, a mask of another size than the image, empty mask, no valid depth in the mask,
+an object without a usable reference, an entry of the detections file that fails its checks or whose
+category_id is no object of the dataset) are reported, not fatal, and cost that entry, image or
+object only: ``<out stem>_skips.json`` / ``_skips.md`` list (scene, image, object, one-line reason
+naming the file, line and entry where it applies), counted by class (``skips.SkipReason``). Target objects without any detection are listed per object in ``_skips.md`` (how many
+images, the first of them) and one by one in ``_skips.json`` (``no_detection``).
 
 Time column: per image, the sum of the wall-clock times of ``OneViewAll.estimate`` of its
 detections (reference preparation and image loading excluded), plus the detector's time for that
