@@ -31,10 +31,13 @@ estimated or the CSV fails the check, 2 = bad input or an unusable or locked ``-
 interrupted (finished images kept).
 
 Skips: images or detections that cannot be used (image files missing or unreadable, a bad
-scene_camera entry, no mask, empty mask, no valid depth in the mask, an object without a usable
-reference, an entry of the detections file that fails its checks) are reported, not fatal, and cost
-that entry, image or object only: ``<out stem>_skips.json`` / ``_skips.md`` list (scene, image,
-object, reason); target objects without any detection are listed there too (as ``no detection``).
+scene_camera entry, intrinsics without meaning: a focal length <= 0 or a principal point far outside
+the image, no mask, a mask of another size than the image, empty mask, no valid depth in the mask,
+an object without a usable reference, an entry of the detections file that fails its checks or whose
+category_id is no object of the dataset) are reported, not fatal, and cost that entry, image or
+object only: ``<out stem>_skips.json`` / ``_skips.md`` list (scene, image, object, one-line reason
+naming the file, line and entry where it applies), counted by class (``skips.SkipReason``). Target objects without any detection are listed per object in ``_skips.md`` (how many
+images, the first of them) and one by one in ``_skips.json`` (``no_detection``).
 
 Time column: per image, the sum of the wall-clock times of ``OneViewAll.estimate`` of its
 detections (reference preparation and image loading excluded), plus the detector's time for that
@@ -65,12 +68,13 @@ from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE, _CacheWriter, _exclusive
 from .process import _estimation_skip, _seed_for, process_image  # noqa: F401
 from .records import (  # noqa: F401
     RunResult,
-    _reason_class,
     _rejected_in,
     _resumable_records,
     _write_outputs,
     check_run_csv,
     records_to_estimates,
+    skip_class,
+    skip_counts,
 )
 from .scoring import DEFAULT_DETECTIONS_PER_OBJECT, calibrated_pose_score, combined_score  # noqa: F401
 from .selection import (  # noqa: F401
