@@ -24,9 +24,6 @@ from pathlib import Path
 
 from .errors import BopInputError
 
-#: locks held by this process: resolved lock path -> RunLock (a nested acquire is a no-op)
-_HELD: dict[str, "RunLock"] = {}
-
 
 def lock_path(out_csv: str | os.PathLike) -> Path:
     """The lock file of a run writing ``out_csv``: ``<stem>.lock`` beside it."""
@@ -59,7 +56,8 @@ def _describe(holder: dict) -> str:
 class RunLock:
     """Exclusive lock on the outputs of ``out_csv`` (context manager).
 
-    ``acquire()`` raises BopInputError naming the holder when another live process has it;
+    ``acquire()`` raises BopInputError naming the holder when another live process (or another
+    RunLock of this process: the lock is not re-entrant, the run's driver takes it once) has it;
     ``stale`` is the holder record of a dead process whose lock was taken over (else None).
     """
 
@@ -68,13 +66,8 @@ class RunLock:
         self.command = command if command is not None else " ".join(sys.argv)
         self.fd: int | None = None
         self.stale: dict | None = None
-        self._nested = False
 
     def acquire(self) -> "RunLock":
-        key = str(self.path.resolve())
-        if key in _HELD:  # this process already holds it (run_from_args -> run)
-            self._nested = True
-            return self
         for _ in range(20):
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
             try:
@@ -106,14 +99,12 @@ class RunLock:
             os.write(fd, (json.dumps(record) + "\n").encode("utf-8"))
             os.fsync(fd)
             self.fd = fd
-            _HELD[key] = self
             return self
         raise BopInputError("could not lock the output (the lock file keeps changing)", self.path)
 
     def release(self) -> None:
-        if self._nested or self.fd is None:
+        if self.fd is None:
             return
-        _HELD.pop(str(self.path.resolve()), None)
         try:
             os.unlink(self.path)  # while still holding the flock: a waiting run re-checks the inode
         except FileNotFoundError:

@@ -11,13 +11,19 @@ engine or the width).
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
+from typing import Callable
 
 from ..errors import BopInputError
+from .base import Engine
 from .book import MAX_TRIES, EngineSummary
 from .local import InProcessEngine, LocalEngine, available_cores
 from .worker import EstimatorFactory, ImageWorker, WorkerSpec
 
 __all__ = [
+    "ENGINES",
+    "Engine",
+    "EngineOptions",
     "EstimatorFactory",
     "EngineSummary",
     "ImageWorker",
@@ -29,6 +35,37 @@ __all__ = [
     "available_cores",
     "make_engine",
 ]
+
+
+@dataclass(frozen=True)
+class EngineOptions:
+    """The engine flags, typed (defaults = the parser's): ``engine`` (a name of ``ENGINES``),
+    ``workers`` (None = the cores this process may use), ``threads`` (torch threads per worker,
+    None = 1), ``max_tries`` per image, and Ray's ``address``, ``num_workers``, ``cpus_per_worker``,
+    ``gpus_per_worker``."""
+
+    engine: str = "local"
+    workers: int | None = None
+    threads: int = 1
+    max_tries: int = MAX_TRIES
+    address: str | None = None
+    num_workers: int | None = None
+    cpus_per_worker: float = 1.0
+    gpus_per_worker: float = 0.0
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> EngineOptions:
+        """From the namespace of a parser that has :func:`add_arguments` and ``--threads``."""
+        return cls(
+            engine=args.engine,
+            workers=args.workers,
+            threads=args.threads or 1,
+            max_tries=max(1, int(args.max_tries or MAX_TRIES)),
+            address=args.address,
+            num_workers=args.num_workers,
+            cpus_per_worker=args.cpus_per_worker,
+            gpus_per_worker=args.gpus_per_worker,
+        )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -43,7 +80,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--engine",
         default="local",
-        choices=["local", "ray"],
+        choices=list(ENGINES),
         help="local processes, or a Ray cluster (pip install -e '.[ray]')",
     )
     p.add_argument(
@@ -72,30 +109,39 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def make_engine(args, log=print, n_images: int | None = None):
-    """The engine the parsed arguments ask for. ``n_images``: images to do (a single image runs in
-    the driver process)."""
-    threads = getattr(args, "threads", None) or 1
-    tries = max(1, int(getattr(args, "max_tries", None) or MAX_TRIES))
-    if getattr(args, "engine", "local") == "ray":
-        from .ray_engine import RayEngine
-
-        n = getattr(args, "num_workers", None) or getattr(args, "workers", None)
-        return RayEngine(
-            getattr(args, "address", None),
-            n,
-            getattr(args, "cpus_per_worker", 1.0),
-            getattr(args, "gpus_per_worker", 0.0),
-            threads,
-            tries,
-            log,
-        )
-    workers = getattr(args, "workers", None)
+def _in_process_or_local(opts: EngineOptions, log, n_images: int | None) -> Engine:
+    """``--engine local``: worker processes, or the driver process when one worker is enough."""
+    workers = opts.workers
     if workers is not None and workers < 1:
         raise BopInputError(f"--workers must be >= 1 (got {workers})")
     workers = workers or available_cores()
     if n_images is not None:
         workers = min(workers, max(1, n_images))
     if workers == 1:
-        return InProcessEngine(threads, tries, log)
-    return LocalEngine(workers, threads, tries, log)
+        return InProcessEngine(opts.threads, opts.max_tries, log)
+    return LocalEngine(workers, opts.threads, opts.max_tries, log)
+
+
+def _ray(opts: EngineOptions, log, n_images: int | None) -> Engine:
+    """``--engine ray``: Ray actors (``--num-workers``, else ``--workers``, else what the cluster holds)."""
+    from .ray_engine import RayEngine
+
+    n = opts.num_workers or opts.workers
+    return RayEngine(opts.address, n, opts.cpus_per_worker, opts.gpus_per_worker, opts.threads, opts.max_tries, log)
+
+
+#: ``--engine`` name -> factory(options, log, n_images) -> Engine. A new engine: a class that
+#: satisfies ``engine.base.Engine``, a factory here, and the name is a ``--engine`` choice.
+ENGINES: dict[str, Callable[[EngineOptions, Callable, int | None], Engine]] = {
+    "local": _in_process_or_local,
+    "ray": _ray,
+}
+
+
+def make_engine(args, log=print, n_images: int | None = None) -> Engine:
+    """The engine the parsed arguments (or an ``EngineOptions``) ask for. ``n_images``: images to
+    do (a single image runs in the driver process)."""
+    opts = args if isinstance(args, EngineOptions) else EngineOptions.from_args(args)
+    if opts.engine not in ENGINES:
+        raise BopInputError(f"--engine: expected one of {', '.join(ENGINES)}, got {opts.engine!r}")
+    return ENGINES[opts.engine](opts, log, n_images)

@@ -5,59 +5,68 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict, deque
+from dataclasses import dataclass, field, fields
 
 from .worker import failed_record
 
 MAX_TRIES = 3
 
 
-class EngineSummary(dict):
-    """What the engine did, for the progress bar, the log and ``_run.json``: name, workers, threads,
-    retried images, failed images, worker deaths, events (text), per-worker memory (MiB), and the
-    wall time of the images (``wall_s``, from the engine's start) and of its start-up (``startup_s``:
-    until the first worker could take an image)."""
+@dataclass
+class EngineSummary:
+    """What the engine did, for the progress bar, the log and ``_run.json`` (``to_dict()``, the
+    ``engine`` entry): ``name``, ``workers``, ``threads`` (torch threads per worker), ``retried``
+    images, ``failed`` images (every try used up), ``worker_deaths``, ``events`` (text, in order),
+    ``memory_mb`` per worker (``{images, first_rss_mb, last_rss_mb, peak_rss_mb}``, MiB), the wall
+    time of the images (``wall_s``, from the engine's start) and of its start-up (``startup_s``: until
+    the first worker could take an image), and ``extra``: what one engine adds (Ray: ``address``,
+    ``cpus_per_worker``, ``gpus_per_worker``; the pool engines: ``prestarted``), written after the
+    common fields."""
 
-    def __init__(self, name: str, workers: int, threads, **kw):
-        super().__init__(
-            name=name,
-            workers=workers,
-            threads=threads,
-            retried=0,
-            failed=0,
-            worker_deaths=0,
-            events=[],
-            memory_mb={},
-            startup_s=None,
-            wall_s=None,
-            **kw,
-        )
-        self._t0 = None
+    name: str
+    workers: int
+    threads: int | None
+    retried: int = 0
+    failed: int = 0
+    worker_deaths: int = 0
+    events: list[str] = field(default_factory=list)
+    memory_mb: dict[str, dict] = field(default_factory=dict)
+    startup_s: float | None = None
+    wall_s: float | None = None
+    extra: dict = field(default_factory=dict)
+    _t0: float | None = field(default=None, repr=False, compare=False)
+
+    def to_dict(self) -> dict:
+        """The JSON record (``_run.json``'s ``engine``): the common fields, then ``extra``'s."""
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("extra", "_t0")}
+        return {**out, **self.extra}
 
     def start(self):
         self._t0 = time.perf_counter()
 
     def ready(self):
-        if self["startup_s"] is None and self._t0 is not None:
-            self["startup_s"] = round(time.perf_counter() - self._t0, 3)
+        if self.startup_s is None and self._t0 is not None:
+            self.startup_s = round(time.perf_counter() - self._t0, 3)
 
     def stop(self):
         if self._t0 is not None:
-            self["wall_s"] = round(time.perf_counter() - self._t0, 3)
+            self.wall_s = round(time.perf_counter() - self._t0, 3)
 
     def event(self, text: str, log=None):
-        self["events"].append(text)
+        self.events.append(text)
         if log is not None:
             log(text)
 
     def memory(self, worker: str, mem: dict, n_images: int):
-        m = self["memory_mb"].setdefault(worker, {"images": 0, "first_rss_mb": mem["rss_mb"]})
+        m = self.memory_mb.setdefault(worker, {"images": 0, "first_rss_mb": mem["rss_mb"]})
         m.update(images=n_images, last_rss_mb=round(mem["rss_mb"], 1), peak_rss_mb=round(mem["peak_rss_mb"], 1))
         m["first_rss_mb"] = round(m["first_rss_mb"], 1)
 
     def postfix(self) -> dict:
-        out = {"workers": self["workers"]}
-        if self["retried"]:
-            out["retried"] = self["retried"]
+        """The progress bar's engine counters: workers, and retried images once there are any."""
+        out = {"workers": self.workers}
+        if self.retried:
+            out["retried"] = self.retried
         return out
 
 
@@ -110,13 +119,13 @@ class Book:
     def failed_try(self, key, dets, why: str) -> list:
         self.tries[key] = self.tries.get(key, 0) + 1
         if self.tries[key] >= self.max_tries:
-            self.summary["failed"] += 1
+            self.summary.failed += 1
             self.summary.event(
                 f"image {key[0]}/{key[1]} failed on every try ({self.tries[key]}); reported in _skips.md: {why}",
                 self.log,
             )
             return self.finished(key, failed_record(key, self.tries[key], why))
-        self.summary["retried"] += 1
+        self.summary.retried += 1
         self.summary.event(
             f"image {key[0]}/{key[1]}: {why}; retried (try {self.tries[key] + 1} of {self.max_tries})", self.log
         )

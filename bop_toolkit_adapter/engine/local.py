@@ -79,13 +79,13 @@ class InProcessEngine:
                     self.summary.event(
                         f"image {key[0]}/{key[1]} failed (try {attempt} of {self.max_tries}): {out[1]}", self.log
                     )
-                    self.summary["retried"] += attempt < self.max_tries
+                    self.summary.retried += attempt < self.max_tries
                 if out[0] == "done":
-                    n_done = self.summary["memory_mb"].get("driver", {}).get("images", 0) + 1
+                    n_done = self.summary.memory_mb.get("driver", {}).get("images", 0) + 1
                     self.summary.memory("driver", out[2], n_done)
                     yield key, out[1]
                 else:
-                    self.summary["failed"] += 1
+                    self.summary.failed += 1
                     yield key, failed_record(key, self.max_tries, out[1])
         finally:
             self.summary.stop()
@@ -123,7 +123,7 @@ def _worker_main(conn, spec_bytes: bytes | None) -> None:
     try:
         worker = ImageWorker(pickle.loads(spec_bytes))
     except BaseException as exc:  # report, do not hang the driver
-        conn.send(("init_error", f"{type(exc).__name__}: {exc}", isinstance(exc, BopInputError)))
+        conn.send(("init_error", f"{type(exc).__name__}: {exc}"))
         return
     conn.send(("ready", os.getpid(), memory_mb()))
     while True:
@@ -197,7 +197,7 @@ class LocalEngine:
         n = self.workers if n_images is None else min(self.workers, max(1, int(n_images)))
         while len(self._warm) < n:
             self._warm.append(self._start(None))
-        self.summary["prestarted"] = len(self._warm)
+        self.summary.extra["prestarted"] = len(self._warm)
 
     def close(self) -> None:
         """Stop the pre-started workers that no image needed (a fully resumed run, an input error)."""
@@ -239,7 +239,7 @@ class LocalEngine:
         prefetch_references(spec.references, tasks)
         spec_bytes = pickle.dumps(spec)
         n = min(self.workers, len(tasks))
-        self.summary["workers"] = n
+        self.summary.workers = n
         book = Book(tasks, self.summary, self.max_tries, self.log)
         slots, unused = self._warm[:n], self._warm[n:]
         self._warm = []
@@ -265,8 +265,8 @@ class LocalEngine:
                 while len(slots) < n and len(book.queue):
                     if respawns_left <= 0:
                         raise BopInputError(
-                            f"local workers keep dying ({self.summary['worker_deaths']} deaths: "
-                            f"{'; '.join(self.summary['events'][-3:])})"
+                            f"local workers keep dying ({self.summary.worker_deaths} deaths: "
+                            f"{'; '.join(self.summary.events[-3:])})"
                         )
                     respawns_left -= 1
                     slots.append(self._start(spec_bytes))
@@ -318,7 +318,7 @@ class LocalEngine:
         if slot.proc.is_alive():  # its pipe broke but it runs on: it cannot be fed any more
             slot.proc.kill()
             slot.proc.join(5)
-        self.summary["worker_deaths"] += 1
+        self.summary.worker_deaths += 1
         what = f"{slot.name} died ({_exit_text(slot.proc)})"
         if slot.task is None:
             self.summary.event(f"{what} holding no image; replaced", self.log)

@@ -99,9 +99,7 @@ class RayEngine:
             self.name,
             num_workers or 0,
             threads,
-            address=self.address or "local",
-            cpus_per_worker=self.cpus,
-            gpus_per_worker=self.gpus,
+            extra={"address": self.address or "local", "cpus_per_worker": self.cpus, "gpus_per_worker": self.gpus},
         )
         self._owns = False  # this engine started the Ray instance (and stops it)
         self._warm: list = []  # actors started by prestart(), waiting for the spec
@@ -121,7 +119,7 @@ class RayEngine:
         cls = self._actor_cls(ray)
         while len(self._warm) < n:
             self._warm.append(cls.remote())
-        self.summary["prestarted"] = len(self._warm)
+        self.summary.extra["prestarted"] = len(self._warm)
 
     def close(self) -> None:
         """Kill the pre-started actors no image needed, and stop a Ray instance this engine started."""
@@ -175,7 +173,7 @@ class RayEngine:
         self._connect(ray)
         try:
             n = self._n_workers(ray, len(tasks))
-            self.summary["workers"] = n
+            self.summary.workers = n
             self.log(
                 f"ray: {n} workers ({self.cpus:g} CPU, {self.gpus:g} GPU each) on "
                 f"{len(ray.nodes())} node(s) at {self.address or 'a local instance'}"
@@ -231,7 +229,7 @@ class RayEngine:
                     out = ray.get(ready[0])
                 except RayActorError as exc:
                     del actors[aid]
-                    self.summary["worker_deaths"] += 1
+                    self.summary.worker_deaths += 1
                     why = f"{a['name']} died ({type(exc).__name__})"
                     if a["task"] is None:
                         self.summary.event(f"{why}; replaced", self.log)
@@ -240,7 +238,7 @@ class RayEngine:
                     if len(book.queue) or not book.complete:
                         if respawns_left <= 0:
                             raise BopInputError(
-                                f"Ray workers keep dying: {'; '.join(self.summary['events'][-3:])}"
+                                f"Ray workers keep dying: {'; '.join(self.summary.events[-3:])}"
                             ) from None
                         respawns_left -= 1
                         start()

@@ -49,31 +49,14 @@ rank), so a resumed run gives the same CSV as an uninterrupted one.
 
 from __future__ import annotations
 
-from ..runcache import CACHE_VERSION, CacheWriter, cache_path, read_cache  # noqa: F401  (re-exported)
-from .cli import (  # noqa: F401
-    _sigterm_as_interrupt,
-    add_arguments,
-    add_parser,
-    check_numeric_args,
-    main,
-    run_from_args,
-    run_provenance,
-    summary_line,
-)
-from .config import make_config, make_estimator  # noqa: F401
-from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE, _CacheWriter, _exclusive_output, run  # noqa: F401
-from .process import _estimation_skip, _seed_for, process_image  # noqa: F401
-from .records import (  # noqa: F401
-    RunResult,
-    _reason_class,
-    _rejected_in,
-    _resumable_records,
-    _write_outputs,
-    check_run_csv,
-    records_to_estimates,
-)
-from .scoring import DEFAULT_DETECTIONS_PER_OBJECT, calibrated_pose_score, combined_score  # noqa: F401
-from .selection import (  # noqa: F401
+from ..runcache import CACHE_VERSION, CacheWriter, cache_path, read_cache
+from .cli import add_arguments, add_parser, check_numeric_args, main, run_from_args, run_provenance, summary_line
+from .config import make_config, make_estimator
+from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE, run
+from .process import process_image
+from .records import RunResult, check_run_csv, records_to_estimates
+from .scoring import DEFAULT_DETECTIONS_PER_OBJECT, calibrated_pose_score, combined_score
+from .selection import (
     TASKS,
     GtDetection,
     bbox_sizes_by_object,
@@ -85,3 +68,39 @@ from .selection import (  # noqa: F401
     select_detections,
     select_images,
 )
+
+__all__ = [
+    "CACHE_VERSION",
+    "CacheWriter",
+    "DEFAULT_DETECTIONS_PER_OBJECT",
+    "DEFAULT_SCORE_FLOOR",
+    "GtDetection",
+    "MAX_PER_IMAGE",
+    "RunResult",
+    "TASKS",
+    "add_arguments",
+    "add_parser",
+    "bbox_sizes_by_object",
+    "cache_path",
+    "calibrated_pose_score",
+    "check_numeric_args",
+    "check_run_csv",
+    "combined_score",
+    "gt_detections",
+    "image_keys",
+    "load_detections_arg",
+    "main",
+    "make_config",
+    "make_estimator",
+    "parse_images",
+    "process_image",
+    "read_cache",
+    "records_to_estimates",
+    "run",
+    "run_from_args",
+    "run_provenance",
+    "select_all_detections",
+    "select_detections",
+    "select_images",
+    "summary_line",
+]

@@ -15,25 +15,24 @@ import numpy as np
 import torch
 
 from ..dataset import BopDataset
-from ..engine import EstimatorFactory, make_engine
+from ..engine import EngineOptions, EstimatorFactory, make_engine
 from ..engine import add_arguments as add_engine_arguments
 from ..errors import BopInputError
 from ..fingerprint import code_version, config_record, dataset_files, folder_hashes, references_record, sha256_file
-from ..outpath import check_output_path
 from ..references import ReferenceProvider
-from ..runlock import RunLock, stale_message
-from .config import MIRROR_FUSION_CHOICES, MODE_CHOICES, ON_OFF, REFINER_CHOICES, SCORER_CHOICES, make_config
-from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE
+from .config import (
+    MIRROR_FUSION_CHOICES,
+    MODE_CHOICES,
+    ON_OFF,
+    REFINER_CHOICES,
+    SCORER_CHOICES,
+    make_config,
+    make_estimator,
+)
+from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE, run
 from .records import RunResult, _reason_class
 from .scoring import DEFAULT_DETECTIONS_PER_OBJECT, SCORE_FORMULA
 from .selection import TASKS, bbox_sizes_by_object, image_keys, load_detections_arg, parse_images, select_images
-
-
-def _package():
-    """The ``bop_toolkit_adapter.run`` package: its ``make_estimator`` and ``run`` are looked up
-    there at call time, so that a test (or a plug-in) that replaces them on the package is obeyed,
-    and its docstring is the command's description."""
-    return sys.modules[__package__]
 
 
 def run_provenance(args, dataset: BopDataset, detections, references, config, keys) -> dict:
@@ -54,7 +53,7 @@ def run_provenance(args, dataset: BopDataset, detections, references, config, ke
         "references": references_record(args.references, references, dataset),
         "dataset": dataset_files(dataset, keys),
     }
-    if getattr(args, "weights", None):
+    if args.weights:
         inputs["weights"] = folder_hashes(args.weights)
     return {
         "code": {**code_version(), "torch": torch.__version__, "numpy": np.__version__, "device": str(device)},
@@ -63,14 +62,40 @@ def run_provenance(args, dataset: BopDataset, detections, references, config, ke
     }
 
 
-def run_from_args(args, log=print) -> RunResult:
-    """Everything ``bop-oneviewall run`` does, from parsed arguments (also used by eval_driver).
-    ``--out`` is checked and locked before anything is loaded."""
-    check_output_path(args.out, args.dataset)
-    with RunLock(args.out) as lock:
-        if lock.stale:
-            log(stale_message(lock.stale, lock.path))
-        return _run_from_args(args, log)
+def run_from_args(args: argparse.Namespace, log=print) -> RunResult:
+    """Everything ``bop-oneviewall run`` does, from parsed arguments (the namespace of a parser made
+    by :func:`add_arguments`; also used by eval_driver and regress). The driver (:func:`run`)
+    checks and locks ``--out`` before any image is estimated."""
+    check_numeric_args(args)
+    torch.set_num_threads(args.threads or 1)  # the workers' count too: same result any width
+    dataset = BopDataset(args.dataset, args.bop_path, split=args.split)
+    if not dataset.split_dir.is_dir():
+        raise BopInputError(
+            f"split '{dataset.split_name}' not found (pass --split; the evaluated images live in <dataset>/<split>/)",
+            dataset.split_dir,
+        )
+    targets_by_image = image_keys(dataset, args.task)
+    images = parse_images(args.images)
+    keys = select_images(targets_by_image, images, args.max_images)
+    config = make_config(
+        mode=args.mode,
+        refiner=args.refiner,
+        scorer=args.scorer,
+        mirror_fusion=args.mirror_fusion,
+        device=args.device,
+        seed=args.seed,
+        weights_dir=args.weights,
+        refine=args.refine == "on",
+        **({} if args.upright_pruning == "auto" else {"upright_pruning": args.upright_pruning == "on"}),
+    )
+    # the workers start now and import the method while this process loads the detections and
+    # references and hashes the inputs (engine.prestart); close() ends any the run did not use
+    engine = make_engine(EngineOptions.from_args(args), log=log, n_images=len(keys))
+    try:
+        engine.prestart(len(keys))
+        return _run_with_engine(args, log, dataset, config, targets_by_image, images, keys, engine)
+    finally:
+        engine.close()
 
 
 def check_numeric_args(args) -> None:
@@ -81,49 +106,13 @@ def check_numeric_args(args) -> None:
         ("detections_per_object", "--detections-per-object"),
         ("max_per_image", "--max-per-image"),
     ):
-        v = getattr(args, name, None)
+        v = getattr(args, name)
         if v is not None and not (np.isfinite(v) and v > 0):
             raise BopInputError(f"{flag} must be a positive number, got {v}")
 
 
-def _run_from_args(args, log=print) -> RunResult:
-    check_numeric_args(args)
-    torch.set_num_threads(int(getattr(args, "threads", None) or 1))  # the workers' count too: same result any width
-    dataset = BopDataset(args.dataset, args.bop_path, split=args.split)
-    if not dataset.split_dir.is_dir():
-        raise BopInputError(
-            f"split '{dataset.split_name}' not found (pass --split; the evaluated images live in <dataset>/<split>/)",
-            dataset.split_dir,
-        )
-    task = getattr(args, "task", "target")
-    targets_by_image = image_keys(dataset, task)
-    images = parse_images(args.images)
-    keys = select_images(targets_by_image, images, args.max_images)
-    pruning = getattr(args, "upright_pruning", "auto")
-    config = make_config(
-        mode=args.mode,
-        refiner=args.refiner,
-        scorer=args.scorer,
-        mirror_fusion=args.mirror_fusion,
-        device=args.device,
-        seed=args.seed,
-        weights_dir=args.weights,
-        refine=getattr(args, "refine", "on") == "on",
-        **({} if pruning == "auto" else {"upright_pruning": pruning == "on"}),
-    )
-    # the workers start now and import the method while this process loads the detections and
-    # references and hashes the inputs (engine.prestart); close() ends any the run did not use
-    engine = make_engine(args, log=log, n_images=len(keys))
-    try:
-        engine.prestart(len(keys))
-        return _run_with_engine(args, log, dataset, config, targets_by_image, images, keys, engine)
-    finally:
-        engine.close()
-
-
 def _run_with_engine(args, log, dataset, config, targets_by_image, images, keys, engine) -> RunResult:
     detections = load_detections_arg(args.detections)
-    pruning = getattr(args, "upright_pruning", "auto")
     references = ReferenceProvider(
         args.references,
         dataset,
@@ -133,7 +122,7 @@ def _run_with_engine(args, log, dataset, config, targets_by_image, images, keys,
         render_distance_mm=args.ref_distance_mm,
         device=args.device,
     )
-    estimator = EstimatorFactory(_package().make_estimator, (config,))  # built where the images are estimated
+    estimator = EstimatorFactory(make_estimator, (config,))  # built where the images are estimated
     fingerprint = {
         "dataset": args.dataset,
         "split": dataset.split_name,
@@ -146,16 +135,16 @@ def _run_with_engine(args, log, dataset, config, targets_by_image, images, keys,
         "refiner": args.refiner,
         "scorer": args.scorer,
         "mirror_fusion": args.mirror_fusion,
-        "upright_pruning": pruning,
+        "upright_pruning": args.upright_pruning,
         **_selection_settings(args),
         "weights": str(args.weights) if args.weights else None,
         "seed": args.seed,
         # intra-op threads change float reductions, so they are part of the result's identity (workers are not)
-        "threads": int(getattr(args, "threads", None) or 1),
+        "threads": args.threads or 1,
         **run_provenance(args, dataset, detections, references, config, sorted(targets_by_image)),
     }
     log(f"references: {references.describe()}; {len(keys)} images; mode {args.mode}")
-    return _package().run(
+    return run(
         dataset,
         detections,
         references,
@@ -174,13 +163,12 @@ def _run_with_engine(args, log, dataset, config, targets_by_image, images, keys,
 
 
 def _selection_kwargs(args) -> dict:
-    """run()'s task and detection-selection arguments from parsed arguments (defaults for an
-    ``args`` made by an older caller)."""
+    """run()'s task and detection-selection arguments from parsed arguments."""
     return {
-        "task": getattr(args, "task", "target"),
-        "per_object": getattr(args, "detections_per_object", DEFAULT_DETECTIONS_PER_OBJECT),
-        "score_floor": getattr(args, "score_floor", DEFAULT_SCORE_FLOOR),
-        "max_per_image": getattr(args, "max_per_image", MAX_PER_IMAGE),
+        "task": args.task,
+        "per_object": args.detections_per_object,
+        "score_floor": args.score_floor,
+        "max_per_image": args.max_per_image,
     }
 
 
@@ -309,7 +297,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "run",
         help="run OneViewAll over the BOP19 targets of a dataset -> results CSV",
-        description=_package().__doc__,
+        description=sys.modules[__package__].__doc__,  # the package's docstring: the command's manual
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     return add_arguments(p)

@@ -1,6 +1,7 @@
 """The run over the targets of a dataset (:func:`run`): images and detections selected, the run
 cache resumed, the images estimated by an engine as they finish, the outputs written; wrapped by
-the output checks and the lock (:func:`_exclusive_output`)."""
+the output checks and the lock (:func:`_exclusive_output`, the only place that checks and locks
+``--out``: the command line goes through here too)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ..dataset import BopDataset
-from ..engine import InProcessEngine, WorkerSpec
+from ..engine import Engine, InProcessEngine, WorkerSpec
 from ..errors import BopInputError
 from ..outpath import check_output_path
 from ..runcache import CacheWriter, cache_path
@@ -24,7 +25,6 @@ from .records import RunResult, _rejected_in, _resumable_records, _write_outputs
 from .scoring import DEFAULT_DETECTIONS_PER_OBJECT
 from .selection import TASKS, gt_detections, image_keys, select_all_detections, select_detections, select_images
 
-_CacheWriter = CacheWriter
 #: the 6D detection task's cap of estimates per image (BOP 2024; the toolkit scores the 100 best)
 MAX_PER_IMAGE = 100
 #: ``--score-floor`` default: detections scored below it are not estimated in the detection task
@@ -52,7 +52,7 @@ def _plan(dataset: BopDataset, detections, keys, targets_by_image: dict, task: s
     return selected, no_detection
 
 
-def _estimate_images(engine, spec, tasks: list, writer, records: dict, progress: bool, out_csv: Path) -> None:
+def _estimate_images(engine: Engine, spec, tasks: list, writer, records: dict, progress: bool, out_csv: Path) -> None:
     """The images of ``tasks`` [(key, detections)] through ``engine``: each record, as it comes back,
     appended to the cache (``writer``; an image that failed on every try is reported, not cached)
     and to ``records``; one progress bar (images, estimates, skips, the engine's counters)."""
@@ -75,14 +75,15 @@ def _estimate_images(engine, spec, tasks: list, writer, records: dict, progress:
 
 
 def _exclusive_output(fn):
-    """Wraps :func:`run`: ``--out`` checked before any work, the outputs locked for the run
-    (runlock.RunLock; a stale lock of a dead run is taken over and logged), and the CSV checked by
-    the validator at the end (``RunResult.problems``); ``RunResult.elapsed_s`` = wall time."""
+    """Wraps :func:`run`: ``--out`` checked (its name must be the dataset's) before any image is
+    estimated, the outputs locked for the run (runlock.RunLock; a stale lock of a dead run is taken
+    over and logged), and the CSV checked by the validator at the end (``RunResult.problems``);
+    ``RunResult.elapsed_s`` = wall time."""
 
     @functools.wraps(fn)
     def wrapper(dataset, detections, references, estimator, out_csv, *args, log=print, **kwargs):
         t0 = time.perf_counter()
-        out_csv = check_output_path(out_csv)
+        out_csv = check_output_path(out_csv, getattr(dataset, "name", None))
         with RunLock(out_csv) as lock:
             if lock.stale:
                 log(stale_message(lock.stale, lock.path))
@@ -109,7 +110,7 @@ def run(
     seed: int = 0,
     fingerprint: dict | None = None,
     log=print,
-    engine=None,
+    engine: Engine | None = None,
     per_object: int | None = DEFAULT_DETECTIONS_PER_OBJECT,
     task: str = "target",
     score_floor: float = DEFAULT_SCORE_FLOOR,
@@ -137,7 +138,7 @@ def run(
     todo = [k for k in keys if k not in records]
     if records and resume:
         log(f"resuming: {len(keys) - len(todo)} of {len(keys)} images already done ({cpath})")
-    writer = _CacheWriter(cpath, fingerprint, fresh=not resume or not records)
+    writer = CacheWriter(cpath, fingerprint, fresh=not resume or not records)
     selected_all, no_detection = _plan(dataset, detections, keys, targets_by_image, task, per_object, score_floor)
     cap = max_per_image if task == "detection" else None
     extra = {
@@ -145,7 +146,7 @@ def run(
         "images": [list(k) for k in keys],
     }
     engine = engine or InProcessEngine(threads=None, log=log)
-    extra["engine"] = engine.summary  # filled in as the run goes
+    extra["engine"] = None  # engine.summary.to_dict() when the outputs are written (its place in _run.json)
     spec = WorkerSpec(dataset, references, estimator, process_image, seed, threads=engine.threads)
     try:
         _estimate_images(engine, spec, [(key, selected_all[key]) for key in todo], writer, records, progress, out_csv)
@@ -158,7 +159,7 @@ def run(
             done,
             [n for n in no_detection if (n["scene_id"], n["im_id"]) in done],
             fingerprint,
-            {**extra, "interrupted": True},
+            {**extra, "engine": engine.summary.to_dict(), "interrupted": True},
             rejected,
             cap,
         )
@@ -169,6 +170,7 @@ def run(
     extra["references_used"] = {
         str(o): f.source for o, f in sorted(getattr(references, "_frames", {}).items()) if f is not None
     }
+    extra["engine"] = engine.summary.to_dict()
     summary_path = _write_outputs(out_csv, done, no_detection, fingerprint, extra, rejected, cap)
     skips = [{"scene_id": r["scene_id"], "im_id": r["im_id"], **s} for r in done.values() for s in r["skips"]]
     skips += rejected

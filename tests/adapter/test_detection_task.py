@@ -17,6 +17,7 @@ import pytest
 from bop_toolkit_adapter import engine as engine_mod
 from bop_toolkit_adapter import eval_driver
 from bop_toolkit_adapter import run as runmod
+from bop_toolkit_adapter.run import cli as runcli
 from bop_toolkit_adapter.cli import main
 from bop_toolkit_adapter.dataset import BopDataset
 from bop_toolkit_adapter.detections import load_detections
@@ -51,7 +52,7 @@ def mini(mini_split, tmp_path, monkeypatch):
     shutil.copytree(mini_split.root, bop / "mini")
     ds = BopDataset("mini", bop)
     ns = types.SimpleNamespace(bop=bop, ds=ds, dets=mini_split.detections, tmp=tmp_path, est=OracleEstimator(ds))
-    monkeypatch.setattr(runmod, "make_estimator", lambda config: ns.est)
+    monkeypatch.setattr(runcli, "make_estimator", lambda config: ns.est)
     monkeypatch.setattr(engine_mod, "available_cores", lambda: 1)  # the oracle lives in this process
     monkeypatch.setattr(ReferenceProvider, "get", lambda self, obj_id, **kw: self.get_frame(obj_id))
     return ns

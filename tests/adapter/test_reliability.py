@@ -23,8 +23,9 @@ import numpy as np
 import pytest
 
 from bop_toolkit_adapter import engine as engine_mod
-from bop_toolkit_adapter import run as runmod
+from bop_toolkit_adapter.run import cli as runcli
 from bop_toolkit_adapter.cli import main
+from bop_toolkit_adapter.errors import BopInputError
 from bop_toolkit_adapter.runcache import cache_path
 from bop_toolkit_adapter.runlock import lock_path
 
@@ -70,7 +71,7 @@ def mini(mini_split, tmp_path, monkeypatch):
         ns.est = est
 
     ns.use = use
-    monkeypatch.setattr(runmod, "make_estimator", lambda config: ns.est)
+    monkeypatch.setattr(runcli, "make_estimator", lambda config: ns.est)
     # the fake estimator lives in this process: the default engine must not fork workers (the
     # default width is the cores of this process, 2 or more on most machines)
     monkeypatch.setattr(engine_mod, "available_cores", lambda: 1)
@@ -449,7 +450,7 @@ def test_invalid_csv_exits_1_and_summary_line(mini, capsys):
 )
 def test_unusable_out_is_refused_before_any_work(mini, capsys, case, monkeypatch):
     made, extra = [], []
-    monkeypatch.setattr(runmod, "make_estimator", lambda config: made.append(1) or FakeEstimator())
+    monkeypatch.setattr(runcli, "make_estimator", lambda config: made.append(1) or FakeEstimator())
     if case == "directory":
         out, expect = mini.tmp / "x" / "fake_mini-test.csv", "existing directory"
         out.mkdir(parents=True)
@@ -536,7 +537,7 @@ def test_unreadable_cache_header_is_refused_and_kept(mini, capsys):
     assert cache_path(mini.out).read_text() == broken and mini.out.read_bytes() == full
 
 
-def test_fingerprint_diff_names_nested_fields_and_lock_is_reentrant(tmp_path):
+def test_fingerprint_diff_names_nested_fields_and_lock_is_not_reentrant(tmp_path):
     from bop_toolkit_adapter.fingerprint import diff_fingerprints
     from bop_toolkit_adapter.runlock import RunLock
 
@@ -554,9 +555,9 @@ def test_fingerprint_diff_names_nested_fields_and_lock_is_reentrant(tmp_path):
     ]
     out = tmp_path / "m_d-test.csv"
     with RunLock(out) as outer:
-        with RunLock(out) as inner:  # run_from_args -> run in one process: no self-deadlock
-            assert inner._nested and lock_path(out).exists()
-        assert lock_path(out).exists() and outer.fd is not None  # the inner release keeps it
+        with pytest.raises(BopInputError, match=f"another run is writing these outputs: pid {os.getpid()}"):
+            RunLock(out).acquire()  # not re-entrant: the driver is the one place that locks
+        assert lock_path(out).exists() and outer.fd is not None  # the refused second lock keeps it
         holder = json.loads(lock_path(out).read_text())
         assert holder["pid"] == os.getpid() and holder["host"]
     assert not lock_path(out).exists()

@@ -1,5 +1,9 @@
 """Local workers (``--workers N``): same CSV at any width, a killed worker loses nothing, an image
-failing on every try is a skip, Ctrl-C keeps the finished images; engine choice and flags."""
+failing on every try is a skip, Ctrl-C keeps the finished images; engine choice and flags.
+
+Two tests run the real method in worker processes (``slow``: the same CSV with one and two workers,
+and Ctrl-C on the command line); the bookkeeping tests (deaths, retries, pre-start, failures) run a
+cheap deterministic fake estimator (:class:`FakePose`) in the same worker processes."""
 
 from __future__ import annotations
 
@@ -11,16 +15,25 @@ import signal
 import subprocess
 import sys
 import time
+import inspect
 import types
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bop_toolkit_adapter import run as runmod
 from bop_toolkit_adapter.cli import main
 from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.engine import EstimatorFactory, InProcessEngine, LocalEngine, available_cores, make_engine
-from bop_toolkit_adapter.engine.book import SceneQueue
+from bop_toolkit_adapter import engine as engine_mod
+from bop_toolkit_adapter.engine import (
+    Engine,
+    EngineOptions,
+    InProcessEngine,
+    LocalEngine,
+    make_engine,
+)
+from bop_toolkit_adapter.engine.book import EngineSummary, SceneQueue
 from bop_toolkit_adapter.engine.worker import FAILED_PREFIX, check_paths
 from bop_toolkit_adapter.errors import BopInputError
 from bop_toolkit_adapter.references import ReferenceProvider
@@ -36,15 +49,37 @@ def cli_run(mini, out: Path, *extra) -> Path:
     return out
 
 
+class FakePose:
+    """A cheap deterministic estimator (picklable, so it runs in worker processes as the real one
+    does): R = I, t = the mask's pixel centroid and median depth, score from the mask's area. Its
+    CSV depends only on the detections, so the bookkeeping tests compare runs without the method."""
+
+    def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None):
+        v, u = np.nonzero(np.asarray(mask, bool))
+        z = np.asarray(depth_mm)[v, u]
+        t = np.array([u.mean(), v.mean(), float(np.median(z[z > 0])) if (z > 0).any() else 1000.0])
+        return types.SimpleNamespace(R=np.eye(3), t=t, score=min(1.0, len(u) / 5000.0), n_hypotheses=1, timings={})
+
+
+@pytest.fixture(scope="module")
+def fake_clean(mini_split, tmp_path_factory):
+    """The bookkeeping tests' reference: the fake estimator in the driver process."""
+    out = tmp_path_factory.mktemp("fake1") / "oneviewall_mini-test.csv"
+    _api_run(mini_split, out, FakePose(), InProcessEngine(threads=1, log=lambda *a: None))
+    assert len(csv_rows(out)) >= 4 * N_IMAGES - 4
+    return out
+
+
 @pytest.fixture(scope="module")
 def clean_run(mini_split, tmp_path_factory):
-    """The reference: ``--workers 1`` (in the driver process)."""
+    """The reference of the real-method tests: ``--workers 1`` (in the driver process)."""
     out = cli_run(mini_split, tmp_path_factory.mktemp("w1") / "oneviewall_mini-test.csv", "--workers", "1")
     rows = csv_rows(out)
     assert len(rows) >= 4 * N_IMAGES - 4  # the mini-split has 4 targets per image
     return out
 
 
+@pytest.mark.slow
 def test_same_csv_with_one_and_two_workers(mini_split, clean_run, tmp_path):
     out = cli_run(mini_split, tmp_path / "oneviewall_mini-test.csv", "--workers", "2")
     assert csv_rows(out) == csv_rows(clean_run)
@@ -64,16 +99,13 @@ def test_same_csv_with_one_and_two_workers(mini_split, clean_run, tmp_path):
 
 
 class KillOnce:
-    """Wraps the real estimator (built in the worker); on ``im_id`` the first worker to get it is
-    SIGKILLed (the marker file says it happened once), as the OOM killer would."""
+    """Wraps an estimator (the fake); on ``im_id`` the first worker to get it is SIGKILLed (the
+    marker file says it happened once), as the OOM killer would."""
 
-    def __init__(self, factory, marker: str, im_id: int, always: bool = False):
-        self.factory, self.marker, self.im_id, self.always = factory, marker, im_id, always
-        self.inner = None
+    def __init__(self, inner, marker: str, im_id: int, always: bool = False):
+        self.inner, self.marker, self.im_id, self.always = inner, marker, im_id, always
 
     def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None):
-        if self.inner is None:
-            self.inner = self.factory.build()
         if self._hit(rgb):
             if self.always or not os.path.exists(self.marker):
                 Path(self.marker).write_text(str(os.getpid()))
@@ -126,22 +158,18 @@ class MarkedDataset(BopDataset):
         return sc
 
 
-def _config():
-    return runmod.make_config(mode="lightweight", seed=0)
-
-
-def test_killed_worker_loses_nothing(mini_split, clean_run, tmp_path):
+def test_killed_worker_loses_nothing(mini_split, fake_clean, tmp_path):
     marker = tmp_path / "killed"
-    est = KillOnce(EstimatorFactory(runmod.make_estimator, (_config(),)), str(marker), im_id=2)
+    est = KillOnce(FakePose(), str(marker), im_id=2)
     engine = LocalEngine(2, threads=1, log=lambda *a: None)
     out = tmp_path / "k" / "oneviewall_mini-test.csv"
     res = _api_run(mini_split, out, est, engine, MarkedDataset("mini", mini_split.bop_path))
     assert marker.is_file() and int(marker.read_text()) in engine.pids  # a worker really was killed
     assert len(engine.pids) == 3  # two workers + the replacement
-    assert csv_rows(out) == csv_rows(clean_run)
+    assert csv_rows(out) == csv_rows(fake_clean)
     s = engine.summary
-    assert s["worker_deaths"] == 1 and s["retried"] == 1 and s["failed"] == 0
-    assert any("killed by SIGKILL" in e and "image 1/2" in e for e in s["events"])
+    assert s.worker_deaths == 1 and s.retried == 1 and s.failed == 0
+    assert any("killed by SIGKILL" in e and "image 1/2" in e for e in s.events)
     keys = [
         tuple(json.loads(ln)[k] for k in ("scene_id", "im_id"))
         for ln in runmod.cache_path(out).read_text().splitlines()[1:]
@@ -150,30 +178,33 @@ def test_killed_worker_loses_nothing(mini_split, clean_run, tmp_path):
     assert res.n_images == N_IMAGES and not res.skips
 
 
-def test_prestarted_workers_take_the_run(mini_split, clean_run, tmp_path):
+def test_prestarted_workers_take_the_run(mini_split, fake_clean, tmp_path):
     """engine.prestart (what the CLI does before loading detections and references): the run uses
     those processes (no new ones), gives the clean run's CSV, and ends them."""
     engine = LocalEngine(2, threads=1, log=lambda *a: None)
     engine.prestart(N_IMAGES)
     started = list(engine.pids)
-    assert len(started) == 2 and engine.summary["prestarted"] == 2
+    assert len(started) == 2 and engine.summary.extra["prestarted"] == 2
     out = tmp_path / "p" / "oneviewall_mini-test.csv"
-    _api_run(mini_split, out, EstimatorFactory(runmod.make_estimator, (_config(),)), engine)
+    _api_run(mini_split, out, FakePose(), engine)
     engine.close()
     assert engine.pids == started  # the pre-started workers did the images
-    assert csv_rows(out) == csv_rows(clean_run)
-    assert sum(m["images"] for m in engine.summary["memory_mb"].values()) == N_IMAGES
+    assert csv_rows(out) == csv_rows(fake_clean)
+    assert sum(m["images"] for m in engine.summary.memory_mb.values()) == N_IMAGES
+    eng = json.loads(out.with_name("oneviewall_mini-test_run.json").read_text())["engine"]
+    assert eng == engine.summary.to_dict() and list(eng)[:3] == ["name", "workers", "threads"]
+    assert list(eng)[-1] == "prestarted" and eng["workers"] == 2
     assert not any(_alive(pid) for pid in started)
 
 
-def test_prestarted_worker_killed_before_the_spec_is_replaced(mini_split, clean_run, tmp_path):
+def test_prestarted_worker_killed_before_the_spec_is_replaced(mini_split, fake_clean, tmp_path):
     engine = LocalEngine(2, threads=1, log=lambda *a: None)
     engine.prestart(N_IMAGES)
     os.kill(engine.pids[0], signal.SIGKILL)
     out = tmp_path / "pk" / "oneviewall_mini-test.csv"
-    res = _api_run(mini_split, out, EstimatorFactory(runmod.make_estimator, (_config(),)), engine)
-    assert len(engine.pids) == 3 and engine.summary["worker_deaths"] == 1  # replaced, nothing retried
-    assert csv_rows(out) == csv_rows(clean_run) and not res.skips
+    res = _api_run(mini_split, out, FakePose(), engine)
+    assert len(engine.pids) == 3 and engine.summary.worker_deaths == 1  # replaced, nothing retried
+    assert csv_rows(out) == csv_rows(fake_clean) and not res.skips
 
 
 def test_prestarted_workers_end_when_no_image_needs_them(tmp_path):
@@ -198,15 +229,15 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_image_failing_every_try_is_reported_not_fatal(mini_split, clean_run, tmp_path):
+def test_image_failing_every_try_is_reported_not_fatal(mini_split, fake_clean, tmp_path):
     marker = tmp_path / "killed"
-    est = KillOnce(EstimatorFactory(runmod.make_estimator, (_config(),)), str(marker), im_id=1, always=True)
+    est = KillOnce(FakePose(), str(marker), im_id=1, always=True)
     engine = LocalEngine(2, threads=1, max_tries=2, log=lambda *a: None)
     out = tmp_path / "f" / "oneviewall_mini-test.csv"
     res = _api_run(mini_split, out, est, engine, MarkedDataset("mini", mini_split.bop_path))
-    assert engine.summary["worker_deaths"] == 2 and engine.summary["failed"] == 1
+    assert engine.summary.worker_deaths == 2 and engine.summary.failed == 1
     # every other image as in the clean run; image 1 has no row and is in _skips.md
-    assert csv_rows(out) == [r for r in csv_rows(clean_run) if not r.startswith("1,1,")]
+    assert csv_rows(out) == [r for r in csv_rows(fake_clean) if not r.startswith("1,1,")]
     failed = [s for s in res.skips if s["im_id"] == 1]
     assert len(failed) == 1 and failed[0]["reason"].startswith(FAILED_PREFIX) and "SIGKILL" in failed[0]["reason"]
     md = out.with_name("oneviewall_mini-test_skips.md").read_text()
@@ -214,9 +245,8 @@ def test_image_failing_every_try_is_reported_not_fatal(mini_split, clean_run, tm
     # not cached: a resumed run tries it again (and now it works)
     cached = {json.loads(ln)["im_id"] for ln in runmod.cache_path(out).read_text().splitlines()[1:]}
     assert 1 not in cached and len(cached) == N_IMAGES - 1
-    est2 = EstimatorFactory(runmod.make_estimator, (_config(),))
-    _api_run(mini_split, out, est2, InProcessEngine(threads=1, log=lambda *a: None))
-    assert csv_rows(out) == csv_rows(clean_run)
+    _api_run(mini_split, out, FakePose(), InProcessEngine(threads=1, log=lambda *a: None))
+    assert csv_rows(out) == csv_rows(fake_clean)
 
 
 class Broken(Exception):
@@ -236,19 +266,17 @@ class FailOn:
         return self.inner.estimate(reference, rgb, depth_mm, K, mask, bbox=bbox)
 
 
-def test_in_process_exception_is_retried_then_a_skip(mini_split, clean_run, tmp_path):
-    import torch
-
-    torch.set_num_threads(1)
-    est = FailOn(runmod.make_estimator(_config()))
+def test_in_process_exception_is_retried_then_a_skip(mini_split, fake_clean, tmp_path):
+    est = FailOn(FakePose())
     engine = InProcessEngine(threads=1, max_tries=2, log=lambda *a: None)
     out = tmp_path / "oneviewall_mini-test.csv"
     res = _api_run(mini_split, out, est, engine, MarkedDataset("mini", mini_split.bop_path))
-    assert csv_rows(out) == [r for r in csv_rows(clean_run) if not r.startswith("1,3,")]
+    assert csv_rows(out) == [r for r in csv_rows(fake_clean) if not r.startswith("1,3,")]
     (s,) = [s for s in res.skips if s["im_id"] == 3]
-    assert "Broken: broken on purpose" in s["reason"] and engine.summary["retried"] == 1
+    assert "Broken: broken on purpose" in s["reason"] and engine.summary.retried == 1 and engine.summary.failed == 1
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_workers_and_keeps_finished_images(mini_split, clean_run, tmp_path):
     """The CLI in its own process group, SIGINT to the group (what a terminal's Ctrl-C does) once
     two images are cached; then the same command resumes to the clean run's CSV."""
@@ -311,20 +339,78 @@ def _group(pgid: int) -> list[str]:
 
 
 def test_make_engine_defaults_and_errors(monkeypatch):
-    args = types.SimpleNamespace(workers=None, threads=None, engine="local")
-    eng = make_engine(args, n_images=100)
-    if available_cores() > 1:
-        assert isinstance(eng, LocalEngine) and eng.workers == available_cores() and eng.threads == 1
-    assert isinstance(make_engine(args, n_images=1), InProcessEngine)  # one image: no pool
-    args.workers, args.threads = 3, 2
-    eng = make_engine(args, n_images=2)
+    from bop_toolkit_adapter.run import add_arguments
+
+    monkeypatch.setattr(engine_mod, "available_cores", lambda: 5)  # any machine: a 5-core one
+    parsed = add_arguments(__import__("argparse").ArgumentParser()).parse_args(
+        ["--dataset", "d", "--detections", "gt", "--out", "m_d-test.csv"]
+    )
+    opts = EngineOptions.from_args(parsed)
+    assert opts == EngineOptions()  # the parser's defaults are the options' defaults
+    eng = make_engine(opts, n_images=100)
+    assert isinstance(eng, LocalEngine) and eng.workers == 5 and eng.threads == 1  # default: every core
+    assert make_engine(opts, n_images=3).workers == 3  # never more workers than images
+    assert isinstance(make_engine(opts, n_images=1), InProcessEngine)  # one image: no pool
+    monkeypatch.setattr(engine_mod, "available_cores", lambda: 1)
+    assert isinstance(make_engine(opts, n_images=100), InProcessEngine)  # one core: in the driver process
+    eng = make_engine(EngineOptions(workers=3, threads=2), n_images=2)
     assert isinstance(eng, LocalEngine) and eng.workers == 2 and eng.threads == 2
-    args.workers = 0
     with pytest.raises(BopInputError, match="--workers must be >= 1"):
-        make_engine(args)
+        make_engine(EngineOptions(workers=0))
+    with pytest.raises(BopInputError, match="--engine: expected one of local, ray, got 'dask'"):
+        make_engine(EngineOptions(engine="dask"))
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
     with pytest.raises(BopInputError, match=r"pip install -e '\.\[ray\]'"):
-        make_engine(types.SimpleNamespace(engine="ray", workers=None, threads=None))
+        make_engine(EngineOptions(engine="ray"))
+
+
+def _engine_classes():
+    from bop_toolkit_adapter.engine.ray_engine import RayEngine
+
+    return [InProcessEngine, LocalEngine, RayEngine]
+
+
+@pytest.mark.parametrize("cls", _engine_classes(), ids=lambda c: c.__name__)
+def test_every_engine_satisfies_the_protocol(cls):
+    """Each engine has every member of engine.base.Engine, with the protocol's parameters (names
+    and order; extra trailing ones must have defaults): the driver can take any of them."""
+    for name in ("prestart", "imap", "close"):
+        want = list(inspect.signature(getattr(Engine, name)).parameters)
+        got = inspect.signature(getattr(cls, name)).parameters
+        assert list(got)[: len(want)] == want, (cls.__name__, name, list(got))
+        extra = list(got.values())[len(want) :]
+        assert all(p.default is not inspect.Parameter.empty for p in extra), (cls.__name__, name)
+    assert isinstance(cls.name, str) and cls.name
+    if cls is not _engine_classes()[2]:  # Ray needs ray installed to be built (test_ray_engine.py)
+        eng = cls(1, log=lambda *a: None) if cls is LocalEngine else cls(threads=1, log=lambda *a: None)
+        assert isinstance(eng, Engine) and isinstance(eng.summary, EngineSummary)
+        eng.close()
+
+
+def test_engine_summary_json_is_a_plain_record():
+    s = EngineSummary("ray", 2, 1, extra={"address": "local", "cpus_per_worker": 1.0})
+    s.start()
+    s.retried += 1
+    s.event("x")
+    s.ready()
+    s.stop()
+    d = s.to_dict()
+    assert list(d) == [
+        "name",
+        "workers",
+        "threads",
+        "retried",
+        "failed",
+        "worker_deaths",
+        "events",
+        "memory_mb",
+        "startup_s",
+        "wall_s",
+        "address",
+        "cpus_per_worker",
+    ]
+    assert d["retried"] == 1 and d["events"] == ["x"] and d["wall_s"] >= d["startup_s"] >= 0
+    assert json.loads(json.dumps(d)) == d and s.postfix() == {"workers": 2, "retried": 1}
 
 
 def test_make_eval_passes_the_engine_flags_on():
