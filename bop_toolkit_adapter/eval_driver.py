@@ -152,8 +152,8 @@ def _score_detection_task(
         dataset,
         csv_path,
         out_dir,
-        device=getattr(args, "device", None),
-        max_estimates_per_image=getattr(args, "max_per_image", None),
+        device=args.device,
+        max_estimates_per_image=args.max_per_image,
         **kw,
     )
     print(f"scores ({csv_path.name}): {bop24_score_line(scores)}")
@@ -421,7 +421,7 @@ def _main(args, command: str) -> int:
             return 1
         if res.summary_path:
             run_summary = json.loads(Path(res.summary_path).read_text())
-    if getattr(args, "task", "target") == "detection":
+    if args.task == "detection":
         return _score_detection_task(args, dataset, csv_path, out_dir, command, run_summary, code_version)
     targets_file = write_targets_subset(dataset, args.images, args.max_images, out_dir / "targets_evaluated.json")
     if targets_file:

@@ -20,6 +20,7 @@ from ..engine import add_arguments as add_engine_arguments
 from ..errors import BopInputError
 from ..fingerprint import code_version, config_record, dataset_files, folder_hashes, references_record, sha256_file
 from ..references import ReferenceProvider
+from . import scoring
 from .config import (
     MIRROR_FUSION_CHOICES,
     MODE_CHOICES,
@@ -31,7 +32,7 @@ from .config import (
 )
 from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE, run
 from .records import RunResult, _reason_class
-from .scoring import DEFAULT_DETECTIONS_PER_OBJECT, SCORE_FORMULA
+from .scoring import DEFAULT_DETECTIONS_PER_OBJECT
 from .selection import TASKS, bbox_sizes_by_object, image_keys, load_detections_arg, parse_images, select_images
 
 
@@ -178,7 +179,7 @@ def _selection_settings(args) -> dict:
     return {
         "task": kw["task"],
         "detections_per_object": kw["per_object"],
-        "score_formula": SCORE_FORMULA,
+        "score_formula": scoring.score_formula(),
         **(
             {"score_floor": kw["score_floor"], "max_per_image": kw["max_per_image"]}
             if kw["task"] == "detection"

@@ -30,8 +30,12 @@ import numpy as np
 DEFAULT_DETECTIONS_PER_OBJECT = 3
 #: exponent of the detector's score in the combined score
 DET_EXPONENT = 3.0
-#: recorded in the run fingerprint: a change of the formula refuses to resume an older cache
-SCORE_FORMULA = "det_score**3 * clip(pose_score, 0, 1)"
+
+
+def score_formula() -> str:
+    """The formula as recorded in the run fingerprint ("det_score**3 * clip(pose_score, 0, 1)"),
+    made from ``DET_EXPONENT`` when called: a change of the exponent refuses to resume an older cache."""
+    return f"det_score**{DET_EXPONENT:g} * clip(pose_score, 0, 1)"
 
 
 def calibrated_pose_score(pose_score: float) -> float:

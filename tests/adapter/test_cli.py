@@ -20,11 +20,33 @@ def test_a_subcommand_whose_import_fails_is_an_error_not_a_missing_command(monke
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
+    """Bad input (BopInputError) is exit 2 and one line on stderr naming the file; ``check`` of a
+    file that is not there is the checker's verdict (exit 1: the CSV is not submittable)."""
+    out = tmp_path / "r" / "oneviewall_lmo-test.csv"
+    for argv in (
+        ["run", "--dataset", "lmo", "--bop-path", str(tmp_path / "nowhere"), "--detections", "gt", "--out", str(out)],
+        [
+            "eval",
+            "--dataset",
+            "lmo",
+            "--bop-path",
+            str(tmp_path / "nowhere"),
+            "--results",
+            str(out),
+            "--out",
+            str(tmp_path),
+        ],
+    ):
+        rc = cli.main(argv)
+        err = capsys.readouterr()
+        assert rc == 2, argv
+        assert err.err.splitlines() == [f"error: {tmp_path / 'nowhere'}: dataset root is not a folder"], argv
+        assert "Traceback" not in err.err + err.out
     rc = cli.main(["check", str(tmp_path / "missing_lmo-test.csv"), "--dataset", "lmo"])
     err = capsys.readouterr()
-    assert rc in (1, 2)
+    assert rc == 1
     assert "Traceback" not in err.err + err.out
-    assert "missing_lmo-test.csv" in err.err + err.out
+    assert f"{tmp_path / 'missing_lmo-test.csv'}: error: file not found" in err.err
 
 
 def test_a_subcommand_imports_only_its_own_module():

@@ -241,6 +241,26 @@ PER_OBJECT = {
     "add_0.1d": "ADD_0.1d",
     "adi_0.1d": "ADI_0.1d",
 }
+# the error functions (evaluate(errors=...)) each score needs: a score of our output is compared
+# whenever its errors were computed, and must then be there
+NEEDS = {
+    "bop19_average_recall_vsd": {"vsd"},
+    "bop19_average_recall_mssd": {"mssd"},
+    "bop19_average_recall_mspd": {"mspd"},
+    "bop19_average_recall": {"vsd", "mssd", "mspd"},
+    "add_s_0.1d": {"ad"},
+    "add_0.1d": {"add"},
+    "adi_0.1d": {"adi"},
+}
+PER_OBJECT_POOLED = {  # per-object score -> its pooled key (for NEEDS)
+    "AR_VSD": "bop19_average_recall_vsd",
+    "AR_MSSD": "bop19_average_recall_mssd",
+    "AR_MSPD": "bop19_average_recall_mspd",
+    "AR": "bop19_average_recall",
+    "add_s_0.1d": "add_s_0.1d",
+    "add_0.1d": "add_0.1d",
+    "adi_0.1d": "adi_0.1d",
+}
 # pooled AR terms: the contract is 2e-4; measured since the scorer reproduces the toolkit renderer's 1/256-px
 # vertex snapping and 16-bit depth buffer: at most 7.0e-5 (test-megapose, 5 net (tau, threshold) flips of a
 # few single pixels), 0 on six of the nine CSVs
@@ -282,19 +302,27 @@ def test_matches_the_official_toolkit(lmo_dataset, lmo_bop_path, name):
     expected = expected[name]
     errors = FULL if os.environ.get("BOP_ONEVIEWALL_FULL_EVAL_TEST") == "1" else ERRORS[name]
     s = evaluate(lmo_dataset, lmo_bop_path / "results" / name, None, errors=errors, progress=False, workers=2)
-    checked = 0
-    for ours, theirs in KEYS.items():
-        if ours in s:
-            tol = AR_TOL if ours.startswith("bop19") else RECALL_TOL
-            assert abs(s[ours] - expected[theirs]) <= tol, (ours, s[ours], expected[theirs])
-            checked += 1
-    assert checked >= 3
+    want_keys = [k for k in KEYS if NEEDS[k] <= set(errors)]  # the scores these error functions give
+    assert [k for k in want_keys if k not in s] == [], f"{name}: scores missing from our output"
+    for ours in want_keys:
+        tol = AR_TOL if ours.startswith("bop19") else RECALL_TOL
+        assert abs(s[ours] - expected[KEYS[ours]]) <= tol, (ours, s[ours], expected[KEYS[ours]])
+    assert len(want_keys) >= 3  # every CSV gets MSSD, MSPD and an ADD recall at least
     assert s["bop19_average_time_per_image"] == pytest.approx(expected["average_time_per_image"], rel=1e-12)
     per = expected["per_object"]
+    compared = 0
     for ours, theirs in PER_OBJECT.items():
+        if not NEEDS[PER_OBJECT_POOLED[ours]] <= set(errors):
+            continue
+        assert set(per[theirs]) <= set(s["per_object"]), (name, ours, sorted(per[theirs]), sorted(s["per_object"]))
         for o, want in per[theirs].items():
-            if ours in s["per_object"][o]:
-                tol = PER_OBJECT_VSD_TOL if ours in ("AR_VSD", "AR") else RECALL_TOL
-                assert abs(s["per_object"][o][ours] - want) <= tol, (o, ours, s["per_object"][o][ours], want)
+            assert ours in s["per_object"][o], (name, o, ours)
+            tol = PER_OBJECT_VSD_TOL if ours in ("AR_VSD", "AR") else RECALL_TOL
+            assert abs(s["per_object"][o][ours] - want) <= tol, (o, ours, s["per_object"][o][ours], want)
+            compared += 1
+    # every object of the toolkit's table, for every score computed (LM-O scene 2 has 8 objects)
+    n_terms = sum(NEEDS[PER_OBJECT_POOLED[k]] <= set(errors) for k in PER_OBJECT)
+    assert compared == sum(len(per[PER_OBJECT[k]]) for k in PER_OBJECT if NEEDS[PER_OBJECT_POOLED[k]] <= set(errors))
+    assert compared >= 8 * n_terms >= 8 * 3, (name, compared, n_terms)
     if name == "test-gt_lmo-test.csv":
         assert all(s[k] == 1.0 for k in KEYS if k in s) and "bop19_average_recall" in s

@@ -17,48 +17,103 @@ from bop_oneviewall.score.geometric import GeometricScorer
 from synthetic_objects import K_QUERY as K_Q, symmetric_query
 
 
-#: the method's constants as published / as they were before they moved into the config
+#: every field of PipelineConfig with its default: the method's constants as published / as they were
+#: before they moved into the config. A new field must be added here (the test below fails until it is).
 DEFAULTS = {
+    "mode": "standard",
+    "refine": True,
+    "iterations": 3,
+    "refiner": "icp",
+    "scorer": "geometric",
+    "mirror_fusion": "auto",
+    "upright_pruning": None,
+    "device": None,
+    "seed": 0,
+    "weights_dir": None,
+    "max_reference_points": 2500,
+    "work_size": 96,
+    "crop_scale": 1.3,
+    "coarse_size": 48,
+    "coarse_points": 500,
+    "coarse_steps": 5,
+    "coarse_radius": (0.4, 0.1),
+    "keep_frac": 0.125,
+    "keep_min": 6,
+    "fine_steps": 6,
+    "fine_points": 1500,
+    "fine_radius": (0.12, 0.03),
+    "polish_k": 3,
+    "polish_steps": 10,
+    "polish_radius": (0.1, 0.03),
+    "track_polish_steps": 12,
+    "max_batch_detections": None,
+    "score_inlier_frac": 0.05,
+    "depth_radius_correction": 0.5,
+    "icp_point_to_point_weight": 0.05,
+    "icp_visibility_frac": 0.03,
+    "icp_visibility_min_mm": 3.0,
+    "icp_max_step_deg": 15.0,
+    "icp_max_translation_frac": 0.3,
+    "icp_mask_dilation_px": 2,
+    "icp_search_stride_px": (1, 2),
+    "icp_coarse_search_last_steps": 2,
+    "icp_damping_rel": 0.001,
+    "icp_damping_abs": 1e-06,
+    "icp_min_pairs": 12,
     "score_w_violation": 1.0,
     "score_w_outside": 0.5,
     "score_w_color": 0.3,
     "score_min_inlier_mm": 5.0,
-    "score_inlier_frac": 0.05,
-    "icp_visibility_min_mm": 3.0,
-    "icp_visibility_frac": 0.03,
-    "icp_damping_rel": 1e-3,
-    "icp_damping_abs": 1e-6,
-    "icp_min_pairs": 12,
-    "icp_max_translation_frac": 0.3,
-    "icp_max_step_deg": 15.0,
-    "icp_point_to_point_weight": 0.05,
-    "icp_search_stride_px": (1, 2),
-    "icp_coarse_search_last_steps": 2,
-    "icp_mask_dilation_px": 2,
     "score_mask_dilation_px": 2,
-    "coarse_radius": (0.4, 0.1),
-    "fine_radius": (0.12, 0.03),
-    "polish_radius": (0.1, 0.03),
     "upright_tau": 0.35,
-    "splat_lambda": 1.0,
-    "splat_near_mm": 1.0,
     "self_check_threshold": 0.3,
     "reference_edge_jump_mm": 15.0,
     "reference_outlier_n_mad": 4.0,
     "reference_min_points": 30,
     "reference_size_n_sigma": 3.0,
     "normals_max_jump_mm": 20.0,
-    "iterations": 3,
-    "refine": True,
+    "splat_lambda": 1.0,
+    "splat_near_mm": 1.0,
 }
 
 
 def test_asdict_is_the_complete_record_with_the_published_defaults():
     d = dataclasses.asdict(PipelineConfig())
-    for k, v in DEFAULTS.items():
-        assert d[k] == v, k
+    assert [f.name for f in dataclasses.fields(PipelineConfig)] == list(DEFAULTS)  # every field, none extra
+    assert d == DEFAULTS
     # every field is plain data (the record serialises)
     assert all(isinstance(v, (int, float, str, bool, tuple, type(None))) for v in d.values())
+
+
+def _documented_fields() -> dict[str, bool]:
+    """Field -> documented: named as ``name:`` in the class docstring, or under a ``#:`` comment
+    (a comment documents the consecutive fields below it)."""
+    import ast
+    import inspect
+
+    from bop_oneviewall import config as config_mod
+
+    src = inspect.getsource(config_mod)
+    cls = next(n for n in ast.parse(src).body if isinstance(n, ast.ClassDef) and n.name == "PipelineConfig")
+    doc = ast.get_docstring(cls) or ""
+    lines = src.splitlines()
+    field_lines = {n.lineno for n in cls.body if isinstance(n, ast.AnnAssign)}
+    out = {}
+    for n in cls.body:
+        if not isinstance(n, ast.AnnAssign):
+            continue
+        name = n.target.id
+        ln = n.lineno - 1
+        while ln in field_lines:  # the fields of a group share the comment above the first one
+            ln -= 1
+        out[name] = f"{name}:" in doc or lines[ln - 1].strip().startswith("#:")
+    return out
+
+
+def test_every_field_is_documented():
+    documented = _documented_fields()
+    assert set(documented) == set(DEFAULTS)
+    assert [k for k, ok in documented.items() if not ok] == []
 
 
 def test_validation_names_the_field():

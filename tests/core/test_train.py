@@ -177,8 +177,10 @@ def test_score_training_step_and_checkpoint(tmp_path):
     assert [r["step"] for r in h] == [0, 1, 2]
     assert "train_loss" not in h[0] and "val_loss" in h[0] and "val_loss" in h[2]
     tl = [r["train_loss"] for r in h[1:]]
-    # a soft cross-entropy over 4 hypotheses: positive, finite (log 4 = 1.39 for uniform logits)
-    assert all(math.isfinite(v) and 0.0 < v < 20.0 for v in tl)
+    # a soft cross-entropy over 4 hypotheses; the untrained scorer's head is zero-initialised, so its
+    # logits are uniform and the loss is log 4 whatever the targets (measured 1.3863 and 1.3864; it
+    # leaves log 4 from the fourth step on, 1.17 after 12 steps on one batch)
+    assert tl == pytest.approx([math.log(4.0)] * 2, abs=1e-3)
     sc = LearnedScorer.from_weights(tmp_path, "cpu")
     assert sc.net.width == 0.125
     net = load_network("score", tmp_path)
