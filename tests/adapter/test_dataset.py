@@ -116,3 +116,30 @@ def test_depth_scale_default_is_the_camera_file_else_an_error(tmp_path):
     with pytest.raises(BopInputError, match="image 0: no 'depth_scale'") as exc:
         scene.depth_mm(0)
     assert "scene_camera.json" in str(exc.value) and "camera.json" in str(exc.value)
+
+
+def test_the_documented_use_on_the_mini_split(mini_split):
+    """What BopDataset's docstring shows (its examples are skipped there: they need a dataset on
+    disk), run on the generated mini-split: the targets as the JSON file lists them, the models'
+    diameters from models_info.json and the vertices, a scene's images with the depth scale applied."""
+    ds = BopDataset("mini", mini_split.bop_path)
+    raw = json.loads((mini_split.root / "test_targets_bop19.json").read_text())
+    t0 = ds.targets()[0]
+    assert (t0.scene_id, t0.im_id, t0.obj_id, t0.inst_count) == tuple(
+        raw[0][k] for k in ("scene_id", "im_id", "obj_id", "inst_count")
+    )
+    assert len(ds.targets()) == len(raw)
+    info = json.loads((mini_split.root / "models_eval" / "models_info.json").read_text())
+    for obj_id in ds.params.obj_ids:
+        assert ds.models_info[obj_id].diameter == pytest.approx(info[str(obj_id)]["diameter"], rel=1e-12)
+        v = ds.model(obj_id, eval_models=True).vertices
+        span = float(np.linalg.norm(v.max(0) - v.min(0)))  # the box diagonal bounds the diameter
+        assert 0.5 * span <= ds.models_info[obj_id].diameter <= span * (1 + 1e-6)
+    sc = ds.scene(t0.scene_id)
+    depth, rgb, K = sc.depth_mm(t0.im_id), sc.rgb(t0.im_id), sc.K(t0.im_id)
+    assert rgb.shape == (*depth.shape, 3) and rgb.dtype == np.uint8 and K.shape == (3, 3)
+    scale = json.loads((sc.dir / "scene_camera.json").read_text())[str(t0.im_id)].get("depth_scale", 1.0)
+    import imageio.v3 as iio
+
+    raw_depth = iio.imread(sc.dir / "depth" / f"{t0.im_id:06d}.png").astype(np.float64)
+    np.testing.assert_allclose(depth, raw_depth * scale, rtol=1e-6)

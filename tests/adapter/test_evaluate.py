@@ -325,4 +325,4 @@ def test_matches_the_official_toolkit(lmo_dataset, lmo_bop_path, name):
     assert compared == sum(len(per[PER_OBJECT[k]]) for k in PER_OBJECT if NEEDS[PER_OBJECT_POOLED[k]] <= set(errors))
     assert compared >= 8 * n_terms >= 8 * 3, (name, compared, n_terms)
     if name == "test-gt_lmo-test.csv":
-        assert all(s[k] == 1.0 for k in KEYS if k in s) and "bop19_average_recall" in s
+        assert all(s[k] == 1.0 for k in want_keys) and "bop19_average_recall" in want_keys
