@@ -165,8 +165,8 @@ def _score_detection_task(
         dataset,
         csv_path,
         out_dir,
-        device=getattr(args, "device", None),
-        max_estimates_per_image=getattr(args, "max_per_image", None),
+        device=args.device,
+        max_estimates_per_image=args.max_per_image,
         **kw,
     )
     if not scores.get("n_estimates_scored"):
@@ -446,7 +446,7 @@ def _main(args, command: str) -> int:
         rc = _run_and_score(args, command, dataset, out_dir, staging.dir, code_version)
         if rc != 0:
             return rc
-        task = "detection" if getattr(args, "task", "target") == "detection" else "target"
+        task = "detection" if args.task == "detection" else "target"
         staging.publish(stale=EVAL_OUTPUTS[task])
     print(f"summary: {out_dir / 'eval.md'}")
     return 0
@@ -486,7 +486,7 @@ def _run_and_score(args, command: str, dataset, out_dir: Path, stage: Path, code
             return 1
         if res.summary_path:
             run_summary = json.loads(Path(res.summary_path).read_text())
-    if getattr(args, "task", "target") == "detection":
+    if args.task == "detection":
         return _score_detection_task(args, dataset, csv_path, stage, command, run_summary, code_version)
     targets_file = write_targets_subset(dataset, args.images, args.max_images, stage / "targets_evaluated.json")
     if targets_file:
