@@ -91,6 +91,12 @@ class OneViewAll:
     def device(self) -> torch.device:
         return default_device(self.config.device)
 
+    @property
+    def detections_per_pass(self) -> int:
+        """Detections whose hypotheses :meth:`estimate_many` stacks into one refiner / scorer pass:
+        ``config.max_batch_detections``, None = 8 on CUDA, 1 on the CPU."""
+        return int(self.config.max_batch_detections or (8 if self.device.type == "cuda" else 1))
+
     def hypotheses(self, device: DeviceLike = None) -> torch.Tensor:
         """The mode's rotation hypotheses (N, 3, 3), cached per device."""
         cfg = self.config
@@ -191,7 +197,7 @@ class OneViewAll:
         rgb_t = rgb if isinstance(rgb, torch.Tensor) else as_tensor(rgb, dtype=torch.uint8, device=dev)
         depth_t, K_t = as_tensor(depth_mm, device=dev), as_tensor(K, device=dev)  # converted once for all
         out: list[PoseEstimate] = []
-        step = self.config.max_batch_detections or (8 if dev.type == "cuda" else 1)
+        step = self.detections_per_pass
         for i in range(0, len(masks), step):
             t0 = time.perf_counter()
             part = zip(masks[i : i + step], bboxes[i : i + step])

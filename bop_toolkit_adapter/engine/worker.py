@@ -44,7 +44,9 @@ class EstimatorFactory:
 class WorkerSpec:
     """Recipe of a worker (picklable). ``estimator``: a built estimator (pickled with the spec) or an
     EstimatorFactory. ``process``: ``process_image(dataset, scene_id, im_id, dets, references,
-    estimator, seed) -> record``. ``threads``: torch intra-op threads in the worker (None: leave)."""
+    estimator, seed) -> record``. ``threads``: torch intra-op threads in the worker (None: leave).
+    ``inst_counts``: {(scene_id, im_id): {obj_id: inst_count}} of the target task when the run prunes
+    the detections that cannot be kept (passed on as ``process(..., inst_counts=)``), else None."""
 
     dataset: Any
     references: Any
@@ -53,6 +55,7 @@ class WorkerSpec:
     seed: int = 0
     threads: int | None = 1
     paths: list[str] = field(default_factory=list)
+    inst_counts: dict | None = None
 
     def __post_init__(self):
         if not self.paths:
@@ -172,8 +175,11 @@ class ImageWorker:
         for d in dets:
             if hasattr(d, "_scene") and d._scene is None:
                 d._scene = ds.scene(d.scene_id)
+        extra = {}
+        if self.spec.inst_counts is not None:
+            extra["inst_counts"] = self.spec.inst_counts.get((int(key[0]), int(key[1])), {})
         return self.spec.process(
-            ds, int(key[0]), int(key[1]), dets, self.spec.references, self.estimator, self.spec.seed
+            ds, int(key[0]), int(key[1]), dets, self.spec.references, self.estimator, self.spec.seed, **extra
         )
 
     def safe_call(self, key, dets) -> tuple:

@@ -72,7 +72,12 @@ from .records import (  # noqa: F401
     check_run_csv,
     records_to_estimates,
 )
-from .scoring import DEFAULT_DETECTIONS_PER_OBJECT, calibrated_pose_score, combined_score  # noqa: F401
+from .scoring import (  # noqa: F401
+    DEFAULT_DETECTIONS_PER_OBJECT,
+    calibrated_pose_score,
+    combined_score,
+    score_upper_bound,
+)
 from .selection import (  # noqa: F401
     TASKS,
     GtDetection,

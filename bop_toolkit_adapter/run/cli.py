@@ -181,6 +181,7 @@ def _selection_kwargs(args) -> dict:
         "per_object": getattr(args, "detections_per_object", DEFAULT_DETECTIONS_PER_OBJECT),
         "score_floor": getattr(args, "score_floor", DEFAULT_SCORE_FLOOR),
         "max_per_image": getattr(args, "max_per_image", MAX_PER_IMAGE),
+        "prune_detections": getattr(args, "prune_detections", "on") == "on",
     }
 
 
@@ -191,6 +192,7 @@ def _selection_settings(args) -> dict:
         "task": kw["task"],
         "detections_per_object": kw["per_object"],
         "score_formula": SCORE_FORMULA,
+        **({"prune_detections": kw["prune_detections"]} if kw["task"] == "target" else {}),
         **(
             {"score_floor": kw["score_floor"], "max_per_image": kw["max_per_image"]}
             if kw["task"] == "detection"
@@ -290,6 +292,14 @@ def _selection_arguments(p: argparse.ArgumentParser) -> None:
         metavar="K",
         help="target task: estimate the K best-scored detections of each target object (at least its "
         f"inst_count); the CSV score ranks them (default {DEFAULT_DETECTIONS_PER_OBJECT})",
+    )
+    p.add_argument(
+        "--prune-detections",
+        default="on",
+        choices=ON_OFF,
+        help="target task: do not estimate a detection whose best possible CSV score (detector score ** 3) "
+        "cannot enter the inst_count best rows of its object (exact: the rows the toolkit keeps are the "
+        "same; off: estimate all K, e.g. to re-score the cache with another formula)",
     )
     p.add_argument(
         "--score-floor",

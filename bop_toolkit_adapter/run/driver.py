@@ -114,6 +114,7 @@ def run(
     task: str = "target",
     score_floor: float = DEFAULT_SCORE_FLOOR,
     max_per_image: int = MAX_PER_IMAGE,
+    prune_detections: bool = True,
 ) -> RunResult:
     """Run ``estimator`` (``.estimate(reference, rgb, depth_mm, K, mask, bbox=)`` -> PoseEstimate) over the
     BOP19 targets of ``dataset`` (``task`` "target": per target object its ``per_object`` best
@@ -123,7 +124,9 @@ def run(
     a references.ReferenceProvider (``.get(obj_id)`` -> Reference | None). Writes ``out_csv``, its
     ``.jsonl`` cache, ``_skips.json/.md`` and ``_run.json``; returns a RunResult. ``engine``: where the
     images are estimated (bop_toolkit_adapter.engine; default: in this process); records come back as
-    images finish and only this process writes the cache and outputs."""
+    images finish and only this process writes the cache and outputs. ``prune_detections`` (target
+    task): a detection whose best possible CSV score cannot enter the ``inst_count`` best rows of its
+    object is not estimated (run.process_image; the rows the toolkit keeps are unchanged)."""
     out_csv = Path(out_csv)
     fingerprint = dict(fingerprint or {})
     if task not in TASKS:
@@ -146,7 +149,11 @@ def run(
     }
     engine = engine or InProcessEngine(threads=None, log=log)
     extra["engine"] = engine.summary  # filled in as the run goes
-    spec = WorkerSpec(dataset, references, estimator, process_image, seed, threads=engine.threads)
+    prune = task == "target" and prune_detections  # {image: {obj_id: inst_count}} for process_image
+    inst_counts = {k: dict(targets_by_image[k]) for k in todo} if prune else None
+    spec = WorkerSpec(
+        dataset, references, estimator, process_image, seed, threads=engine.threads, inst_counts=inst_counts
+    )
     try:
         _estimate_images(engine, spec, [(key, selected_all[key]) for key in todo], writer, records, progress, out_csv)
     except KeyboardInterrupt:

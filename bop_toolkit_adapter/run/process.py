@@ -13,7 +13,7 @@ import torch
 from ..dataset import BopDataset
 from ..errors import BopInputError
 from ..fingerprint import image_hashes
-from .scoring import combined_score
+from .scoring import combined_score, score_upper_bound
 
 
 def _np(x):
@@ -72,13 +72,26 @@ def _usable(det, references, depth: np.ndarray):
 
 
 def process_image(
-    dataset: BopDataset, scene_id: int, im_id: int, dets: list, references, estimator, seed: int = 0
+    dataset: BopDataset,
+    scene_id: int,
+    im_id: int,
+    dets: list,
+    references,
+    estimator,
+    seed: int = 0,
+    inst_counts: dict | None = None,
 ) -> dict:
     """Estimate the selected detections ``dets`` of one image. Returns the cache record:
-    {scene_id, im_id, time, estimates: [...], skips: [{obj_id, reason}]}. Each estimate holds the
-    detector's score (``det_score``), the method's (``pose_score``) and the CSV score
-    (``score``, scoring.combined_score); ``rank`` = the detection's rank among its object's."""
-    rec = {"scene_id": scene_id, "im_id": im_id, "time": 0.0, "estimates": [], "skips": []}
+    {scene_id, im_id, time, estimates: [...], skips: [{obj_id, reason}], pruned: [...]}. Each
+    estimate holds the detector's score (``det_score``), the method's (``pose_score``) and the CSV
+    score (``score``, scoring.combined_score); ``rank`` = the detection's rank among its object's.
+
+    ``inst_counts`` ({obj_id: inst_count}, the target task): the toolkit keeps only the
+    ``inst_count`` best-scored rows of each object, so once that many rows of an object are kept, a
+    detection whose best possible score (scoring.score_upper_bound) is not above the smallest kept
+    one is not estimated (``pruned``: obj_id, rank, score, bound, kept_min); the rows the toolkit
+    keeps are the same as without it. None: every detection is estimated (the detection task)."""
+    rec = {"scene_id": scene_id, "im_id": im_id, "time": 0.0, "estimates": [], "skips": [], "pruned": []}
     image = _load_image(dataset, scene_id, im_id, rec)
     if image is None:
         return rec
@@ -95,12 +108,16 @@ def process_image(
         prepared.append((det, obj_id, rank, usable))
         if not isinstance(usable, str):
             usable_by_obj.setdefault(obj_id, []).append((det, rank, *usable))
-    results = {}  # (obj_id, rank) -> (PoseEstimate | Exception, wall s)
+    results = {}  # (obj_id, rank) -> (PoseEstimate | Exception, wall s), or a pruning record (dict)
     for obj_id, group in usable_by_obj.items():
-        results.update(_estimate_object(estimator, group, rgb, depth, K, seed, scene_id, im_id, obj_id))
+        keep = None if inst_counts is None else inst_counts.get(obj_id)
+        results.update(_estimate_object(estimator, group, rgb, depth, K, seed, scene_id, im_id, obj_id, keep))
     for det, obj_id, rank, usable in prepared:  # the record in the detector's order, as before
         if isinstance(usable, str):
             rec["skips"].append({"obj_id": obj_id, "rank": rank, "score": float(det.score), "reason": usable})
+            continue
+        if isinstance(results[(obj_id, rank)], dict):
+            rec["pruned"].append(results[(obj_id, rank)])
             continue
         est, dt = results[(obj_id, rank)]
         if isinstance(est, Exception):
@@ -144,13 +161,77 @@ def process_image(
 ESTIMATION_ERRORS = (BopInputError, RuntimeError, ValueError, FloatingPointError, IndexError)
 
 
-def _estimate_object(estimator, group: list, rgb, depth, K, seed: int, scene_id: int, im_id: int, obj_id: int):
-    """The detections of one object in one image, [(det, rank, reference, mask)]: one batched
-    ``estimator.estimate_many`` call when the estimator has it and there are several (their
-    hypotheses share the refiner and scorer passes), else one ``estimate`` per detection. A batched
-    call that fails is redone one detection at a time, so a bad detection costs only itself.
-    Returns {(obj_id, rank): (PoseEstimate or the exception, wall s)}; the torch RNG is seeded per
-    detection (by its rank; the batch by its first) so results do not depend on the worker."""
+def _row_score(det, est) -> float | None:
+    """The CSV score of a detection's estimate, or None when it gives no row (failed, non-finite)."""
+    if isinstance(est, Exception):
+        return None
+    if not (np.all(np.isfinite(_np(est.R))) and np.all(np.isfinite(_np(est.t)))):
+        return None
+    return combined_score(det.score, est.score)
+
+
+def _kept_min(scores: list[float], keep: int) -> float | None:
+    """The smallest of the ``keep`` best row scores so far (None: fewer rows than ``keep``)."""
+    if keep is None or len(scores) < max(int(keep), 1):
+        return None
+    return sorted(scores, reverse=True)[max(int(keep), 1) - 1]
+
+
+def _estimate_object(
+    estimator, group: list, rgb, depth, K, seed: int, scene_id: int, im_id: int, obj_id: int, keep: int | None = None
+):
+    """The detections of one object in one image, [(det, rank, reference, mask)] in rank order
+    (descending detector score, ties in file order). Passes of ``estimator.detections_per_pass``
+    detections (OneViewAll: 8 on CUDA, 1 on the CPU; an estimator without it: all at once): one batched
+    ``estimator.estimate_many`` call for a pass of several (their hypotheses share the refiner and
+    scorer passes), else one ``estimate``. A batched call that fails is redone one detection at a
+    time, so a bad detection costs only itself.
+
+    ``keep`` (the object's inst_count, target task): the first ``keep`` detections make one pass;
+    before each later pass, the detections whose scoring.score_upper_bound is not above the
+    smallest of the ``keep`` best row scores so far are pruned: the toolkit keeps the ``keep``
+    best-scored rows of the object, ties in file order (rows are written in rank order), so such a
+    detection could never be kept. None: every detection is estimated.
+
+    Returns {(obj_id, rank): (PoseEstimate or the exception, wall s)}, and for a pruned detection
+    {(obj_id, rank): {obj_id, rank, score, bound, kept_min}}. The torch RNG is seeded per detection
+    (by its rank; a batch by its first), so results do not depend on the worker or on the pruning."""
+    out = {}
+    scores: list[float] = []  # CSV scores of the rows so far
+    step = max(1, int(getattr(estimator, "detections_per_pass", None) or len(group)))
+    pending = list(group)
+    while pending:
+        kept_min = _kept_min(scores, keep)
+        if kept_min is not None:
+            still = []
+            for g in pending:
+                bound = score_upper_bound(g[0].score)
+                if bound <= kept_min:  # cannot outrank the kept rows (a tie keeps the earlier row)
+                    out[(obj_id, g[1])] = {
+                        "obj_id": obj_id,
+                        "rank": g[1],
+                        "score": float(g[0].score),
+                        "bound": bound,
+                        "kept_min": kept_min,
+                    }
+                else:
+                    still.append(g)
+            pending = still
+            if not pending:
+                break
+        n = step if keep is None or kept_min is not None else min(step, max(int(keep), 1) - len(scores))
+        part, pending = pending[: max(n, 1)], pending[max(n, 1) :]
+        res = _estimate_pass(estimator, part, rgb, depth, K, seed, scene_id, im_id, obj_id)
+        for det, rank, _ref, _mask in part:
+            out[(obj_id, rank)] = res[(obj_id, rank)]
+            s = _row_score(det, res[(obj_id, rank)][0])
+            if s is not None:
+                scores.append(s)
+    return out
+
+
+def _estimate_pass(estimator, group: list, rgb, depth, K, seed: int, scene_id: int, im_id: int, obj_id: int):
+    """One pass over detections of one object: {(obj_id, rank): (PoseEstimate or the exception, wall s)}."""
     out = {}
     many = getattr(estimator, "estimate_many", None)
     if many is not None and len(group) > 1:

@@ -134,6 +134,8 @@ def _write_outputs_unchecked(
         "n_images": len(records),
         "n_estimates": sum(len(r["estimates"]) for r in records.values()),
         "n_skipped": len(skips),
+        # detections not estimated because they could not be kept (run.process_image, target task)
+        "n_pruned": sum(len(r.get("pruned", ())) for r in records.values()),
         "n_targets_without_detection": len(no_detection),
         "median_s_per_detection": {k: float(np.median(v)) for k, v in timings.items()},
         **extra,

@@ -49,3 +49,18 @@ def combined_score(det_score: float, pose_score: float) -> float:
     """
     d = float(np.clip(float(det_score), 0.0, 1.0))
     return d**DET_EXPONENT * calibrated_pose_score(pose_score)
+
+
+def score_upper_bound(det_score: float) -> float:
+    """The largest CSV score a detection with detector score ``det_score`` can get, whatever its pose:
+    ``combined_score(det_score, p) <= score_upper_bound(det_score)`` for every ``p`` (exact in floats:
+    the calibrated pose score is in [0, 1], and a float product by a factor <= 1 does not exceed the
+    other factor). The pruning of detections that cannot be kept relies on it; NaN gives NaN (never
+    pruned).
+
+    Example:
+        >>> score_upper_bound(0.9) == combined_score(0.9, 1.0) >= combined_score(0.9, 0.7)
+        True
+    """
+    d = float(np.clip(float(det_score), 0.0, 1.0))
+    return d**DET_EXPONENT

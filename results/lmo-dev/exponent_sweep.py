@@ -47,6 +47,11 @@ def cache_records(config: str) -> dict:
     path = LMO / config / "oneviewall_lmo-test.jsonl"
     lines = path.read_text().splitlines()[1:]
     recs = [json.loads(ln) for ln in lines if ln.strip()]
+    if any(r.get("pruned") for r in recs):
+        raise SystemExit(
+            f"{path}: the run pruned detections (its cache lacks them); re-scoring with another exponent "
+            f"needs the run made with --prune-detections off (results/lmo-dev/run_matrix.sh)"
+        )
     return {(r["scene_id"], r["im_id"]): r for r in recs}
 
 

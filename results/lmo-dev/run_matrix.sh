@@ -19,6 +19,8 @@ IMAGES20=3,61,102,162,224,283,368,438,494,543,615,691,750,770,808,867,909,972,10
 HELDOUT20=39,79,126,207,263,342,425,476,529,589,652,736,762,794,840,902,956,1038,1107,1176
 HARD1=work_dirs/hard-cnos-seed1_lmo-test.json  # hard-cnos drawn again (seed 1)
 WORKERS=${WORKERS:-$(nproc)}
+# the K = 3 runs that exponent_sweep.py re-scores from their caches estimate every one of the K
+# detections (--prune-detections off): pruning is exact for the default formula only
 D=results/lmo-dev
 
 run() {  # name, then eval_driver arguments
@@ -47,7 +49,7 @@ config() {
     real-standard)          run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on ;;
     rendered-standard)      run $1 --detections $DETS --references rendered --mode standard --upright-pruning on ;;
     rendered-standard-on20) run $1 --detections $DETS --references rendered --mode standard --upright-pruning on --images $IMAGES20 ;;
-    real-standard-on20)     run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES20 ;;
+    real-standard-on20)     run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --prune-detections off ;;
     real-lightweight)       run $1 --detections $DETS --references $REAL --mode lightweight ;;
     mirror-on-lightweight-on20)  run $1 --detections $DETS --references $REAL --mode lightweight --mirror-fusion on --images $IMAGES20 ;;
     mirror-off-lightweight-on20) run $1 --detections $DETS --references $REAL --mode lightweight --mirror-fusion off --images $IMAGES20 ;;
@@ -62,12 +64,12 @@ config() {
     lightweight-on10)       run $1 --detections $DETS --results $D/real-lightweight/oneviewall_lmo-test.csv --images $IMAGES10 ;;
     gt-masks-lightweight)   run $1 --detections gt --references $REAL --mode lightweight ;;
     sim-k1-standard-on20)   run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --detections-per-object 1 ;;
-    hard-standard-on20)     hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 ;;
+    hard-standard-on20)     hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --prune-detections off ;;
     hard-k1-standard-on20)  hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --detections-per-object 1 ;;
     task-detection-sim-on20)  run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --task detection ;;
     task-detection-hard-on20) hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --task detection ;;
     heldout-hard1-k1)       hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --detections-per-object 1 ;;
-    heldout-hard1)          hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 ;;
+    heldout-hard1)          hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac
 }

@@ -135,7 +135,8 @@ def test_records_cap_keeps_the_100_best_in_file_order():
 def test_target_task_estimates_k_per_object_scored_by_the_combination(mini, capsys):
     dets = load_detections(mini.dets)
     out = mini.tmp / "k" / "oneviewall_mini-test.csv"
-    assert main(["run", *_args(mini, out, "--detections-per-object", "3")]) == 0
+    # every one of the K estimated: no pruning (tests/adapter/test_prune.py checks the pruned run)
+    assert main(["run", *_args(mini, out, "--detections-per-object", "3", "--prune-detections", "off")]) == 0
     targets = {(t.scene_id, t.im_id, t.obj_id): t.inst_count for t in mini.ds.targets()}
     per = {}
     for d in dets:
