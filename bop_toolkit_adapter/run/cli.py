@@ -170,6 +170,7 @@ def _selection_kwargs(args) -> dict:
         "per_object": args.detections_per_object,
         "score_floor": args.score_floor,
         "max_per_image": args.max_per_image,
+        "prune_detections": args.prune_detections == "on",
     }
 
 
@@ -180,6 +181,7 @@ def _selection_settings(args) -> dict:
         "task": kw["task"],
         "detections_per_object": kw["per_object"],
         "score_formula": scoring.score_formula(),
+        **({"prune_detections": kw["prune_detections"]} if kw["task"] == "target" else {}),
         **(
             {"score_floor": kw["score_floor"], "max_per_image": kw["max_per_image"]}
             if kw["task"] == "detection"
@@ -279,6 +281,14 @@ def _selection_arguments(p: argparse.ArgumentParser) -> None:
         metavar="K",
         help="target task: estimate the K best-scored detections of each target object (at least its "
         f"inst_count); the CSV score ranks them (default {DEFAULT_DETECTIONS_PER_OBJECT})",
+    )
+    p.add_argument(
+        "--prune-detections",
+        default="on",
+        choices=ON_OFF,
+        help="target task: do not estimate a detection whose best possible CSV score (detector score ** 3) "
+        "cannot enter the inst_count best rows of its object (exact: the rows the toolkit keeps are the "
+        "same; off: estimate all K, e.g. to re-score the cache with another formula)",
     )
     p.add_argument(
         "--score-floor",
