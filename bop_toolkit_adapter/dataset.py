@@ -28,54 +28,48 @@ from pathlib import Path
 import numpy as np
 
 from .bop_files import as_matrix, read_image, read_json  # noqa: F401  (read_image re-exported)
+from .dataset_catalog import DATASET_PARAMS, DatasetParams, suggest_name, unsupported_reason  # noqa: F401
 from .errors import BopInputError
 from .models import ModelInfo, ObjectModel, load_model_cached, load_ply, read_models_info  # noqa: F401
 
 # ---------------------------------------------------------------------------------------------
-# Per-dataset parameters (from the BOP toolkit's dataset_params, as data).
+# Per-dataset parameters: every dataset the BOP toolkit knows (dataset_catalog.py, as data).
 # ---------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class DatasetParams:
-    """Fixed facts of one BOP dataset: object ids, test image size (width, height), VSD delta (mm),
-    the objects the toolkit treats as symmetric for the ADD(-S) ``ad`` error, and the split type
-    of the BOP19 test split (e.g. ``primesense`` for T-LESS)."""
-
-    name: str
-    obj_ids: tuple[int, ...]
-    im_size: tuple[int, int]  # (width, height) of the test images
-    vsd_delta_mm: float = 15.0
-    symmetric_obj_ids: tuple[int, ...] = ()
-    test_split_type: str | None = None
-    depth_range_mm: tuple[float, float] | None = None
-
-
-DATASET_PARAMS: dict[str, DatasetParams] = {
-    p.name: p
-    for p in [
-        DatasetParams("lm", tuple(range(1, 16)), (640, 480), 15.0, (3, 7, 10, 11)),
-        DatasetParams("lmo", (1, 5, 6, 8, 9, 10, 11, 12), (640, 480), 15.0, (10, 11)),
-        DatasetParams("tless", tuple(range(1, 31)), (720, 540), 15.0, tuple(range(1, 31)), "primesense"),
-        DatasetParams("tudl", (1, 2, 3), (640, 480), 15.0, ()),
-        DatasetParams("icbin", (1, 2), (640, 480), 15.0, (1,)),
-        DatasetParams(
-            "itodd",
-            tuple(range(1, 29)),
-            (1280, 960),
-            5.0,
-            (2, 3, 4, 5, 7, 8, 9, 11, 12, 14, 17, 18, 19, 23, 24, 25, 27, 28),
-        ),
-        DatasetParams("hb", tuple(range(1, 34)), (640, 480), 15.0, (6, 10, 11, 12, 13, 14, 18, 24, 29), "primesense"),
-        DatasetParams("ycbv", tuple(range(1, 22)), (640, 480), 15.0, (1, 13, 14, 16, 18, 19, 20, 21)),
-        DatasetParams("hope", tuple(range(1, 29)), (1920, 1080), 15.0, ()),
-    ]
-}
+def _params_from_json(name: str, d: dict) -> DatasetParams:
+    kw = {}
+    if "vsd_delta_mm" in d:
+        kw["vsd_delta_mm"] = float(d["vsd_delta_mm"])
+    if "symmetric_obj_ids" in d:
+        kw["symmetric_obj_ids"] = tuple(int(i) for i in d["symmetric_obj_ids"])
+    if d.get("depth_range_mm") is not None:
+        lo, hi = d["depth_range_mm"]
+        kw["depth_range_mm"] = (float(lo), float(hi))
+    for key in ("test_split_type", "modality", "image_ext", "depth_ext", "camera_file"):
+        if key in d:
+            v = d[key]
+            if v is not None and not isinstance(v, str):
+                raise TypeError(f"'{key}' must be a string or null")
+            kw[key] = v
+    if "test_gt_public" in d:
+        kw["test_gt_public"] = bool(d["test_gt_public"])
+    if kw.get("modality", "rgb") not in ("rgb", "gray"):
+        raise ValueError(f"'modality' must be 'rgb' or 'gray', got {kw['modality']!r}")
+    return DatasetParams(
+        name=name,
+        obj_ids=tuple(int(i) for i in d["obj_ids"]),
+        im_size=(int(d["im_size"][0]), int(d["im_size"][1])),
+        **kw,
+    )
 
 
 def dataset_params(name: str, root: Path | None = None) -> DatasetParams:
-    """Parameters of a named dataset. Unknown names (e.g. a generated mini-split) are read from
-    ``<root>/dataset_params.json`` when it exists: {obj_ids, im_size, vsd_delta_mm, symmetric_obj_ids}."""
+    """Parameters of a named dataset (every name the BOP toolkit knows, :mod:`.dataset_catalog`).
+    Unknown names (e.g. a generated mini-split) are read from ``<root>/dataset_params.json`` when it
+    exists: {obj_ids, im_size (width, height)} and optionally vsd_delta_mm, symmetric_obj_ids,
+    test_split_type, depth_range_mm, modality (rgb | gray), image_ext, depth_ext, camera_file,
+    test_gt_public (other keys are ignored)."""
     if name in DATASET_PARAMS:
         return DATASET_PARAMS[name]
     if root is not None:
@@ -83,19 +77,14 @@ def dataset_params(name: str, root: Path | None = None) -> DatasetParams:
         if path.is_file():
             d = read_json(path)
             try:
-                return DatasetParams(
-                    name=name,
-                    obj_ids=tuple(int(i) for i in d["obj_ids"]),
-                    im_size=(int(d["im_size"][0]), int(d["im_size"][1])),
-                    vsd_delta_mm=float(d.get("vsd_delta_mm", 15.0)),
-                    symmetric_obj_ids=tuple(int(i) for i in d.get("symmetric_obj_ids", [])),
-                    test_split_type=d.get("test_split_type"),
-                )
+                return _params_from_json(name, d)
             except (KeyError, TypeError, ValueError, IndexError) as exc:
                 raise BopInputError(f"bad dataset parameters ({exc!r})", path) from None
     known = ", ".join(sorted(DATASET_PARAMS))
+    hint = suggest_name(name)
+    hint = f"; did you mean '{hint}'?" if hint else ""
     raise BopInputError(
-        f"unknown dataset '{name}' (known: {known}; a custom dataset needs dataset_params.json in its root)"
+        f"unknown dataset '{name}' (known: {known}; a custom dataset needs dataset_params.json in its root){hint}"
     )
 
 
@@ -306,8 +295,12 @@ class BopDataset:
         self, name: str, bop_path: str | os.PathLike | None = None, split: str = "test", split_type: str | None = None
     ):
         self.name = name
+        known = DATASET_PARAMS.get(name)
+        reason = unsupported_reason(known) if known is not None else None
+        if reason is not None:
+            raise BopInputError(reason)
         self.bop_path = resolve_bop_path(bop_path)
-        self.root = self.bop_path / name
+        self.root = self.bop_path / (known.dir_name if known is not None else name)
         if not self.root.is_dir():
             raise BopInputError(
                 f"dataset '{name}' not found under the dataset root (expected {self.root}/ with models/ and "
@@ -355,10 +348,14 @@ class BopDataset:
 
     @cached_property
     def camera_depth_scale(self) -> tuple[Path | None, float | None]:
-        """(camera file, its depth_scale) of the split: ``camera_{split_type}.json`` else
-        ``camera.json`` (the BOP toolkit's dataset_params.get_camera_params), depth_scale None when
+        """(camera file, its depth_scale) of the split: ``camera_{split_type}.json``, else the
+        dataset's camera file (YCB-V: ``camera_uw.json``), else ``camera.json`` (the BOP toolkit's
+        dataset_params.get_camera_params), depth_scale None when
         absent; it is the default for scene_camera entries without one."""
-        names = ([f"camera_{self.split_type}.json"] if self.split_type else []) + ["camera.json"]
+        names = ([f"camera_{self.split_type}.json"] if self.split_type else []) + [
+            n for n in (self.params.camera_file, "camera.json") if n
+        ]
+        names = list(dict.fromkeys(names))
         for name in names:
             path = self.root / name
             if path.is_file():
