@@ -297,3 +297,71 @@ def test_cli_end_to_end_with_the_method(syn):
         R = np.array(r[4])
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
         assert 300 < r[5][2] < 600  # depth of the patches (400-450 mm)
+
+
+# -- inputs checked for meaning: each bad input is one skip, of its exact class, one line naming the file
+
+
+def _skips_of(res, cls):
+    return [s for s in res.skips if s.get("class") == cls]
+
+
+def test_meaningless_intrinsics_skip_their_image_naming_the_field(syn):
+    cam_path = syn.root / "test" / "000001" / "scene_camera.json"
+    cam = json.loads(cam_path.read_text())
+    cam["2"]["cam_K"][0] = -100.0  # a negative focal length mirrors the image: t_x would flip sign
+    cam["0"]["cam_K"][2] = 1000.0  # principal point far right of a 64 px wide image
+    cam_path.write_text(json.dumps(cam))
+    res = _run(syn, syn.tmp / "out" / "m_syn-test.csv")
+    bad = sorted(_skips_of(res, "bad intrinsics"), key=lambda s: s["im_id"])
+    assert [s["im_id"] for s in bad] == [0, 2]
+    assert all(str(cam_path) in s["reason"] and "\n" not in s["reason"] for s in bad)
+    assert "field '0.cam_K'" in bad[0]["reason"] and "cx, cy) = (1000, 23.5)" in bad[0]["reason"]
+    assert "field '2.cam_K'" in bad[1]["reason"] and "fx = -100" in bad[1]["reason"]
+    assert {e.im_id for e in read_csv(res.out_csv)} == {3}  # the others are estimated (image 1 has no usable mask)
+
+
+def test_unknown_category_and_wrong_size_mask_are_reported_with_file_line_entry(syn):
+    dets = json.loads(syn.dets.read_text())
+    extra = dict(dets[0], category_id=7)  # no object of 'syn' (1, 2, 3)
+    small = Detection.from_mask(1, 3, 2, 0.999, np.ones((H - 1, W), bool), time=0.25)
+    path = syn.tmp / "dets_bad.json"
+    write_detections(path, [])
+    path.write_text(json.dumps(dets + [extra, json.loads(_detections_json(small))[0]]))
+    res = _run(syn, syn.tmp / "out" / "u_syn-test.csv", detections=str(path))
+    unknown = _skips_of(res, "unknown object")
+    assert len(unknown) == 1 and unknown[0]["obj_id"] == 7 and unknown[0]["im_id"] == dets[0]["image_id"]
+    assert str(path) in unknown[0]["reason"] and f"entry {len(dets)}" in unknown[0]["reason"]
+    size = _skips_of(res, "mask size mismatch")
+    assert len(size) == 1 and (size[0]["im_id"], size[0]["obj_id"]) == (3, 2)
+    assert str(path) in size[0]["reason"] and f"entry {len(dets) + 1}" in size[0]["reason"]
+    assert f"mask is {W}x{H - 1}, image is {W}x{H}" in size[0]["reason"] and "\n" not in size[0]["reason"]
+    counts = json.loads(res.out_csv.with_name("u_syn-test_skips.json").read_text())
+    assert "unknown object" in json.dumps(counts) and "mask size mismatch" in json.dumps(counts)
+
+
+def _detections_json(det) -> str:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        p = Path(tmp) / "d.json"
+        write_detections(p, [det])
+        return p.read_text()
+
+
+def test_unreadable_depth_is_one_line_naming_the_file(syn):
+    depth_path = syn.root / "test" / "000001" / "depth" / "000003.png"
+    depth_path.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)  # a PNG signature, then nothing readable
+    res = _run(syn, syn.tmp / "out" / "d_syn-test.csv")
+    (s,) = _skips_of(res, "image unusable")
+    assert s["im_id"] == 3 and str(depth_path) in s["reason"] and "\n" not in s["reason"]
+    assert "pip install" not in s["reason"]
+
+
+def test_skip_class_comes_from_the_class_not_the_words():
+    from bop_toolkit_adapter.run.records import skip_counts
+    from bop_toolkit_adapter.skips import Skip, SkipReason
+
+    worker = Skip(SkipReason.WORKER_FAILURE, "worker failure: 3 tries; last: ValueError: no mask here").record()
+    old_cache = {"obj_id": 1, "reason": "estimation failed: RuntimeError: empty mask"}  # no class: by its start
+    assert skip_counts([worker, old_cache]) == {"worker failure": 1, "estimation failed": 1}
