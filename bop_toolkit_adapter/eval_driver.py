@@ -434,6 +434,67 @@ EVAL_OUTPUTS = {
 }
 
 
+def run_method(args, dataset, out_dir: Path) -> tuple[Path, dict | None, str | None]:
+    """Run OneViewAll on ``dataset`` into ``out_dir/<method>_<dataset>-<split>.csv`` (resuming from its
+    cache; ``args.references`` 'auto' resolved by :func:`resolve_references`). Returns (CSV path, the
+    run's ``_run.json`` summary or None, error): error is None when the CSV has estimates and passes
+    the BOP19 check, else the reason it must not be scored (its problems are printed to stderr)."""
+    from .run import run_from_args
+    from .submission import result_filename
+
+    csv_path = Path(out_dir) / result_filename(args.method, args.dataset, args.split)
+    run_args = argparse.Namespace(**vars(args))
+    run_args.out = str(csv_path)
+    run_args.references = resolve_references(args.references, dataset)
+    res = run_from_args(run_args)
+    print(
+        f"run: {res.n_estimates} estimates on {res.n_images} images, {len(res.skips)} skipped, "
+        f"{len(res.no_detection)} targets without detection -> {csv_path}"
+    )
+    run_summary = json.loads(Path(res.summary_path).read_text()) if res.summary_path else None
+    if res.n_estimates == 0 or res.problems:  # nothing to score, or a CSV the scorer must not see
+        why = "nothing was estimated" if res.n_estimates == 0 else f"{csv_path} fails the BOP19 check"
+        for p in res.problems[:20]:
+            print(p.format(csv_path), file=sys.stderr)
+        return csv_path, run_summary, f"{why}; see {csv_path.with_name(csv_path.stem)}_skips.md"
+    return csv_path, run_summary, None
+
+
+def score_targets(
+    args,
+    dataset,
+    csv_path: Path,
+    out_dir: Path,
+    stage: Path,
+    command: str,
+    run_summary: dict | None,
+    code_version: str,
+) -> dict | None:
+    """The BOP19 target task's scoring of ``csv_path`` (only the targets of the images that were run
+    when --images / --max-images restricted the run), the errors table (--errors-table), overlays
+    (--overlays N) and eval.md, all written into ``stage`` (published into ``out_dir`` by the
+    caller). Returns the scores (evaluate's dict), or None when nothing is scored (said on stderr)."""
+    targets_file = write_targets_subset(dataset, args.images, args.max_images, stage / "targets_evaluated.json")
+    if targets_file:
+        print(f"scoring the targets of the images that were run only ({out_dir / targets_file.name})")
+    scores = evaluate_csv(dataset, csv_path, stage, targets_file)
+    if not scores.get("n_estimates_scored"):
+        print(f"error: nothing scored: no estimate of {csv_path} is of a target; not written", file=sys.stderr)
+        return None
+    if args.errors_table:
+        rows = per_estimate_errors(dataset, csv_path)
+        (stage / "errors_per_estimate.json").write_text(json.dumps(rows, indent=1))
+        (stage / "errors_per_estimate.md").write_text(errors_markdown(rows, f"Per-estimate errors of {csv_path.name}"))
+    print(f"scores ({csv_path.name}): {score_line(scores)}")
+    if args.overlays > 0:
+        from .overlays import write_overlays
+
+        paths = write_overlays(dataset, csv_path, stage / "overlays", n_images=args.overlays)
+        print(f"overlays: {len(paths)} images in {out_dir / 'overlays'}")
+    write_eval_md(stage, scores, csv_path, command, run_summary, code_version)
+    return scores
+
+
 def _main(args, command: str) -> int:
     from .dataset import BopDataset
 
@@ -455,8 +516,6 @@ def _main(args, command: str) -> int:
 def _run_and_score(args, command: str, dataset, out_dir: Path, stage: Path, code_version: str) -> int:
     """The run (unless --results) into ``out_dir``, then the scores, tables, overlays and eval.md
     into ``stage`` (published by the caller when this returns 0)."""
-    from .submission import result_filename
-
     run_summary = None
     if args.results:
         csv_path = Path(args.results)
@@ -467,46 +526,14 @@ def _run_and_score(args, command: str, dataset, out_dir: Path, stage: Path, code
             run_summary = json.loads(src.read_text())
             (stage / "source_run.json").write_text(json.dumps(run_summary, indent=1))
     else:
-        from .run import run_from_args
-
-        csv_path = out_dir / result_filename(args.method, args.dataset, args.split)
-        run_args = argparse.Namespace(**vars(args))
-        run_args.out = str(csv_path)
-        run_args.references = resolve_references(args.references, dataset)
-        res = run_from_args(run_args)
-        print(
-            f"run: {res.n_estimates} estimates on {res.n_images} images, {len(res.skips)} skipped, "
-            f"{len(res.no_detection)} targets without detection -> {csv_path}"
-        )
-        if res.n_estimates == 0 or res.problems:  # nothing to score, or a CSV the scorer must not see
-            why = "nothing was estimated" if res.n_estimates == 0 else f"{csv_path} fails the BOP19 check"
-            for p in res.problems[:20]:
-                print(p.format(csv_path), file=sys.stderr)
-            print(f"error: {why}; see {csv_path.with_name(csv_path.stem)}_skips.md; not scored", file=sys.stderr)
+        csv_path, run_summary, error = run_method(args, dataset, out_dir)
+        if error:
+            print(f"error: {error}; not scored", file=sys.stderr)
             return 1
-        if res.summary_path:
-            run_summary = json.loads(Path(res.summary_path).read_text())
     if args.task == "detection":
         return _score_detection_task(args, dataset, csv_path, stage, command, run_summary, code_version)
-    targets_file = write_targets_subset(dataset, args.images, args.max_images, stage / "targets_evaluated.json")
-    if targets_file:
-        print(f"scoring the targets of the images that were run only ({out_dir / targets_file.name})")
-    scores = evaluate_csv(dataset, csv_path, stage, targets_file)
-    if not scores.get("n_estimates_scored"):
-        print(f"error: nothing scored: no estimate of {csv_path} is of a target; not written", file=sys.stderr)
-        return 1
-    if args.errors_table:
-        rows = per_estimate_errors(dataset, csv_path)
-        (stage / "errors_per_estimate.json").write_text(json.dumps(rows, indent=1))
-        (stage / "errors_per_estimate.md").write_text(errors_markdown(rows, f"Per-estimate errors of {csv_path.name}"))
-    print(f"scores ({csv_path.name}): {score_line(scores)}")
-    if args.overlays > 0:
-        from .overlays import write_overlays
-
-        paths = write_overlays(dataset, csv_path, stage / "overlays", n_images=args.overlays)
-        print(f"overlays: {len(paths)} images in {out_dir / 'overlays'}")
-    write_eval_md(stage, scores, csv_path, command, run_summary, code_version)
-    return 0
+    scores = score_targets(args, dataset, csv_path, out_dir, stage, command, run_summary, code_version)
+    return 0 if scores is not None else 1
 
 
 if __name__ == "__main__":
