@@ -23,13 +23,15 @@ OUT ?= results/$(DATASET)
 RESULTS ?=
 PYTEST_ARGS ?=
 
-.PHONY: setup test eval demo regress bench bench-eval bench-render bench-gpu bench-scale mini clean help \
+.PHONY: setup test eval eval-all demo regress bench bench-eval bench-render bench-gpu bench-scale mini clean help \
         results scorer-agreement bench-eval-scaling
 
 help:
 	@echo "make setup            virtual env + torch 2.13.0 (pip's default wheel for this platform) + this package [test,ray]"
 	@echo "make test             the test suite (what CI runs)"
 	@echo "make eval DATASET=lmo run the method on a BOP dataset and score it (RESULTS=FILE.csv: score that CSV only)"
+	@echo "make eval-all         run and score every dataset under BOP_PATH (DATASETS=lmo,tless,... or bop19) -> OUT_ALL/"
+	@echo "                      eval_all.md (AR, VSD, MSSD, MSPD, ADD(-S), time/image, BOP19 average) + submission/ CSVs"
 	@echo "make demo             generate the mini-split, run + eval on it (no downloads)"
 	@echo "make regress          regression check of AR against results/regression_baseline.json"
 	@echo "make bench            per-detection latency of the three modes"
@@ -65,6 +67,23 @@ eval:
   $(if $(WORKERS),--workers $(WORKERS),) $(if $(ENGINE),--engine $(ENGINE),) $(if $(ADDRESS),--address $(ADDRESS),) \
   $(if $(NUM_WORKERS),--num-workers $(NUM_WORKERS),) $(if $(GPUS_PER_WORKER),--gpus-per-worker $(GPUS_PER_WORKER),) \
   $(if $(TASK),--task $(TASK),)
+
+# every dataset under BOP_PATH (or DATASETS=a,b / bop19), each run and scored as `make eval`, one table
+# and one folder of leaderboard CSVs; detections: DETECTIONS_DIR (default $(BOP_PATH)/detections), the
+# BOP 2023 default CNOS file of each dataset (cnos-fastsam_<dataset>-<split>*.json, else the simulated
+# sim-cnos_<dataset>-<split>.json of ../shared); DETECTIONS=gt = oracle; REFERENCES given = every dataset's
+DETECTIONS_PATTERN ?= cnos-fastsam_{dataset}-{split}*.json,sim-cnos_{dataset}-{split}.json
+EVAL_ALL_BOP_PATH ?= $(if $(filter command line environment,$(origin BOP_PATH)),$(BOP_PATH),$(if $(wildcard ../shared/data/bop),../shared/data/bop,$(HOME)/bop_datasets))
+OUT_ALL ?= results/eval-all
+eval-all:
+	@$(CLI) eval-all --bop-path "$(EVAL_ALL_BOP_PATH)" --split $(SPLIT) --mode $(MODE) --method $(METHOD) --out "$(OUT_ALL)" \
+  --detections-pattern "$(DETECTIONS_PATTERN)" $(if $(DATASETS),--datasets $(DATASETS),) $(if $(DETECTIONS_DIR),--detections-dir "$(DETECTIONS_DIR)",) \
+  $(if $(filter gt,$(DETECTIONS)),--detections gt,) $(if $(filter command line environment,$(origin REFERENCES)),--references "$(REFERENCES)",) \
+  $(if $(wildcard $(LINEMOD_REFS)),--lm-references $(LINEMOD_REFS),) \
+  $(if $(IMAGES),--images $(IMAGES),) $(if $(MAX_IMAGES),--max-images $(MAX_IMAGES),) $(if $(THREADS),--threads $(THREADS),) \
+  $(if $(WORKERS),--workers $(WORKERS),) $(if $(ENGINE),--engine $(ENGINE),) $(if $(ADDRESS),--address $(ADDRESS),) \
+  $(if $(NUM_WORKERS),--num-workers $(NUM_WORKERS),) $(if $(GPUS_PER_WORKER),--gpus-per-worker $(GPUS_PER_WORKER),) \
+  $(if $(REDO),--redo,)
 
 mini:
 	$(CLI) make-mini --out work_dirs/mini --seed 0

@@ -13,6 +13,7 @@ from .errors import BopInputError
 SUBCOMMANDS = {
     "check": "bop_toolkit_adapter.submission",
     "eval": "bop_toolkit_adapter.evaluate",
+    "eval-all": "bop_toolkit_adapter.eval_all",
     "make-mini": "bop_toolkit_adapter.mini",
     "run": "bop_toolkit_adapter.run",
     "train": "bop_oneviewall.train.cli",
@@ -42,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     # the full parser, which lists (and imports) every sub-command
     parser = build_parser(argv[0] if argv and argv[0] in SUBCOMMANDS else None)
     args = parser.parse_args(argv)
+    args._argv = argv  # the command line, for the records a sub-command writes
     try:
         return int(args._handler(args) or 0)
     except BopInputError as exc:
