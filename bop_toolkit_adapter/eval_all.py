@@ -12,9 +12,10 @@ Per dataset, in ``OUT/<dataset>/`` (the files of ``make eval``: the run's CSV, c
 - references: ``--references`` when it is not ``auto``; else ``--lm-references DIR`` (the real
   LINEMOD frames) for lm / lmo when that folder exists, ``onboarding`` for a BOP-H3 layout
   (onboarding_static/ or onboarding_dynamic/), else ``auto`` (eval_driver.resolve_references).
-- scoring: when every test scene of the targets has its ``scene_gt.json``, the BOP19 scores (AR,
-  VSD, MSSD, MSPD, ADD(-S)-0.1d); else (ITODD, HB: test GT not public) the CSV is run and checked
-  only, and the table says "GT not public" (the BOP server scores it).
+- scoring: the BOP19 scores (AR, VSD, MSSD, MSPD, ADD(-S)-0.1d) when the dataset's test GT is public
+  (the catalog's ``test_gt_public``) and every test scene of the targets has its ``scene_gt.json``;
+  else (ITODD, HB) the CSV is run and checked only, and the table says "GT not public" (the BOP
+  server scores it).
 
 Outputs in ``OUT``: ``eval_all.md`` / ``eval_all.json`` / ``eval_all.csv`` (one row per dataset:
 status, AR and its three terms, ADD(-S)-0.1d, time per image (s), images, targets (instances),
@@ -28,9 +29,15 @@ Resume: each dataset's run resumes from its cache (``run``'s rules: a changed se
 version refuses to resume, and that dataset fails with the reason); a finished dataset (its
 ``eval_all_done.json``: the settings, the detections and targets files' sha256 and the CSV's
 sha256 all the same) is not redone (``--redo``: redo them from the caches; ``--no-resume``: start
-every run fresh). Options that only decide how wide a run goes (workers, engine, Ray) are passed to
-every run and do not make a finished dataset stale. A dataset that fails is reported in the table
-and the others go on.
+every run fresh). Options that only decide how wide a run goes (workers, engine, Ray, threads) are
+passed to every run and do not make a finished dataset stale. A dataset that fails is reported in
+the table (and on stderr) and the others go on.
+
+Integrity: one eval-all per ``OUT`` (``OUT/eval_all.lock``, runlock.RunLock: a second one is refused
+naming the first; the lock of a killed one is taken over); each dataset's folder is locked and
+written as ``make eval`` writes it (``OUT/<dataset>/eval.lock``; its scores and eval.md staged and
+published together, eval.publish), its finished record written last; the tables and the submission
+files are each written atomically. SIGTERM ends it as Ctrl-C does.
 
 Exit status: 0 = every dataset scored or checked; 1 = some failed or were skipped (see the table);
 2 = bad input (no dataset root, no dataset found, bad options); 130 = interrupted (finished datasets

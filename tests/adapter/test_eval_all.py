@@ -24,6 +24,7 @@ from bop_toolkit_adapter import eval_driver
 from bop_toolkit_adapter.run import cli as runcli
 from bop_toolkit_adapter.cli import main as cli_main
 from bop_toolkit_adapter.dataset import BopDataset
+from bop_toolkit_adapter.runlock import RunLock
 from bop_toolkit_adapter.submission import read_csv
 
 N_IMAGES = 2
@@ -254,7 +255,20 @@ def test_interrupted_dataset_costs_only_itself(env, capsys):
     assert rows["mini1"]["reused"] and rows["mini3"]["status"] == "scored" and not rows["mini3"]["reused"]
     for col, key in eval_all.SCORE_KEYS.items():
         assert rows["mini3"][col] == env.alone["mini3"][key]
+    # a dataset folder another eval is writing (its eval.lock held): that dataset fails, naming the
+    # holder, and the next one is still done (--redo: mini3 again, from its cache: no estimation)
     capsys.readouterr()
+    n2 = len(env.fake.calls)
+    with RunLock(out / "mini1" / "eval", lock_file=out / "mini1" / "eval.lock", command="make eval (test)"):
+        assert _eval_all(env, out, "--datasets", "mini1,mini3", "--redo") == 1
+    assert len(env.fake.calls) == n2
+    rows = _rows(out)
+    assert rows["mini1"]["status"] == "failed" and "another eval is writing" in rows["mini1"]["note"]
+    assert "make eval (test)" in rows["mini1"]["note"]
+    assert rows["mini3"]["status"] == "scored" and not rows["mini3"]["reused"]
+    assert rows["mini3"]["ar"] == env.alone["mini3"]["bop19_average_recall"]
+    assert [p.name for p in (out / "submission").glob("*.csv")] == ["oneviewall_mini3-test.csv"]
+    assert "mini1: failed" in capsys.readouterr().err
 
 
 def test_bop19_average_and_core_zip(tmp_path):
@@ -323,3 +337,60 @@ def test_official_toolkit_accepts_the_submission(env, first_run):
     res = subprocess.run(["bash", "-c", script], capture_output=True, text=True, env=env_vars, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     assert (res.stdout + res.stderr).count("Check msg: OK") == len(names) == 3
+
+
+def test_bad_input_and_locked_out_one_line(env, tmp_path, capsys):
+    """Bad input and a locked --out: exit 2 and one line on stderr naming what is wrong, before any
+    dataset is run."""
+    n0 = len(env.fake.calls)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    base = ["eval-all", *COMMON]
+    cases = [
+        (["--bop-path", str(tmp_path / "absent"), "--out", str(tmp_path / "o")], "dataset root is not a folder"),
+        (["--bop-path", str(empty), "--out", str(tmp_path / "o")], "no dataset found"),
+        (["--bop-path", str(env.bop), "--out", str(a_file)], "--out must be a folder"),
+        (["--bop-path", str(env.bop), "--out", str(tmp_path / "o"), "--task", "detection"], "target task"),
+        (["--bop-path", str(env.bop), "--out", str(tmp_path / "o"), "--detections", "x.json"], "--detections-dir"),
+        (["--bop-path", str(env.bop), "--out", str(tmp_path / "o"), "--threads", "0"], "--threads"),
+    ]
+    for argv, expected in cases:
+        capsys.readouterr()
+        assert cli_main(base + argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and expected in err and "\n" not in err, (argv, err)
+    with RunLock(locked / "eval_all", lock_file=locked / eval_all.LOCK_NAME, command="eval-all (test)"):
+        capsys.readouterr()
+        assert cli_main(base + ["--bop-path", str(env.bop), "--out", str(locked)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "another eval-all is writing these outputs" in err and "eval-all (test)" in err and "\n" not in err
+    assert not (locked / "eval_all.md").exists()
+    assert len(env.fake.calls) == n0
+
+
+def test_width_options_reach_every_run_and_keep_results(tmp_path):
+    """--workers / --engine / Ray / --threads are passed to each dataset's run, and do not make a
+    finished dataset stale; a setting that decides the result does."""
+    import argparse
+
+    p = argparse.ArgumentParser(conflict_handler="resolve")
+    p.set_defaults(_argv=None)
+    eval_all.add_arguments(p)
+    ds = types.SimpleNamespace(root=tmp_path)
+
+    def ns_of(*argv):
+        args = p.parse_args(["--out", str(tmp_path / "o"), *argv])
+        return eval_all.dataset_args(args, "lmo", tmp_path, "gt", "rendered", tmp_path / "o" / "lmo")
+
+    wide = ns_of("--workers", "3", "--engine", "ray", "--address", "head:6379", "--num-workers", "4", "--threads", "2")
+    assert (wide.workers, wide.engine, wide.address, wide.num_workers, wide.threads) == (3, "ray", "head:6379", 4, 2)
+    assert (wide.dataset, wide.detections, wide.references) == ("lmo", "gt", "rendered")
+    assert wide.out == str(tmp_path / "o" / "lmo") and wide.max_images is None
+    narrow = eval_all.dataset_settings(ns_of("--workers", "1"), ds, True)
+    assert eval_all.dataset_settings(wide, ds, True) == narrow
+    assert eval_all.dataset_settings(ns_of("--seed", "1"), ds, True) != narrow
+    assert eval_all.dataset_settings(ns_of("--max-images", "2"), ds, True) != narrow
