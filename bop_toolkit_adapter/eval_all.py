@@ -217,13 +217,13 @@ def gt_missing(dataset) -> str | None:
     GT is not public (the catalog's ``test_gt_public``: ITODD, HB; the BOP server scores them), or a
     scene of the targets has no scene_gt.json."""
     if not dataset.params.test_gt_public:
-        return "GT not public: run and checked, not scored (the BOP server scores it)"
+        return "test GT not public: run and checked, not scored (the BOP server scores it)"
     scenes = sorted({t.scene_id for t in dataset.targets()})
     absent = [s for s in scenes if not (dataset.split_dir / f"{s:06d}" / "scene_gt.json").is_file()]
     if absent:
         return (
-            f"GT not public: run and checked, not scored (no scene_gt.json in test scene(s) "
-            f"{', '.join(str(s) for s in absent[:5])}{' ...' if len(absent) > 5 else ''})"
+            f"no test GT here (no scene_gt.json in test scene(s) {', '.join(str(s) for s in absent[:5])}"
+            f"{' ...' if len(absent) > 5 else ''}): run and checked, not scored"
         )
     return None
 
@@ -319,7 +319,7 @@ def earlier_rows(out: Path, names: list[str], method: str, split: str) -> list[R
             continue
         row = Row.from_dict(rec.get("row", {}))
         row.reused = True
-        row.note = ("not in this --datasets list. " + (row.note or "")).strip()
+        row.note = "; ".join(x for x in ("not in this --datasets list", row.note or "") if x)
         found.append(row)
     return found
 
@@ -495,7 +495,7 @@ def summary_markdown(rows: list[Row], bop19: dict, method: str, command: str, su
         for f, _ in COLUMNS:
             v = getattr(r, f)
             if f == "note":
-                v = (("finished earlier, not redone. " if r.reused else "") + (v or "")).strip()
+                v = "; ".join(x for x in ("finished earlier, not redone" if r.reused else "", v or "") if x)
                 v = v.replace("|", "/").replace("\n", " ")
             cells.append(_cell(v) or ("-" if f not in ("note",) else ""))
         lines.append("| " + " | ".join(cells) + " |")

@@ -174,14 +174,14 @@ def test_eval_all_table_submission_and_resume(env, first_run, capsys):
     assert rows["mini1"]["ar"] != rows["mini3"]["ar"]  # two datasets, two different results
     # GT hidden: run and checked, not scored; its CSV is mini3's (the same images and detections)
     r4 = rows["mini4"]
-    assert r4["ar"] is None and r4["add_s_01d"] is None and "GT not public" in r4["note"]
+    assert r4["ar"] is None and r4["add_s_01d"] is None and "no scene_gt.json in test scene(s) 1" in r4["note"]
     assert r4["n_estimates"] == rows["mini3"]["n_estimates"] and r4["n_targets"] == rows["mini3"]["n_targets"]
     assert (
         _no_time(out / "mini4" / "oneviewall_mini4-test.csv")[1:]
         == _no_time(out / "mini3" / "oneviewall_mini3-test.csv")[1:]
     )
     assert not (out / "mini4" / "scores_bop19.json").exists()
-    assert "GT not public" in (out / "mini4" / "eval.md").read_text()
+    assert "not scored" in (out / "mini4" / "eval.md").read_text()
     # the Markdown and CSV tables hold the same rows
     md = (out / "eval_all.md").read_text()
     assert f"| mini1 | scored | {rows['mini1']['ar']:.4f} | {rows['mini1']['ar_vsd']:.4f} |" in md
@@ -394,3 +394,18 @@ def test_width_options_reach_every_run_and_keep_results(tmp_path):
     assert eval_all.dataset_settings(wide, ds, True) == narrow
     assert eval_all.dataset_settings(ns_of("--seed", "1"), ds, True) != narrow
     assert eval_all.dataset_settings(ns_of("--max-images", "2"), ds, True) != narrow
+
+
+def test_gt_missing_catalog_and_files(env, tmp_path):
+    """Not scored: a dataset whose parameters say its test GT is not public (the catalog's ITODD and
+    HB; here a mini dataset's dataset_params.json), or one whose test scenes lack scene_gt.json."""
+    shutil.copytree(env.bop / "mini3", tmp_path / "hid")
+    params = json.loads((tmp_path / "hid" / "dataset_params.json").read_text())
+    (tmp_path / "hid" / "dataset_params.json").write_text(json.dumps({**params, "test_gt_public": False}))
+    assert "test GT not public" in eval_all.gt_missing(BopDataset("hid", tmp_path))
+    assert "scene_gt.json" in eval_all.gt_missing(BopDataset("mini4", env.bop))
+    assert eval_all.gt_missing(BopDataset("mini3", env.bop)) is None
+    from bop_toolkit_adapter.dataset_catalog import DATASET_PARAMS
+
+    assert not DATASET_PARAMS["itodd"].test_gt_public and not DATASET_PARAMS["hb"].test_gt_public
+    assert all(DATASET_PARAMS[n].test_gt_public for n in eval_all.CORE_DATASETS if n not in ("itodd", "hb"))
