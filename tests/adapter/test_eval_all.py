@@ -409,3 +409,43 @@ def test_gt_missing_catalog_and_files(env, tmp_path):
 
     assert not DATASET_PARAMS["itodd"].test_gt_public and not DATASET_PARAMS["hb"].test_gt_public
     assert all(DATASET_PARAMS[n].test_gt_public for n in eval_all.CORE_DATASETS if n not in ("itodd", "hb"))
+
+
+def test_make_eval_all_passes_the_options_on():
+    """`make eval-all`'s command line parses with eval-all's parser into the options given."""
+    import argparse
+    import shlex
+
+    if shutil.which("make") is None:
+        pytest.skip("make is not installed")
+    repo = Path(__file__).resolve().parents[2]
+    make_vars = ["BOP_PATH=x", "DATASETS=lmo,mini", "WORKERS=2", "ENGINE=ray", "ADDRESS=10.0.0.1:6379"]
+    make_vars += ["THREADS=1", "MAX_IMAGES=3", "OUT_ALL=o", "MODE=lightweight", "DETECTIONS=gt"]
+
+    def dry_run(*extra):
+        r = subprocess.run(
+            ["make", "--no-print-directory", "-n", "eval-all", *make_vars, *extra],
+            cwd=repo,
+            capture_output=True,
+            text=True,
+            env={k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL", "REFERENCES")},
+        )
+        assert r.returncode == 0, r.stderr
+        words = shlex.split(r.stdout.replace("\\\n", " "))
+        assert words[0].endswith("bop-oneviewall") and words[1] == "eval-all"
+        p = argparse.ArgumentParser(conflict_handler="resolve")
+        p.set_defaults(_argv=None)
+        return eval_all.add_arguments(p).parse_args(words[2:])
+
+    a = dry_run()
+    assert (a.bop_path, a.datasets, a.out, a.mode, a.max_images, a.detections) == (
+        "x",
+        "lmo,mini",
+        "o",
+        "lightweight",
+        3,
+        "gt",
+    )
+    assert (a.workers, a.engine, a.address, a.threads, a.references) == (2, "ray", "10.0.0.1:6379", 1, "auto")
+    assert a.detections_pattern.split(",")[0] == eval_all.DEFAULT_DETECTIONS_PATTERN
+    assert dry_run("REFERENCES=rendered").references == "rendered"
