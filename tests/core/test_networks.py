@@ -65,13 +65,23 @@ def test_layout_matches_manifest(manifest, kind, cls):
     )
 
 
+#: torch.randn's values depend on the CPU's kernel path (vectorised Box-Muller: AVX2, AVX-512, NEON or
+#: scalar log / cos), each within a few float32 ulps; a checksum of n such values then moves by up to
+#: about that many ulps of sum |v| (the sums of zero-mean weights cancel: a relative tolerance on the
+#: sum itself would not hold). Measured, torch's default kernels against the manifest: 2.7e-5 on a sum of
+#: -10.78, at most 1.8 ulps of sum |v| over all entries (0 on AVX2, where the manifest was made).
+CHECKSUM_ULPS = 8
+
+
 @pytest.mark.shared
+@pytest.mark.float_sensitive
 def test_standin_weights_sums(manifest, make_weights):
-    # our generation of the stand-in weights matches the manifest's checksums
+    # our generation of the stand-in weights matches the manifest's checksums, within float32 rounding
     for kind in ("refine", "score"):
         sd = _standin(manifest, make_weights, kind)
         for k, v in sd.items():
-            assert float(v.double().sum()) == pytest.approx(manifest[kind]["param_sums"][k], rel=1e-6, abs=1e-6), k
+            bound = CHECKSUM_ULPS * 2.0**-24 * float(v.double().abs().sum()) + 1e-9
+            assert float(v.double().sum()) == pytest.approx(manifest[kind]["param_sums"][k], rel=0, abs=bound), k
 
 
 @pytest.mark.shared
