@@ -69,7 +69,7 @@ def test_layout_matches_manifest(manifest, kind, cls):
 #: scalar log / cos), each within a few float32 ulps; a checksum of n such values then moves by up to
 #: about that many ulps of sum |v| (the sums of zero-mean weights cancel: a relative tolerance on the
 #: sum itself would not hold). Measured, torch's default kernels against the manifest: 2.7e-5 on a sum of
-#: -10.78, at most 1.8 ulps of sum |v| over all entries (0 on AVX2, where the manifest was made).
+#: -10.78, at most 1.8 ulps of sum |v| over all entries (0 on this AVX2 machine).
 CHECKSUM_ULPS = 8
 
 
