@@ -7,7 +7,7 @@ ratio against the official toolkit. Writes results/bench_eval.md.
         [--toolkit "SHELL COMMAND"]   # time the toolkit side by side (same runs, same machine)
 
 The reference figure without --toolkit is the toolkit's check + eval_bop19_pose.py on the MegaPose
-CSV measured side by side on this 2-core machine, three runs each, quiet (issue 7): 77.7 s wall,
+CSV measured side by side on this 2-core machine, three runs each, quiet: 77.7 s wall,
 143.6 s CPU, 241 MB peak (BOP_NUM_WORKERS=2, vispy on llvmpipe)."""
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from bop_oneviewall.io import atomic_write_text  # noqa: E402
 TOOLKIT_WALL_S, TOOLKIT_CPU_S, TOOLKIT_PEAK_MB = 77.7, 143.6, 241.0
 TOOLKIT_SOURCE = (
     "the toolkit's check_results_bop19.py + eval_bop19_pose.py (vispy, 2 workers) on the same CSV, "
-    "measured side by side on this 2-core machine, three runs, quiet (issue 7)"
+    "measured side by side on this 2-core machine, three runs, quiet"
 )
 STAGES = [
     ("loading", "reading CSV, GT, models; selection"),

@@ -19,8 +19,8 @@ class ModeSpec:
     """One row of the paper's pose-initialisation table.
 
     n_sphere: Fibonacci view directions; dphi_deg: in-plane rotation step (degrees);
-    n_max = n_sphere * 360 / dphi_deg; n_pruned_paper: count after upright pruning as printed in
-    the paper (the lattice of this code gives the count in ``n_pruned_code``);
+    n_max = n_sphere * 360 / dphi_deg; n_upright: count after upright pruning, as printed in the
+    paper and as this code's lattice gives it (None: the mode does not prune);
     upright_pruning: whether the mode prunes by default.
     """
 
@@ -28,19 +28,18 @@ class ModeSpec:
     n_sphere: int
     dphi_deg: float
     n_max: int
-    n_pruned_paper: Optional[int]
-    n_pruned_code: Optional[int]
+    n_upright: Optional[int]
     upright_pruning: bool
 
 
 MODES: dict[str, ModeSpec] = {
     m.name: m
     for m in (
-        ModeSpec("lightweight", 20, 180.0, 40, 14, 14, True),
+        ModeSpec("lightweight", 20, 180.0, 40, 14, True),
         # The paper's standard mode "can be used with or without height pruning"; for datasets
         # other than LINEMOD it is used without (paper Sec. 4), so pruning is off by default here.
-        ModeSpec("standard", 60, 90.0, 240, 80, 80, False),
-        ModeSpec("full", 60, 90.0, 240, None, None, False),
+        ModeSpec("standard", 60, 90.0, 240, 80, False),
+        ModeSpec("full", 60, 90.0, 240, None, False),
     )
 }
 

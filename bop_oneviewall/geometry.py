@@ -93,9 +93,6 @@ def so3_exp(w: torch.Tensor, small_angle_rad: float = 1e-4) -> torch.Tensor:
     return eye + a * W + b * (W @ W)
 
 
-rodrigues = so3_exp
-
-
 def so3_log(R: torch.Tensor) -> torch.Tensor:
     """Rotation matrices (..., 3, 3) -> axis-angle (..., 3) in radians, angle in [0, pi]."""
     R = as_tensor(R) if not isinstance(R, torch.Tensor) else R
@@ -246,12 +243,6 @@ def look_at(eye: torch.Tensor, target: torch.Tensor | None = None, up: torch.Ten
     x = x / x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     y = torch.cross(z, x, dim=-1)
     return torch.stack([x, y, z], -1)
-
-
-def invert_pose(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(R (...,3,3), t (...,3)) -> inverse pose (R^T, -R^T t)."""
-    Rt = R.transpose(-1, -2)
-    return Rt, -(Rt @ t.unsqueeze(-1)).squeeze(-1)
 
 
 def crop_intrinsics(K: torch.Tensor, x0: float, y0: float, scale_x: float, scale_y: float) -> torch.Tensor:

@@ -321,12 +321,6 @@ def splat_depth(
     return z, valid, idx
 
 
-def project_reference(points_obj, colors, R, t, K, height, width) -> SplatOutput:
-    """Pi for object-frame (already fused) points (P, 3): transform by N poses and splat.
-    R (N,3,3), t (N,3) mm, K (3,3)|(N,3,3)."""
-    return splat(transform_points(points_obj, R, t), colors, K, height, width)
-
-
 def self_check_distortions(points_obj, colors, R_ref, t_ref, K_ref, depth_ref_mm, valid_ref, size_mm):
     """Symmetry self-check. For each candidate plane (x, y, z) and "none": fuse, self-project at
     the reference pose P_r with the reference K, and compare with the reference depth. All four

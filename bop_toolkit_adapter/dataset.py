@@ -21,7 +21,7 @@ Every read error names the file (and the field) that is wrong.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cache, cached_property
 from pathlib import Path
 
@@ -385,15 +385,3 @@ class BopDataset:
 
     def __repr__(self) -> str:
         return f"BopDataset({self.name!r}, root={str(self.root)!r}, split={self.split_name!r})"
-
-
-@dataclass
-class ImageRecord:
-    """Everything of one test image, for the method's run and for VSD."""
-
-    scene_id: int
-    im_id: int
-    K: np.ndarray
-    rgb: np.ndarray | None = None
-    depth_mm: np.ndarray | None = None
-    gts: list[GtInstance] = field(default_factory=list)

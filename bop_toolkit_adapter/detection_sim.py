@@ -8,8 +8,9 @@ cut, missed occluded instances, and false positives that outscore the true insta
 sample in ../shared (``detections/sam6d-ism_lmo-test_im3.json``, the SAM-6D ISM output for LM-O
 image 3, object 5) shows the shapes: the true mask at IoU 0.83 scored 0.744, and 10 false
 positives scored 0.21-0.47 (5 on other objects, 4 on the background, 1 fragment of the object).
-This model reproduces those kinds with documented rates, and adds the confusers that outscore
-the truth which the issue reports on LM-O (issue 11: same method, AR 0.751 -> 0.562).
+This model reproduces those kinds with documented rates, and adds confusers that outscore the
+truth, as measured on other LM-O images with harder CNOS-like detections (same method and
+references: AR 0.751 -> 0.562 with the official toolkit).
 
 Per GT instance with visible fraction v (:class:`HardCnosParams`, all rates per instance):
 
@@ -32,7 +33,7 @@ object's masks that overlap the GT objects by at most 10 %. One time per image, 
 Calibration (LM-O dev, the 20 images of results/lmo-dev's "-on20" configs, standard mode, LINEMOD
 real references, one detection per target as the run of today): AR 0.701 with the mild
 sim-cnos detections, 0.547 with hard-cnos at p_confuser 0.2 (the default; 0.468 at 0.3); the
-issue's harder detections took the same method from 0.751 to 0.562 on other LM-O images. Measured
+harder CNOS-like detections measured on other LM-O images took it from 0.751 to 0.562. Measured
 on all 100 dev images (:func:`measure`, seed 0): 7.4 % of the instances with visib >= 0.1 missed
 (sim-cnos 2.9 %), 18.7 % of the found ones outscored by a false positive (sim-cnos 0), median mask
 IoU 0.78 (0.88), 6.2 false positives per image (1.1).
@@ -57,7 +58,6 @@ from .dataset import BopDataset
 from .detections import Detection, write_detections
 from .errors import BopInputError
 
-SIM_NAME = "hard-cnos"
 KINDS = ("true", "confuser_other", "confuser_blob", "confuser_fragment", "fp_other", "fp_blob", "fp_fragment")
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 

@@ -19,14 +19,11 @@ from ..refine.learned import ROT_NORMALIZER_RAD
 SIGMA = 0.1
 
 
-#: below this rotation angle (rad) Rodrigues uses its series (float32 1 - cos is inexact below)
+#: the loss's small-angle threshold of :func:`~bop_oneviewall.geometry.so3_exp` (rad): float32
+#: 1 - cos(theta) is inexact below it, and the gradient stays finite at w = 0 (zero-initialised
+#: heads output exactly 0). Inference keeps so3_exp's default (1e-4): the ICP's last updates are
+#: smaller than 1e-3 rad, and a new threshold there would move its poses by float rounding.
 SMALL_ANGLE_RAD = 1e-3
-
-
-def rodrigues(w: torch.Tensor) -> torch.Tensor:
-    """:func:`bop_oneviewall.geometry.so3_exp` with the series below ``SMALL_ANGLE_RAD``: finite
-    gradients everywhere, also at w = 0 (zero-initialised heads output exactly 0)."""
-    return so3_exp(w, small_angle_rad=SMALL_ANGLE_RAD)
 
 
 def refine_targets(R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor):
@@ -46,7 +43,7 @@ def refine_loss(
     """L_refine (scalar) from raw network outputs trans/rot (N,3) at hypotheses (R, t) with GT (R_gt, t_gt)."""
     dR_star, dt_star = refine_targets(R, t, R_gt, t_gt)
     half = torch.as_tensor(diameter_mm, dtype=trans.dtype, device=trans.device).reshape(-1, 1) / 2
-    dR = rodrigues(torch.tanh(rot) * ROT_NORMALIZER_RAD).transpose(-1, -2)
+    dR = so3_exp(torch.tanh(rot) * ROT_NORMALIZER_RAD, small_angle_rad=SMALL_ANGLE_RAD).transpose(-1, -2)
     lt = (trans - dt_star / half).norm(dim=-1)
     lr = (dR - dR_star).flatten(1).norm(dim=-1)
     return (lt + lr).mean()

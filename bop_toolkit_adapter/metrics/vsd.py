@@ -24,9 +24,6 @@ import numpy as np
 import torch
 from scipy.spatial import ConvexHull, QhullError
 
-# pixels of one batch of windows (pairs x window height x window width x taus bounded by this)
-BATCH_PIXELS = 6_000_000
-
 
 def distance_factor(K, height: int, width: int, device=None) -> torch.Tensor:
     """(H, W) float64 factor f with dist = depth * f; pixel x at u = x (the toolkit's

@@ -65,7 +65,7 @@ def _corner_estimates(seed: int, n: int = 60) -> list[Estimate]:
             R = Rg @ np.diag([-1.0, -1.0, 1.0])
         out.append(Estimate(1, im_id, o, float(np.round(rng.uniform(0, 1), 1)), R, t, 0.5))
     # near the camera, beside the GT: the projected spheres overlap but the boxes are disjoint (the
-    # windows of issue 7's IndexError in the hopeless-pair test)
+    # windows that once sent the hopeless-pair test's index out of range)
     out += [
         Estimate(1, 1, 2, 0.3, rot(90, [0, 1, 0]), [-25.6 + dx, -15.4 + dy, 100.0], 0.5)
         for dx, dy in ((22.0, 0.0), (24.0, 0.0), (0.0, 22.0))

@@ -1,4 +1,4 @@
-"""``eval`` with the integrity of ``run`` (issue 15): one eval per ``--out`` (a second is refused
+"""``eval`` with the integrity of ``run``: one eval per ``--out`` (a second is refused
 naming the first, the lock of a killed one is taken over), the outputs published as one set (all or
 none), SIGTERM with ``--workers 2`` ends the workers and leaves no file that looks final, exit
 status 130 / 1 / 2 as ``run``.

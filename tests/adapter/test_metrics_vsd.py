@@ -121,7 +121,8 @@ def test_projected_boxes_contain_the_rendered_pixels():
 
 def test_local_window_is_inside_the_box_whatever_the_windows():
     """Windows anywhere (inside, overlapping, disjoint on any side, empty) come back inside the box,
-    in its coordinates, never out of range: the class of issue 7's IndexError."""
+    in its coordinates, never out of range: the class of the IndexError that once stopped
+    ``eval`` in ``_hopeless_pairs`` on a valid LM-O CSV."""
     rng = np.random.default_rng(0)
     x0y0 = rng.integers(0, 50, (500, 2))
     box = torch.as_tensor(np.concatenate([x0y0, x0y0 + rng.integers(0, 30, (500, 2))], 1))

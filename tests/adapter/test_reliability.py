@@ -1,4 +1,4 @@
-"""Run integrity under faults and bad input (issue 8): every case gives a clear message, the right
+"""Run integrity under faults and bad input: every case gives a clear message, the right
 exit code, keeps finished work and mixes nothing.
 
 The driver is exercised through the CLI (``main(["run", ...])``, in-process, or a subprocess where

@@ -1,4 +1,4 @@
-"""Run integrity, the long cases (issue 8): signals mid-run with the real method, and a 200-image
+"""Run integrity, the long cases: signals mid-run with the real method, and a 200-image
 run whose memory must stay flat. The fault cases with a fake estimator are in test_reliability.py."""
 
 from __future__ import annotations

@@ -36,11 +36,11 @@ PAPER_TABLE = {"lightweight": (20, 180.0, 40, 14), "standard": (60, 90.0, 240, 8
 def test_mode_table_is_the_papers(mode):
     n_sphere, dphi, n_max, n_pruned = PAPER_TABLE[mode]
     spec = MODES[mode]
-    assert (spec.n_sphere, spec.dphi_deg, spec.n_max, spec.n_pruned_paper) == (n_sphere, dphi, n_max, n_pruned)
-    # what the code's lattice actually gives, as the table records it
+    assert (spec.n_sphere, spec.dphi_deg, spec.n_max, spec.n_upright) == (n_sphere, dphi, n_max, n_pruned)
+    # the code's lattice gives the paper's counts
     assert mode_hypotheses(mode, prune=False).shape[0] == n_max
-    if spec.n_pruned_code is not None:
-        assert mode_hypotheses(mode, prune=True).shape[0] == spec.n_pruned_code
+    if n_pruned is not None:
+        assert mode_hypotheses(mode, prune=True).shape[0] == n_pruned
 
 
 def test_mode_defaults():

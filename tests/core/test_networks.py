@@ -134,8 +134,9 @@ def test_positional_table_formula():
 
 
 def test_full_layout_shapes_and_strict_roundtrip(tmp_path):
-    """Without the fixture: the full-width layout has the structure the issue describes, and a
-    self-generated state dict loads strictly through every checkpoint wrapper."""
+    """Without the fixture: the full-width layout has FoundationPose's checkpoint structure (one
+    encoder shared by A and B, 512-wide transformer heads), and a self-generated state dict loads
+    strictly through every checkpoint wrapper."""
     net = RefineNet()
     sd = net.state_dict()
     assert sd["encodeA.0.net.0.weight"].shape == (64, 6, 7, 7)

@@ -218,8 +218,9 @@ def test_train_cli(tmp_path, capsys):
 
 def test_refine_loss_gradient_is_finite_at_zero_outputs():
     """Zero-initialised heads output rot = 0 exactly: Rodrigues' gradient must stay finite there."""
-    from bop_oneviewall.train.losses import rodrigues
+    from bop_oneviewall.train.losses import SMALL_ANGLE_RAD
 
+    rodrigues = lambda w: so3_exp(w, small_angle_rad=SMALL_ANGLE_RAD)  # the loss's Rodrigues
     rot = torch.zeros(3, 3, requires_grad=True)
     trans = torch.zeros(3, 3, requires_grad=True)
     R = so3_exp(torch.tensor([[0.1, 0.0, 0.0], [0.0, -0.2, 0.0], [0.05, 0.05, 0.05]]))
