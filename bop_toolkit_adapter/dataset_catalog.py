@@ -79,7 +79,8 @@ class DatasetParams:
       datasets it does not score with VSD: there the 15 mm is ours, see ``toolkit_vsd``);
       ``symmetric_obj_ids`` the objects scored with ADI by the ADD(-S) ``ad`` error;
       ``test_split_type`` the default sensor of the test split (folder ``test_<type>``);
-      ``depth_range_mm`` the range of camera-object distances of the test split (None: not given).
+      ``depth_range_mm`` the range of camera-object distances of the test split (None: not given;
+      recorded as the toolkit gives it and read from ``dataset_params.json``, the method uses none).
     - ``folder``: the folder under BOP_PATH (``hbs`` -> ``hb``; None = the name).
     - ``test_split_types``: every sensor of the test split with its image size (T-LESS, HB).
     - ``test_scene_runs``: the test scene ids as half-open runs ``[start, stop)``.
