@@ -242,7 +242,8 @@ def export_references(dataset: BopDataset, out_dir, frames: dict[int, str] | Non
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m bop_toolkit_adapter.onboarding --dataset D --bop-path P --out DIR [--frame OBJ=FOLDER:IM]``."""
+    """The command: ``python -m bop_toolkit_adapter.onboarding --dataset D --bop-path P --out DIR``
+    ``[--frame OBJ=FOLDER:IM]``."""
     ap = argparse.ArgumentParser(prog="onboarding", description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--bop-path", default=None)
