@@ -16,6 +16,9 @@ Sources (thodan/bop_toolkit, commit cea62d6): ``bop_toolkit_lib/pose_matching.py
   descending score (stable), cumulative precision / recall; AP is the COCO 101-point
   interpolated area: the mean over recall levels r in {0, 0.01, ..., 1} of the largest precision
   at a recall >= r (0 where there is none).
+
+Paper: the 6D detection task and its mAP over MSSD / MSPD thresholds, V. N. Nguyen, S. Tyree et al.,
+"BOP Challenge 2024 on Model-Based and Model-Free 6D Object Pose Estimation", 2025.
 """
 
 from __future__ import annotations

@@ -11,6 +11,12 @@ Symmetries are ``sym_R`` (S, 3, 3), ``sym_t`` (S, 3) mm from :mod:`.symmetries`.
   the distance to the nearest estimate-posed vertex.
 - re (deg): arccos((tr(Re Rg^-1) - 1) / 2);  te (mm): ||tg - te||.
 The toolkit sets MSSD / ADD / ADI to infinity when ||te - tg|| >= diameter: see :func:`spheres_overlap`.
+
+Papers: MSSD and MSPD, T. Hodaň, M. Sundermeyer et al., "BOP Challenge 2020 on 6D Object
+Localization", ECCV Workshops 2020; ADD and ADI (ADD-S), S. Hinterstoisser, V. Lepetit,
+S. Ilic, S. Holzer, G. Bradski, K. Konolige, N. Navab, "Model Based Training, Detection and Pose
+Estimation of Texture-Less 3D Objects in Heavily Cluttered Scenes", ACCV 2012; re / te, T. Hodaň, J.
+Matas, Š. Obdržálek, "On Evaluation of 6D Object Pose Estimation", ECCV Workshops 2016.
 """
 
 from __future__ import annotations

@@ -7,6 +7,9 @@ sort, as the toolkit); its valid GTs are the ``inst_count`` instances of that ob
 largest visib_fract (ties in gt_id order). Matching: estimates in that order each take the
 still-unmatched valid GT with the smallest error strictly below the threshold (ties: the first
 GT column, which :mod:`..eval.selection` orders as the toolkit visits them).
+
+Paper: the BOP19 protocol (targets, valid GTs, greedy matching), T. Hodaň, M. Sundermeyer et al.,
+"BOP Challenge 2020 on 6D Object Localization", ECCV Workshops 2020.
 """
 
 from __future__ import annotations

@@ -1,7 +1,13 @@
 """Recalls from matching results, as the toolkit's ``score.calc_localization_scores`` (n_top = -1):
 recall = matched valid GTs / all valid GTs, pooled over the whole dataset; per object and per
 scene the same ratio restricted to their GTs (0 where a key has no valid GT); AR = mean recall
-over the thresholds. Also the ADD(-S) area under the accuracy-threshold curve (0-10 cm)."""
+over the thresholds. Also the ADD(-S) area under the accuracy-threshold curve (0-10 cm).
+
+Papers: recalls and the average recall AR, T. Hodaň, M. Sundermeyer et al., "BOP Challenge 2020 on
+6D Object Localization", ECCV Workshops 2020; the ADD(-S) AUC, Y. Xiang, T. Schmidt, V.
+Narayanan, D. Fox, "PoseCNN: A Convolutional Neural Network for 6D Object Pose Estimation in
+Cluttered Scenes", RSS 2018.
+"""
 
 from __future__ import annotations
 

@@ -2,7 +2,11 @@
 ``misc.get_symmetry_transformations``: the identity, every ``symmetries_discrete`` 4x4 (t in mm),
 each continuous symmetry {axis, offset (mm)} discretised into ``ceil(pi / max_sym_disc_step)``
 rotations (angle step 2 pi / n, t = -R offset + offset); discrete and continuous combine as
-R = Rc Rd, t = Rc td + tc (continuous index fastest)."""
+R = Rc Rd, t = Rc td + tc (continuous index fastest).
+
+Paper: the symmetry transformations of the BOP objects, T. Hodaň, M. Sundermeyer et al., "BOP
+Challenge 2020 on 6D Object Localization", ECCV Workshops 2020 (Sec. 2.3).
+"""
 
 from __future__ import annotations
 

@@ -16,6 +16,11 @@ Definitions (all lengths mm):
 
 Only the union of the two poses' projected bounding boxes matters (outside it both renders are
 empty), so every pair is evaluated on that window, windows padded to a common size per batch.
+
+Papers: VSD, T. Hodaň, J. Matas, Š. Obdržálek, "On Evaluation of 6D Object Pose Estimation", ECCV
+Workshops 2016 (its first form), and T. Hodaň, F. Michel et al., "BOP: Benchmark for 6D Object Pose
+Estimation", ECCV 2018 (the form with the visibility and tau used here, bop19 mode as in T. Hodaň,
+M. Sundermeyer et al., "BOP Challenge 2020 on 6D Object Localization", ECCV Workshops 2020).
 """
 
 from __future__ import annotations
