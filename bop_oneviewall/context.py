@@ -17,6 +17,7 @@ from .config import PipelineConfig
 from .errors import BopInputError
 from .geometry import ArrayLike, DeviceLike, as_tensor, backproject, crop_intrinsics, normals_from_xyz
 from .projection import SplatOutput, splat, transform_points
+from .shapes import check_shape
 from .windows import crop_window, mask_bbox_xywh, sample_crop
 
 
@@ -226,12 +227,10 @@ def _query_tensors(rgb, depth_mm, K, mask, device):
     (a grey image repeated), K (3, 3)). BopInputError on a wrong shape, an empty mask or a mask
     without valid depth."""
     depth = as_tensor(depth_mm, device=device)
-    if depth.dim() != 2:
-        raise BopInputError(f"query depth must be (H, W), got {tuple(depth.shape)}")
+    hw = check_shape(depth, "H W", "depth_mm")
     H, W = depth.shape
     m = as_tensor(mask, dtype=torch.bool, device=depth.device)
-    if tuple(m.shape) != (H, W):
-        raise BopInputError(f"detection mask shape {tuple(m.shape)} != depth shape {(H, W)}")
+    check_shape(m, "H W", "mask (the detection)", hw)
     if not bool(m.any()):
         raise BopInputError("detection mask is empty")
     if not bool((m & (depth > 0)).any()):
@@ -240,11 +239,12 @@ def _query_tensors(rgb, depth_mm, K, mask, device):
         rgb_t = rgb.to(depth.device)
     else:
         rgb_t = as_tensor(rgb, dtype=torch.uint8, device=depth.device)
+    check_shape(rgb_t, ("H W 3", "H W"), "rgb", hw)
     if rgb_t.dim() == 2:
         rgb_t = rgb_t[..., None].expand(H, W, 3)
-    if tuple(rgb_t.shape[:2]) != (H, W):
-        raise BopInputError(f"query rgb shape {tuple(rgb_t.shape)} != depth shape {(H, W)}")
-    return depth, m, rgb_t, as_tensor(K, device=depth.device).reshape(3, 3)
+    K_t = as_tensor(K, device=depth.device)
+    check_shape(K_t, ("3 3", "9"), "K")
+    return depth, m, rgb_t, K_t.reshape(3, 3)
 
 
 def build_context(

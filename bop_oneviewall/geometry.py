@@ -14,6 +14,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from .shapes import check_shape
+
 #: what the core accepts for an array argument: a tensor (any device), a numpy array or nested lists
 ArrayLike = torch.Tensor | np.ndarray | Sequence
 #: a torch device, its name ("cpu", "cuda:0") or None (the default device)
@@ -172,6 +174,8 @@ def backproject(depth_mm: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """
     depth = as_tensor(depth_mm) if not isinstance(depth_mm, torch.Tensor) else depth_mm.float()
     K = as_tensor(K, device=depth.device)
+    check_shape(depth, "* H W", "depth_mm")
+    check_shape(K, "3 3", "K")
     H, W = depth.shape[-2:]
     v, u = torch.meshgrid(
         torch.arange(H, dtype=depth.dtype, device=depth.device),

@@ -33,6 +33,7 @@ from .projection import splat, transform_points
 from .reference import Reference
 from .refine import Refiner, make_refiner
 from .score import Scorer, make_scorer
+from .shapes import check_shape
 
 
 @dataclass
@@ -263,10 +264,15 @@ class OneViewAll:
         reference at the previous pose (dilated by the crop margin)."""
         dev = self.device
         t0 = time.perf_counter()
-        Rp = as_tensor(R_prev, device=dev).reshape(1, 3, 3)
-        tp = as_tensor(t_prev, device=dev).reshape(1, 3)
+        Rp, tp = as_tensor(R_prev, device=dev), as_tensor(t_prev, device=dev)
+        check_shape(Rp, ("3 3", "1 3 3", "9"), "R_prev")
+        check_shape(tp, ("3", "1 3", "3 1"), "t_prev")
+        Rp, tp = Rp.reshape(1, 3, 3), tp.reshape(1, 3)
         depth = as_tensor(depth_mm, device=dev)
-        K_t = as_tensor(K, device=dev).reshape(3, 3)
+        check_shape(depth, "H W", "depth_mm")
+        K_t = as_tensor(K, device=dev)
+        check_shape(K_t, ("3 3", "9"), "K")
+        K_t = K_t.reshape(3, 3)
         if mask is None:
             mask = self._projected_mask(reference, Rp, tp, K_t, depth)
         ctx = self.context(reference, rgb, depth, K_t, mask)

@@ -14,6 +14,7 @@ import torch
 
 from .config import MIRROR_PLANES, SPLAT_KERNEL_MM, SPLAT_LAMBDA
 from .geometry import as_tensor, project
+from .shapes import check_shape
 
 _PLANE_AXIS = {"x": 0, "y": 1, "z": 2}
 
@@ -23,7 +24,18 @@ def transform_points(points_obj: torch.Tensor, R: torch.Tensor, t: torch.Tensor)
 
     With reference camera points X_r and reference pose P_r, the paper's relative transform
     p' = R_n R_r^T (p - t_r) + t_n is ``transform_points(R_r^T (X_r - t_r), R_n, t_n)``.
+
+    Example:
+        >>> R = torch.eye(3).expand(2, 3, 3)
+        >>> t = torch.tensor([[0.0, 0.0, 500.0], [10.0, 0.0, 600.0]])
+        >>> transform_points(torch.tensor([[1.0, 2.0, 3.0]]), R, t)
+        tensor([[[  1.,   2., 503.]],
+        <BLANKLINE>
+                [[ 11.,   2., 603.]]])
     """
+    n = check_shape(points_obj, "P 3", "points_obj")
+    n = check_shape(R, "N 3 3", "R", n)
+    check_shape(t, "N 3", "t", n)
     return torch.einsum("nij,pj->npi", R, points_obj) + t[:, None, :]
 
 
@@ -275,7 +287,22 @@ def splat(
     XYZ and colour are written (index-map retrieval).
     Implementation: scatter_reduce(amin) of a packed (energy, index) key over the flattened
     (N*H*W) buffer, then a 9-tap min (see :func:`_packed_zbuffer`).
+
+    Example (one point 500 mm in front of a 4 x 4 camera covers its pixel and the 8 around it):
+        >>> K = torch.tensor([[100.0, 0, 1.0], [0, 100.0, 1.0], [0, 0, 1]])
+        >>> out = splat(torch.tensor([[[0.0, 0.0, 500.0]]]), None, K, 4, 4)
+        >>> out.valid[0].int()
+        tensor([[1, 1, 1, 0],
+                [1, 1, 1, 0],
+                [1, 1, 1, 0],
+                [0, 0, 0, 0]], dtype=torch.int32)
+        >>> float(out.xyz[0, 1, 1, 2])  # the winner's depth (mm)
+        500.0
     """
+    n = check_shape(points_cam, "N P 3", "points_cam")
+    if colors is not None:
+        check_shape(colors, ("P C", "N P C"), "colors", n)
+    check_shape(K, ("3 3", "N 3 3"), "K", n)
     N, P, _ = points_cam.shape
     device, dtype = points_cam.device, points_cam.dtype
     best = _packed_zbuffer(points_cam, K, height, width, kernel_lambda, near_mm).reshape(-1)

@@ -18,6 +18,7 @@ from .config import PipelineConfig
 from .errors import BopInputError
 from .geometry import ArrayLike, DeviceLike, as_tensor, backproject
 from .projection import mirror_fuse, self_check_distortions
+from .shapes import check_shape
 
 
 def estimate_size_mm(points: torch.Tensor, n_sigma: float = 3.0) -> float:
@@ -77,27 +78,26 @@ def _reference_tensors(rgb, depth_mm, mask, K, R_m2c, t_m2c, device):
     BopInputError on a wrong shape, an empty mask, no valid depth in it, or R not a rotation."""
     depth = as_tensor(depth_mm, device=device)
     dev = depth.device
-    if depth.dim() != 2:
-        raise BopInputError(f"reference depth must be (H, W), got {tuple(depth.shape)}")
+    hw = check_shape(depth, "H W", "reference depth_mm")
     H, W = depth.shape
     m = as_tensor(mask, dtype=torch.bool, device=dev)
+    check_shape(m, ("H W", "H W C"), "reference mask", hw)
     if m.dim() == 3:
         m = m.any(-1)
-    if tuple(m.shape) != (H, W):
-        raise BopInputError(f"reference mask shape {tuple(m.shape)} != depth shape {(H, W)}")
     rgb_t = as_tensor(rgb, dtype=torch.uint8, device=dev) if not isinstance(rgb, torch.Tensor) else rgb.to(dev)
+    check_shape(rgb_t, ("H W 3", "H W"), "reference rgb", hw)
     if rgb_t.dim() == 2:
         rgb_t = rgb_t[..., None].expand(H, W, 3)
-    if tuple(rgb_t.shape[:2]) != (H, W):
-        raise BopInputError(f"reference rgb shape {tuple(rgb_t.shape)} != depth shape {(H, W)}")
     if rgb_t.dtype != torch.uint8:
         if rgb_t.is_floating_point() and rgb_t.max() <= 1.0:
             rgb_t = (rgb_t.float().clamp(0, 1) * 255).round().to(torch.uint8)
         else:
             rgb_t = rgb_t.clamp(0, 255).to(torch.uint8)
-    K_t = as_tensor(K, device=dev).reshape(3, 3)
-    R = as_tensor(R_m2c, device=dev).reshape(3, 3)
-    t = as_tensor(t_m2c, device=dev).reshape(3)
+    K_t, R, t = as_tensor(K, device=dev), as_tensor(R_m2c, device=dev), as_tensor(t_m2c, device=dev)
+    check_shape(K_t, ("3 3", "9"), "reference K")
+    check_shape(R, ("3 3", "9"), "reference R_m2c")
+    check_shape(t, ("3", "3 1", "1 3"), "reference t_m2c")
+    K_t, R, t = K_t.reshape(3, 3), R.reshape(3, 3), t.reshape(3)
     if not bool(m.any()):
         raise BopInputError("reference mask is empty")
     if not bool((m & (depth > 0)).any()):

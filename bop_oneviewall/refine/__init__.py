@@ -20,7 +20,13 @@ REFINER_CLASSES: dict[str, type] = {"icp": ICPRefiner, "learned": LearnedRefiner
 
 def make_refiner(config: PipelineConfig) -> Refiner:
     """The refiner named by ``config.refiner`` (a key of :data:`REFINER_CLASSES`); an unknown name
-    raises BopInputError naming the known ones."""
+    raises BopInputError naming the known ones.
+
+    Example:
+        >>> r = make_refiner(PipelineConfig(device="cpu"))
+        >>> type(r).__name__, r.stages
+        ('ICPRefiner', ('coarse', 'fine', 'polish', 'track'))
+    """
     cls = REFINER_CLASSES.get(config.refiner)
     if cls is None:
         raise BopInputError(

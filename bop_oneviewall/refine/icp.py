@@ -37,6 +37,7 @@ from ..config import config_value
 from ..context import CropView, QueryContext
 from ..geometry import cross, norm3, skew, skew_basis, so3_exp
 from ..projection import transform_points, zbuffer_at_points
+from ..shapes import check_poses
 from ..windows import dilate
 
 
@@ -70,6 +71,7 @@ class ICPRefiner:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Refine N poses. ``stage``: "coarse", "fine", "polish", "track" (fine, then
         track_polish_steps polish steps) or None / "full" (coarse then fine)."""
+        check_poses(R, t, "ICPRefiner.refine")
         cfg = self.config
         stage = stage or "full"
         if stage in ("coarse", "full"):

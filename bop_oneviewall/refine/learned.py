@@ -26,6 +26,7 @@ import torch
 from ..config import default_device
 from ..crops import CROP_RATIO, CROP_SIZE, Z_MIN_REFINE_MM, make_pair_inputs, query_xyz_map
 from ..geometry import as_tensor, so3_exp
+from ..shapes import check_poses
 from ..weights import load_network
 
 #: rotation normaliser of the checkpoint, radians (20 degrees)
@@ -243,6 +244,7 @@ class LearnedRefiner(LearnedModule):
         ``self.iterations`` network updates. This refiner has no stages (``stage`` must be None)."""
         if stage is not None:
             raise ValueError(f"LearnedRefiner has no stages, got stage={stage!r}")
+        check_poses(R, t, "LearnedRefiner.refine")
         a = context_arrays(ctx, self.device)
         return self.refine_arrays(R=R, t=t, **a)
 

@@ -20,7 +20,12 @@ SCORER_CLASSES: dict[str, type] = {"geometric": GeometricScorer, "learned": Lear
 
 def make_scorer(config: PipelineConfig) -> Scorer:
     """The scorer named by ``config.scorer`` (a key of :data:`SCORER_CLASSES`); an unknown name
-    raises BopInputError naming the known ones."""
+    raises BopInputError naming the known ones.
+
+    Example:
+        >>> type(make_scorer(PipelineConfig(device="cpu"))).__name__
+        'GeometricScorer'
+    """
     cls = SCORER_CLASSES.get(config.scorer)
     if cls is None:
         raise BopInputError(

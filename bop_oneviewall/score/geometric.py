@@ -24,6 +24,7 @@ import torch
 from ..config import config_value
 from ..context import QueryContext
 from ..projection import splat_depth, transform_points
+from ..shapes import check_poses
 from ..windows import dilate
 
 
@@ -140,4 +141,5 @@ class GeometricScorer:
         self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, size: int | None = None, n_points: int | None = None
     ) -> torch.Tensor:
         """(N,) higher = better."""
+        check_poses(R, t, "GeometricScorer.score")
         return self.combine(self.terms(ctx, R, t, size, n_points))

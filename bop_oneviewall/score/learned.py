@@ -25,6 +25,7 @@ from ..refine.learned import (
     chunks,
     context_arrays,
 )
+from ..shapes import check_poses
 from ..weights import load_network
 
 #: groups larger than this get the top-half re-scoring pass
@@ -104,6 +105,7 @@ class LearnedScorer(LearnedModule):
         """Scorer protocol. ``size`` / ``n_points`` are ignored: the network's input is its own
         fixed-size crop of every hypothesis, built from all fused reference points (full query
         image, so a stacked context's detections share it)."""
+        check_poses(R, t, "LearnedScorer.score")
         a = context_arrays(ctx, self.device)
         return self.score_arrays(R=R, t=t, groups=getattr(ctx, "groups", None), **a)
 

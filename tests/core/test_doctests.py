@@ -23,7 +23,11 @@ MUST_HAVE_EXAMPLES = [
     "bop_oneviewall.hypotheses",
     "bop_oneviewall.io",
     "bop_oneviewall.pipeline",
+    "bop_oneviewall.projection",
     "bop_oneviewall.reference",
+    "bop_oneviewall.refine",
+    "bop_oneviewall.score",
+    "bop_oneviewall.shapes",
     "bop_oneviewall.windows",
 ]
 
