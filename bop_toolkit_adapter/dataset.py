@@ -20,6 +20,7 @@ Every read error names the file (and the field) that is wrong.
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from functools import cache, cached_property
@@ -385,3 +386,24 @@ class BopDataset:
 
     def __repr__(self) -> str:
         return f"BopDataset({self.name!r}, root={str(self.root)!r}, split={self.split_name!r})"
+
+
+def read_image_targets(dataset: BopDataset, filename: str) -> dict[int, list[int]]:
+    """{scene_id: [im_id, ...]} of a BOP24 targets file, scenes and images in order of first
+    appearance (duplicates once), as the toolkit organises them."""
+    path = dataset.root / filename
+    if not path.is_file():
+        raise BopInputError("targets file not found", path)
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise BopInputError(f"invalid JSON ({exc.msg}, line {exc.lineno})", path) from None
+    if not isinstance(raw, list):
+        raise BopInputError("expected a list of {scene_id, im_id}", path)
+    out: dict[int, dict[int, None]] = {}
+    for i, d in enumerate(raw):
+        try:
+            out.setdefault(int(d["scene_id"]), {})[int(d["im_id"])] = None
+        except (KeyError, TypeError, ValueError):
+            raise BopInputError(f"entry {i}: needs integer scene_id and im_id", path) from None
+    return {s: list(ims) for s, ims in out.items()}

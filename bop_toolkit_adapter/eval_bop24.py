@@ -36,7 +36,7 @@ import torch
 
 from bop_oneviewall.io import atomic_write_text
 
-from .dataset import BopDataset
+from .dataset import BopDataset, read_image_targets
 from .errors import BopInputError
 from .eval.args import add_scoring_inputs
 from .eval.publish import Staging, eval_outputs
@@ -62,27 +62,6 @@ SCORE_KEYS = (
     "bop25_mAP",
     "bop25_mAP_mm",
 )
-
-
-def read_image_targets(dataset: BopDataset, filename: str) -> dict[int, list[int]]:
-    """{scene_id: [im_id, ...]} of a BOP24 targets file, scenes and images in order of first
-    appearance (duplicates once), as the toolkit organises them."""
-    path = dataset.root / filename
-    if not path.is_file():
-        raise BopInputError("targets file not found", path)
-    try:
-        raw = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise BopInputError(f"invalid JSON ({exc.msg}, line {exc.lineno})", path) from None
-    if not isinstance(raw, list):
-        raise BopInputError("expected a list of {scene_id, im_id}", path)
-    out: dict[int, dict[int, None]] = {}
-    for i, d in enumerate(raw):
-        try:
-            out.setdefault(int(d["scene_id"]), {})[int(d["im_id"])] = None
-        except (KeyError, TypeError, ValueError):
-            raise BopInputError(f"entry {i}: needs integer scene_id and im_id", path) from None
-    return {s: list(ims) for s, ims in out.items()}
 
 
 def _time_per_image(ests: list[Estimate]) -> float:

@@ -50,16 +50,16 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
 
 
 def test_a_subcommand_imports_only_its_own_module():
-    """``bop-oneviewall run ...`` builds only run's parser: the evaluation, mini-split and training
-    modules are not imported (a second of start-up per call); the full parser still lists all."""
+    """``bop-oneviewall run ...`` builds only run's parser: the evaluation (BOP19 and BOP 2024),
+    mini-split and training modules are not imported (a second of start-up per call); the full parser still lists all."""
     import subprocess
     import sys
 
     code = (
         "import sys; from bop_toolkit_adapter import cli; p = cli.build_parser('run'); "
         "print(sorted(next(a for a in p._actions if a.dest == 'command').choices)); "
-        "print(sorted(m for m in ('bop_toolkit_adapter.evaluate', 'bop_toolkit_adapter.mini.cli', "
-        "'bop_oneviewall.train.cli') if m in sys.modules))"
+        "print(sorted(m for m in ('bop_toolkit_adapter.evaluate', 'bop_toolkit_adapter.eval_bop24', "
+        "'bop_toolkit_adapter.mini.cli', 'bop_oneviewall.train.cli') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
     assert out[0] == "['run']" and out[1] == "[]"
