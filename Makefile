@@ -23,12 +23,13 @@ OUT ?= results/$(DATASET)
 RESULTS ?=
 PYTEST_ARGS ?=
 
-.PHONY: setup test eval demo regress bench bench-eval bench-render bench-gpu bench-scale mini clean help \
+.PHONY: setup test test-fast eval demo regress bench bench-eval bench-render bench-gpu bench-scale mini clean help \
         results scorer-agreement bench-eval-scaling
 
 help:
 	@echo "make setup            virtual env + torch 2.13.0 (pip's default wheel for this platform) + this package [test,ray]"
-	@echo "make test             the test suite (what CI runs)"
+	@echo "make test-fast        the fast lane while developing: every test not marked slow (under a minute)"
+	@echo "make test             the full suite (what CI runs), then the float-sensitive tests on other kernels"
 	@echo "make eval DATASET=lmo run the method on a BOP dataset and score it (RESULTS=FILE.csv: score that CSV only)"
 	@echo "make demo             generate the mini-split, run + eval on it (no downloads)"
 	@echo "make regress          regression check of AR against results/regression_baseline.json"
@@ -56,6 +57,11 @@ OTHER_KERNELS := ATEN_CPU_CAPABILITY=default $(if $(filter x86_64,$(shell uname 
 test:
 	$(PYTHON) -m pytest -q $(PYTEST_ARGS)
 	$(OTHER_KERNELS) $(PYTHON) -m pytest -q -m float_sensitive -p no:cacheprovider $(PYTEST_ARGS)
+
+# the fast lane while developing: the tests not marked slow (end-to-end runs, spawned processes, the
+# official toolkit, the Ray cluster, the soak test stay in make test)
+test-fast:
+	$(PYTHON) -m pytest -q -m "not slow" -p no:cacheprovider $(PYTEST_ARGS)
 
 eval:
 	@$(PYTHON) -m bop_toolkit_adapter.eval_driver --dataset $(DATASET) --split $(SPLIT) \

@@ -49,9 +49,11 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     assert f"{tmp_path / 'missing_lmo-test.csv'}: error: file not found" in err.err
 
 
+@pytest.mark.slow
 def test_a_subcommand_imports_only_its_own_module():
     """``bop-oneviewall run ...`` builds only run's parser: the evaluation (BOP19 and BOP 2024),
-    mini-split and training modules are not imported (a second of start-up per call); the full parser still lists all."""
+    mini-split and training modules are not imported (a second of start-up per call); the full
+    parser still lists all."""
     import subprocess
     import sys
 

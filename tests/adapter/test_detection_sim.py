@@ -181,6 +181,7 @@ def test_mini_split_file_and_cli(mini_split, tmp_path):
     assert _parse_set(["p_confuser=0.5", "fp_score=0.1,0.3"]) == HardCnosParams(p_confuser=0.5, fp_score=(0.1, 0.3))
 
 
+@pytest.mark.slow
 def test_lmo_statistics(lmo_dataset):
     ds = lmo_dataset
     images = [(2, i) for i in sorted(ds.scene(2).gt)[:40]]

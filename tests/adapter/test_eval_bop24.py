@@ -31,6 +31,7 @@ def levels_upto(k: int, n: int) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_matches_the_official_toolkit(shared_dir):
     bop = shared_dir / "data" / "bop"
     expected_path = bop / "results" / "expected_bop24_toolkit_scores.json"
@@ -44,6 +45,7 @@ def test_matches_the_official_toolkit(shared_dir):
             assert got[k] == pytest.approx(d["scores"][k], abs=1e-6), (name, k)
 
 
+@pytest.mark.slow
 def test_matches_the_official_toolkit_on_adversarial_csvs(shared_dir, tmp_path):
     """The 100 cap through ties, GTs under 10 % visible, errors exactly on the mm thresholds, estimates
     of absent objects and of non-target images (tests/bop24_fuzz.py; the toolkit's scores recorded)."""

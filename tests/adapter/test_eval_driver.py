@@ -60,6 +60,7 @@ def test_targets_subset_and_errors_of_gt_poses(lmo_dataset, lmo_bop_path, tmp_pa
     assert md.count("| yes |") == 8 + (errs[8]["correct_0.1d"])
 
 
+@pytest.mark.slow
 def test_eval_does_not_score_a_run_that_estimated_nothing(mini_split, tmp_path, capsys):
     """Every image unusable (NaN in cam_K): the run's CSV is empty, so eval exits 1 and scores nothing."""
     import shutil

@@ -150,6 +150,7 @@ def final_looking(out: Path) -> list[str]:
     return sorted(p.name for p in out.iterdir()) if out.is_dir() else []
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="the worker processes are looked up in /proc (Linux)")
 def test_sigterm_with_two_workers_ends_them_and_leaves_no_final_file(ev):
     proc = start_slow(ev, ev.a, workers=2)
@@ -164,6 +165,7 @@ def test_sigterm_with_two_workers_ends_them_and_leaves_no_final_file(ev):
     assert final_looking(ev.out) == []  # no scores, no summary, no plot, no temporary PNG, no staging folder
 
 
+@pytest.mark.slow
 def test_second_eval_into_one_out_is_refused_naming_the_first(ev, capsys):
     """A runs (held in its error stage); B into the same --out is refused at once naming A (exit 2);
     A then publishes its complete set; B afterwards replaces it with its own complete set."""
@@ -190,6 +192,7 @@ def test_second_eval_into_one_out_is_refused_naming_the_first(ev, capsys):
     assert scores["bop19_average_recall_mspd"] < a_scores["bop19_average_recall_mspd"] == 1.0
 
 
+@pytest.mark.slow
 def test_lock_and_staging_of_a_killed_eval_are_taken_over(ev, capsys):
     proc = start_slow(ev, ev.a, workers=2)
     workers = wait_started(ev, proc, 2)
@@ -204,6 +207,7 @@ def test_lock_and_staging_of_a_killed_eval_are_taken_over(ev, capsys):
     assert final_looking(ev.out) == sorted(FINAL_NAMES)
 
 
+@pytest.mark.slow
 def test_failed_publish_step_leaves_the_previous_set(ev, monkeypatch):
     """An error while the set is written (here: the plot) publishes nothing: the previous set stays,
     whole, and no temporary file is left."""
@@ -253,6 +257,7 @@ def test_publish_replaces_a_folder_and_removes_stale_outputs(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["eval.md", "keep.txt", "overlays"]
 
 
+@pytest.mark.slow
 def test_eval_driver_refuses_a_results_file_named_for_another_dataset(ev, tmp_path, capsys):
     import shutil
 

@@ -183,6 +183,7 @@ def test_eval_command(synth, tmp_path, capsys):
     assert (out / "scores_bop19.json").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_eval_refuses_a_file_name_that_breaks_the_contract(synth, tmp_path, capsys):
     """The leaderboard parses METHOD_DATASET-SPLIT.csv: a name that is not of that form, or names
     another dataset or split than the one scored, is refused as ``check`` refuses it (exit 2, one

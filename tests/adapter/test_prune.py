@@ -124,6 +124,7 @@ def test_inst_count_two_waits_for_two_rows_and_batches_after_the_first_pass():
     assert est.calls == [0, 1, 2, 3, 4]
 
 
+@pytest.mark.slow
 def test_run_prunes_only_in_the_target_task_and_keeps_the_kept_rows(mini_split, tmp_path, monkeypatch):
     """The mini-split run with a pose score per detection (oracle poses): --prune-detections on and
     off give the same kept rows (the toolkit's selection on the CSVs), and on estimates fewer."""

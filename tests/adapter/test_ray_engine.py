@@ -22,6 +22,8 @@ import pytest
 from bop_toolkit_adapter import run as runmod
 from mini_runs import csv_rows, run_args
 
+pytestmark = pytest.mark.slow  # the whole module: a two-node Ray cluster in spawned processes
+
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[ray]'; make setup installs it)")
 
 REPO = Path(__file__).resolve().parents[2]

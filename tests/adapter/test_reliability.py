@@ -135,6 +135,7 @@ def skips_md(out):
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_second_run_at_once_is_refused_and_first_run_is_intact(mini, capsys):
     """A second CLI process (standard mode, --no-resume, same --out) started while the first runs:
     refused at once naming the first, which finishes with a complete, valid CSV."""

@@ -19,6 +19,8 @@ from bop_toolkit_adapter.cli import main
 from bop_toolkit_adapter.runcache import cache_path
 from bop_toolkit_adapter.runlock import lock_path
 
+pytestmark = pytest.mark.slow  # the whole module: signals and the 200-image soak run
+
 REPO = Path(__file__).resolve().parents[2]
 
 

@@ -262,6 +262,7 @@ def test_select_detections_and_images():
         runmod.parse_images("x")
 
 
+@pytest.mark.slow
 def test_cli_end_to_end_with_the_method(syn):
     """The real pipeline (lightweight mode) through the CLI on the synthetic split; run twice -> same CSV."""
     from bop_toolkit_adapter.cli import main

@@ -158,6 +158,7 @@ class MarkedDataset(BopDataset):
         return sc
 
 
+@pytest.mark.slow
 def test_killed_worker_loses_nothing(mini_split, fake_clean, tmp_path):
     marker = tmp_path / "killed"
     est = KillOnce(FakePose(), str(marker), im_id=2)
@@ -178,6 +179,7 @@ def test_killed_worker_loses_nothing(mini_split, fake_clean, tmp_path):
     assert res.n_images == N_IMAGES and not res.skips
 
 
+@pytest.mark.slow
 def test_prestarted_workers_take_the_run(mini_split, fake_clean, tmp_path):
     """engine.prestart (what the CLI does before loading detections and references): the run uses
     those processes (no new ones), gives the clean run's CSV, and ends them."""
@@ -197,6 +199,7 @@ def test_prestarted_workers_take_the_run(mini_split, fake_clean, tmp_path):
     assert not any(_alive(pid) for pid in started)
 
 
+@pytest.mark.slow
 def test_prestarted_worker_killed_before_the_spec_is_replaced(mini_split, fake_clean, tmp_path):
     engine = LocalEngine(2, threads=1, log=lambda *a: None)
     engine.prestart(N_IMAGES)
@@ -229,6 +232,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
+@pytest.mark.slow
 def test_image_failing_every_try_is_reported_not_fatal(mini_split, fake_clean, tmp_path):
     marker = tmp_path / "killed"
     est = KillOnce(FakePose(), str(marker), im_id=1, always=True)

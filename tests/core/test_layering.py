@@ -11,6 +11,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 import bop_oneviewall
 
 PACKAGE = Path(bop_oneviewall.__file__).resolve().parent
@@ -59,6 +61,7 @@ def test_the_checker_sees_an_upward_import(tmp_path):
     assert found == [(2, "bop_toolkit_adapter.errors", False), (4, "bop_toolkit_adapter.cli", True)]
 
 
+@pytest.mark.slow
 def test_python_m_bop_oneviewall_reaches_the_adapter_cli():
     """The documented lazy hand-over works: ``python -m bop_oneviewall --help`` lists the sub-commands."""
     import subprocess

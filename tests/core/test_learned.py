@@ -296,6 +296,7 @@ def test_pipeline_estimate_with_learned_modules(tmp_path):
     assert a["points_obj"].shape == ctx.points_obj.shape and a["diameter_mm"] == pytest.approx(ctx.size_mm)
 
 
+@pytest.mark.slow
 def test_pipeline_estimate_many_with_learned_modules(tmp_path):
     """Several detections through the learned refiner and scorer in one stacked pass: the network
     crops of all hypotheses share the batches, the hierarchical scoring stays within each
@@ -319,6 +320,7 @@ def test_pipeline_estimate_many_with_learned_modules(tmp_path):
         assert b.score == pytest.approx(a.score, abs=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 def test_standin_weights_end_to_end(tmp_path, shared_dir):
     """The fixture's stand-in weights (full width) through the pipeline; accuracy is not expected."""

@@ -88,7 +88,7 @@ def _same_estimate(a, b) -> bool:
 
 
 @pytest.mark.float_sensitive
-@pytest.mark.parametrize("mode", ["lightweight", "standard"])
+@pytest.mark.parametrize("mode", ["lightweight", pytest.param("standard", marks=pytest.mark.slow)])
 def test_estimate_many_equals_one_call_per_detection(data, mode, monkeypatch):
     """The hypotheses of several detections in one batched pass (stacked contexts, per-detection
     pruning, polish and selection) give each detection what estimate() gives it alone."""

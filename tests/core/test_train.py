@@ -119,6 +119,7 @@ def test_held_out_meshes_are_disjoint():
 # ---------------------------------------------------------------- training loop
 
 
+@pytest.mark.slow
 def test_short_cpu_training_reduces_the_loss(tmp_path):
     """20 CPU steps (small-width refiner, Adam) over a pool of 2 synthetic batches: the training loss
     falls well below its start (the untrained, zero-initialised refiner = 'leave the pose as is')."""
@@ -142,6 +143,7 @@ def test_short_cpu_training_reduces_the_loss(tmp_path):
     assert ev["rot_deg"].shape == (3, 2) and torch.isfinite(ev["trans_mm"]).all()
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(tmp_path):
     common = dict(kind="refine", steps=4, val_every=2, lr=1e-3, seed=3, **{**SMALL, "objects_per_step": 1})
     full = train(TrainConfig(out_dir=str(tmp_path / "a"), **common), log=lambda *_: None)
