@@ -80,6 +80,7 @@ def _cache(out):
     return [json.loads(ln) for ln in runmod.cache_path(out).read_text().splitlines()[1:]]
 
 
+@pytest.mark.slow
 def test_gt_detections_give_map_one_and_three_quarters_with_one_object_wrong(mini):
     out = mini.tmp / "ev"
     assert eval_driver.main(_args(mini, out, "--task", "detection", "--overlays", "0", detections="gt")) == 0

@@ -155,6 +155,7 @@ def test_estimates_of_absent_objects_and_other_images_are_not_scored(mini):
     assert s["n_estimates_scored"] == len(_gt_estimates(mini))
 
 
+@pytest.mark.slow
 def test_at_most_100_estimates_per_image(mini):
     n = _positives(mini)
     assert all(c == 8 for c in n.values()) and len(n) == 4  # the mini-split: one of each object per image
@@ -184,6 +185,7 @@ def test_at_most_100_estimates_per_image(mini):
     assert evaluate_bop24(mini, junk(97) + ests, max_estimates_per_image=200)["per_object"]["mssd"]["4"] == 1.0
 
 
+@pytest.mark.slow
 def test_objects_under_visib_min_are_ignored(mini, tmp_path):
     # make every instance of object 3 less than 10 % visible, and one instance of object 4
     s0 = mini.scene_ids[0]

@@ -157,6 +157,7 @@ def test_ties_duplicates_and_rows_outside_the_targets(ds):
         assert more[k] == base[k]
 
 
+@pytest.mark.slow
 def test_scores_are_the_same_for_any_number_of_workers(ds):
     ests = [e for s in range(3) for e in _corner_estimates(20 + s, 60)]
     one = evaluate(

@@ -83,6 +83,7 @@ def _versions() -> dict[str, str]:
     }
 
 
+@pytest.mark.slow
 @pytest.mark.float_sensitive
 def test_same_output_as_recorded_on_any_cpu(generated):
     """The seed-0 output is the recorded one: every file byte for byte or, where the CPU's vector

@@ -14,6 +14,8 @@ from bop_toolkit_adapter.errors import BopInputError
 from bop_toolkit_adapter.mini.h3 import H3_DATASET_NAME, make_mini_h3
 from bop_toolkit_adapter.references import load_single_frame
 
+pytestmark = pytest.mark.slow  # the whole module: it generates a BOP-H3 mini-split and runs on it
+
 
 @pytest.fixture(scope="module")
 def h3(tmp_path_factory):
@@ -91,7 +93,6 @@ def test_named_frame_and_errors(ds):
         ob.pick_frame(ds, 9)
 
 
-@pytest.mark.slow
 def test_end_to_end_from_onboarding_to_scores(h3, ds, tmp_path):
     import torch
 
@@ -136,7 +137,6 @@ def test_end_to_end_from_onboarding_to_scores(h3, ds, tmp_path):
     assert s24["bop24_mAP"] > 0.4
 
 
-@pytest.mark.slow
 def test_cli_end_to_end_onboarding_references_both_tasks(h3, ds, tmp_path):
     """make eval on the BOP-H3 mini-split through the eval driver: --references onboarding (the frame
     of each object picked from its onboarding folders inside the run), the BOP19 target task and the

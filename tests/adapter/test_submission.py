@@ -158,6 +158,7 @@ def test_check_command(tmp_path, capsys):
     assert f"{bad}:3: error [score]" in err and f"{bad}:4: error [time]" in err and "INVALID" in err
 
 
+@pytest.mark.slow
 def test_check_accepts_the_real_submissions(lmo_bop_path, capsys):
     results = lmo_bop_path / "results"
     for csv in sorted(results.glob("*.csv")):

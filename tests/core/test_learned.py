@@ -274,6 +274,7 @@ def test_pipeline_learned_without_weights_fails_clearly(tmp_path, monkeypatch):
         OneViewAll(PipelineConfig(scorer="learned", weights_dir=str(tmp_path)))
 
 
+@pytest.mark.slow
 def test_pipeline_estimate_with_learned_modules(tmp_path):
     """OneViewAll with refiner/scorer 'learned' built by the pipeline's own make_refiner/make_scorer
     from a weights folder; the QueryContext path (context_arrays) feeds them."""
@@ -362,6 +363,7 @@ def test_cuda_matches_cpu_fp32():
     torch.testing.assert_close(t2.cpu(), t1, atol=1e-2, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_bench_gpu_runs_on_cpu_with_tiny_settings(tmp_path):
     """benchmarks/bench_gpu.py (prepared for a GPU session) runs end to end on CPU; a small memory
     budget splits the N hypotheses into several network batches (batching by memory)."""

@@ -74,6 +74,7 @@ def test_standin_weights_sums(manifest, make_weights):
             assert float(v.double().sum()) == pytest.approx(manifest[kind]["param_sums"][k], rel=1e-6, abs=1e-6), k
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 def test_refine_golden_outputs(fixture_dir, manifest, make_weights):
     net = RefineNet().eval()
@@ -87,6 +88,7 @@ def test_refine_golden_outputs(fixture_dir, manifest, make_weights):
         torch.testing.assert_close(out[k], io["outputs"][k], atol=1e-4, rtol=1e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 def test_score_golden_outputs(fixture_dir, manifest, make_weights):
     net = ScoreNet().eval()
@@ -101,6 +103,7 @@ def test_score_golden_outputs(fixture_dir, manifest, make_weights):
     torch.testing.assert_close(out, want, rtol=1e-4, atol=1e-4 * float(want.abs().max()))
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 @pytest.mark.parametrize("wrap", ["plain", "model", "module", "model+module"])
 def test_real_checkpoint_variants_load(tmp_path, fixture_dir, manifest, make_weights, wrap):
@@ -133,6 +136,7 @@ def test_positional_table_formula():
     assert torch.all(pe[0, 0::2] == 0) and torch.all(pe[0, 1::2] == 1)
 
 
+@pytest.mark.slow
 def test_full_layout_shapes_and_strict_roundtrip(tmp_path):
     """Without the fixture: the full-width layout has FoundationPose's checkpoint structure (one
     encoder shared by A and B, 512-wide transformer heads), and a self-generated state dict loads

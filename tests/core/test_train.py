@@ -164,6 +164,7 @@ def test_resume_continues_exactly(tmp_path):
         train(TrainConfig(out_dir=str(tmp_path / "b"), **{**common, "kind": "score"}), resume=True, log=lambda *_: None)
 
 
+@pytest.mark.slow
 def test_score_training_step_and_checkpoint(tmp_path):
     cfg = TrainConfig(
         kind="score",
