@@ -14,6 +14,8 @@ from bop_toolkit_adapter.dataset import BopDataset
 from bop_toolkit_adapter.detections import detections_by_image, load_detections, top_k_per_object
 from bop_toolkit_adapter.errors import BopInputError
 
+pytestmark = pytest.mark.slow  # the whole module: it generates its own mini-splits (through the CLI, other seeds)
+
 
 def _hashes(folder: Path) -> dict[str, str]:
     return {
@@ -49,7 +51,6 @@ def _surface_tree(model, n=150_000, seed=0):
     return cKDTree(pts), spacing
 
 
-@pytest.mark.slow
 def test_deterministic_and_seed_dependent(generated, tmp_path):
     again = mini.make_mini(tmp_path / "a", seed=0)
     assert again.root == tmp_path / "a" / "mini"
@@ -83,7 +84,6 @@ def _versions() -> dict[str, str]:
     }
 
 
-@pytest.mark.slow
 @pytest.mark.float_sensitive
 def test_same_output_as_recorded_on_any_cpu(generated):
     """The seed-0 output is the recorded one: every file byte for byte or, where the CPU's vector
@@ -133,7 +133,6 @@ def test_fingerprint_tolerates_rounding_not_changes(generated, tmp_path):
     assert mini_fingerprint.differences(with_vertices(swapped, "swapped.ply"), want)
 
 
-@pytest.mark.slow
 def test_hard_detections_option_changes_nothing_else(generated, tmp_path):
     res = mini.make_mini(tmp_path, seed=0, hard_detections=True)
     assert res.hard_detections == tmp_path / "detections" / mini.HARD_DETECTIONS_NAME
@@ -355,7 +354,6 @@ def test_simulated_detections(ds, generated):
                 assert (d.mask & mv).sum() / (d.mask | mv).sum() > 0.5
 
 
-@pytest.mark.slow
 def test_partial_output_never_looks_complete(tmp_path, monkeypatch):
     good = mini.make_mini(tmp_path, seed=0, n_test=1, n_train=1)
     before = _hashes(tmp_path)

@@ -190,6 +190,7 @@ def test_score_training_step_and_checkpoint(tmp_path):
     assert not net.training
 
 
+@pytest.mark.slow
 def test_train_cli(tmp_path, capsys):
     from bop_toolkit_adapter.cli import main
 
