@@ -446,7 +446,8 @@ def test_make_eval_passes_the_engine_flags_on():
     assert r.returncode == 0, r.stderr
     cmd = r.stdout.replace("\\\n", " ")
     assert "--threads 1" in cmd and "--workers 2 --engine ray --address 10.0.0.1:6379" in cmd
-    args = eval_driver.build_parser().parse_args(shlex.split(cmd.split("eval_driver", 1)[1].replace('"', "")))
+    flags = cmd.split("-m bop_toolkit_adapter.eval_driver", 1)[1]  # the module as the Makefile names it
+    args = eval_driver.build_parser().parse_args(shlex.split(flags.replace('"', "")))
     assert (args.workers, args.engine, args.address, args.threads) == (2, "ray", "10.0.0.1:6379", 1)
 
 
