@@ -36,6 +36,7 @@ import ast
 import re
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 PKG = "bop_toolkit_adapter"
@@ -70,6 +71,7 @@ MOVES: dict[str, str] = {
     "evaluate": "eval.api",
     "eval_bop24": "eval.bop24",
     "eval_driver": "eval.driver",
+    "eval_all": "eval.all_datasets",
     "overlays": "eval.overlays",
 }
 
@@ -118,7 +120,7 @@ ADAPTER_ROWS: list[tuple[str, str]] = [
         "`selection` -> `pose_errors` / `vsd_stage` (in `parallel` workers) -> `scoring` -> `report` (`core` "
         "runs them, `constants`, `args`, `publish` the staged outputs); `bop24` (the BOP 2024 6D-detection "
         "mAP, `eval --task bop24`); `cli` (the `eval` command); `driver` (`make eval`: check the inputs, run,"
-        " score, overlays, `eval.md`); `overlays`",
+        " score, overlays, `eval.md`); `overlays`{all_datasets}",
     ),
     (
         "`sim/`",
@@ -142,12 +144,19 @@ ROOM_ORDER = ["formats", "references", "run", "integrity", "engine", "metrics", 
 PY_DIRS = (PKG, "tests", "benchmarks", "results", "experiments", "tools")
 TEXT_FILES = ("Makefile", "README.md", "pyproject.toml", ".pre-commit-config.yaml")
 TEXT_GLOBS = ("docs/*.md", ".ci/*")
-CHANGELOG_ENTRY = (
-    "- **Rooms by job** (`tools/move_rooms.py`): the adapter's flat modules moved into `formats/`,\n"
-    "  `references/`, `integrity/`, `sim/` and `eval/` (`evaluate` -> `eval.api`, `eval_bop24` ->\n"
-    "  `eval.bop24`, `eval_driver` -> `eval.driver`: `python -m bop_toolkit_adapter.eval.driver`);\n"
-    "  every import rewritten, no alias left at the old places; docs/ARCHITECTURE.md's table follows.\n"
-)
+
+
+def changelog_entry(moves: dict[str, str]) -> str:
+    """The CHANGELOG line of this move: its rooms and the modules whose file name changed."""
+    rooms = sorted({new.split(".")[0] for new in moves.values()})
+    renamed = [f"`{o}` -> `{n}`" for o, n in moves.items() if o.rsplit(".", 1)[-1] != n.rsplit(".", 1)[-1]]
+    text = (
+        "- **Rooms by job** (`tools/move_rooms.py`): the adapter's flat modules moved into "
+        + ", ".join(f"`{r}/`" for r in rooms)
+        + (" (renamed: " + ", ".join(renamed) + ")" if renamed else "")
+        + "; every import rewritten, no alias left at the old places; docs/ARCHITECTURE.md's table follows."
+    )
+    return "\n".join(textwrap.wrap(text, 100, subsequent_indent="  ", break_on_hyphens=False)) + "\n"
 
 
 def module_path(root: Path, dotted: str) -> Path | None:
@@ -375,19 +384,25 @@ def write_table(root: Path) -> None:
     n = 0
     while n < len(lines) and lines[n].startswith("|"):
         n += 1
-    ours = {tok.split("/")[0] for first, _ in ADAPTER_ROWS for tok in re.findall(r"`([^`]+)`", first)}
+    extra = {"all_datasets": ""}
+    if (root / PKG / "eval" / "all_datasets.py").is_file():
+        extra["all_datasets"] = (
+            "; `all_datasets` (`bop-oneviewall eval-all`, `make eval-all`: every dataset, one table)"
+        )
+    rows = [(c, j.format(**extra)) for c, j in ADAPTER_ROWS]
+    ours = {tok.split("/")[0] for first, _ in rows for tok in re.findall(r"`([^`]+)`", first)}
     out, placed = list(lines[:2]), False
     for row in lines[2:n]:
         first = row.strip().strip("|").split("|")[0]
         tops = {t.split("/")[0] for t in re.findall(r"`([^`]+)`", first)}
         if tops & ours:  # a row of a room written here (its modules, under their new names)
             if not placed:
-                out += [f"| {c} | {j} |\n" for c, j in ADAPTER_ROWS]
+                out += [f"| {c} | {j} |\n" for c, j in rows]
                 placed = True
             continue
         out.append(row)
     if not placed:
-        out += [f"| {c} | {j} |\n" for c, j in ADAPTER_ROWS]
+        out += [f"| {c} | {j} |\n" for c, j in rows]
 
     def place(row: str) -> int:  # rooms in the order a detection meets them, the top-level modules last
         tok = (re.findall(r"`([^`]+)`", row.strip().strip("|").split("|")[0]) or [""])[0]
@@ -406,6 +421,7 @@ EVAL_LINES = (
     "\n- :mod:`.driver` -- ``make eval``: check the inputs, run, score, overlays, ``eval.md``;"
     "\n- :mod:`.overlays` -- overlay images of the estimates."
 )
+EVAL_ALL_LINE = "\n- :mod:`.all_datasets` -- ``bop-oneviewall eval-all``: every dataset run and scored, one table."
 
 
 def list_eval_rooms(root: Path) -> None:
@@ -418,10 +434,11 @@ def list_eval_rooms(root: Path) -> None:
     if EVAL_ANCHOR not in s:
         print(f"move_rooms: {p}: no '{EVAL_ANCHOR}' line; its docstring does not list api/bop24/driver/overlays")
         return
-    p.write_text(s.replace(EVAL_ANCHOR, EVAL_ANCHOR[:-1] + ";" + EVAL_LINES, 1))
+    lines = EVAL_LINES + (EVAL_ALL_LINE if (p.parent / "all_datasets.py").is_file() else "")
+    p.write_text(s.replace(EVAL_ANCHOR, EVAL_ANCHOR[:-1] + ";" + lines, 1))
 
 
-def add_changelog(root: Path) -> None:
+def add_changelog(root: Path, moves: dict[str, str]) -> None:
     p = root / "CHANGELOG.md"
     if not p.is_file():
         return
@@ -430,9 +447,9 @@ def add_changelog(root: Path) -> None:
         return
     head = "### Changed (BOP adapter)\n"
     if head in s:
-        s = s.replace(head, head + CHANGELOG_ENTRY, 1)
+        s = s.replace(head, head + changelog_entry(moves), 1)
     else:
-        s = s.replace("## [Unreleased]\n", "## [Unreleased]\n\n" + head + CHANGELOG_ENTRY, 1)
+        s = s.replace("## [Unreleased]\n", "## [Unreleased]\n\n" + head + changelog_entry(moves), 1)
     p.write_text(s)
 
 
@@ -522,7 +539,7 @@ def main(argv=None) -> int:
             p.write_text(out)
     write_table(root)
     list_eval_rooms(root)
-    add_changelog(root)
+    add_changelog(root, moves)
     # the rewritten imports in the project's order and format (ruff: import sorting, formatting)
     r = ruff(root)
     py_changed = sorted({str(t.relative_to(root)) for t in changed if t.suffix == ".py"})
