@@ -14,6 +14,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from .shapes import check_shape
+
 #: what the core accepts for an array argument: a tensor (any device), a numpy array or nested lists
 ArrayLike = torch.Tensor | np.ndarray | Sequence
 #: a torch device, its name ("cpu", "cuda:0") or None (the default device)
@@ -91,9 +93,6 @@ def so3_exp(w: torch.Tensor, small_angle_rad: float = 1e-4) -> torch.Tensor:
     W = skew(w)
     eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(W)
     return eye + a * W + b * (W @ W)
-
-
-rodrigues = so3_exp
 
 
 def so3_log(R: torch.Tensor) -> torch.Tensor:
@@ -175,6 +174,8 @@ def backproject(depth_mm: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """
     depth = as_tensor(depth_mm) if not isinstance(depth_mm, torch.Tensor) else depth_mm.float()
     K = as_tensor(K, device=depth.device)
+    check_shape(depth, "* H W", "depth_mm")
+    check_shape(K, "3 3", "K")
     H, W = depth.shape[-2:]
     v, u = torch.meshgrid(
         torch.arange(H, dtype=depth.dtype, device=depth.device),
@@ -246,12 +247,6 @@ def look_at(eye: torch.Tensor, target: torch.Tensor | None = None, up: torch.Ten
     x = x / x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     y = torch.cross(z, x, dim=-1)
     return torch.stack([x, y, z], -1)
-
-
-def invert_pose(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(R (...,3,3), t (...,3)) -> inverse pose (R^T, -R^T t)."""
-    Rt = R.transpose(-1, -2)
-    return Rt, -(Rt @ t.unsqueeze(-1)).squeeze(-1)
 
 
 def crop_intrinsics(K: torch.Tensor, x0: float, y0: float, scale_x: float, scale_y: float) -> torch.Tensor:

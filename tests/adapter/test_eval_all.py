@@ -27,6 +27,8 @@ from bop_toolkit_adapter.dataset import BopDataset
 from bop_toolkit_adapter.runlock import RunLock
 from bop_toolkit_adapter.submission import read_csv
 
+pytestmark = pytest.mark.slow  # runs make eval-all end to end on generated mini datasets
+
 N_IMAGES = 2
 TOOLKIT = Path(os.environ.get("BOP_TOOLKIT_DIR", "/work/toolkit"))
 COMMON = ["--mode", "lightweight", "--max-images", str(N_IMAGES), "--detections-per-object", "1", "--quiet"]

@@ -31,6 +31,7 @@ def levels_upto(k: int, n: int) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_matches_the_official_toolkit(shared_dir):
     bop = shared_dir / "data" / "bop"
     expected_path = bop / "results" / "expected_bop24_toolkit_scores.json"
@@ -44,6 +45,7 @@ def test_matches_the_official_toolkit(shared_dir):
             assert got[k] == pytest.approx(d["scores"][k], abs=1e-6), (name, k)
 
 
+@pytest.mark.slow
 def test_matches_the_official_toolkit_on_adversarial_csvs(shared_dir, tmp_path):
     """The 100 cap through ties, GTs under 10 % visible, errors exactly on the mm thresholds, estimates
     of absent objects and of non-target images (tests/bop24_fuzz.py; the toolkit's scores recorded)."""
@@ -153,6 +155,7 @@ def test_estimates_of_absent_objects_and_other_images_are_not_scored(mini):
     assert s["n_estimates_scored"] == len(_gt_estimates(mini))
 
 
+@pytest.mark.slow
 def test_at_most_100_estimates_per_image(mini):
     n = _positives(mini)
     assert all(c == 8 for c in n.values()) and len(n) == 4  # the mini-split: one of each object per image
@@ -182,6 +185,7 @@ def test_at_most_100_estimates_per_image(mini):
     assert evaluate_bop24(mini, junk(97) + ests, max_estimates_per_image=200)["per_object"]["mssd"]["4"] == 1.0
 
 
+@pytest.mark.slow
 def test_objects_under_visib_min_are_ignored(mini, tmp_path):
     # make every instance of object 3 less than 10 % visible, and one instance of object 4
     s0 = mini.scene_ids[0]

@@ -14,6 +14,8 @@ from bop_toolkit_adapter.dataset import BopDataset
 from bop_toolkit_adapter.detections import detections_by_image, load_detections, top_k_per_object
 from bop_toolkit_adapter.errors import BopInputError
 
+pytestmark = pytest.mark.slow  # the whole module: it generates its own mini-splits (through the CLI, other seeds)
+
 
 def _hashes(folder: Path) -> dict[str, str]:
     return {

@@ -14,6 +14,8 @@ from bop_toolkit_adapter.errors import BopInputError
 from bop_toolkit_adapter.mini.h3 import H3_DATASET_NAME, make_mini_h3
 from bop_toolkit_adapter.references import load_single_frame
 
+pytestmark = pytest.mark.slow  # the whole module: it generates a BOP-H3 mini-split and runs on it
+
 
 @pytest.fixture(scope="module")
 def h3(tmp_path_factory):

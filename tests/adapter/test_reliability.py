@@ -1,4 +1,4 @@
-"""Run integrity under faults and bad input (issue 8): every case gives a clear message, the right
+"""Run integrity under faults and bad input: every case gives a clear message, the right
 exit code, keeps finished work and mixes nothing.
 
 The driver is exercised through the CLI (``main(["run", ...])``, in-process, or a subprocess where
@@ -135,6 +135,7 @@ def skips_md(out):
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_second_run_at_once_is_refused_and_first_run_is_intact(mini, capsys):
     """A second CLI process (standard mode, --no-resume, same --out) started while the first runs:
     refused at once naming the first, which finishes with a complete, valid CSV."""

@@ -1,4 +1,4 @@
-"""Run integrity, the long cases (issue 8): signals mid-run with the real method, and a 200-image
+"""Run integrity, the long cases: signals mid-run with the real method, and a 200-image
 run whose memory must stay flat. The fault cases with a fake estimator are in test_reliability.py."""
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ from bop_toolkit_adapter import run as runmod
 from bop_toolkit_adapter.cli import main
 from bop_toolkit_adapter.runcache import cache_path
 from bop_toolkit_adapter.runlock import lock_path
+
+pytestmark = pytest.mark.slow  # the whole module: signals and the 200-image soak run
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -158,6 +158,7 @@ class MarkedDataset(BopDataset):
         return sc
 
 
+@pytest.mark.slow
 def test_killed_worker_loses_nothing(mini_split, fake_clean, tmp_path):
     marker = tmp_path / "killed"
     est = KillOnce(FakePose(), str(marker), im_id=2)
@@ -178,6 +179,7 @@ def test_killed_worker_loses_nothing(mini_split, fake_clean, tmp_path):
     assert res.n_images == N_IMAGES and not res.skips
 
 
+@pytest.mark.slow
 def test_prestarted_workers_take_the_run(mini_split, fake_clean, tmp_path):
     """engine.prestart (what the CLI does before loading detections and references): the run uses
     those processes (no new ones), gives the clean run's CSV, and ends them."""
@@ -197,6 +199,7 @@ def test_prestarted_workers_take_the_run(mini_split, fake_clean, tmp_path):
     assert not any(_alive(pid) for pid in started)
 
 
+@pytest.mark.slow
 def test_prestarted_worker_killed_before_the_spec_is_replaced(mini_split, fake_clean, tmp_path):
     engine = LocalEngine(2, threads=1, log=lambda *a: None)
     engine.prestart(N_IMAGES)
@@ -229,6 +232,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
+@pytest.mark.slow
 def test_image_failing_every_try_is_reported_not_fatal(mini_split, fake_clean, tmp_path):
     marker = tmp_path / "killed"
     est = KillOnce(FakePose(), str(marker), im_id=1, always=True)
@@ -442,7 +446,8 @@ def test_make_eval_passes_the_engine_flags_on():
     assert r.returncode == 0, r.stderr
     cmd = r.stdout.replace("\\\n", " ")
     assert "--threads 1" in cmd and "--workers 2 --engine ray --address 10.0.0.1:6379" in cmd
-    args = eval_driver.build_parser().parse_args(shlex.split(cmd.split("eval_driver", 1)[1].replace('"', "")))
+    flags = cmd.split("-m bop_toolkit_adapter.eval_driver", 1)[1]  # the module as the Makefile names it
+    args = eval_driver.build_parser().parse_args(shlex.split(flags.replace('"', "")))
     assert (args.workers, args.engine, args.address, args.threads) == (2, "ray", "10.0.0.1:6379", 1)
 
 

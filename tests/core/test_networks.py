@@ -84,6 +84,7 @@ def test_standin_weights_sums(manifest, make_weights):
             assert float(v.double().sum()) == pytest.approx(manifest[kind]["param_sums"][k], rel=0, abs=bound), k
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 def test_refine_golden_outputs(fixture_dir, manifest, make_weights):
     net = RefineNet().eval()
@@ -97,6 +98,7 @@ def test_refine_golden_outputs(fixture_dir, manifest, make_weights):
         torch.testing.assert_close(out[k], io["outputs"][k], atol=1e-4, rtol=1e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 def test_score_golden_outputs(fixture_dir, manifest, make_weights):
     net = ScoreNet().eval()
@@ -111,6 +113,7 @@ def test_score_golden_outputs(fixture_dir, manifest, make_weights):
     torch.testing.assert_close(out, want, rtol=1e-4, atol=1e-4 * float(want.abs().max()))
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 @pytest.mark.parametrize("wrap", ["plain", "model", "module", "model+module"])
 def test_real_checkpoint_variants_load(tmp_path, fixture_dir, manifest, make_weights, wrap):
@@ -143,9 +146,11 @@ def test_positional_table_formula():
     assert torch.all(pe[0, 0::2] == 0) and torch.all(pe[0, 1::2] == 1)
 
 
+@pytest.mark.slow
 def test_full_layout_shapes_and_strict_roundtrip(tmp_path):
-    """Without the fixture: the full-width layout has the structure the issue describes, and a
-    self-generated state dict loads strictly through every checkpoint wrapper."""
+    """Without the fixture: the full-width layout has FoundationPose's checkpoint structure (one
+    encoder shared by A and B, 512-wide transformer heads), and a self-generated state dict loads
+    strictly through every checkpoint wrapper."""
     net = RefineNet()
     sd = net.state_dict()
     assert sd["encodeA.0.net.0.weight"].shape == (64, 6, 7, 7)

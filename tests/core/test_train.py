@@ -119,6 +119,7 @@ def test_held_out_meshes_are_disjoint():
 # ---------------------------------------------------------------- training loop
 
 
+@pytest.mark.slow
 def test_short_cpu_training_reduces_the_loss(tmp_path):
     """20 CPU steps (small-width refiner, Adam) over a pool of 2 synthetic batches: the training loss
     falls well below its start (the untrained, zero-initialised refiner = 'leave the pose as is')."""
@@ -142,6 +143,7 @@ def test_short_cpu_training_reduces_the_loss(tmp_path):
     assert ev["rot_deg"].shape == (3, 2) and torch.isfinite(ev["trans_mm"]).all()
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(tmp_path):
     common = dict(kind="refine", steps=4, val_every=2, lr=1e-3, seed=3, **{**SMALL, "objects_per_step": 1})
     full = train(TrainConfig(out_dir=str(tmp_path / "a"), **common), log=lambda *_: None)
@@ -162,6 +164,7 @@ def test_resume_continues_exactly(tmp_path):
         train(TrainConfig(out_dir=str(tmp_path / "b"), **{**common, "kind": "score"}), resume=True, log=lambda *_: None)
 
 
+@pytest.mark.slow
 def test_score_training_step_and_checkpoint(tmp_path):
     cfg = TrainConfig(
         kind="score",
@@ -187,6 +190,7 @@ def test_score_training_step_and_checkpoint(tmp_path):
     assert not net.training
 
 
+@pytest.mark.slow
 def test_train_cli(tmp_path, capsys):
     from bop_toolkit_adapter.cli import main
 
@@ -218,8 +222,9 @@ def test_train_cli(tmp_path, capsys):
 
 def test_refine_loss_gradient_is_finite_at_zero_outputs():
     """Zero-initialised heads output rot = 0 exactly: Rodrigues' gradient must stay finite there."""
-    from bop_oneviewall.train.losses import rodrigues
+    from bop_oneviewall.train.losses import SMALL_ANGLE_RAD
 
+    rodrigues = lambda w: so3_exp(w, small_angle_rad=SMALL_ANGLE_RAD)  # the loss's Rodrigues
     rot = torch.zeros(3, 3, requires_grad=True)
     trans = torch.zeros(3, 3, requires_grad=True)
     R = so3_exp(torch.tensor([[0.1, 0.0, 0.0], [0.0, -0.2, 0.0], [0.05, 0.05, 0.05]]))
