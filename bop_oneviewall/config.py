@@ -142,6 +142,14 @@ class PipelineConfig:
     #: hypotheses kept after the coarse stage: max(keep_min, ceil(N * keep_frac)).
     keep_frac: float = 0.125
     keep_min: int = 6
+    #: early stopping (refine/icp.py ICPRefiner._run): after ``coarse_early_steps`` of the coarse
+    #: steps (0 = never) only the max(2 kept, ceil(N * coarse_early_keep_frac)) hypotheses that fit
+    #: best (mean Tukey weight of their visible points) go on; after ``fine_early_steps`` of the fine
+    #: steps only the max(polish_k, fine_early_keep) best of each detection.
+    coarse_early_steps: int = 2
+    coarse_early_keep_frac: float = 0.25
+    fine_early_steps: int = 2
+    fine_early_keep: int = 10
     #: fine stage (kept hypotheses): steps, points and radius schedule (at work_size).
     fine_steps: int = 6
     fine_points: int = 1500

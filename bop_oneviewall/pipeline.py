@@ -133,18 +133,33 @@ class OneViewAll:
         coarse stage on all N, the scorer (at ``coarse_size`` px, ``coarse_points`` points) keeps
         max(keep_min, ceil(keep_frac N)), and the fine stage refines those; a refiner without
         stages (the learned one) refines all N in one call. A stacked context (``ctx.groups``):
-        N per detection, kept per detection."""
+        N per detection, kept per detection.
+
+        Early stopping (a refiner with ``refine_early``, the ICP): after ``coarse_early_steps``
+        coarse steps only the max(2 kept, ceil(coarse_early_keep_frac N)) hypotheses that fit best
+        go on to the end of the coarse stage and the scorer's cut; after ``fine_early_steps`` fine
+        steps only the max(polish_k, fine_early_keep) best (0 steps: no early stop)."""
         cfg = self.config
         if not self._has_stage("coarse", "fine"):
             return self.refiner.refine(ctx, R, t)
-        R, t = self.refiner.refine(ctx, R, t, stage="coarse")
         n_per = R.shape[0] // (ctx.groups or 1)
         n_keep = max(cfg.keep_min, int(np.ceil(cfg.keep_frac * n_per)))
-        if n_keep < n_per:
+        early = getattr(self.refiner, "refine_early", None)
+        if early is None:  # a staged refiner without early stopping
+            R, t = self.refiner.refine(ctx, R, t, stage="coarse")
+        else:
+            # at least twice the kept count: the scorer still makes the cut among the ones that went on
+            n_early = max(2 * n_keep, int(np.ceil(cfg.coarse_early_keep_frac * n_per)))
+            R, t, _ = early(ctx, R, t, "coarse", (cfg.coarse_early_steps, n_early) if cfg.coarse_early_steps else None)
+        if n_keep < R.shape[0] // (ctx.groups or 1):
             s = self.scorer.score(ctx, R, t, size=cfg.coarse_size, n_points=cfg.coarse_points)
             keep = _top(ctx, s, n_keep, sort=True)
             R, t = R[keep], t[keep]
-        return self.refiner.refine(ctx, R, t, stage="fine")
+        if early is None:
+            return self.refiner.refine(ctx, R, t, stage="fine")
+        n_fine = max(cfg.polish_k, cfg.fine_early_keep)
+        R, t, _ = early(ctx, R, t, "fine", (cfg.fine_early_steps, n_fine) if cfg.fine_early_steps else None)
+        return R, t
 
     @torch.no_grad()
     def estimate(

@@ -100,6 +100,38 @@ class ICPRefiner:
             R, t = self.run(ctx, R, t, steps, *cfg.polish_radius, size=None, n_points=None, search_px=self.search_px[1])
         return R, t
 
+    def refine_early(
+        self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, stage: str, early: tuple[int, int] | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The "coarse" or "fine" stage with early stopping (see :meth:`_run`): (R, t, kept), kept
+        the indices of the returned poses in the input (None: all of them, the same as :meth:`refine`)."""
+        cfg = self.config
+        if stage == "coarse":
+            return self._run(
+                ctx,
+                R,
+                t,
+                cfg.coarse_steps,
+                *cfg.coarse_radius,
+                size=cfg.coarse_size,
+                n_points=cfg.coarse_points,
+                search_px=self.search_px[0],
+                search_last=cfg.icp_coarse_search_last_steps,
+                early=early,
+            )
+        if stage == "fine":
+            return self._run(
+                ctx,
+                R,
+                t,
+                cfg.fine_steps,
+                *cfg.fine_radius,
+                n_points=cfg.fine_points,
+                search_px=self.search_px[1],
+                early=early,
+            )
+        raise ValueError(f"refine_early: stage must be 'coarse' or 'fine', got {stage!r}")
+
     def run(
         self,
         ctx: QueryContext,
@@ -116,16 +148,46 @@ class ICPRefiner:
         """``steps`` Gauss-Newton steps, trimming radius from radius_start * D to radius_end * D
         (geometric), in the crop view of side ``size`` px with ``n_points`` reference points;
         the local search (stride ``search_px``) in the last ``search_last`` steps (None = all)."""
+        return self._run(ctx, R, t, steps, radius_start, radius_end, size, n_points, search_px, search_last)[:2]
+
+    def _run(
+        self,
+        ctx: QueryContext,
+        R,
+        t,
+        steps: int,
+        radius_start: float,
+        radius_end: float,
+        size: int | None = None,
+        n_points: int | None = None,
+        search_px: int = 0,
+        search_last: int | None = None,
+        early: tuple[int, int] | None = None,
+    ):
+        """:meth:`run`, with early stopping: ``early`` = (after, keep): after ``after`` steps only
+        the ``keep`` hypotheses of each detection that fit best go on (in index order; the others
+        stop there), the fit of a pose being the mean Tukey weight of its visible points in that
+        step's association (1 = every visible point on the query surface, 0 = none paired: points
+        spilling outside the detection or far from its surface lower it). Returns (R, t, kept):
+        kept (M,) long, the input indices of the returned poses, or None when none stopped."""
         view = ctx.view(size)
         pts = ctx.subset(n_points)[0]
         D = ctx.size_mm
         r0, r1 = radius_start * D, radius_end * D
         region = dilate(view.mask, self.mask_dilation_px) & (view.depth_mm > 0)
+        kept = None
         for k in range(steps):
             radius = r0 * (r1 / r0) ** (k / max(steps - 1, 1))
             sp = search_px if search_last is None or k >= steps - search_last else 0
-            R, t = self.step(ctx, view, region, pts, R, t, radius, sp)
-        return R, t
+            R, t, fit = self._step(ctx, view, region, pts, R, t, radius, sp)
+            if early is not None and k + 1 == early[0] and k + 1 < steps:
+                G = ctx.groups or 1
+                n = R.shape[0] // G
+                if int(early[1]) < n:
+                    top = torch.topk(fit.reshape(G, n), int(early[1]), dim=1).indices.sort(1).values
+                    kept = (top + torch.arange(G, device=top.device)[:, None] * n).reshape(-1)
+                    R, t = R[kept], t[kept]
+        return R, t, kept
 
     def _padded(self, ctx: QueryContext, view: CropView, region, pad: int):
         """The view's query points and normals, padded by ``pad`` px and flattened ((h+2p)(w+2p), 3);
@@ -143,14 +205,13 @@ class ICPRefiner:
         return ctx.extras[key]
 
     def _neighbourhoods(self, ctx: QueryContext, view: CropView, region, sp: int):
-        """For the local search at stride ``sp``: (table (M, 36) = [Xn (M, 27), Xsq (M, 9)],
-        centre (3,) mm, offs (9,) long) with M = (h+2p)(w+2p), p = sp + 1: Xn[m, j] (mm, (9, 3)
-        per row) = the padded query point
-        at flat pixel m + offs[j] minus ``centre`` (the mean query point of the region; 1e6 mm
-        where outside the region or the grid), Xsq its squared norm, so that one contiguous row
-        gather per point fetches its 3x3 candidates and the distances come from one small
-        matrix product (|c - x|^2 = |c|^2 - 2 c.x + |x|^2, centred to keep float32 precise).
-        Cached per view and stride."""
+        """For the local search at stride ``sp``: (table (M, 36) = [-2 Xn_x, -2 Xn_y, -2 Xn_z (M, 9)
+        each, Xsq (M, 9)], centre (3,) mm, offs (9,) long) with M = (h+2p)(w+2p), p = sp + 1:
+        Xn[m, j] (mm) = the padded query point at flat pixel m + offs[j] minus ``centre`` (the mean
+        query point of the region; 1e6 mm where outside the region or the grid), Xsq its squared
+        norm, so that one contiguous row gather per point fetches its 3x3 candidates and the
+        distances come from three multiply-adds (|c - x|^2 = |c|^2 - 2 c.x + |x|^2, centred to
+        keep float32 precise). Cached per view and stride."""
         key = ("icp_nbhd", view.size, sp, self.mask_dilation_px)
         if key not in ctx.extras:
             pad = sp + 1
@@ -177,12 +238,18 @@ class ICPRefiner:
         shifted = [G[:, sp + dv : sp + dv + Hp, sp + du : sp + du + Wp] for dv in o for du in o]  # (3, Hp, Wp) each
         Xn = torch.stack(shifted, 0).permute(2, 3, 0, 1).reshape(Hp * Wp, 9, 3).contiguous()
         Xsq = (Xn * Xn).sum(-1)
-        # one row of 36 floats per pixel: the 9 centred candidates (27) and their |x|^2 (9)
-        return torch.cat([Xn.reshape(-1, 27), Xsq], 1).contiguous(), centre
+        # one row of 36 floats per pixel, coordinate-major: -2 x, -2 y, -2 z of the 9 centred
+        # candidates (9 each; the factor -2 is exact) and their |x|^2 (9), so that
+        # |c - x|^2 - |c|^2 = |x|^2 - 2 c.x is three multiply-adds over 9 contiguous floats
+        return torch.cat([(-2 * Xn).transpose(1, 2).reshape(-1, 27), Xsq], 1).contiguous(), centre
 
     def associate(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
         """Pairs at the current poses: (cam (N,P,3) mm, q (N,P,3) mm, nq (N,P,3), weight (N,P),
         Tukey weight, 0 = no pair)."""
+        return self._associate(ctx, view, region, pts, R, t, radius_mm, search_px)[:4]
+
+    def _associate(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
+        """:meth:`associate`, and the visible points (N,P) bool."""
         h, w = view.hw
         N = R.shape[0]
         cam = transform_points(pts, R, t)  # (N,P,3)
@@ -212,21 +279,29 @@ class ICPRefiner:
             if ctx.groups is not None:
                 centre = ctx.per_hypothesis(centre, N)[:, None, :]  # (N,1,3)
             rows = table.index_select(0, base.reshape(-1)).reshape(*base.shape, 36)
-            cand = rows[..., :27].reshape(*base.shape, 9, 3)  # (N,P,9,3), centred
             camc = cam - centre
-            d2 = rows[..., 27:] - 2 * torch.einsum("npjc,npc->npj", cand, camc)  # (N,P,9) = |c - x|^2 - |c|^2
+            # (N,P,9) = |c - x|^2 - |c|^2 = |x|^2 - 2 c.x over the 9 candidates
+            d2 = torch.addcmul(rows[..., 27:], rows[..., 0:9], camc[..., 0:1])
+            d2 = torch.addcmul(d2, rows[..., 9:18], camc[..., 1:2])
+            d2 = torch.addcmul(d2, rows[..., 18:27], camc[..., 2:3])
             d2min, best = d2.min(-1)  # (N,P)
-            q = torch.gather(cand, 2, best[..., None, None].expand(*best.shape, 1, 3))[..., 0, :] + centre
             bpix = base + offs[best]
+            q = X[bpix]  # the chosen query point itself (mm)
             dist = (d2min + (camc * camc).sum(-1)).clamp_min(0).sqrt()
         nq = Nn[bpix]
         ok = vis & (dist < radius_mm)
         dist = torch.where(ok, dist, torch.zeros_like(dist))
         wt = torch.where(ok, (1 - (dist / radius_mm) ** 2) ** 2, torch.zeros_like(dist))
-        return cam, q, nq, wt
+        return cam, q, nq, wt, vis
 
     def step(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
-        cam, q, nq, wt = self.associate(ctx, view, region, pts, R, t, radius_mm, search_px)
+        """One Gauss-Newton step of all N poses: (R (N,3,3), t (N,3) mm)."""
+        return self._step(ctx, view, region, pts, R, t, radius_mm, search_px)[:2]
+
+    def _step(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
+        """:meth:`step`, and each pose's fit (N,) at the pose it started from: the mean Tukey
+        weight of its visible points (see :meth:`_run`)."""
+        cam, q, nq, wt, vis = self._associate(ctx, view, region, pts, R, t, radius_mm, search_px)
         basis = skew_basis(R.dtype, R.device)
         c = (R @ ctx.reference.center_obj.to(R.dtype)) + t  # (N,3) current object centre
         d = cam - c[:, None]  # (N,P,3)
@@ -274,4 +349,6 @@ class ICPRefiner:
         dR = so3_exp(wv)
         R_new = dR @ R
         t_new = (dR @ (t - c)[..., None])[..., 0] + c + tv
-        return R_new, t_new
+        # how well the pose's visible points are explained: their mean Tukey weight (the early stop's ranking)
+        fit = wt.sum(1) / vis.sum(1).clamp_min(1).to(wt.dtype)
+        return R_new, t_new, fit

@@ -189,3 +189,65 @@ def test_step_normal_equations_equal_textbook_sums(scene):
         assert torch.allclose(R1[n].double(), R_exp, atol=2e-4), (R1[n], R_exp)
         assert torch.allclose(t1[n].double(), t_exp, atol=0.05), (t1[n], t_exp)
         assert float((t_exp - t0[n].double()).norm()) > 0.5  # the step moves (the test can fail)
+
+
+def test_early_stop_keeps_the_poses_that_fit_and_changes_nothing_else(scene):
+    """ICPRefiner._run with early=(after, keep): after ``after`` steps the ``keep`` poses of best
+    fit (mean Tukey weight of the visible points) go on, in index order; the near-GT starts fit
+    (close to 1), the far ones do not; keep >= N stops none and is the plain run bit for bit."""
+    ref, (rgb, depth, mask), (Rq, tq) = scene
+    cfg = PipelineConfig(device="cpu")
+    ctx = build_context(ref, rgb, depth, K_Q, mask, config=cfg)
+    Rn, tn = perturb(Rq, tq, 4.0, 3.0, 3, seed=3)  # near the truth
+    Rf, tf = perturb(Rq, tq, 120.0, 60.0, 4, seed=4)  # far from it
+    order = torch.tensor([3, 0, 4, 1, 5, 6, 2])  # near ones at 1, 3, 6
+    R0, t0 = torch.cat([Rn, Rf])[order], torch.cat([tn, tf])[order]
+    icp = ICPRefiner(cfg)
+    args = (ctx, R0, t0, 4, 0.3, 0.05)
+    R1, t1, kept = icp._run(*args, size=None, n_points=800, search_px=2, early=(1, 3))
+    assert kept.tolist() == [1, 3, 6]
+    # the stopped run equals the plain run of the kept ones from the first step's poses
+    view = ctx.view(None)
+    from bop_oneviewall.windows import dilate
+
+    region = dilate(view.mask, icp.mask_dilation_px) & (view.depth_mm > 0)
+    pts = ctx.subset(800)[0]
+    Ra, ta, fit = icp._step(ctx, view, region, pts, R0, t0, 0.3 * ctx.size_mm, 2)
+    assert bool((fit[kept] > 0.6).all()) and bool((fit[[0, 2, 4, 5]] < 0.4).all()), fit
+    assert bool(((fit >= 0) & (fit <= 1)).all())
+    Rr, tr = icp.run(ctx, R0, t0, 4, 0.3, 0.05, size=None, n_points=800, search_px=2)
+    assert torch.allclose(R1, Rr[kept], atol=1e-4) and torch.allclose(t1, tr[kept], atol=1e-2)
+    # keep >= N: nothing stops, the same bits as run()
+    R2, t2, none = icp._run(*args, size=None, n_points=800, search_px=2, early=(1, 7))
+    assert none is None and torch.equal(R2, Rr) and torch.equal(t2, tr)
+
+
+def test_pipeline_early_stop_per_detection_of_a_stacked_pass(scene):
+    """OneViewAll with early stopping: each detection of a stacked pass keeps its own best (the
+    same poses as one pass per detection, within float32 rounding), and the early stop gives the
+    pose it gives without on this scene (the truth, within 1 deg / 2 mm)."""
+    from bop_oneviewall.pipeline import OneViewAll
+    from bop_oneviewall.geometry import rotation_angle_deg
+
+    ref, (rgb, depth, mask), (Rq, tq) = scene
+    base = PipelineConfig(mode="standard", device="cpu", upright_pruning=True)
+    on = OneViewAll(base.replace(max_batch_detections=2))
+    off = OneViewAll(base.replace(coarse_early_steps=0, fine_early_steps=0))
+    assert on.config.coarse_early_steps == 2 and on.config.fine_early_steps == 2  # the defaults
+    # two detections: the mask, and the mask with its left third cut
+    cols = np.nonzero(mask.any(0))[0]
+    cut = mask.copy()
+    cut[:, : cols[0] + (cols[-1] - cols[0]) // 3] = False
+    torch.manual_seed(0)
+    many = on.estimate_many(ref, rgb, depth, K_Q, [mask, cut])
+    for m, e in zip([mask, cut], many):
+        torch.manual_seed(0)
+        one = OneViewAll(base).estimate(ref, rgb, depth, K_Q, m)
+        assert float(rotation_angle_deg(torch.tensor(e.R), torch.tensor(one.R))) < 0.05
+        assert np.abs(e.t - one.t).max() < 0.05 and abs(e.score - one.score) < 1e-4
+    torch.manual_seed(0)
+    e_off = off.estimate(ref, rgb, depth, K_Q, mask)
+    Rg = torch.as_tensor(Rq, dtype=torch.float64)
+    for e in (many[0], e_off):
+        assert float(rotation_angle_deg(torch.tensor(e.R), Rg)) < 1.0
+        assert np.linalg.norm(e.t - np.asarray(tq)) < 2.0
