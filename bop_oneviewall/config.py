@@ -147,8 +147,8 @@ class PipelineConfig:
     #: best (mean Tukey weight of their visible points) go on; after ``fine_early_steps`` of the fine
     #: steps only the max(polish_k, fine_early_keep) best of each detection.
     coarse_early_steps: int = 2
-    coarse_early_keep_frac: float = 0.25
-    fine_early_steps: int = 2
+    coarse_early_keep_frac: float = 0.4
+    fine_early_steps: int = 3
     fine_early_keep: int = 10
     #: fine stage (kept hypotheses): steps, points and radius schedule (at work_size).
     fine_steps: int = 6

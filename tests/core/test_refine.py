@@ -233,7 +233,7 @@ def test_pipeline_early_stop_per_detection_of_a_stacked_pass(scene):
     base = PipelineConfig(mode="standard", device="cpu", upright_pruning=True)
     on = OneViewAll(base.replace(max_batch_detections=2))
     off = OneViewAll(base.replace(coarse_early_steps=0, fine_early_steps=0))
-    assert on.config.coarse_early_steps == 2 and on.config.fine_early_steps == 2  # the defaults
+    assert on.config.coarse_early_steps == 2 and on.config.fine_early_steps == 3  # the defaults
     # two detections: the mask, and the mask with its left third cut
     cols = np.nonzero(mask.any(0))[0]
     cut = mask.copy()
