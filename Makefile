@@ -23,7 +23,7 @@ OUT ?= results/$(DATASET)
 RESULTS ?=
 PYTEST_ARGS ?=
 
-.PHONY: setup test eval demo regress bench bench-eval bench-render bench-gpu bench-scale mini clean help \
+.PHONY: setup test eval demo regress bench bench-speed bench-eval bench-render bench-gpu bench-scale mini clean help \
         results scorer-agreement bench-eval-scaling
 
 help:
@@ -33,6 +33,7 @@ help:
 	@echo "make demo             generate the mini-split, run + eval on it (no downloads)"
 	@echo "make regress          regression check of AR against results/regression_baseline.json"
 	@echo "make bench            per-detection latency of the three modes"
+	@echo "make bench-speed      time per image / detection and CPU time per detection: main against this tree, side by side"
 	@echo "make bench-eval       BOP19 scoring speed on the LM-O dev split"
 	@echo "make bench-render     renderer speed (640x480 LM-O models)"
 	@echo "make bench-gpu        learned pipeline latency / peak memory on CUDA (N = 14, 78, 240)"
@@ -82,6 +83,10 @@ regress:
 bench:
 	$(PYTHON) benchmarks/bench_pipeline.py
 	$(PYTHON) benchmarks/bench_topk.py
+
+bench-speed:
+	nice -n 10 $(PYTHON) benchmarks/bench_speed.py --base $(or $(BASE),main) --workers 2
+	nice -n 10 $(PYTHON) benchmarks/bench_cpu_ab.py --base work_dirs/base-$$(git rev-parse $(or $(BASE),main) | cut -c1-10)
 
 bench-eval:
 	$(PYTHON) benchmarks/bench_eval.py

@@ -179,8 +179,9 @@ class ICPRefiner:
         for k in range(steps):
             radius = r0 * (r1 / r0) ** (k / max(steps - 1, 1))
             sp = search_px if search_last is None or k >= steps - search_last else 0
-            R, t, fit = self._step(ctx, view, region, pts, R, t, radius, sp)
-            if early is not None and k + 1 == early[0] and k + 1 < steps:
+            stop_here = early is not None and k + 1 == early[0] and k + 1 < steps
+            R, t, fit = self._step(ctx, view, region, pts, R, t, radius, sp, with_fit=stop_here)
+            if stop_here:
                 G = ctx.groups or 1
                 n = R.shape[0] // G
                 if int(early[1]) < n:
@@ -298,9 +299,20 @@ class ICPRefiner:
         """One Gauss-Newton step of all N poses: (R (N,3,3), t (N,3) mm)."""
         return self._step(ctx, view, region, pts, R, t, radius_mm, search_px)[:2]
 
-    def _step(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
+    def _step(
+        self,
+        ctx: QueryContext,
+        view: CropView,
+        region,
+        pts,
+        R,
+        t,
+        radius_mm: float,
+        search_px: int = 0,
+        with_fit: bool = False,
+    ):
         """:meth:`step`, and each pose's fit (N,) at the pose it started from: the mean Tukey
-        weight of its visible points (see :meth:`_run`)."""
+        weight of its visible points (see :meth:`_run`); None unless ``with_fit``."""
         cam, q, nq, wt, vis = self._associate(ctx, view, region, pts, R, t, radius_mm, search_px)
         basis = skew_basis(R.dtype, R.device)
         c = (R @ ctx.reference.center_obj.to(R.dtype)) + t  # (N,3) current object centre
@@ -350,5 +362,7 @@ class ICPRefiner:
         R_new = dR @ R
         t_new = (dR @ (t - c)[..., None])[..., 0] + c + tv
         # how well the pose's visible points are explained: their mean Tukey weight (the early stop's ranking)
-        fit = wt.sum(1) / vis.sum(1).clamp_min(1).to(wt.dtype)
+        fit = None
+        if with_fit:
+            fit = wt.sum(1) / vis.sum(1).clamp_min(1).to(wt.dtype)
         return R_new, t_new, fit

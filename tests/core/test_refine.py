@@ -212,7 +212,9 @@ def test_early_stop_keeps_the_poses_that_fit_and_changes_nothing_else(scene):
 
     region = dilate(view.mask, icp.mask_dilation_px) & (view.depth_mm > 0)
     pts = ctx.subset(800)[0]
-    Ra, ta, fit = icp._step(ctx, view, region, pts, R0, t0, 0.3 * ctx.size_mm, 2)
+    Ra, ta, fit = icp._step(ctx, view, region, pts, R0, t0, 0.3 * ctx.size_mm, 2, with_fit=True)
+    assert icp._step(ctx, view, region, pts, R0, t0, 0.3 * ctx.size_mm, 2)[2] is None
+    assert torch.equal(Ra, icp.step(ctx, view, region, pts, R0, t0, 0.3 * ctx.size_mm, 2)[0])
     assert bool((fit[kept] > 0.6).all()) and bool((fit[[0, 2, 4, 5]] < 0.4).all()), fit
     assert bool(((fit >= 0) & (fit <= 1)).all())
     Rr, tr = icp.run(ctx, R0, t0, 4, 0.3, 0.05, size=None, n_points=800, search_px=2)
