@@ -224,6 +224,7 @@ def test_early_stop_keeps_the_poses_that_fit_and_changes_nothing_else(scene):
     assert none is None and torch.equal(R2, Rr) and torch.equal(t2, tr)
 
 
+@pytest.mark.float_sensitive
 def test_pipeline_early_stop_per_detection_of_a_stacked_pass(scene):
     """OneViewAll with early stopping: each detection of a stacked pass keeps its own best (the
     same poses as one pass per detection, within float32 rounding), and the early stop gives the
