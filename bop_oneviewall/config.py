@@ -144,8 +144,9 @@ class PipelineConfig:
     keep_min: int = 6
     #: early stopping (refine/icp.py ICPRefiner._run): after ``coarse_early_steps`` of the coarse
     #: steps (0 = never) only the max(2 kept, ceil(N * coarse_early_keep_frac)) hypotheses that fit
-    #: best (mean Tukey weight of their visible points) go on; after ``fine_early_steps`` of the fine
-    #: steps only the max(polish_k, fine_early_keep) best of each detection.
+    #: best (mean Tukey weight of their visible points) go on, where that is at most N / 2 (standard:
+    #: 240 -> 96; lightweight: none); after ``fine_early_steps`` of the fine steps only the
+    #: max(polish_k, fine_early_keep) best of each detection.
     coarse_early_steps: int = 2
     coarse_early_keep_frac: float = 0.4
     fine_early_steps: int = 3

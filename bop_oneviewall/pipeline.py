@@ -137,7 +137,8 @@ class OneViewAll:
 
         Early stopping (a refiner with ``refine_early``, the ICP): after ``coarse_early_steps``
         coarse steps only the max(2 kept, ceil(coarse_early_keep_frac N)) hypotheses that fit best
-        go on to the end of the coarse stage and the scorer's cut; after ``fine_early_steps`` fine
+        go on to the end of the coarse stage and the scorer's cut (when that stops at least half of
+        them: standard 240 -> 96, lightweight none); after ``fine_early_steps`` fine
         steps only the max(polish_k, fine_early_keep) best (0 steps: no early stop)."""
         cfg = self.config
         if not self._has_stage("coarse", "fine"):
@@ -150,7 +151,9 @@ class OneViewAll:
         else:
             # at least twice the kept count: the scorer still makes the cut among the ones that went on
             n_early = max(2 * n_keep, int(np.ceil(cfg.coarse_early_keep_frac * n_per)))
-            R, t, _ = early(ctx, R, t, "coarse", (cfg.coarse_early_steps, n_early) if cfg.coarse_early_steps else None)
+            # only where it stops at least half (lightweight: 14 -> 12 would save nothing worth a ranking change)
+            on = cfg.coarse_early_steps and 2 * n_early <= n_per
+            R, t, _ = early(ctx, R, t, "coarse", (cfg.coarse_early_steps, n_early) if on else None)
         if n_keep < R.shape[0] // (ctx.groups or 1):
             s = self.scorer.score(ctx, R, t, size=cfg.coarse_size, n_points=cfg.coarse_points)
             keep = _top(ctx, s, n_keep, sort=True)
