@@ -40,7 +40,7 @@ from .dataset import BopDataset
 from .errors import BopInputError
 from .eval.args import add_scoring_inputs
 from .eval.publish import Staging, eval_outputs
-from .eval.selection import image_gts
+from .eval.selection import foreign_obj_rows, image_gts
 from .metrics import errors as perr
 from .metrics.detection import cap_per_image, detection_ap, greedy_match_estimates
 from .metrics.symmetries import symmetry_transformations
@@ -267,6 +267,7 @@ def evaluate_bop24(
     ``max_estimates_per_image``: default 100 (the toolkit's; 200 for xyzibd)."""
     dev = torch.device(device) if device is not None else torch.device("cpu")
     ests, csv_path = _load(csv_or_estimates)
+    foreign = foreign_obj_rows(dataset, ests, csv_path)  # ignored below (no GT of theirs), counted here
     cap = max_estimates_per_image or (200 if dataset.name == "xyzibd" else MAX_ESTIMATES_PER_IMAGE)
     kept = [ests[i] for i in cap_per_image([(e.scene_id, e.im_id) for e in ests], [e.score for e in ests], cap)]
     avg_time = _time_per_image(kept)
@@ -308,6 +309,8 @@ def evaluate_bop24(
             "n_estimates": len(ests),
             "n_estimates_kept": len(kept),
             "n_estimates_scored": len(entries),
+            "n_estimates_foreign_obj": int(sum(foreign.values())),
+            "foreign_obj_ids": {str(k): v for k, v in sorted(foreign.items())},
         }
     )
     if out_dir is not None:  # the two files as one set (eval.publish): both or neither

@@ -374,7 +374,10 @@ def add_parser(subparsers):
     p = subparsers.add_parser(
         "check",
         help="validate a BOP19 results CSV (exit 1 with line-numbered problems if invalid)",
-        description="Validate a BOP19 results CSV: the official toolkit's checks and more.",
+        description="Validate a BOP19 results CSV: the official toolkit's checks and more. Stricter than "
+        "the toolkit on purpose: a row whose obj_id is not an object of --dataset is an error here (the "
+        "toolkit's check accepts it and its eval ignores it; `bop-oneviewall eval` does the same, warns once "
+        "and counts the rows in scores_bop19.json), so that an upload never carries rows that score nothing.",
     )
     p.add_argument("csv", metavar="FILE.csv")
     p.add_argument("--dataset", default=None, help="dataset name (checks obj_ids and the file name)")

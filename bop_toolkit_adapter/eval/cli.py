@@ -108,11 +108,11 @@ def check_result_name(path, dataset: str, split: str, allow: bool) -> None:
 
 
 def csv_problems(results, dataset: BopDataset) -> int:
-    """The CSV checked as ``check`` does (the name aside): its errors printed (at most 20, each with
-    its line) and counted."""
-    problems = [
-        p for p in validate_csv(results, obj_ids=dataset.params.obj_ids, check_name=False) if p.severity == "error"
-    ]
+    """The CSV checked as ``check`` does (the name aside), except for obj_ids: its errors printed (at
+    most 20, each with its line) and counted. Rows whose obj_id is not an object of ``dataset`` are
+    no error here: the scorers ignore them (one warning, counted in the scores), as the toolkit's
+    check accepts them and its eval ignores them; ``bop-oneviewall check`` keeps refusing them."""
+    problems = [p for p in validate_csv(results, obj_ids=None, check_name=False) if p.severity == "error"]
     for p in problems[:20]:
         print(p.format(results), file=sys.stderr)
     if problems:

@@ -23,7 +23,7 @@ from .constants import ALL_ERRORS, DEFAULT_ERRORS
 from .parallel import parallel_errors
 from .report import write_outputs
 from .scoring import score_errors
-from .selection import build_groups, load_estimates
+from .selection import build_groups, foreign_obj_rows, load_estimates
 
 
 def _memory_mb(workers_mem: dict) -> dict:
@@ -62,6 +62,7 @@ def evaluate(
     timings = defaultdict(float)
     t_all = time.perf_counter()
     ests, csv_path = load_estimates(estimates_or_csv)
+    foreign = foreign_obj_rows(dataset, ests, csv_path)
     groups, pairs = build_groups(dataset, ests, dataset.targets(targets_filename))
     timings["loading"] += time.perf_counter() - t_all
     err, timings, mem = parallel_errors(dataset, pairs, errors, device, max(1, int(workers)), progress, timings)
@@ -85,6 +86,9 @@ def evaluate(
             "n_targets": sc["n_targets"],
             "n_estimates": len(ests),
             "n_estimates_scored": int(sum(len(g.est_idx) for g in groups)),
+            # rows whose obj_id is not an object of the dataset (ignored, as the toolkit does)
+            "n_estimates_foreign_obj": int(sum(foreign.values())),
+            "foreign_obj_ids": {str(k): v for k, v in sorted(foreign.items())},
             "n_vsd_pairs_not_rendered": n_skipped,
             "workers": max(1, int(workers)),
             "per_object": sc["per_object"],

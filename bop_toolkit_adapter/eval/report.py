@@ -25,7 +25,13 @@ def summary_markdown(scores: dict) -> str:
         f"# BOP19 scores: {scores.get('method') or 'results'} on {scores.get('dataset')} ({scores.get('split')})",
         "",
         f"Results file: `{scores.get('results_file')}`; {scores.get('n_estimates')} estimates, "
-        f"{scores.get('n_estimates_scored')} scored against {scores.get('n_targets')} targets.",
+        f"{scores.get('n_estimates_scored')} scored against {scores.get('n_targets')} targets"
+        + (
+            f"; {scores['n_estimates_foreign_obj']} rows of obj_ids not in the dataset "
+            f"({', '.join(scores.get('foreign_obj_ids', {}))}) ignored, as the toolkit does."
+            if scores.get("n_estimates_foreign_obj")
+            else "."
+        ),
         "",
         "| AR_VSD | AR_MSSD | AR_MSPD | AR | ADD(-S)-0.1d | ADD(-S) AUC 0-10 cm | time / image (s) |",
         "|---|---|---|---|---|---|---|",

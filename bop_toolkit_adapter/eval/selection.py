@@ -12,6 +12,7 @@ resolve as they do there.
 
 from __future__ import annotations
 
+import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -146,3 +147,23 @@ def to_group_array(groups: list[Group], pairs: Pairs, values: np.ndarray) -> np.
     if len(pairs):
         arr[pairs.group, pairs.k, pairs.m] = values
     return arr
+
+
+def foreign_obj_rows(dataset: BopDataset, ests, csv_path=None) -> dict[int, int]:
+    """{obj_id: row count} of the estimates whose obj_id is not an object of the dataset, with one
+    warning on stderr when there are any. The toolkit's check_results_bop19 accepts such rows and
+    its evals never look at them (only objects with a GT in a target image are scored); they still
+    count in the per-image time (and, BOP24, in the per-image cap), as in the toolkit."""
+    known = set(dataset.params.obj_ids)
+    out: dict[int, int] = {}
+    for e in ests:
+        if e.obj_id not in known:
+            out[e.obj_id] = out.get(e.obj_id, 0) + 1
+    if out:
+        where = f"{csv_path}: " if csv_path is not None else ""
+        print(
+            f"warning: {where}{sum(out.values())} row(s) with obj_id {', '.join(map(str, sorted(out)))} "
+            f"not an object of dataset '{dataset.name}': ignored, as the BOP toolkit's eval ignores them",
+            file=sys.stderr,
+        )
+    return out

@@ -148,9 +148,12 @@ def test_estimates_of_absent_objects_and_other_images_are_not_scored(mini):
     extra = [Estimate(s0, 999, 1, 5.0, np.eye(3), [0, 0, 500.0], 0.25)]  # not a target image
     if absent:  # the toolkit computes no error for an object without GT in the image: not an FP
         extra.append(Estimate(s0, i0, absent[0], 5.0, np.eye(3), [0, 0, 500.0], 0.25))
+    # an obj_id not of the dataset: ignored as the toolkit ignores it, counted (and warned about)
+    extra.append(Estimate(s0, i0, 99, 5.0, np.eye(3), [0, 0, 500.0], 0.25))
     s = evaluate_bop24(mini, extra + _gt_estimates(mini, score=0.5))
     assert s["bop24_mAP"] == 1.0
     assert s["n_estimates_scored"] == len(_gt_estimates(mini))
+    assert s["n_estimates_foreign_obj"] == 1 and s["foreign_obj_ids"] == {"99": 1}
 
 
 def test_at_most_100_estimates_per_image(mini):

@@ -170,16 +170,32 @@ def test_eval_command(synth, tmp_path, capsys):
     assert rc == 0
     assert "bop19_average_recall: 1.0000" in capsys.readouterr().out
     assert json.loads((out / "scores_bop19.json").read_text())["method"] == "gtcopy"
+    # a row whose obj_id is not an object of the dataset: the toolkit's check accepts it and its eval
+    # ignores it; eval does the same (one warning, the rows counted), `check` still refuses the file
+    foreign = tmp_path / "foreign_synth-test.csv"
+    foreign.write_text(csv.read_text() + csv.read_text().splitlines()[1].replace(",1,1.0,", ",9,1.0,", 1) + "\n")
+    out_f = tmp_path / "out_foreign"
+    capsys.readouterr()
+    args = ["--dataset", "synth", "--bop-path", str(synth.bop_path)]
+    rc = cli_main(["eval", *args, "--results", str(foreign), "--out", str(out_f), "--no-progress"])
+    cap = capsys.readouterr()
+    assert rc == 0 and "bop19_average_recall: 1.0000" in cap.out
+    assert "1 row(s) with obj_id 9 not an object of dataset 'synth': ignored" in cap.err
+    scores = json.loads((out_f / "scores_bop19.json").read_text())
+    assert (scores["n_estimates"], scores["n_estimates_scored"], scores["n_estimates_foreign_obj"]) == (4, 3, 1)
+    assert scores["foreign_obj_ids"] == {"9": 1}
+    assert "1 rows of obj_ids not in the dataset (9) ignored" in (out_f / "summary.md").read_text()
+    assert cli_main(["check", str(foreign), "--dataset", "synth", "--bop-path", str(synth.bop_path)]) == 1
+    assert "foreign_synth-test.csv:5: error [obj_id]" in capsys.readouterr().err
     bad = tmp_path / "bad_synth-test.csv"
-    bad.write_text(csv.read_text().replace(",1,1.0,", ",9,1.0,", 1))
+    bad.write_text(csv.read_text().replace("1,0,1,1.0,", "1,0,1,nan,", 1))
+    assert ",nan," in bad.read_text()
     before = (out / "scores_bop19.json").read_bytes()
     capsys.readouterr()
     # a CSV that fails the check: exit 1 (as run and check), the line named, the outputs untouched
-    rc = cli_main(
-        ["eval", "--dataset", "synth", "--bop-path", str(synth.bop_path), "--results", str(bad), "--out", str(out)]
-    )
+    rc = cli_main(["eval", *args, "--results", str(bad), "--out", str(out)])
     err = capsys.readouterr().err
-    assert rc == 1 and "bad_synth-test.csv:2: error [obj_id]" in err and "not scored" in err
+    assert rc == 1 and "bad_synth-test.csv:2: error [score]" in err and "not scored" in err
     assert (out / "scores_bop19.json").read_bytes() == before
 
 
