@@ -8,6 +8,7 @@ import time
 
 from .constants import DATASET_NAME, HARD_DETECTIONS_NAME, N_TEST_IMAGES, N_TRAIN_IMAGES
 from .generate import make_mini
+from .layouts import LAYOUTS, make_layout
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -32,11 +33,28 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "errors, partial masks, more misses, false positives that outscore the truth); the other "
         "files are the same with and without it",
     )
+    p.add_argument(
+        "--layout",
+        default=None,
+        choices=sorted(LAYOUTS),
+        help="write a mini-split in another BOP layout family instead (DIR/<dataset>/, detections/): "
+        + "; ".join(f"{k}: '{v.dataset}'" for k, v in sorted(LAYOUTS.items()))
+        + " (tless and itodd under the toolkit's names, for scoring it side by side; see mini/layouts.py)",
+    )
     return p
 
 
 def main(args) -> int:
     t0 = time.perf_counter()
+    if getattr(args, "layout", None):
+        res = make_layout(args.out, args.layout, args.seed)
+        print(
+            f"wrote {res.root} ({res.n_test_images} test images, {res.n_targets} targets) and {res.detections} "
+            f"({res.n_detections} detections) in {time.perf_counter() - t0:.1f} s; use --bop-path {res.bop_path} "
+            f"--dataset {LAYOUTS[args.layout].dataset}",
+            file=sys.stderr,
+        )
+        return 0
     res = make_mini(
         args.out,
         args.seed,
