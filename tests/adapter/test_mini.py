@@ -111,7 +111,7 @@ def test_fingerprint_tolerates_rounding_not_changes(generated, tmp_path):
     want = mini_fingerprint.fingerprint(src)
     data = bytearray(src.read_bytes())
     start = data.index(b"end_header\n") + len(b"end_header\n")
-    n_v = int(data[: start].decode().split("element vertex ")[1].split()[0])
+    n_v = int(data[:start].decode().split("element vertex ")[1].split()[0])
     vdt = np.dtype([("p", "<f4", 3), ("n", "<f4", 3), ("c", "u1", 3)])
     v = np.frombuffer(bytes(data[start : start + n_v * vdt.itemsize]), vdt).copy()
 
