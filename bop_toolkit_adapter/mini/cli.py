@@ -6,8 +6,10 @@ import argparse
 import sys
 import time
 
+from ..errors import BopInputError
 from .constants import DATASET_NAME, HARD_DETECTIONS_NAME, N_TEST_IMAGES, N_TRAIN_IMAGES
 from .generate import make_mini
+from .h3 import H3_DATASET_NAME, make_mini_h3
 from .layouts import LAYOUTS, make_layout
 
 
@@ -36,22 +38,30 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--layout",
         default=None,
-        choices=sorted(LAYOUTS),
+        choices=[*sorted(LAYOUTS), "h3"],
         help="write a mini-split in another BOP layout family instead (DIR/<dataset>/, detections/): "
         + "; ".join(f"{k}: '{v.dataset}'" for k, v in sorted(LAYOUTS.items()))
-        + " (tless and itodd under the toolkit's names, for scoring it side by side; see mini/layouts.py)",
+        + f"; h3: '{H3_DATASET_NAME}' (BOP-H3 model-free: onboarding_static/ instead of train/). tless, itodd "
+        "and ycbv are named as the toolkit's datasets, to score them side by side (mini/layouts.py). Each "
+        "layout has its own image counts: --n-test, --n-train and --hard-detections do not apply",
     )
     return p
 
 
 def main(args) -> int:
     t0 = time.perf_counter()
-    if getattr(args, "layout", None):
-        res = make_layout(args.out, args.layout, args.seed)
+    layout = getattr(args, "layout", None)
+    if layout:
+        if getattr(args, "hard_detections", False):
+            raise BopInputError("make-mini: --hard-detections is for the 'mini' split only, not with --layout")
+        if layout == "h3":
+            res, name = make_mini_h3(args.out, args.seed), H3_DATASET_NAME
+        else:
+            res, name = make_layout(args.out, layout, args.seed), LAYOUTS[layout].dataset
         print(
             f"wrote {res.root} ({res.n_test_images} test images, {res.n_targets} targets) and {res.detections} "
             f"({res.n_detections} detections) in {time.perf_counter() - t0:.1f} s; use --bop-path {res.bop_path} "
-            f"--dataset {LAYOUTS[args.layout].dataset}",
+            f"--dataset {name}",
             file=sys.stderr,
         )
         return 0

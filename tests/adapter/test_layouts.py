@@ -84,8 +84,10 @@ def test_layout_files_are_read_as_the_layout_says(layouts, key):
     assert tuple(ds.params.im_size) == (W, H) and ds.params.vsd_delta_mm == lay.vsd_delta_mm
 
 
-def test_layout_is_deterministic_and_published_whole(tmp_path, layouts):
-    a = make_layout(tmp_path / "a", "gray", seed=0)
+def test_layout_is_deterministic_and_published_whole(tmp_path, capsys):
+    assert cli_main(["make-mini", "--out", str(tmp_path / "a"), "--layout", "gray"]) == 0
+    assert "--dataset minigray" in capsys.readouterr().err
+    a = make_layout(tmp_path / "a", "gray", seed=0)  # over an existing one: replaced whole
     b = make_layout(tmp_path / "b", "gray", seed=0)
     c = make_layout(tmp_path / "c", "gray", seed=1)
     files = sorted(p.relative_to(a.root) for p in a.root.rglob("*") if p.is_file())
