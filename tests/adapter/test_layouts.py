@@ -26,7 +26,7 @@ DATA = Path(__file__).resolve().parents[1] / "data"
 RECORD = DATA / "layout_toolkit_scores.json"
 AGREEMENT = 2e-4  # the brief's tolerance on every AR term
 RUN_LAYOUTS = ("gray", "tif", "primesense", "multiscene")
-TOOLKIT_SETS = ("tless", "itodd")  # named as the toolkit's datasets, scored by it
+TOOLKIT_SETS = ("tless", "itodd", "ycbv")  # named as the toolkit's datasets, scored by it
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,7 @@ def _raw(path: Path) -> np.ndarray:
     return img
 
 
-@pytest.mark.parametrize("key", [*RUN_LAYOUTS, "tless", "itodd", "ycbv"])
+@pytest.mark.parametrize("key", [*RUN_LAYOUTS, *TOOLKIT_SETS])
 def test_layout_files_are_read_as_the_layout_says(layouts, key):
     lay = LAYOUTS[key]
     split, ds = layouts(key)
