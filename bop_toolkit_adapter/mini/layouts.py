@@ -303,15 +303,28 @@ def make_layout(out_dir, layout: str, seed: int = 0) -> MiniSplit:
 
 
 def layout_fingerprint(root) -> str:
-    """sha256 (hex) of what the scores of a layout's set hang on that is exact on every machine: the
-    targets, the models' info and every test scene's GT poses (scene_gt.json, in scene order), each
-    file's bytes as written. The renders (depth, masks, visib_fract) are left out: they may differ
-    within float rounding across CPUs."""
+    """sha256 (hex) of what the scores of a layout's set hang on, in a form exact on any CPU: the
+    targets, the models' diameters and symmetries (rounded to 1e-6 mm) and every test scene's GT poses
+    (R rounded to 1e-9, t to 1e-6 mm), in scene and image order. The renders (depth, masks,
+    visib_fract) are left out: they may differ within float rounding across CPUs."""
+    import json
+
     root = Path(root)
     h = hashlib.sha256()
-    files = [root / "test_targets_bop19.json", root / "models_eval" / "models_info.json"]
+
+    def put(*parts) -> None:
+        h.update((" ".join(map(str, parts)) + "\n").encode())
+
+    for t in json.loads((root / "test_targets_bop19.json").read_text()):
+        put("target", t["scene_id"], t["im_id"], t["obj_id"], t["inst_count"])
+    for obj_id, info in sorted(json.loads((root / "models_eval" / "models_info.json").read_text()).items()):
+        sym = [np.round(np.asarray(s, np.float64), 6).tolist() for s in info.get("symmetries_discrete", [])]
+        put("model", obj_id, f"{info['diameter']:.6f}", sym, info.get("symmetries_continuous", []))
     for split in sorted(p for p in root.iterdir() if p.is_dir() and p.name.startswith("test")):
-        files += sorted(split.glob("*/scene_gt.json"))
-    for f in files:
-        h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes())
+        for f in sorted(split.glob("*/scene_gt.json")):
+            for im_id, gts in sorted(json.loads(f.read_text()).items(), key=lambda kv: int(kv[0])):
+                for g in gts:
+                    R = " ".join(f"{v:.9f}" for v in g["cam_R_m2c"])
+                    t = " ".join(f"{v:.6f}" for v in g["cam_t_m2c"])
+                    put("gt", split.name, f.parent.name, im_id, g["obj_id"], R, t)
     return h.hexdigest()

@@ -98,6 +98,7 @@ def test_layout_is_deterministic_and_published_whole(tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["detections", "minigray"]  # no temporary left
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("key", RUN_LAYOUTS)
 def test_layout_runs_end_to_end(layouts, key, tmp_path, capsys):
     """``run`` (lightweight, references picked automatically from the train split) then ``eval`` on the
@@ -130,6 +131,7 @@ def _record() -> dict:
     return rec
 
 
+@pytest.mark.float_sensitive  # the renders (depth, visib_fract) follow the CPU's float path
 @pytest.mark.parametrize("name", TOOLKIT_SETS)
 def test_scores_equal_the_official_toolkit(layouts, name, capsys):
     rec = _record()
