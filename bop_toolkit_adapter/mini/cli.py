@@ -41,8 +41,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         choices=[*sorted(LAYOUTS), "h3"],
         help="write a mini-split in another BOP layout family instead (DIR/<dataset>/, detections/): "
         + "; ".join(f"{k}: '{v.dataset}'" for k, v in sorted(LAYOUTS.items()))
-        + f"; h3: '{H3_DATASET_NAME}' (BOP-H3 model-free: onboarding_static/ instead of train/). tless, itodd "
-        "and ycbv are named as the toolkit's datasets, to score them side by side (mini/layouts.py). Each "
+        + f"; h3: '{H3_DATASET_NAME}' (BOP-H3 model-free: onboarding_static/ instead of train/). tless, itodd, "
+        "ycbv and hb are named as the toolkit's datasets, to score them side by side (mini/layouts.py). Each "
         "layout has its own image counts: --n-test, --n-train and --hard-detections do not apply",
     )
     return p

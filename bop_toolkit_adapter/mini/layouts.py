@@ -1,8 +1,9 @@
 """Mini-splits in the other BOP layout families: gray images (ITODD), tif images, a sensor split type
 (``test_primesense`` + ``camera_primesense.json``, T-LESS / HB), depth in 0.1 mm units per image
-(``depth_scale`` 0.1 in scene_camera.json, YCB-V / T-LESS), several test scenes; and two sets under
-the toolkit's own names (``tless``, ``itodd``, ``ycbv``: its camera_uw.json, two scenes, depth_scale
-0.1 per image) in exactly the layout the official toolkit reads, for the differential tests against it.
+(``depth_scale`` 0.1 in scene_camera.json, YCB-V / T-LESS), several test scenes; and sets under the
+toolkit's own names (``tless``, ``itodd``, ``ycbv``: its camera_uw.json, two scenes, depth_scale 0.1
+per image; ``hb``: test_primesense at 640 x 480) in exactly the layout the official toolkit reads,
+for the differential tests against it.
 
 ``make_layout(DIR, layout, seed)`` (``bop-oneviewall make-mini --layout NAME``) writes::
 
@@ -86,6 +87,7 @@ class Layout:
 _K_QVGA = ((286.2057, 0.0, 162.63055), (0.0, 286.785215, 121.020495), (0.0, 0.0, 1.0))
 _K_TLESS = ((1075.65, 0.0, 361.2), (0.0, 1073.9, 272.3), (0.0, 0.0, 1.0))  # a Primesense at 720 x 540
 _K_ITODD = ((1144.82, 0.0, 650.5), (0.0, 1147.14, 484.1), (0.0, 0.0, 1.0))  # the mini camera x4 at 1280 x 960
+_K_HB = ((537.4799, 0.0, 318.8965), (0.0, 536.1447, 238.3781), (0.0, 0.0, 1.0))  # HB's Primesense
 _K_YCBV = ((1066.778, 0.0, 312.9869), (0.0, 1067.487, 241.3109), (0.0, 0.0, 1.0))  # YCB-V's camera_uw
 
 LAYOUTS: dict[str, Layout] = {
@@ -140,6 +142,18 @@ LAYOUTS: dict[str, Layout] = {
             dist_mm=(650.0, 900.0),
             train=False,
             camera_file="camera_uw.json",
+        ),
+        Layout(
+            "hb",
+            "hb",
+            (640, 480),
+            _K_HB,
+            split_type="primesense",
+            scene_ids=(3,),
+            n_images=3,
+            obj_ids=(6, 10, 1, 2),  # 6, 10 in the toolkit's ADI list (cone, ridge box); 1, 2 not
+            dist_mm=(600.0, 850.0),
+            train=False,
         ),
     ]
 }

@@ -1,12 +1,12 @@
-"""The mini-splits of the other BOP layout families (bop_toolkit_adapter.mini.layouts), generated at
-test time (deterministic, no ../shared): each is read as its layout says (gray / tif images, a sensor
-split type, depth in 0.1 mm units per image, several scenes) and runs end to end (``run`` then
-``eval``, the CSV passing ``check``); and the differential tests against the official toolkit on the
-sets under its own names (``tless``: test_primesense, depth_scale 0.1, 720 x 540; ``itodd``: gray tif
-images, 1280 x 960, VSD delta 5 mm; ``ycbv``: camera_uw.json, two scenes, depth_scale 0.1 per image):
-our scores on tests/data/perturbed_<name>-test.csv equal the toolkit's, recorded in
-tests/data/layout_toolkit_scores.json by tests/data/make_layout_toolkit_scores.py, within 2e-4 on every
-AR term. The BOP-H3 onboarding layout runs end to end in test_onboarding.py."""
+"""The mini-splits of the other BOP layout families (bop_toolkit_adapter.mini.layouts), generated at test
+time (deterministic, no ../shared): each is read as its layout says (gray / tif images, a sensor split
+type, depth in 0.1 mm units per image, several scenes) and runs end to end (``run`` then ``eval``, the
+CSV passing ``check``); and the differential tests against the official toolkit on the sets under its
+own names (``tless``: test_primesense, depth_scale 0.1, 720 x 540; ``itodd``: gray tif images, 1280 x
+960, VSD delta 5 mm; ``ycbv``: camera_uw.json, two scenes, depth_scale 0.1 per image; ``hb``:
+test_primesense at 640 x 480): our scores on tests/data/perturbed_<name>-test.csv equal the toolkit's,
+recorded in tests/data/layout_toolkit_scores.json by tests/data/make_layout_toolkit_scores.py, within
+2e-4 on every AR term. The BOP-H3 onboarding layout runs end to end in test_onboarding.py."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ DATA = Path(__file__).resolve().parents[1] / "data"
 RECORD = DATA / "layout_toolkit_scores.json"
 AGREEMENT = 2e-4  # the brief's tolerance on every AR term
 RUN_LAYOUTS = ("gray", "tif", "primesense", "multiscene")
-TOOLKIT_SETS = ("tless", "itodd", "ycbv")  # named as the toolkit's datasets, scored by it
+TOOLKIT_SETS = ("tless", "itodd", "ycbv", "hb")  # named as the toolkit's datasets, scored by it
 
 
 @pytest.fixture(scope="module")

@@ -29,7 +29,7 @@ from bop_toolkit_adapter.mini.layouts import LAYOUT_VERSION, layout_fingerprint,
 from bop_toolkit_adapter.submission import write_csv  # noqa: E402
 
 SEED = 0
-NAMES = ("tless", "itodd", "ycbv")
+NAMES = ("tless", "itodd", "ycbv", "hb")
 
 
 def _last_json(stdout: str) -> dict:
