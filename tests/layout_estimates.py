@@ -4,9 +4,10 @@ CSV, so they do not depend on regenerating it).
 
 Per target and GT instance a handful of estimates at graded errors (small / medium / large rotation
 and translation offsets, a symmetry-equivalent pose of the symmetric objects, a far-off one) with
-scores that make the toolkit's top-``inst_count`` selection matter; plus rows the toolkit ignores: an
-object of the dataset absent from the targets and an obj_id not of the dataset (99). float64 numpy
-only, from one seeded generator."""
+scores that make the toolkit's top-``inst_count`` selection matter; per image two VSD edge cases (an
+object half out of view, one brought closer); plus rows the toolkit ignores: an object of the
+dataset absent from the targets and an obj_id not of the dataset (99). float64 numpy only, from one
+seeded generator."""
 
 from __future__ import annotations
 
@@ -57,6 +58,19 @@ def perturbed_estimates(ds: BopDataset, seed: int, foreign_obj_id: int = 99) -> 
                 )
                 R = g.R @ S @ _rot(rng.normal(size=3), 2.0)
                 out.append(Estimate(scene_id, im_id, g.obj_id, float(rng.uniform(0.5, 1.0)), R, g.t + 1.0, t_img))
+        # VSD edge cases, best-scored so that they are the ones scored: the first GT's pose moved so that
+        # its centre projects onto the right image border (the object half out of view), the second's
+        # brought to 0.6 of its distance (larger, in front of the others)
+        K = ds.scene(scene_id).K(im_id)
+        W = ds.params.im_size[0]
+        g_in = [g for g in ds.scene(scene_id).gt[im_id] if g.obj_id in objs]
+        if g_in:
+            g = g_in[0]
+            t = np.array([(W - K[0, 2]) / K[0, 0] * g.t[2], g.t[1], g.t[2]])
+            out.append(Estimate(scene_id, im_id, g.obj_id, 2.0, g.R, t, t_img))
+        if len(g_in) > 1:
+            g = g_in[1]
+            out.append(Estimate(scene_id, im_id, g.obj_id, 2.0, g.R, 0.6 * g.t, t_img))
         R0 = _rot([0, 0, 1], 30.0)
         if absent:
             out.append(Estimate(scene_id, im_id, absent[0], 0.9, R0, np.array([0.0, 0.0, 700.0]), t_img))
