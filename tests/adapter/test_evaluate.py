@@ -331,3 +331,29 @@ def test_matches_the_official_toolkit(lmo_dataset, lmo_bop_path, name):
     assert compared >= 8 * n_terms >= 8 * 3, (name, compared, n_terms)
     if name == "test-gt_lmo-test.csv":
         assert all(s[k] == 1.0 for k in want_keys) and "bop19_average_recall" in want_keys
+
+
+def test_best_of_k_oracle(synth):
+    """The oracle (eval/oracle.py) ranks each target's estimates by the bundled scorer's own errors:
+    the GT poses get quality 1, a pose off by more than half a diameter 0, and the oracle's AR is
+    the AR of the CSV holding only each target's best estimate."""
+    from bop_toolkit_adapter.eval.oracle import estimate_quality, oracle_scores
+
+    far = (35.0, 0.0, 0.0)  # mm: 0.65 of object 1's diameter (53.9 mm), 8.75 px x 10 at 640 px
+    ests = [
+        _gt_est(0, 0, score=0.9, dt=far),  # wrong, ranked first
+        _gt_est(0, 0, score=0.5),  # right, ranked second
+        _gt_est(0, 1, score=0.7),
+        _gt_est(1, 0, score=0.8, dt=(0.0, 0.0, 4.0)),  # 4 mm off in depth: right at most thresholds
+        _gt_est(1, 0, score=0.6, dt=far),
+        _gt_est(2, 0, score=0.9),  # image 2 is no target
+    ]
+    q = estimate_quality(synth, ests, "test_targets_bop19.json")
+    assert q[1] == 1.0 and q[2] == 1.0 and q[0] == 0.0 and q[4] == 0.0 and math.isnan(q[5])
+    assert 0.5 < q[3] < 1.0
+    as_run, best, q2 = oracle_scores(synth, ests, "test_targets_bop19.json")
+    assert np.array_equal(q, q2, equal_nan=True)
+    only_best = evaluate(synth, [ests[1], ests[2], ests[3]], progress=False)
+    assert best["bop19_average_recall"] == only_best["bop19_average_recall"]
+    # as run, target (0, 1) keeps the wrong estimate: the selection loses one target of three at every threshold
+    assert as_run["bop19_average_recall"] == pytest.approx(best["bop19_average_recall"] - 1.0 / 3.0)
