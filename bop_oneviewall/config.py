@@ -82,6 +82,8 @@ def config_value(config, value, field_name: str):
 REFINERS = ("icp", "learned")
 SCORERS = ("geometric", "learned")
 MIRROR_FUSION = ("auto", "on", "off")
+#: how the CSV score rates an estimate among its object's detections (PipelineConfig.selection)
+SELECTIONS = ("geometric", "evidence")
 
 
 @dataclass
@@ -219,6 +221,22 @@ class PipelineConfig:
     splat_lambda: float = SPLAT_LAMBDA
     splat_near_mm: float = 1.0
 
+    # --- selection among an object's detections (score/evidence.py, bop_toolkit_adapter/run/scoring.py) ---
+    #: "geometric": the CSV score is det_score**3 * clip(pose score); "evidence": det_score**3 * g with
+    #: g = sigmoid(evidence_bias + evidence_w_pose * pose score + sum_k evidence_w_k * term_k), the terms
+    #: of score/evidence.py at the chosen pose (whole image); weights fitted on LM-O dev images
+    #: (results/lmo-dev/selection.md: fit_gate.py --pointwise, g fitted to each estimate's own BOP recall,
+    #: on the IMAGES20 hard-cnos and IMAGES10 sim-cnos runs, standard mode; terms with weight 0 are not used).
+    selection: str = "geometric"
+    evidence_bias: float = -9.5834
+    evidence_w_pose: float = 2.6936
+    evidence_w_fit: float = 0.0
+    evidence_w_free: float = 0.0
+    evidence_w_occluded: float = -4.4583
+    evidence_w_sil_iou: float = 2.3933
+    evidence_w_cover: float = 0.0
+    evidence_w_color: float = 8.9446
+
     def __post_init__(self):
         if self.mode not in MODES:
             raise BopInputError(f"mode: unknown {self.mode!r}; expected one of {sorted(MODES)}")
@@ -230,6 +248,8 @@ class PipelineConfig:
             raise BopInputError(f"max_batch_detections: must be >= 1 or None, got {self.max_batch_detections}")
         if self.mirror_fusion not in MIRROR_FUSION:
             raise BopInputError(f"mirror_fusion: unknown {self.mirror_fusion!r}; expected one of {MIRROR_FUSION}")
+        if self.selection not in SELECTIONS:
+            raise BopInputError(f"selection: unknown {self.selection!r}; expected one of {SELECTIONS}")
         if not isinstance(self.refine, bool):
             raise BopInputError(f"refine: expected True or False, got {self.refine!r}")
         if self.iterations < 0:

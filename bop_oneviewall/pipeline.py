@@ -50,6 +50,10 @@ class PoseEstimate:
     R_all: Optional[np.ndarray] = None
     t_all: Optional[np.ndarray] = None
     scores_all: Optional[np.ndarray] = None
+    #: the selection gate g in (0, 1) and its terms (score/evidence.py) when ``config.selection`` is
+    #: "evidence", else None: the CSV score is then det_score ** 3 * g (bop_toolkit_adapter/run/scoring.py)
+    gate: Optional[float] = None
+    evidence: Optional[dict] = None
 
     @property
     def time(self) -> float:
@@ -235,17 +239,37 @@ class OneViewAll:
         else:
             n = s.shape[0] // G
             best = (s.reshape(G, n).argmax(1) + torch.arange(G, device=s.device) * n).tolist()
+        gates, terms = self._evidence(ctx, R[best], t[best], s[best])
         _sync(dev)
         t3 = time.perf_counter()
         timings = {"projection": (t1 - t0) / G, "refinement": (t2 - t1) / G, "scoring": (t3 - t2) / G}
         Rb, tb, sb = R[best].double().cpu().numpy(), t[best].double().cpu().numpy(), s[best].cpu()
         out = [
-            PoseEstimate(R=Rb[j], t=tb[j], score=float(sb[j]), timings=dict(timings), n_hypotheses=n_hyp)
+            PoseEstimate(
+                R=Rb[j],
+                t=tb[j],
+                score=float(sb[j]),
+                timings=dict(timings),
+                n_hypotheses=n_hyp,
+                gate=None if gates is None else float(gates[j]),
+                evidence=None if terms is None else {k: float(v[j]) for k, v in terms.items()},
+            )
             for j in range(len(best))
         ]
         if keep_all and ctx.groups is None:
             out[0].R_all, out[0].t_all, out[0].scores_all = R.cpu().numpy(), t.cpu().numpy(), s.cpu().numpy()
         return out
+
+    def _evidence(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor):
+        """(gate (G,), terms {name: (G,)}) of the chosen pose of each detection when
+        ``config.selection`` is "evidence" (score/evidence.py), else (None, None)."""
+        if self.config.selection != "evidence":
+            return None, None
+        from .score.evidence import EVIDENCE_TERMS, evidence_gate, evidence_terms
+
+        terms = evidence_terms(ctx, R, t)
+        gate = evidence_gate(terms, s, self.config).cpu()
+        return gate, {k: terms[k].cpu() for k in EVIDENCE_TERMS}
 
     @torch.no_grad()
     def track(

@@ -22,11 +22,13 @@ from ..references import ReferenceProvider
 from ..skips import SkipReason
 from . import scoring
 from .config import (
+    DEFAULT_SELECTION,
     MIRROR_FUSION_CHOICES,
     MODE_CHOICES,
     ON_OFF,
     REFINER_CHOICES,
     SCORER_CHOICES,
+    SELECTION_CHOICES,
     make_config,
     make_estimator,
 )
@@ -87,6 +89,7 @@ def run_from_args(args: argparse.Namespace, log=print) -> RunResult:
         seed=args.seed,
         weights_dir=args.weights,
         refine=args.refine == "on",
+        selection=args.selection,
         **({} if args.upright_pruning == "auto" else {"upright_pruning": args.upright_pruning == "on"}),
     )
     # the workers start now and import the method while this process loads the detections and
@@ -180,7 +183,7 @@ def _selection_settings(args) -> dict:
     return {
         "task": kw["task"],
         "detections_per_object": kw["per_object"],
-        "score_formula": scoring.score_formula(),
+        "score_formula": scoring.score_formula(args.selection),
         **({"prune_detections": kw["prune_detections"]} if kw["task"] == "target" else {}),
         **(
             {"score_floor": kw["score_floor"], "max_per_image": kw["max_per_image"]}
@@ -247,6 +250,14 @@ def _method_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scorer", default="geometric", choices=SCORER_CHOICES)
     p.add_argument("--weights", default=None, help="folder with learned refiner/scorer weights")
     p.add_argument("--mirror-fusion", default="auto", choices=MIRROR_FUSION_CHOICES)
+    p.add_argument(
+        "--selection",
+        default=DEFAULT_SELECTION,
+        choices=SELECTION_CHOICES,
+        help="how the CSV score rates each estimate among its object's detections: geometric = the pose "
+        "score (det**3 * clip(pose)); evidence = the evidence gate, the whole image around the pose "
+        "(bop_oneviewall/score/evidence.py: det**3 * g) (default: %(default)s)",
+    )
     p.add_argument(
         "--upright-pruning",
         default="auto",

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from bop_oneviewall.config import MIRROR_FUSION, MODES, REFINERS, SCORERS, PipelineConfig
+from bop_oneviewall.config import MIRROR_FUSION, MODES, REFINERS, SCORERS, SELECTIONS, PipelineConfig
 from bop_oneviewall.pipeline import OneViewAll
 
 from ..errors import BopInputError
@@ -19,6 +19,9 @@ MODE_CHOICES = tuple(MODES)
 REFINER_CHOICES = tuple(REFINERS)
 SCORER_CHOICES = tuple(SCORERS)
 MIRROR_FUSION_CHOICES = tuple(MIRROR_FUSION)
+SELECTION_CHOICES = tuple(SELECTIONS)
+#: ``--selection``'s default: the core's (PipelineConfig.selection)
+DEFAULT_SELECTION = PipelineConfig.selection
 #: ``--refine`` / ``--upright-pruning``: on, off (auto = the mode's default, pruning only)
 ON_OFF = ("on", "off")
 

@@ -143,11 +143,12 @@ def process_image(
                 Skip(SkipReason.NON_FINITE_POSE, "estimation returned a non-finite pose", **where).record()
             )
             continue
+        gate = getattr(est, "gate", None)
         rec["estimates"].append(
             {
                 "obj_id": obj_id,
                 "rank": rank,
-                "score": combined_score(det.score, est.score),
+                "score": combined_score(det.score, est.score, gate),
                 "det_score": float(det.score),
                 "pose_score": float(est.score),
                 "R": R.reshape(-1).tolist(),
@@ -155,6 +156,8 @@ def process_image(
                 "wall_s": dt,
                 "timings": {k: float(v) for k, v in (getattr(est, "timings", None) or {}).items()},
                 "n_hypotheses": int(getattr(est, "n_hypotheses", 0) or 0),
+                # the evidence selection only (score/evidence.py): the gate and its terms
+                **({} if gate is None else {"gate": float(gate), "evidence": dict(est.evidence or {})}),
             }
         )
     # the detector's time for the image (one value per image in CNOS files; -1 = unknown -> 0)
@@ -173,7 +176,7 @@ def _row_score(det, est) -> float | None:
         return None
     if not (np.all(np.isfinite(_np(est.R))) and np.all(np.isfinite(_np(est.t)))):
         return None
-    return combined_score(det.score, est.score)
+    return combined_score(det.score, est.score, getattr(est, "gate", None))
 
 
 def _kept_min(scores: list[float], keep: int) -> float | None:

@@ -32,9 +32,13 @@ DEFAULT_DETECTIONS_PER_OBJECT = 3
 DET_EXPONENT = 3.0
 
 
-def score_formula() -> str:
+def score_formula(selection: str = "geometric", config=None) -> str:
     """The formula as recorded in the run fingerprint ("det_score**3 * clip(pose_score, 0, 1)"),
-    made from ``DET_EXPONENT`` when called: a change of the exponent refuses to resume an older cache."""
+    made from ``DET_EXPONENT`` when called: a change of the exponent refuses to resume an older cache.
+    ``selection`` "evidence": "det_score**3 * evidence_gate" (the gate's weights are in the config
+    record of the fingerprint)."""
+    if selection == "evidence":
+        return f"det_score**{DET_EXPONENT:g} * evidence_gate"
     return f"det_score**{DET_EXPONENT:g} * clip(pose_score, 0, 1)"
 
 
@@ -44,15 +48,19 @@ def calibrated_pose_score(pose_score: float) -> float:
     return float(np.clip(p, 0.0, 1.0)) if np.isfinite(p) else 0.0
 
 
-def combined_score(det_score: float, pose_score: float) -> float:
-    """The CSV score of an estimate (module docstring): det_score ** 3 * clip(pose_score, 0, 1).
+def combined_score(det_score: float, pose_score: float, gate: float | None = None) -> float:
+    """The CSV score of an estimate (module docstring): det_score ** 3 * clip(pose_score, 0, 1), or,
+    with the evidence selection (``gate`` given: bop_oneviewall/score/evidence.py, in (0, 1)),
+    det_score ** 3 * clip(gate, 0, 1) (NaN -> 0).
 
     Example:
         >>> round(combined_score(0.9, 0.5), 4), combined_score(0.9, -0.2), combined_score(0.5, 1.4)
         (0.3645, 0.0, 0.125)
+        >>> round(combined_score(0.9, 0.5, gate=0.8), 4)
+        0.5832
     """
     d = float(np.clip(float(det_score), 0.0, 1.0))
-    return d**DET_EXPONENT * calibrated_pose_score(pose_score)
+    return d**DET_EXPONENT * calibrated_pose_score(pose_score if gate is None else gate)
 
 
 def score_upper_bound(det_score: float) -> float:

@@ -178,3 +178,11 @@ def test_run_prunes_only_in_the_target_task_and_keeps_the_kept_rows(mini_split, 
     assert json.loads(on.with_name("oneviewall_mini-test_run.json").read_text())["n_pruned"] == n_off - n_on
     det_task, _ = run("det", "--task", "detection")
     assert json.loads(det_task.with_name("oneviewall_mini-test_run.json").read_text())["n_pruned"] == 0
+
+
+def test_the_evidence_gate_keeps_the_bound():
+    """With the evidence selection the CSV score is det ** 3 * clip(gate): still never above the bound."""
+    rng = np.random.default_rng(1)
+    for d, g in zip(rng.uniform(-0.5, 1.5, 5000), np.concatenate([rng.uniform(-0.2, 1.2, 4997), [np.nan, 1.0, 0.0]])):
+        assert combined_score(d, 0.3, gate=g) <= score_upper_bound(d)
+    assert combined_score(0.5, 0.1, gate=0.8) == 0.5**3 * 0.8 and combined_score(0.5, 0.9, gate=float("nan")) == 0.0

@@ -74,6 +74,15 @@ DEFAULTS = {
     "normals_max_jump_mm": 20.0,
     "splat_lambda": 1.0,
     "splat_near_mm": 1.0,
+    "selection": "geometric",
+    "evidence_bias": -9.5834,
+    "evidence_w_pose": 2.6936,
+    "evidence_w_fit": 0.0,
+    "evidence_w_free": 0.0,
+    "evidence_w_occluded": -4.4583,
+    "evidence_w_sil_iou": 2.3933,
+    "evidence_w_cover": 0.0,
+    "evidence_w_color": 8.9446,
 }
 
 
