@@ -41,19 +41,50 @@ EVIDENCE_TERMS = ("fit", "free", "occluded", "sil_iou", "cover", "color")
 GATE_INPUTS = ("pose", *EVIDENCE_TERMS)
 
 
-def evidence_terms(ctx: QueryContext, R: torch.Tensor, t: torch.Tensor) -> dict:
+def _window(pts_cam: torch.Tensor, K: torch.Tensor, mask: torch.Tensor, H: int, W: int, margin: int = 3):
+    """(x0, y0, x1, y1) px: the box holding every projected point of the N poses and every mask
+    pixel, plus ``margin`` (the splat's 3x3 taps and the 3x3 minimum), clipped to the image."""
+    z = pts_cam[..., 2].clamp_min(1e-6)
+    u = K[0, 0] * pts_cam[..., 0] / z + K[0, 2]
+    v = K[1, 1] * pts_cam[..., 1] / z + K[1, 2]
+    ok = pts_cam[..., 2] > 0
+    ys, xs = torch.nonzero(mask.reshape(-1, H, W).any(0), as_tuple=True)
+    lo_x = [float(u[ok].min())] if bool(ok.any()) else []
+    lo_y = [float(v[ok].min())] if bool(ok.any()) else []
+    hi_x = [float(u[ok].max())] if bool(ok.any()) else []
+    hi_y = [float(v[ok].max())] if bool(ok.any()) else []
+    if len(xs):
+        lo_x, lo_y, hi_x, hi_y = (
+            lo_x + [float(xs.min())],
+            lo_y + [float(ys.min())],
+            hi_x + [float(xs.max())],
+            hi_y + [float(ys.max())],
+        )
+    if not lo_x:
+        return 0, 0, W, H
+    x0, y0 = max(0, int(min(lo_x)) - margin), max(0, int(min(lo_y)) - margin)
+    x1, y1 = min(W, int(max(hi_x)) + margin + 2), min(H, int(max(hi_y)) + margin + 2)
+    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else (0, 0, W, H)
+
+
+def evidence_terms(ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, full_claim: bool = False) -> dict:
     """Terms (module docstring) of N poses (R (N, 3, 3), t (N, 3) mm) in the full image of ``ctx``:
-    {name: (N,) float tensor} for :data:`EVIDENCE_TERMS`, plus ``claim`` (N, H, W) bool. An
-    unstacked context: every pose against its one mask; a stacked one (``ctx.groups`` = G): N = G
-    poses, pose g against detection g's mask."""
+    {name: (N,) float tensor} for :data:`EVIDENCE_TERMS`, plus ``claim`` (N, h, w) bool in the window
+    ``window`` (x0, y0, x1, y1) px, or (N, H, W) with ``full_claim``. An unstacked context: every pose
+    against its one mask; a stacked one (``ctx.groups`` = G): N = G poses, pose g against detection g's
+    mask. Computed in the box that holds the projections and the masks (:func:`_window`: the same
+    terms as in the full image, a fraction of its pixels)."""
     cfg = ctx.config
     H, W = ctx.depth_mm.shape
-    zp, V, idx = splat_depth(
-        transform_points(ctx.points_obj, R, t), ctx.K, H, W, kernel_lambda=cfg.splat_lambda, near_mm=cfg.splat_near_mm
-    )
-    zq = ctx.depth_mm[None]
+    pts = transform_points(ctx.points_obj, R, t)
+    x0, y0, x1, y1 = _window(pts, ctx.K, ctx.mask, H, W)
+    Kw = ctx.K.clone()
+    Kw[0, 2] -= x0
+    Kw[1, 2] -= y0
+    zp, V, idx = splat_depth(pts, Kw, y1 - y0, x1 - x0, kernel_lambda=cfg.splat_lambda, near_mm=cfg.splat_near_mm)
+    zq = ctx.depth_mm[None, y0:y1, x0:x1]
     Q = zq > 0
-    M = ctx.mask[None] if ctx.mask.dim() == 2 else ctx.mask
+    M = (ctx.mask[None] if ctx.mask.dim() == 2 else ctx.mask)[:, y0:y1, x0:x1]
     tau = max(cfg.score_min_inlier_mm, cfg.score_inlier_frac * ctx.size_mm)
     px = (-2, -1)
     both = V & Q
@@ -69,7 +100,7 @@ def evidence_terms(ctx: QueryContext, R: torch.Tensor, t: torch.Tensor) -> dict:
     union = (vis | M).sum(px).clamp_min(1).to(zp.dtype)
     n_mq = (M & Q).sum(px).clamp_min(1).to(zp.dtype)
     # colour over the fitting pixels (mean difference removed, as the geometric scorer does)
-    qc = ctx.rgb.float() / 255.0  # (H, W, 3)
+    qc = ctx.rgb[y0:y1, x0:x1].float() / 255.0  # (h, w, 3)
     pc = ctx.colors.index_select(0, idx.reshape(-1)).reshape(*idx.shape, 3)
     if bool(ctx.is_mirrored.any()):
         mir = ctx.is_mirrored.index_select(0, idx.reshape(-1)).reshape(idx.shape)[..., None]
@@ -83,6 +114,10 @@ def evidence_terms(ctx: QueryContext, R: torch.Tensor, t: torch.Tensor) -> dict:
     d_mean = (diff * m[..., None]).sum((1, 2)) / nf[:, None]
     err = (diff - d_mean[:, None, None]).abs().mean(-1)
     color = torch.where(n_fit > 0, 1 - (err * m).sum(px) / nf, torch.zeros_like(nf))
+    claim = fit
+    if full_claim:
+        claim = torch.zeros((fit.shape[0], H, W), dtype=torch.bool, device=fit.device)
+        claim[:, y0:y1, x0:x1] = fit
     return {
         "fit": n_fit / n_both,
         "free": free.sum(px) / n_both,
@@ -90,7 +125,8 @@ def evidence_terms(ctx: QueryContext, R: torch.Tensor, t: torch.Tensor) -> dict:
         "sil_iou": inter / union,
         "cover": (fit & M).sum(px) / n_mq,
         "color": color,
-        "claim": fit,
+        "claim": claim,
+        "window": (x0, y0, x1, y1),
     }
 
 

@@ -70,7 +70,7 @@ def run_features(ds: BopDataset, run_dir: Path) -> list[dict]:
             R = torch.tensor(e["R"], dtype=torch.float32).reshape(1, 3, 3)
             t = torch.tensor(e["t"], dtype=torch.float32).reshape(1, 3)
             with torch.no_grad():
-                ev = evidence_terms(ctx, R, t)
+                ev = evidence_terms(ctx, R, t, full_claim=True)
             row = {k: key[i] for i, k in enumerate(("scene_id", "im_id"))}
             row.update({k: e[k] for k in ("obj_id", "rank", "det_score", "pose_score", "score")})
             row.update({k: float(ev[k][0]) for k in EVIDENCE_TERMS})

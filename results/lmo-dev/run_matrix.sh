@@ -18,6 +18,10 @@ IMAGES20=3,61,102,162,224,283,368,438,494,543,615,691,750,770,808,867,909,972,10
 # 20 other dev images (none of IMAGES20, on which the score combination was chosen): the held-out check
 HELDOUT20=39,79,126,207,263,342,425,476,529,589,652,736,762,794,840,902,956,1038,1107,1176
 HARD1=work_dirs/hard-cnos-seed1_lmo-test.json  # hard-cnos drawn again (seed 1)
+SEG=work_dirs/seg-grabcut_lmo-test.json    # GrabCut of the real RGB from noisy GT boxes (detection_seg.py, seed 0)
+# the selection study (selection.md): the evidence weights were fitted on sel-choice-* (IMAGES20 hard-cnos,
+# IMAGES10 sim-cnos); HELDOUT10 (every other HELDOUT20 image) reports them, with hard-cnos seed 1 and seg-grabcut
+HELDOUT10=39,126,263,425,529,652,762,840,956,1107
 WORKERS=${WORKERS:-$(nproc)}
 # the K = 3 runs that exponent_sweep.py re-scores from their caches estimate every one of the K
 # detections (--prune-detections off): pruning is exact for the default formula only
@@ -40,6 +44,10 @@ hard() {  # the hard-cnos detections of the LM-O split (made once; a few seconds
 
 hard1() {
   [ -f $HARD1 ] || $PY -m bop_toolkit_adapter.detection_sim --dataset lmo --bop-path $BOP --out $HARD1 --seed 1
+}
+
+seg() {  # the seg-grabcut detections of the images the selection study runs (GrabCut: minutes)
+  [ -f $SEG ] || $PY -m bop_toolkit_adapter.detection_seg --dataset lmo --bop-path $BOP --out $SEG --seed 0 --images $IMAGES20,$HELDOUT20
 }
 
 config() {
@@ -70,11 +78,33 @@ config() {
     task-detection-hard-on20) hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --task detection ;;
     heldout-hard1-k1)       hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --detections-per-object 1 ;;
     heldout-hard1)          hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off ;;
+    # the selection study (selection.md): K = 3 caches of every detection (prune off) to fit / re-score the
+    # evidence weights, and the held-out runs with --selection geometric (today) and evidence
+    sel-choice-hard-on20)   hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --prune-detections off ;;
+    sel-choice-sim-on10)    run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES10 --prune-detections off ;;
+    sel-geometric-standard-hard1-held10)     hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --prune-detections off ;;
+    sel-geometric-standard-seg-held10)       seg; run $1 --detections $SEG --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --prune-detections off ;;
+    sel-geometric-standard-sim-held10)       run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --prune-detections off ;;
+    sel-geometric-lightweight-hard1-held10)  hard1; run $1 --detections $HARD1 --references $REAL --mode lightweight --images $HELDOUT10 --prune-detections off ;;
+    sel-geometric-lightweight-seg-held10)    seg; run $1 --detections $SEG --references $REAL --mode lightweight --images $HELDOUT10 --prune-detections off ;;
+    sel-geometric-lightweight-sim-held10)    run $1 --detections $DETS --references $REAL --mode lightweight --images $HELDOUT10 --prune-detections off ;;
+    sel-evidence-standard-hard1-held10)      hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --selection evidence ;;
+    sel-evidence-standard-seg-held10)        seg; run $1 --detections $SEG --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --selection evidence ;;
+    sel-evidence-standard-sim-held10)        run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --selection evidence ;;
+    sel-evidence-lightweight-hard1-held10)   hard1; run $1 --detections $HARD1 --references $REAL --mode lightweight --images $HELDOUT10 --selection evidence ;;
+    sel-evidence-lightweight-seg-held10)     seg; run $1 --detections $SEG --references $REAL --mode lightweight --images $HELDOUT10 --selection evidence ;;
+    sel-evidence-lightweight-sim-held10)     run $1 --detections $DETS --references $REAL --mode lightweight --images $HELDOUT10 --selection evidence ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac
 }
 
 ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight real-standard-on20 rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 modes-on10-lightweight modes-on10-standard full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight sim-k1-standard-on20 hard-standard-on20 hard-k1-standard-on20 task-detection-sim-on20 task-detection-hard-on20 heldout-hard1-k1 heldout-hard1"
+SEL="sel-choice-hard-on20 sel-choice-sim-on10"
+for m in standard lightweight; do for src in hard1 seg sim; do SEL="$SEL sel-geometric-$m-$src-held10 sel-evidence-$m-$src-held10"; done; done
+ALL="$ALL $SEL"
 for c in ${@:-$ALL}; do config $c; done
 $PY $D/summarize.py
 $PY $D/exponent_sweep.py   # the K = 3 runs re-scored with other exponents (from their caches)
+# best-of-K by the bundled scorer's own errors, of the K = 3 runs that are there
+ORC=$(for c in hard-standard-on20 heldout-hard1 sel-choice-hard-on20 sel-geometric-standard-hard1-held10 sel-geometric-standard-seg-held10 sel-geometric-standard-sim-held10 sel-geometric-lightweight-hard1-held10 sel-geometric-lightweight-seg-held10 sel-geometric-lightweight-sim-held10; do [ -f $D/$c/targets_evaluated.json ] && echo $D/$c; done)
+[ -z "$ORC" ] || $PY $D/oracle.py $ORC --json $D/oracle.json

@@ -73,7 +73,7 @@ def test_evidence_terms_tell_in_front_from_behind(setup):
     dz = torch.tensor([0.0, 0.0, 30.0])
     R = torch.stack([Rg, Rg, Rg])
     t = torch.stack([tg, tg - dz, tg + dz])
-    ev = evidence_terms(ctx, R, t)
+    ev = evidence_terms(ctx, R, t, full_claim=True)
     fit, free, occl = ev["fit"].tolist(), ev["free"].tolist(), ev["occluded"].tolist()
     assert fit[0] > 0.9 and free[0] < 0.05 and occl[0] < 0.05
     assert free[1] > 0.8 and fit[1] < 0.1
