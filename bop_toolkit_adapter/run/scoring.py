@@ -18,6 +18,17 @@ another draw of the hard detections (e = 3 stays above K = 1 there; e = 1 would 
 and still lose the mild set). The toolkit keeps the
 ``inst_count`` best-scored estimates per target (BOP19) or ranks all of them (BOP24), so this score
 is what picks among the K detections of an object.
+
+With ``--selection evidence`` (PipelineConfig.selection) the pose factor is the evidence gate
+instead, g in (0, 1) (bop_oneviewall/score/evidence.py: the chosen pose against the depth and colour
+of the whole image around it, a logistic function fitted to predict each estimate's own BOP recall):
+
+    score = det_score ** DET_EXPONENT * clip(g, 0, 1)
+
+still never above det_score ** 3 (the pruning's bound). results/lmo-dev/selection.md has how it was
+fitted and what it gives held out (hard-cnos, 20 held-out images, standard: AR 0.608 -> 0.634, best-of-K
+0.646; sim-cnos and seg-grabcut unchanged; lightweight slightly down on 10 images), which is why the
+default stays "geometric".
 """
 
 from __future__ import annotations
