@@ -149,8 +149,10 @@ def evidence_gate(terms: dict, pose_score: torch.Tensor, config) -> torch.Tensor
         [0.7311, 0.5, 0.0]
     """
     bias, w = gate_weights(config)
-    x = torch.stack([torch.as_tensor(pose_score, dtype=torch.float32)] + [terms[k].float() for k in EVIDENCE_TERMS])
-    z = bias + (torch.tensor(w, dtype=x.dtype)[:, None] * x).sum(0)
+    dev = terms[EVIDENCE_TERMS[0]].device
+    pose = torch.as_tensor(pose_score, dtype=torch.float32, device=dev)
+    x = torch.stack([pose] + [terms[k].float() for k in EVIDENCE_TERMS])
+    z = bias + (torch.tensor(w, dtype=x.dtype, device=dev)[:, None] * x).sum(0)
     return torch.where(torch.isfinite(z), torch.sigmoid(z), torch.zeros_like(z))
 
 
