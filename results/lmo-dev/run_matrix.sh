@@ -20,8 +20,8 @@ HELDOUT20=39,79,126,207,263,342,425,476,529,589,652,736,762,794,840,902,956,1038
 HARD1=work_dirs/hard-cnos-seed1_lmo-test.json  # hard-cnos drawn again (seed 1)
 SEG=work_dirs/seg-grabcut_lmo-test.json    # GrabCut of the real RGB from noisy GT boxes (detection_seg.py, seed 0)
 # the selection study (selection.md): the evidence weights were fitted on sel-choice-* (IMAGES20 hard-cnos,
-# IMAGES10 sim-cnos); HELDOUT10 (every other HELDOUT20 image) reports them, with hard-cnos seed 1 and seg-grabcut
-HELDOUT10=39,126,263,425,529,652,762,840,956,1107
+# IMAGES10 sim-cnos); HELDOUT20 reports them, with hard-cnos seed 1, seg-grabcut and sim-cnos (selection.md ran it
+# as its two halves, HELDOUT10 = every other image and HELDOUT10B, and pools them)
 WORKERS=${WORKERS:-$(nproc)}
 # the K = 3 runs that exponent_sweep.py re-scores from their caches estimate every one of the K
 # detections (--prune-detections off): pruning is exact for the default formula only
@@ -82,29 +82,29 @@ config() {
     # evidence weights, and the held-out runs with --selection geometric (today) and evidence
     sel-choice-hard-on20)   hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --prune-detections off ;;
     sel-choice-sim-on10)    run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES10 --prune-detections off ;;
-    sel-geometric-standard-hard1-held10)     hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --prune-detections off ;;
-    sel-geometric-standard-seg-held10)       seg; run $1 --detections $SEG --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --prune-detections off ;;
-    sel-geometric-standard-sim-held10)       run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --prune-detections off ;;
-    sel-geometric-lightweight-hard1-held10)  hard1; run $1 --detections $HARD1 --references $REAL --mode lightweight --images $HELDOUT10 --prune-detections off ;;
-    sel-geometric-lightweight-seg-held10)    seg; run $1 --detections $SEG --references $REAL --mode lightweight --images $HELDOUT10 --prune-detections off ;;
-    sel-geometric-lightweight-sim-held10)    run $1 --detections $DETS --references $REAL --mode lightweight --images $HELDOUT10 --prune-detections off ;;
-    sel-evidence-standard-hard1-held10)      hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --selection evidence ;;
-    sel-evidence-standard-seg-held10)        seg; run $1 --detections $SEG --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --selection evidence ;;
-    sel-evidence-standard-sim-held10)        run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $HELDOUT10 --selection evidence ;;
-    sel-evidence-lightweight-hard1-held10)   hard1; run $1 --detections $HARD1 --references $REAL --mode lightweight --images $HELDOUT10 --selection evidence ;;
-    sel-evidence-lightweight-seg-held10)     seg; run $1 --detections $SEG --references $REAL --mode lightweight --images $HELDOUT10 --selection evidence ;;
-    sel-evidence-lightweight-sim-held10)     run $1 --detections $DETS --references $REAL --mode lightweight --images $HELDOUT10 --selection evidence ;;
+    sel-geometric-standard-hard1-held20)     hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off ;;
+    sel-geometric-standard-seg-held20)       seg; run $1 --detections $SEG --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off ;;
+    sel-geometric-standard-sim-held20)       run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off ;;
+    sel-geometric-lightweight-hard1-held20)  hard1; run $1 --detections $HARD1 --references $REAL --mode lightweight --images $HELDOUT20 --prune-detections off ;;
+    sel-geometric-lightweight-seg-held20)    seg; run $1 --detections $SEG --references $REAL --mode lightweight --images $HELDOUT20 --prune-detections off ;;
+    sel-geometric-lightweight-sim-held20)    run $1 --detections $DETS --references $REAL --mode lightweight --images $HELDOUT20 --prune-detections off ;;
+    sel-evidence-standard-hard1-held20)      hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --selection evidence ;;
+    sel-evidence-standard-seg-held20)        seg; run $1 --detections $SEG --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --selection evidence ;;
+    sel-evidence-standard-sim-held20)        run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --selection evidence ;;
+    sel-evidence-lightweight-hard1-held20)   hard1; run $1 --detections $HARD1 --references $REAL --mode lightweight --images $HELDOUT20 --selection evidence ;;
+    sel-evidence-lightweight-seg-held20)     seg; run $1 --detections $SEG --references $REAL --mode lightweight --images $HELDOUT20 --selection evidence ;;
+    sel-evidence-lightweight-sim-held20)     run $1 --detections $DETS --references $REAL --mode lightweight --images $HELDOUT20 --selection evidence ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac
 }
 
 ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight real-standard-on20 rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 modes-on10-lightweight modes-on10-standard full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight sim-k1-standard-on20 hard-standard-on20 hard-k1-standard-on20 task-detection-sim-on20 task-detection-hard-on20 heldout-hard1-k1 heldout-hard1"
 SEL="sel-choice-hard-on20 sel-choice-sim-on10"
-for m in standard lightweight; do for src in hard1 seg sim; do SEL="$SEL sel-geometric-$m-$src-held10 sel-evidence-$m-$src-held10"; done; done
+for m in standard lightweight; do for src in hard1 seg sim; do SEL="$SEL sel-geometric-$m-$src-held20 sel-evidence-$m-$src-held20"; done; done
 ALL="$ALL $SEL"
 for c in ${@:-$ALL}; do config $c; done
 $PY $D/summarize.py
 $PY $D/exponent_sweep.py   # the K = 3 runs re-scored with other exponents (from their caches)
 # best-of-K by the bundled scorer's own errors, of the K = 3 runs that are there
-ORC=$(for c in hard-standard-on20 heldout-hard1 sel-choice-hard-on20 sel-geometric-standard-hard1-held10 sel-geometric-standard-seg-held10 sel-geometric-standard-sim-held10 sel-geometric-lightweight-hard1-held10 sel-geometric-lightweight-seg-held10 sel-geometric-lightweight-sim-held10; do [ -f $D/$c/targets_evaluated.json ] && echo $D/$c; done)
+ORC=$(for c in hard-standard-on20 heldout-hard1 sel-choice-hard-on20 sel-geometric-standard-hard1-held20 sel-geometric-standard-seg-held20 sel-geometric-standard-sim-held20 sel-geometric-lightweight-hard1-held20 sel-geometric-lightweight-seg-held20 sel-geometric-lightweight-sim-held20; do [ -f $D/$c/targets_evaluated.json ] && echo $D/$c; done)
 [ -z "$ORC" ] || $PY $D/oracle.py $ORC --json $D/oracle.json
