@@ -18,6 +18,17 @@ another draw of the hard detections (e = 3 stays above K = 1 there; e = 1 would 
 and still lose the mild set). The toolkit keeps the
 ``inst_count`` best-scored estimates per target (BOP19) or ranks all of them (BOP24), so this score
 is what picks among the K detections of an object.
+
+With ``--selection evidence`` (PipelineConfig.selection) the pose factor is the evidence gate
+instead, g in (0, 1) (bop_oneviewall/score/evidence.py: the chosen pose against the depth and colour
+of the whole image around it, a logistic function fitted to predict each estimate's own BOP recall):
+
+    score = det_score ** DET_EXPONENT * clip(g, 0, 1)
+
+still never above det_score ** 3 (the pruning's bound). results/lmo-dev/selection.md has how it was
+fitted and what it gives held out (hard-cnos, 20 held-out images, standard: AR 0.608 -> 0.634, best-of-K
+0.646; sim-cnos and seg-grabcut unchanged; lightweight slightly down on 10 images), which is why the
+default stays "geometric".
 """
 
 from __future__ import annotations
@@ -32,9 +43,13 @@ DEFAULT_DETECTIONS_PER_OBJECT = 3
 DET_EXPONENT = 3.0
 
 
-def score_formula() -> str:
+def score_formula(selection: str = "geometric", config=None) -> str:
     """The formula as recorded in the run fingerprint ("det_score**3 * clip(pose_score, 0, 1)"),
-    made from ``DET_EXPONENT`` when called: a change of the exponent refuses to resume an older cache."""
+    made from ``DET_EXPONENT`` when called: a change of the exponent refuses to resume an older cache.
+    ``selection`` "evidence": "det_score**3 * evidence_gate" (the gate's weights are in the config
+    record of the fingerprint)."""
+    if selection == "evidence":
+        return f"det_score**{DET_EXPONENT:g} * evidence_gate"
     return f"det_score**{DET_EXPONENT:g} * clip(pose_score, 0, 1)"
 
 
@@ -44,15 +59,19 @@ def calibrated_pose_score(pose_score: float) -> float:
     return float(np.clip(p, 0.0, 1.0)) if np.isfinite(p) else 0.0
 
 
-def combined_score(det_score: float, pose_score: float) -> float:
-    """The CSV score of an estimate (module docstring): det_score ** 3 * clip(pose_score, 0, 1).
+def combined_score(det_score: float, pose_score: float, gate: float | None = None) -> float:
+    """The CSV score of an estimate (module docstring): det_score ** 3 * clip(pose_score, 0, 1), or,
+    with the evidence selection (``gate`` given: bop_oneviewall/score/evidence.py, in (0, 1)),
+    det_score ** 3 * clip(gate, 0, 1) (NaN -> 0).
 
     Example:
         >>> round(combined_score(0.9, 0.5), 4), combined_score(0.9, -0.2), combined_score(0.5, 1.4)
         (0.3645, 0.0, 0.125)
+        >>> round(combined_score(0.9, 0.5, gate=0.8), 4)
+        0.5832
     """
     d = float(np.clip(float(det_score), 0.0, 1.0))
-    return d**DET_EXPONENT * calibrated_pose_score(pose_score)
+    return d**DET_EXPONENT * calibrated_pose_score(pose_score if gate is None else gate)
 
 
 def score_upper_bound(det_score: float) -> float:
