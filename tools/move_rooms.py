@@ -66,6 +66,7 @@ MOVES: dict[str, str] = {
     "skips": "integrity.skips",
     # simulators: mini-splits and simulated detections
     "detection_sim": "sim.detection_sim",
+    "detection_seg": "sim.detection_seg",
     "mini": "sim.mini",
     # scoring: one room, the facade eval.api is its entry point
     "evaluate": "eval.api",
@@ -87,7 +88,8 @@ ROOM_DOCS: dict[str, str] = {
     "results), ``outpath`` (the ``--out`` checks), ``interrupt`` (SIGTERM as Ctrl-C), ``skips`` (typed\n"
     'skip reasons)."""\n',
     "sim": '"""Simulators: ``mini`` (the deterministic mini-splits, BOP and BOP-H3 layouts) and\n'
-    '``detection_sim`` (simulated CNOS-like detections)."""\n',
+    "``detection_sim`` (simulated CNOS-like detections), ``detection_seg`` (proposals segmented from the\n"
+    'real RGB by GrabCut from noisy boxes)."""\n',
 }
 
 #: the rows of docs/ARCHITECTURE.md's adapter table for the rooms made here (first column: paths under
@@ -118,19 +120,23 @@ ADAPTER_ROWS: list[tuple[str, str]] = [
         "`eval/`",
         "scoring: `api` the entry point (`evaluate`, outputs, the `eval` command's parser); BOP19 in stages "
         "`selection` -> `pose_errors` / `vsd_stage` (in `parallel` workers) -> `scoring` -> `report` (`core` "
-        "runs them, `constants`, `args`, `publish` the staged outputs); `bop24` (the BOP 2024 6D-detection "
+        "runs them, `constants`, `args`, `publish` the staged outputs, `oracle` the best-of-K of a CSV); "
+        "`bop24` (the BOP 2024 6D-detection "
         "mAP, `eval --task bop24`); `cli` (the `eval` command); `driver` (`make eval`: check the inputs, run,"
         " score, overlays, `eval.md`); `overlays`{all_datasets}",
     ),
     (
         "`sim/`",
         "simulators: `mini/` (the deterministic mini-splits, BOP and BOP-H3 layouts), `detection_sim` "
-        "(simulated CNOS-like detections)",
+        "(simulated CNOS-like detections), `detection_seg` (proposals segmented from the real RGB by GrabCut "
+        "from noisy boxes)",
     ),
     (
         "`sim/mini/`",
         "the mini-split generator: `generate` (the split), `scene`, `meshes`, `render`, `sensor` (noise), "
-        "`files` (BOP files), `h3` (the BOP-H3 layout), `simulated_detections`, `constants`, `cli` "
+        "`files` (BOP files), `h3` (the BOP-H3 layout), `layouts` (gray, tif, primesense, multi-scene, the "
+        "toolkit-named sets), "
+        "`simulated_detections`, `constants`, `cli` "
         "(`bop-oneviewall make-mini`)",
     ),
     (
