@@ -235,7 +235,7 @@ class PipelineConfig:
     #: of score/evidence.py at the chosen pose (whole image); weights fitted on LM-O dev images
     #: (results/lmo-dev/selection.md: fit_gate.py --pointwise, g fitted to each estimate's own BOP recall,
     #: on the IMAGES20 hard-cnos and IMAGES10 sim-cnos runs, standard mode; terms with weight 0 are not used).
-    selection: str = "geometric"
+    selection: str = "evidence"
     evidence_bias: float = -9.5834
     evidence_w_pose: float = 2.6936
     evidence_w_fit: float = 0.0

@@ -78,7 +78,7 @@ DEFAULTS = {
     "normals_max_jump_mm": 20.0,
     "splat_lambda": 1.0,
     "splat_near_mm": 1.0,
-    "selection": "geometric",
+    "selection": "evidence",
     "evidence_bias": -9.5834,
     "evidence_w_pose": 2.6936,
     "evidence_w_fit": 0.0,

@@ -96,12 +96,14 @@ def test_evidence_terms_tell_in_front_from_behind(setup):
 
 def test_evidence_selection_in_the_pipeline(symmetric_reference):
     """selection="evidence": each PoseEstimate carries the gate of its chosen pose (the terms at that
-    pose in the full image), one detection or a stacked pass of two alike; the default carries none."""
+    pose in the full image), one detection or a stacked pass of two alike (the default); "geometric"
+    carries none."""
     from bop_oneviewall.pipeline import OneViewAll
     from bop_oneviewall.score.evidence import EVIDENCE_TERMS, evidence_gate, evidence_terms
 
     (rgb, depth, mask), _, _ = symmetric_query([0.3, -1.0, 0.7], 520.0, -15.0)
-    cfg = PipelineConfig(mode="lightweight", device="cpu", selection="evidence", max_batch_detections=2)
+    cfg = PipelineConfig(mode="lightweight", device="cpu", max_batch_detections=2)
+    assert cfg.selection == "evidence"  # the default
     m = OneViewAll(cfg)
     torch.manual_seed(0)
     est = m.estimate(symmetric_reference, rgb, depth, K_Q, mask)
@@ -117,7 +119,7 @@ def test_evidence_selection_in_the_pipeline(symmetric_reference):
     both = m.estimate_many(symmetric_reference, rgb, depth, K_Q, [mask, half])
     assert abs(both[0].gate - est.gate) < 1e-3 and both[1].gate is not None
     assert (
-        OneViewAll(PipelineConfig(mode="lightweight", device="cpu"))
+        OneViewAll(PipelineConfig(mode="lightweight", device="cpu", selection="geometric"))
         .estimate(symmetric_reference, rgb, depth, K_Q, mask)
         .gate
         is None
