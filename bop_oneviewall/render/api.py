@@ -56,6 +56,7 @@ def render_mesh(
     max_faces_per_chunk: int = 1 << 16,
     cpu_threads: Optional[int] = 1,
     subpixel_bits: Optional[int] = None,
+    cull_planes=None,
 ) -> RenderOutput:
     """Rasterise a triangle mesh under B poses (see the module docstring for all conventions).
 
@@ -89,6 +90,11 @@ def render_mesh(
             rasterisers do (Mesa llvmpipe: 8); depth stays that of the exact face plane at the sample.
             Used by the bundled VSD scorer only, to reproduce the toolkit's OpenGL masks; triangles
             clipped at the near plane are not snapped.
+        cull_planes: None (default: every face is drawn), or the mesh's
+            :func:`~bop_oneviewall.render.raster.face_planes`: faces seen from behind (beyond rounding)
+            are dropped first. Only for closed, consistently oriented meshes (every edge used as often
+            in each direction), where a back face is never the nearest surface: the output is then
+            the same, for about half the work. Used by the bundled VSD scorer.
 
     Returns:
         RenderOutput(depth (B,H,W) mm, mask (B,H,W) bool, rgb (B,H,W,3) in [0,1] or None, face_id).
@@ -138,6 +144,7 @@ def render_mesh(
                     face_out,
                     int(max_pairs),
                     subpixel_bits,
+                    cull_planes,
                 )
 
     return RenderOutput(

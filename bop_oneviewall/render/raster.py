@@ -78,7 +78,23 @@ class _Layout:
 
 
 def render_chunk(
-    mesh, Kl, Kinvl, R, t, win, b_base, H, W, offset, near, depth_out, rgb_out, face_out, max_pairs, subpixel_bits=None
+    mesh,
+    Kl,
+    Kinvl,
+    R,
+    t,
+    win,
+    b_base,
+    H,
+    W,
+    offset,
+    near,
+    depth_out,
+    rgb_out,
+    face_out,
+    max_pairs,
+    subpixel_bits=None,
+    planes=None,
 ):
     """Render poses b_base .. b_base + Bc - 1 of ``mesh`` into the flat outputs (see render_mesh).
 
@@ -86,6 +102,8 @@ def render_chunk(
     win: (Bc,4) int numpy half-open pixel windows or None; outputs flat (B*H*W,) / (B*H*W,3);
     subpixel_bits: None, or snap the projected vertices to the 2^-n grid of sample space (samples are at
     integers there, ox and oy are integers), as a fixed-point GPU rasteriser does.
+    planes: None, or the mesh's :func:`face_planes`: the back faces :func:`_facing` proves can
+    change nothing are dropped before anything else is done with them (closed oriented meshes).
     """
     ox, oy = W // 2, H // 2
     kc, cam, u, v, fidx = _project(mesh, Kl, R, t, offset, ox, oy)
@@ -93,8 +111,9 @@ def render_chunk(
         s = float(2 ** int(subpixel_bits))
         u, v = torch.round(u * s) / s, torch.round(v * s) / s
     nF = mesh.faces_t.shape[1]
-    wlo, whi, wsel = _sample_window(win, R.shape[0], nF, ox, oy, H, W, mesh.vertices_t)
-    tris, crossing = _front_triangles(cam, u, v, fidx, nF, R.shape[0], wlo, whi, near)
+    sel = None if planes is None else _facing(planes, cam, kc, R, t, near, subpixel_bits)
+    wlo, whi, wsel = _sample_window(win, R.shape[0], nF, ox, oy, H, W, mesh.vertices_t, sel)
+    tris, crossing = _front_triangles(cam, u, v, fidx, nF, R.shape[0], wlo, whi, near, sel)
     if crossing is not None:
         tris = _clip_crossing(tris, crossing, cam, fidx, nF, kc, wlo, whi, wsel, near)
     if tris.tf.numel() == 0:
@@ -145,10 +164,62 @@ def _project(mesh, Kl, R, t, offset, ox, oy):
     return kc, cam, u, v, fidx
 
 
-def _sample_window(win, Bc, nF, ox, oy, H, W, like):
+def face_planes(vertices_t: torch.Tensor, faces_t: torch.Tensor, sign):
+    """Per-face data for back-face culling (see :func:`_facing`), float64 (8, F): rows n = sign
+    (v1 - v0) x (v2 - v0) and d = n . v0; L = |v1 - v0| + |v2 - v0| (mm), 1 and the rounding bounds
+    of n . c - d. ``sign`` (scalar or (F,)) is +1 for the faces that wind counter-clockwise seen from
+    outside."""
+    v = vertices_t.to(torch.float64)
+    p0, p1, p2 = (v.index_select(1, faces_t[i]).t() for i in range(3))  # (F,3)
+    sign = torch.as_tensor(sign, dtype=torch.float64, device=v.device).reshape(-1, 1)
+    e1, e2 = p1 - p0, p2 - p0
+    n = torch.linalg.cross(e1, e2) * sign
+    d = (n * p0).sum(1)
+    nn = torch.linalg.norm(n, dim=1)
+    L = torch.linalg.norm(e1, dim=1) + torch.linalg.norm(e2, dim=1)
+    # rows: n (3), d, then L, 1, and the rounding bounds of s = n . c - d (1e-9 |n| |c| + 1e-9 |n| |v0|)
+    B = torch.stack([L, torch.ones_like(L), 1e-9 * nn, 1e-9 * nn * torch.linalg.norm(p0, dim=1)])
+    return torch.cat([n.t(), d[None], B]).contiguous()
+
+
+def _facing(planes, cam, kc, R, t, near: float, subpixel_bits) -> torch.Tensor:
+    """Flat indices b * F + f of the faces of the chunk's poses to rasterise: all but the back faces
+    whose projected (and snapped) triangle is certainly back-facing too.
+
+    A face is dropped when s = n . (c - v0) < 0 (c = -R^T t, the camera centre in the model frame) by
+    more than rounding and its projected doubly signed area, |fx fy| |s| / (z0 z1 z2) >= |fx fy| |s| /
+    z_max^3, exceeds what snapping each vertex by up to h = 2^-(bits+1) px can change,
+    2 sqrt(2) h (|e1| + |e2|) + 8 h^2 with |e_i| <= |K| (1 + w) |E_i| / z_min px (w = max |x, y| / z
+    over the vertices): the sample-space triangle is then back-facing with the same orientation.
+    For a closed oriented mesh the back-facing triangles cover no sample that the front-facing ones
+    do not cover (the projection of a closed surface has degree 0, and the tie rule is a consistent
+    perturbation of the sample), and along a ray the nearest surface of a closed solid is a front
+    face. Poses with a vertex at z <= near keep every face (clipped triangles)."""
+    Bc = R.shape[0]
+    R64, t64 = R.to(torch.float64), t.to(torch.float64)
+    c = -(R64.transpose(1, 2) @ t64[:, :, None])[:, :, 0]  # (Bc,3) camera centres, model frame
+    xv, yv, zv = (q.reshape(Bc, -1).to(torch.float64) for q in cam[:3])
+    zmin, zmax = zv.amin(1), zv.amax(1)
+    w = (torch.sqrt(xv * xv + yv * yv) / zv.clamp_min(1e-300)).amax(1)
+    kct = torch.as_tensor(kc, dtype=torch.float64, device=planes.device)
+    fxfy = (kct[:, 0] * kct[:, 3]).abs()
+    knorm = torch.sqrt(kct[:, 0] ** 2 + kct[:, 1] ** 2 + kct[:, 3] ** 2)
+    h = (0.5 ** (int(subpixel_bits) + 1) if subpixel_bits is not None else 0.0) + 1e-9
+    a = fxfy / zmax**3  # doubly signed area per unit of -s
+    b = 2.0 * np.sqrt(2.0) * h * knorm * (1.0 + w) / zmin  # snapping bound per mm of L
+    # back face iff s + rounding + (b L + 8 h^2) / a < 0 (a sum of the two bounds: conservative)
+    one = torch.ones_like(a)
+    lhs = torch.cat(
+        [c, -one[:, None], torch.stack([b / a, 8.0 * h * h * 1.01 / a, torch.linalg.norm(c, dim=1), one], 1)], 1
+    )
+    back = (lhs @ planes < 0) & (zmin > near)[:, None]
+    return nonzero_1d((~back).reshape(-1)).to(planes.device)
+
+
+def _sample_window(win, Bc, nF, ox, oy, H, W, like, sel=None):
     """The inclusive sample-space window: (lo (x, y), hi (x, y), wsel) with floats, or per face
-    instance (T,) tensors when there is a per-pose bbox; wsel(b) gives the window of pose indices b
-    (None unless several poses have windows)."""
+    instance (T,) tensors when there is a per-pose bbox (the instances ``sel`` only, flat b * F + f,
+    when given); wsel(b) gives the window of pose indices b (None unless several poses have windows)."""
     dev, dt = like.device, like.dtype
     if win is None:
         return (float(-ox), float(-oy)), (float(W - 1 - ox), float(H - 1 - oy)), None
@@ -161,15 +232,20 @@ def _sample_window(win, Bc, nF, ox, oy, H, W, like):
         w = wt.index_select(1, b)
         return (w[0], w[1]), (w[2], w[3])
 
-    wlo, whi = wsel(torch.arange(Bc, device=dev).repeat_interleave(nF))
+    if sel is None:
+        wlo, whi = wsel(torch.arange(Bc, device=dev).repeat_interleave(nF))
+    else:
+        wlo, whi = wsel(torch.div(sel, nF, rounding_mode="floor"))
     return wlo, whi, wsel
 
 
-def _front_triangles(cam, u, v, fidx, nF, Bc, wlo, whi, near):
+def _front_triangles(cam, u, v, fidx, nF, Bc, wlo, whi, near, sel=None):
     """The triangles entirely in front of the near plane that can cover a sample of the window
     (:class:`_Tris`), and the flat (pose, face) indices of those crossing the plane (None when
-    every vertex is in front)."""
+    every vertex is in front); only among the flat (pose, face) indices ``sel`` when given."""
     xv, yv, zv, izv = cam
+    if sel is not None:
+        fidx = fidx.index_select(1, sel)
     N = fidx.shape[1]
     all_front = bool(zv.min() > near)
     fflat = fidx.reshape(-1)
@@ -183,12 +259,16 @@ def _front_triangles(cam, u, v, fidx, nF, Bc, wlo, whi, near):
         full = zmin > near
         keep = keep & full
         crossing = nonzero_1d((~full) & (zmax > near))
-    kidx = nonzero_1d(keep)  # flat b * F + f
+        if sel is not None:
+            crossing = sel.index_select(0, crossing)
+    kidx = nonzero_1d(keep)  # flat b * F + f (positions in sel when given)
     vk = fidx.index_select(1, kidx)  # (3,T) vertex rows of the kept triangles
     X3 = X3.index_select(1, kidx)
     Y3 = Y3.index_select(1, kidx)
     IZ3 = izv.index_select(0, vk.reshape(-1)).view(vk.shape)
     xlo, xhi, ylo, yhi, area2 = (a.index_select(0, kidx) for a in (xlo, xhi, ylo, yhi, area2))
+    if sel is not None:
+        kidx = sel.index_select(0, kidx)
     if Bc == 1:
         tb, tf = None, kidx
     else:

@@ -22,11 +22,13 @@ import torch
 from tqdm import tqdm
 
 from bop_oneviewall.render import DEFAULT_NEAR_MM, render_mesh
+from bop_oneviewall.render.raster import face_planes
 
 from ..dataset import BopDataset
 from ..errors import BopInputError
 from ..metrics.vsd import (
     aabb_corners,
+    back_face_signs,
     clip_planes,
     crop_windows,
     depth_buffer_16,
@@ -41,6 +43,9 @@ from .selection import Pairs
 
 RENDER_BBOX = True  # render only inside each pose's projected box (a speed hint: the result is the same)
 SKIP_HOPELESS = True  # skip the renders of estimates whose VSD provably exceeds every threshold
+# closed models: back faces are never the nearest surface, so they are dropped before rasterising
+# (the same renders for about half the work; open models are rendered with all faces)
+CULL_BACK_FACES = True
 RENDER_CHUNK = 16  # poses per render call (bounds the (B, H, W) render buffer)
 PAIR_BATCH_PIXELS = 1_000_000  # pixels of one batch of pair windows
 # Renders are computed in float64. In float32 the z-test's 1/z plane of the near-edge-on faces next
@@ -97,6 +102,7 @@ class RenderCache:
 
 GT_RENDER_CACHE = RenderCache()
 _HULLS: dict[str, np.ndarray] = {}
+_CULL_SIGNS: dict[str, np.ndarray | None] = {}
 
 
 @dataclass
@@ -109,6 +115,7 @@ class _Object:
     hull: torch.Tensor
     corners: np.ndarray
     diameter: float
+    planes: tuple | None = None  # face planes for back-face culling (closed models), or None
 
 
 def _object(dataset: BopDataset, obj_id: int, device) -> _Object:
@@ -116,13 +123,18 @@ def _object(dataset: BopDataset, obj_id: int, device) -> _Object:
     path = str(dataset.models_dir(True) / f"obj_{obj_id:06d}.ply")
     if path not in _HULLS:
         _HULLS[path] = hull_points(model.vertices)
+        _CULL_SIGNS[path] = back_face_signs(model.vertices, model.faces)
+    verts = torch.as_tensor(model.vertices, dtype=RENDER_DTYPE, device=device)
+    faces = torch.as_tensor(model.faces, device=device)
+    sign = _CULL_SIGNS[path] if CULL_BACK_FACES else None
     return _Object(
         path,
-        torch.as_tensor(model.vertices, dtype=RENDER_DTYPE, device=device),
-        torch.as_tensor(model.faces, device=device),
+        verts,
+        faces,
         torch.as_tensor(_HULLS[path], device=device),
         aabb_corners(model.vertices),
         float(dataset.models_info[obj_id].diameter),
+        None if sign is None else face_planes(verts.t(), faces.t().contiguous(), torch.as_tensor(sign)),
     )
 
 
@@ -188,6 +200,7 @@ def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
             near=near,
             dtype=RENDER_DTYPE,
             subpixel_bits=SUBPIXEL_BITS,
+            cull_planes=obj.planes,
         ).depth
         crop = crop_windows(rend.to(torch.float64), torch.arange(rend.shape[0], device=dev), boxes[sl])
         if TOOLKIT_DEPTH_BUFFER:  # on the crops only (0 stays 0): the full images cost 10x more

@@ -25,6 +25,7 @@ from bop_oneviewall.geometry import rotation_angle_deg
 
 # number of float64 3-vectors one chunk may hold (bounds the memory of vertices x symmetries x pairs)
 CHUNK_ELEMS = 1_000_000
+ADI_LEAFSIZE = 32  # k-d tree leaf size: queries ~1.2x faster than scipy's 16 on 7k-18k-vertex models (same results)
 
 
 def _t(x, device=None) -> torch.Tensor:
@@ -175,7 +176,7 @@ def adi(R_e, t_e, R_g, t_g, pts, device=None, max_error_mm: float | None = None)
 
 def _adi_tree(R_e, t_e, R_g, t_g, pts, cap) -> np.ndarray:
     """ADI of n pairs on the CPU with one k-d tree of ``pts`` (model frame); see :func:`adi`."""
-    tree = cKDTree(pts)
+    tree = cKDTree(pts, leafsize=ADI_LEAFSIZE)
     center = pts.mean(0)
     radius = float(np.linalg.norm(pts - center, axis=1).max())
     vals = np.empty(len(R_e))

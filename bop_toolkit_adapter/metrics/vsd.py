@@ -196,6 +196,63 @@ def local_window(win: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
     return torch.stack([x0, y0, x1, y1], 1)
 
 
+def back_face_signs(vertices, faces) -> np.ndarray | None:
+    """(F,) +1 / -1 per face: the orientation that makes the mesh's faces wind counter-clockwise seen
+    from outside, when the mesh is closed and orientable (every edge shared by exactly two faces,
+    a consistent orientation per connected piece, non-zero volume per piece); None otherwise (then
+    no face may be culled). Models with a few flipped faces (e.g. LM-O's obj 5 and 10) qualify:
+    a render does not depend on the faces' winding. Seen from outside such a mesh the nearest face
+    along every pixel ray is a front face, so back faces can be culled without changing a render."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, connected_components
+
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    F = len(f)
+    if F == 0:
+        return None
+    a, b = f.reshape(-1), f[:, [1, 2, 0]].reshape(-1)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    _, inv, cnt = np.unique(lo * (int(f.max()) + 1) + hi, return_inverse=True, return_counts=True)
+    if np.any(cnt != 2):
+        return None
+    order = np.argsort(inv, kind="stable")  # the two uses of each edge, side by side
+    e1, e2 = order[0::2], order[1::2]
+    f1, f2 = e1 // 3, e2 // 3
+    flip = (a[e1] == a[e2]).astype(np.int64)  # same direction: the two faces' orientations disagree
+
+    def graph(x, y, n):
+        m = coo_matrix((np.ones(len(x)), (x, y)), shape=(n, n)).tocsr()
+        return m + m.T
+
+    # pieces of faces joined by agreeing edges, then a 2-colouring of the pieces along the flips
+    n_same, same = connected_components(graph(f1[flip == 0], f2[flip == 0], F), directed=False)
+    n_comp, comp = connected_components(graph(f1, f2, F), directed=False)
+    parity = np.zeros(F, dtype=np.int64)
+    if flip.any():
+        s1, s2 = same[f1[flip == 1]], same[f2[flip == 1]]
+        if np.any(s1 == s2):
+            return None  # not orientable
+        sg = graph(s1, s2, n_same)
+        piece_parity = np.full(n_same, -1, dtype=np.int64)
+        for root in range(n_same):
+            if piece_parity[root] >= 0:
+                continue
+            bfs, pred = breadth_first_order(sg, root, directed=False, return_predecessors=True)
+            piece_parity[root] = 0
+            for node in bfs[1:].tolist():  # pieces, not faces: a handful
+                piece_parity[node] = 1 - piece_parity[pred[node]]
+        parity = piece_parity[same]
+        if np.any((parity[f1] ^ parity[f2]) != flip):
+            return None  # not orientable
+    orient = 1 - 2 * parity
+    det = np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])) * orient
+    vol = np.bincount(comp, weights=det, minlength=n_comp)
+    if np.any(vol == 0):
+        return None
+    return orient * np.sign(vol)[comp].astype(np.int64)
+
+
 def aabb_corners(vertices) -> np.ndarray:
     """(8, 3) corners of the model's axis-aligned bounding box in model space (mm)."""
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)

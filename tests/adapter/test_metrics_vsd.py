@@ -272,3 +272,66 @@ def test_subpixel_snapping_decides_coverage_on_the_snapped_triangles():
     assert ((snapped > 0) == inside)[check].all()
     assert ((exact > 0) != inside)[check].sum() >= 2  # the snapping changed some pixels of this case
     assert np.all(snapped[snapped > 0] == pytest.approx(1000.0))
+
+
+# ---------------------------------------------------------------------------------------------
+# Back-face culling of the scorer's renders: the same depth, about half the faces rasterised.
+# ---------------------------------------------------------------------------------------------
+
+
+def _closed_meshes():
+    """Closed meshes (mm): a finely subdivided sphere, a box, and the two stuck together (two pieces)."""
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=60.0)
+    box = trimesh.creation.box(extents=(80.0, 50.0, 30.0))
+    both = trimesh.util.concatenate([sphere, box.copy().apply_translation((90.0, 0.0, 0.0))])
+    return [(np.asarray(m.vertices), np.asarray(m.faces)) for m in (sphere, box, both)]
+
+
+def test_back_face_signs_of_closed_flipped_and_open_meshes():
+    from bop_toolkit_adapter.metrics.vsd import back_face_signs
+
+    for v, f in _closed_meshes():
+        assert np.array_equal(back_face_signs(v, f), np.ones(len(f)))  # counter-clockwise seen from outside
+        assert np.array_equal(back_face_signs(v, f[:, ::-1]), -np.ones(len(f)))  # inside out
+        flipped = f.copy()
+        flipped[[3, 7]] = flipped[[3, 7], ::-1]  # a few faces wound the other way (as in LM-O's obj 5 and 10)
+        want = np.ones(len(f))
+        want[[3, 7]] = -1
+        assert np.array_equal(back_face_signs(v, flipped), want)
+        assert back_face_signs(v, f[1:]) is None  # a hole: nothing may be culled
+        assert back_face_signs(v, np.concatenate([f, f[:1]])) is None  # an edge of three faces
+
+
+def test_culled_renders_are_the_renders():
+    """render_mesh(cull_planes=...) on closed meshes gives the same depth, bit for bit, as the full
+    render (VSD settings: float64, 1/256-px snapping, boxes), for poses near and far, edge-on views,
+    a mesh with flipped faces and one crossing the near plane; and it rasterises about half the faces."""
+    from bop_oneviewall.render.raster import _facing, face_planes
+    from bop_toolkit_adapter.metrics.vsd import back_face_signs
+
+    rng = np.random.default_rng(0)
+    K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+    H, W = 480, 640
+    for v, f in _closed_meshes():
+        f = f.copy()
+        f[::11] = f[::11, ::-1]
+        planes = face_planes(torch.as_tensor(v).t(), torch.as_tensor(f).t().contiguous(), back_face_signs(v, f))
+        Rs = torch.as_tensor(
+            np.stack([trimesh.transformations.random_rotation_matrix(rng.random(3))[:3, :3] for _ in range(12)])
+        )
+        ts = torch.as_tensor(np.c_[rng.uniform(-150, 150, (12, 2)), rng.uniform(300, 1500, 12)])
+        ts[0] = torch.tensor([0.0, 0.0, 40.0])  # crosses the near plane: every face kept
+        Rs[1] = torch.eye(3, dtype=torch.float64)  # the box's faces edge-on at the image centre
+        ts[1] = torch.tensor([0.0, 0.0, 700.0])
+        box = torch.as_tensor(np.c_[rng.integers(0, 200, (12, 2)), rng.integers(400, 640, (12, 2))])
+        for bbox in (None, box):
+            kw = dict(pixel_offset=0.5, dtype=torch.float64, subpixel_bits=8, bbox=bbox, near=10.0)
+            full = render_mesh(torch.as_tensor(v), torch.as_tensor(f), K, Rs, ts, H, W, **kw).depth
+            culled = render_mesh(torch.as_tensor(v), torch.as_tensor(f), K, Rs, ts, H, W, cull_planes=planes, **kw)
+            assert torch.equal(full, culled.depth)
+            assert (full > 0).sum() > 1000
+        zc = (Rs[2:] @ torch.as_tensor(v).t() + ts[2:, :, None]).transpose(1, 2)
+        cam = (zc[..., 0].reshape(-1), zc[..., 1].reshape(-1), zc[..., 2].reshape(-1), None)
+        kc = np.tile([K[0, 0], 0.0, 0.0, K[1, 1], 0.0], (10, 1))
+        kept = len(_facing(planes, cam, kc, Rs[2:], ts[2:], 10.0, 8)) / (10 * len(f))
+        assert 0.45 < kept < 0.7, kept
