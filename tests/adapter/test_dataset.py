@@ -143,3 +143,37 @@ def test_the_documented_use_on_the_mini_split(mini_split):
 
     raw_depth = iio.imread(sc.dir / "depth" / f"{t0.im_id:06d}.png").astype(np.float64)
     np.testing.assert_allclose(depth, raw_depth * scale, rtol=1e-6)
+
+
+def _same_model(a, b):
+    fields = ("vertices", "faces", "normals", "colors", "uv", "texture")
+    return a.obj_id == b.obj_id and all(
+        (x is None and y is None) or (x is not None and y is not None and x.dtype == y.dtype and np.array_equal(x, y))
+        for x, y in ((getattr(a, k), getattr(b, k)) for k in fields)
+    )
+
+
+def test_binary_ply_reader_gives_what_trimesh_gives(mini_split, lmo_bop_path, tmp_path):
+    """The numpy PLY path (no trimesh import) on the mini split's and LM-O's models (both folders)
+    equals the trimesh path field by field; ASCII and polygon files go to trimesh."""
+    import trimesh
+
+    from bop_toolkit_adapter.models import _load_ply_trimesh, _read_binary_ply, load_ply
+
+    files = sorted(mini_split.root.glob("models*/*.ply")) + sorted((lmo_bop_path / "lmo").glob("models*/*.ply"))
+    assert len(files) >= 8 + 16
+    for f in files:
+        assert _read_binary_ply(f) is not None, f
+        assert _same_model(load_ply(f, 7), _load_ply_trimesh(f, 7)), f
+    mesh = trimesh.creation.box(extents=(10.0, 20.0, 30.0))
+    ascii_path = tmp_path / "box_ascii.ply"
+    ascii_path.write_bytes(trimesh.exchange.ply.export_ply(mesh, encoding="ascii"))
+    assert _read_binary_ply(ascii_path) is None
+    assert _same_model(load_ply(ascii_path, 1), _load_ply_trimesh(ascii_path, 1))
+    quad = tmp_path / "quad.ply"
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+    header += "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+    body = np.eye(4, 3, dtype="<f4").tobytes() + bytes([4]) + np.arange(4, dtype="<i4").tobytes()
+    quad.write_bytes(header.encode() + body)
+    assert _read_binary_ply(quad) is None  # a polygon: trimesh triangulates it
+    assert load_ply(quad).faces.shape == (2, 3)
