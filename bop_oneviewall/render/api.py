@@ -57,6 +57,7 @@ def render_mesh(
     cpu_threads: Optional[int] = 1,
     subpixel_bits: Optional[int] = None,
     cull_planes=None,
+    crop_to_bbox: bool = False,
 ) -> RenderOutput:
     """Rasterise a triangle mesh under B poses (see the module docstring for all conventions).
 
@@ -95,6 +96,10 @@ def render_mesh(
             are dropped first. Only for closed, consistently oriented meshes (every edge used as often
             in each direction), where a back face is never the nearest surface: the output is then
             the same, for about half the work. Used by the bundled VSD scorer.
+        crop_to_bbox: with ``bbox``, return (B, h, w) windows instead of full images: pixel (y, x) of
+            output b is image pixel (y + y0_b, x + x0_b) of its window (clipped to the image), h and w
+            the largest window's size, 0 past a smaller window. The same values as cropping the full
+            render, without allocating it.
 
     Returns:
         RenderOutput(depth (B,H,W) mm, mask (B,H,W) bool, rgb (B,H,W,3) in [0,1] or None, face_id).
@@ -114,11 +119,18 @@ def render_mesh(
     B = Rt.shape[0]
 
     win = _windows(bbox, B, H, W, dev)
+    Ho, Wo, crop = H, W, None
+    if crop_to_bbox:
+        if win is None:
+            raise BopInputError("render_mesh: crop_to_bbox needs a bbox")
+        Ho = max(int((win[:, 3] - win[:, 1]).max()) if B else 0, 1)
+        Wo = max(int((win[:, 2] - win[:, 0]).max()) if B else 0, 1)
+        crop = (Wo, Ho * Wo, win[:, 0].clone(), win[:, 1].clone())
 
-    depth = torch.zeros(B * H * W, dtype=dt, device=dev)
-    face_out = torch.full((B * H * W,), -1, dtype=torch.int64, device=dev) if return_face_id else None
+    depth = torch.zeros(B * Ho * Wo, dtype=dt, device=dev)
+    face_out = torch.full((B * Ho * Wo,), -1, dtype=torch.int64, device=dev) if return_face_id else None
     want_rgb = mesh.colors is not None or mesh.texture is not None
-    rgb = torch.zeros(B * H * W, 3, dtype=dt, device=dev) if want_rgb else None
+    rgb = torch.zeros(B * Ho * Wo, 3, dtype=dt, device=dev) if want_rgb else None
 
     if nF > 0 and B > 0:
         Kinv = np.linalg.inv(Kc.reshape(B, 3, 3)).reshape(B, 9)
@@ -145,12 +157,13 @@ def render_mesh(
                     int(max_pairs),
                     subpixel_bits,
                     cull_planes,
+                    crop,
                 )
 
     return RenderOutput(
-        depth=depth.view(B, H, W),
-        rgb=rgb.view(B, H, W, 3) if rgb is not None else None,
-        face_id=face_out.view(B, H, W) if face_out is not None else None,
+        depth=depth.view(B, Ho, Wo),
+        rgb=rgb.view(B, Ho, Wo, 3) if rgb is not None else None,
+        face_id=face_out.view(B, Ho, Wo) if face_out is not None else None,
     )
 
 

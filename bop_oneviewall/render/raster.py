@@ -95,6 +95,7 @@ def render_chunk(
     max_pairs,
     subpixel_bits=None,
     planes=None,
+    crop=None,
 ):
     """Render poses b_base .. b_base + Bc - 1 of ``mesh`` into the flat outputs (see render_mesh).
 
@@ -104,6 +105,8 @@ def render_chunk(
     integers there, ox and oy are integers), as a fixed-point GPU rasteriser does.
     planes: None, or the mesh's :func:`face_planes`: the back faces :func:`_facing` proves can
     change nothing are dropped before anything else is done with them (closed oriented meshes).
+    crop: None (outputs are full images), or (Wc, Hc * Wc, x0 (B,), y0 (B,)): outputs are windows of
+    Hc x Wc pixels whose corner is image pixel (x0, y0) of each pose (global pose index).
     """
     ox, oy = W // 2, H // 2
     kc, cam, u, v, fidx = _project(mesh, Kl, R, t, offset, ox, oy)
@@ -125,7 +128,9 @@ def render_chunk(
     lay = _zbuffer_layout(tris, pxlo, pylo, nx, ny, ox, oy, R.shape[0])
     Tf = _triangle_table(tris)
     zbuf = _rasterise(Tf, tris, lay, pxlo, pylo, nx, ny, ox, oy, max_pairs)
-    _resolve(mesh, zbuf, lay, tris.tb is None, cam, Kinvl, b_base, H, W, offset, near, depth_out, rgb_out, face_out)
+    _resolve(
+        mesh, zbuf, lay, tris.tb is None, cam, Kinvl, b_base, H, W, offset, near, depth_out, rgb_out, face_out, crop
+    )
 
 
 def _project(mesh, Kl, R, t, offset, ox, oy):
@@ -467,7 +472,21 @@ def _rasterise(Tf, tris: _Tris, lay: _Layout, pxlo, pylo, nx, ny, ox, oy, max_pa
 
 
 def _resolve(
-    mesh, zbuf, lay: _Layout, single: bool, cam, Kinvl, b_base, H, W, offset, near, depth_out, rgb_out, face_out
+    mesh,
+    zbuf,
+    lay: _Layout,
+    single: bool,
+    cam,
+    Kinvl,
+    b_base,
+    H,
+    W,
+    offset,
+    near,
+    depth_out,
+    rgb_out,
+    face_out,
+    crop=None,
 ) -> None:
     """Winners: exact depth (pixel ray / face plane in camera space) and barycentric colour, written
     into the flat outputs."""
@@ -516,7 +535,15 @@ def _resolve(
     # degenerate face: nan/inf there is replaced by the z-buffer's value
     z = num / den
     z = torch.clamp(torch.where(torch.isfinite(z), z, zk), min3(*az).clamp_min(near), max3(*az))
-    out_idx = py * W + px + (b_base * (H * W) if bl is None else (bl + b_base) * (H * W))
+    if crop is None:
+        out_idx = py * W + px + (b_base * (H * W) if bl is None else (bl + b_base) * (H * W))
+    elif bl is None:
+        Wc, HWc, x0, y0 = crop
+        out_idx = (py - int(y0[b_base])) * Wc + (px - int(x0[b_base])) + b_base * HWc
+    else:
+        Wc, HWc, x0, y0 = crop
+        bg = bl + b_base
+        out_idx = (py - y0.index_select(0, bg)) * Wc + (px - x0.index_select(0, bg)) + bg * HWc
     depth_out.index_copy_(0, out_idx, z)
     if face_out is not None:
         face_out.index_copy_(0, out_idx, f)

@@ -201,8 +201,11 @@ def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
             dtype=RENDER_DTYPE,
             subpixel_bits=SUBPIXEL_BITS,
             cull_planes=obj.planes,
+            crop_to_bbox=RENDER_BBOX,
         ).depth
-        crop = crop_windows(rend.to(torch.float64), torch.arange(rend.shape[0], device=dev), boxes[sl])
+        crop = rend.to(torch.float64)
+        if not RENDER_BBOX:
+            crop = crop_windows(crop, torch.arange(rend.shape[0], device=dev), boxes[sl])
         if TOOLKIT_DEPTH_BUFFER:  # on the crops only (0 stays 0): the full images cost 10x more
             crop = depth_buffer_16(crop, *clip_planes(obj.corners, R_t[sl].cpu().numpy(), t_t[sl].cpu().numpy()))
         crops.append(crop)

@@ -522,3 +522,35 @@ def test_gt_render_matches_toolkit_masks_and_depth(lmo_dataset):
             assert np.median(diff) < 2.0, np.median(diff)
     assert ious[0.5] > 0.999, ious
     assert ious[0.5] > ious[0.0] + 0.002, ious
+
+
+def test_crop_to_bbox_equals_the_cropped_full_render():
+    """render_mesh(bbox=..., crop_to_bbox=True): (B, h, w) windows equal to the full renders cut at
+    each pose's window (clipped to the image), zero past a smaller window; single and batched poses,
+    depth, colour and face ids."""
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=40.0)
+    v = torch.as_tensor(np.asarray(mesh.vertices))
+    f = torch.as_tensor(np.asarray(mesh.faces))
+    colors = torch.as_tensor(np.abs(np.asarray(mesh.vertices)) / 40.0).clamp(0, 1)
+    K = np.array([[500.0, 0.0, 80.0], [0.0, 500.0, 60.0], [0.0, 0.0, 1.0]])
+    R = torch.eye(3, dtype=torch.float64).repeat(3, 1, 1)
+    t = torch.tensor([[0.0, 0.0, 600.0], [30.0, -10.0, 500.0], [-60.0, 40.0, 700.0]], dtype=torch.float64)
+    bbox = torch.tensor([[40, 20, 120, 100], [60, 10, 170, 90], [-20, 50, 50, 130]])  # the last one clipped
+    for sl in (slice(0, 1), slice(0, 3)):
+        kw = dict(vertex_colors=colors, bbox=bbox[sl], return_face_id=True)
+        full = render_mesh(v, f, K, R[sl], t[sl], 120, 160, **kw)
+        crop = render_mesh(v, f, K, R[sl], t[sl], 120, 160, crop_to_bbox=True, **kw)
+        win = bbox[sl].clone()
+        win[:, 0::2] = win[:, 0::2].clamp(0, 160)
+        win[:, 1::2] = win[:, 1::2].clamp(0, 120)
+        h, w = int((win[:, 3] - win[:, 1]).max()), int((win[:, 2] - win[:, 0]).max())
+        assert crop.depth.shape == (len(win), h, w)
+        for b, (x0, y0, x1, y1) in enumerate(win.tolist()):
+            for name in ("depth", "rgb", "face_id"):
+                a, c = getattr(full, name)[b], getattr(crop, name)[b]
+                assert torch.equal(c[: y1 - y0, : x1 - x0], a[y0:y1, x0:x1]), (b, name)
+                empty = -1 if name == "face_id" else 0
+                assert (c[y1 - y0 :] == empty).all() and (c[:, x1 - x0 :] == empty).all()
+            assert (full.depth[b, y0:y1, x0:x1] > 0).any()
+    with pytest.raises(BopInputError, match="crop_to_bbox needs a bbox"):
+        render_mesh(v, f, K, R, t, 120, 160, crop_to_bbox=True)
