@@ -21,7 +21,7 @@ from ..errors import BopInputError
 from ..submission import average_time_per_image
 from .constants import ALL_ERRORS, DEFAULT_ERRORS
 from .parallel import parallel_errors
-from .report import write_outputs
+from .report import warm_plotting, write_outputs
 from .scoring import score_errors
 from .selection import build_groups, load_estimates
 
@@ -64,7 +64,16 @@ def evaluate(
     ests, csv_path = load_estimates(estimates_or_csv)
     groups, pairs = build_groups(dataset, ests, dataset.targets(targets_filename))
     timings["loading"] += time.perf_counter() - t_all
-    err, timings, mem = parallel_errors(dataset, pairs, errors, device, max(1, int(workers)), progress, timings)
+    err, timings, mem = parallel_errors(
+        dataset,
+        pairs,
+        errors,
+        device,
+        max(1, int(workers)),
+        progress,
+        timings,
+        while_waiting=warm_plotting if out_dir is not None else None,
+    )
     t0 = time.perf_counter()
     sc = score_errors(dataset, groups, pairs, err, errors)
     timings["matching"] += time.perf_counter() - t0

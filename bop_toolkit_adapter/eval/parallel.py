@@ -17,6 +17,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import resource
+import threading
 from collections import defaultdict
 from typing import Sequence
 
@@ -69,11 +70,14 @@ def parallel_errors(
     workers: int = 1,
     progress: bool = False,
     timings: dict | None = None,
+    while_waiting=None,
 ):
     """Raw errors of all pairs ({name: (P,) / (P, n_tau)}), computed by ``workers`` processes split by
     image; returns (errors, timings summed over the workers, {"largest_worker": peak RSS in bytes of
     the largest worker, "workers_growth": the sum over the workers of their peak RSS above what they
-    shared with the parent at the fork}; zeros when run in-process)."""
+    shared with the parent at the fork}; zeros when run in-process). ``while_waiting`` (a callable, or
+    None) runs in a thread of the parent once the workers are forked, while it waits for them
+    (e.g. imports the outputs need); with no workers it is not called."""
     timings = timings if timings is not None else defaultdict(float)
     parts = split_by_image(pairs, workers)
     cuda = device is not None and torch.device(device).type == "cuda"
@@ -85,6 +89,10 @@ def parallel_errors(
     err: dict[str, np.ndarray] = {}
     mem = {"largest_worker": 0, "workers_growth": 0}
     pool = mp.get_context("fork").Pool(len(parts), initializer=_init_worker, initargs=(os.getpid(),))
+    helper = None
+    if while_waiting is not None:  # started after the fork: no thread of it is copied into a worker
+        helper = threading.Thread(target=while_waiting, name="while-waiting", daemon=True)
+        helper.start()
     try:
         for idx, part, tm, peak, growth in pool.imap_unordered(_worker, parts):
             for name, v in part.items():
@@ -102,4 +110,6 @@ def parallel_errors(
     finally:
         pool.join()
         _STATE.clear()
+        if helper is not None:
+            helper.join()
     return err, timings, mem

@@ -64,6 +64,18 @@ def summary_markdown(scores: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def warm_plotting() -> None:
+    """Import what :func:`plot_per_object` needs (matplotlib, ~1 s), e.g. while the workers score; a
+    failure is left for the plot itself to report."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot  # noqa: F401
+    except Exception:  # noqa: BLE001
+        pass
+
+
 def plot_per_object(scores: dict, path) -> None:
     """Grouped bar chart of the per-object recalls (PNG, matplotlib Agg), written atomically."""
     import matplotlib
