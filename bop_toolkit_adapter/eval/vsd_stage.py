@@ -46,7 +46,10 @@ SKIP_HOPELESS = True  # skip the renders of estimates whose VSD provably exceeds
 # closed models: back faces are never the nearest surface, so they are dropped before rasterising
 # (the same renders for about half the work; open models are rendered with all faces)
 CULL_BACK_FACES = True
-RENDER_CHUNK = 16  # poses per render call (bounds the (B, H, W) render buffer)
+RENDER_CHUNK = 16  # poses per render call (bounds the (B, h, w) render buffer)
+# face instances per rasteriser pass: 2-10 poses of the 12k-46k-face LM-O models (~8% faster than the
+# renderer's default 65536 here; the renders are the same for any value)
+RENDER_FACES_PER_PASS = 1 << 17
 PAIR_BATCH_PIXELS = 1_000_000  # pixels of one batch of pair windows
 # Renders are computed in float64. In float32 the z-test's 1/z plane of the near-edge-on faces next
 # to a silhouette is off by enough that a farther face wins there (depth too large by up to several
@@ -202,6 +205,7 @@ def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
             subpixel_bits=SUBPIXEL_BITS,
             cull_planes=obj.planes,
             crop_to_bbox=RENDER_BBOX,
+            max_faces_per_chunk=RENDER_FACES_PER_PASS,
         ).depth
         crop = rend.to(torch.float64)
         if not RENDER_BBOX:
