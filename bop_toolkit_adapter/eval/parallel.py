@@ -1,6 +1,7 @@
 """The error stage split by image over worker processes (``eval --workers N``).
 
-The pairs are cut into at most N parts of whole images (:func:`~.selection.split_by_image`); each
+The pairs are cut into at most N x PARTS_PER_WORKER parts of whole images
+(:func:`~.selection.split_by_image`), handed to N workers as they become free; each
 worker (a forked process, one torch thread) computes the raw errors of its part with
 :func:`~.pose_errors.compute_errors` and sends them back; the parent scatters them into the full
 arrays and does the matching alone. A pair's errors depend on that pair only, so the scores are the
@@ -49,17 +50,25 @@ def _rss_bytes() -> int:
         return 0
 
 
+# parts per worker: the images are cut into this many more parts than workers, handed out as workers
+# become free, so that a part of expensive pairs (e.g. flipped estimates of a symmetric object: slow
+# ADI) does not leave the other workers idle at the end (measured on the dev MegaPose CSV: halves of
+# 6.7 and 9.9 s CPU)
+PARTS_PER_WORKER = 4
+_START_RSS = [0]
+
+
 def _init_worker(parent_pid: int) -> None:
+    _START_RSS[0] = _rss_bytes()  # right after fork: the pages shared with the parent
     worker_signals(parent_pid)
 
 
 def _worker(idx: np.ndarray):
-    start = _rss_bytes()  # right after fork: the pages shared with the parent
     torch.set_num_threads(1)
     st = _STATE
     err, timings = compute_errors(st["dataset"], subset(st["pairs"], idx), st["errors"], st["device"])
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    return idx, err, dict(timings), peak, max(0, peak - start)
+    return idx, err, dict(timings), peak, max(0, peak - _START_RSS[0]), os.getpid()
 
 
 def parallel_errors(
@@ -79,7 +88,7 @@ def parallel_errors(
     None) runs in a thread of the parent once the workers are forked, while it waits for them
     (e.g. imports the outputs need); with no workers it is not called."""
     timings = timings if timings is not None else defaultdict(float)
-    parts = split_by_image(pairs, workers)
+    parts = split_by_image(pairs, workers if workers <= 1 else workers * PARTS_PER_WORKER)
     cuda = device is not None and torch.device(device).type == "cuda"
     if len(parts) <= 1 or cuda or "fork" not in mp.get_all_start_methods():
         err, _ = compute_errors(dataset, pairs, errors, device, progress, timings)
@@ -88,13 +97,15 @@ def parallel_errors(
     P = len(pairs)
     err: dict[str, np.ndarray] = {}
     mem = {"largest_worker": 0, "workers_growth": 0}
-    pool = mp.get_context("fork").Pool(len(parts), initializer=_init_worker, initargs=(os.getpid(),))
+    n_proc = min(workers, len(parts))
+    pool = mp.get_context("fork").Pool(n_proc, initializer=_init_worker, initargs=(os.getpid(),))
+    growth_of: dict[int, int] = {}
     helper = None
     if while_waiting is not None:  # started after the fork: no thread of it is copied into a worker
         helper = threading.Thread(target=while_waiting, name="while-waiting", daemon=True)
         helper.start()
     try:
-        for idx, part, tm, peak, growth in pool.imap_unordered(_worker, parts):
+        for idx, part, tm, peak, growth, pid in pool.imap_unordered(_worker, parts):
             for name, v in part.items():
                 if name not in err:
                     err[name] = np.empty((P,) + v.shape[1:], dtype=v.dtype)
@@ -102,7 +113,8 @@ def parallel_errors(
             for k, v in tm.items():
                 timings[k] += v
             mem["largest_worker"] = max(mem["largest_worker"], peak)
-            mem["workers_growth"] += growth
+            growth_of[pid] = max(growth_of.get(pid, 0), growth)
+        mem["workers_growth"] = sum(growth_of.values())
         pool.close()
     except BaseException:  # an error or an interrupt: end the workers now, then pass it on
         pool.terminate()
