@@ -68,7 +68,7 @@ test-fast:
 	$(PYTHON) -m pytest -q -m "not slow" -p no:cacheprovider $(PYTEST_ARGS)
 
 eval:
-	@$(PYTHON) -m bop_toolkit_adapter.eval_driver --dataset $(DATASET) --split $(SPLIT) \
+	@$(PYTHON) -m bop_toolkit_adapter.eval.driver --dataset $(DATASET) --split $(SPLIT) \
 	  --bop-path "$(BOP_PATH)" --detections "$(DETECTIONS)" --references "$(REFERENCES)" \
 	  --mode $(MODE) --method $(METHOD) --out "$(OUT)" $(if $(RESULTS),--results "$(RESULTS)",) \
   $(if $(IMAGES),--images $(IMAGES),) $(if $(MAX_IMAGES),--max-images $(MAX_IMAGES),) $(if $(THREADS),--threads $(THREADS),) \
@@ -98,7 +98,7 @@ mini:
 
 demo:
 	$(CLI) make-mini --out work_dirs/mini --seed 0
-	$(PYTHON) -m bop_toolkit_adapter.eval_driver --dataset mini --bop-path work_dirs/mini \
+	$(PYTHON) -m bop_toolkit_adapter.eval.driver --dataset mini --bop-path work_dirs/mini \
 	  --detections work_dirs/mini/detections/sim-cnos_mini-test.json --references auto --mode lightweight \
 	  --method oneviewall --out work_dirs/demo --no-resume --threads 1
 	@echo "demo: results, scores and overlays in work_dirs/demo/ (eval.md)"

@@ -26,9 +26,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bop_oneviewall.io import atomic_write_text  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
-from bop_toolkit_adapter.evaluate import GT_RENDER_CACHE, evaluate  # noqa: E402
-from bop_toolkit_adapter.submission import Estimate, write_csv  # noqa: E402
+from bop_toolkit_adapter.eval.api import GT_RENDER_CACHE, evaluate  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.formats.submission import Estimate, write_csv  # noqa: E402
 
 
 def generate(ds: BopDataset, n_rows: int, seed: int = 0) -> list[Estimate]:

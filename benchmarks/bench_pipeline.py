@@ -34,9 +34,9 @@ sys.path.insert(0, str(REPO))
 from bop_oneviewall.config import PipelineConfig  # noqa: E402
 from bop_oneviewall.io import atomic_write_json, atomic_write_text  # noqa: E402
 from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
-from bop_toolkit_adapter.detections import load_detections  # noqa: E402
-from bop_toolkit_adapter.references import ReferenceProvider  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.formats.detections import load_detections  # noqa: E402
+from bop_toolkit_adapter.references.provider import ReferenceProvider  # noqa: E402
 from bop_toolkit_adapter.run import select_detections  # noqa: E402
 
 SHARED = Path(os.environ.get("BOP_ONEVIEWALL_SHARED", REPO.parent / "shared")).resolve()
@@ -54,7 +54,7 @@ def dataset_inputs(data: str, detections=None):
         refs = ReferenceProvider(str(SHARED / "data" / "references" / "linemod_real"), ds)
         what = "simulated CNOS detections" if detections is None else f"detections {det_path.name}"
         return ds, dets, refs, f"LM-O dev (../shared), {what}, real LINEMOD references"
-    from bop_toolkit_adapter.mini import make_mini
+    from bop_toolkit_adapter.sim.mini import make_mini
 
     m = make_mini(Path(tempfile.mkdtemp(prefix="bench_mini_")), seed=0)
     ds = BopDataset("mini", m.bop_path)

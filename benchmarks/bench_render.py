@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bop_oneviewall.render import prepare_mesh, render_mesh  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
 
 
 def main() -> int:

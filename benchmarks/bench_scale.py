@@ -62,7 +62,7 @@ def inputs(args) -> dict:
             "detections": str(shared / "bop" / "detections" / "sim-cnos_lmo-test.json"),
             "references": str(shared / "references" / "linemod_real"),
         }
-    from bop_toolkit_adapter.mini import make_mini
+    from bop_toolkit_adapter.sim.mini import make_mini
 
     mini = make_mini(Path(args.work) / "mini", seed=0)
     return {

@@ -44,8 +44,8 @@ from benchmarks.prune_check import (  # noqa: E402
     targets_subset,
 )
 from bop_oneviewall.io import atomic_write_text  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
-from bop_toolkit_adapter.submission import read_csv  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.formats.submission import read_csv  # noqa: E402
 
 #: ten LM-O dev images spread over the split (every other of prune_check's IMAGES20)
 IMAGES10 = "3,102,224,368,494,615,750,808,909,1069"

@@ -26,10 +26,10 @@ from bop_oneviewall.config import PipelineConfig
 from bop_oneviewall.networks import RefineNet, ScoreNet
 from bop_oneviewall.pipeline import OneViewAll
 from bop_oneviewall.weights import save_checkpoint, small_folder_name
-from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.detections import load_detections
-from bop_toolkit_adapter.mini import make_mini
-from bop_toolkit_adapter.references import ReferenceProvider
+from bop_toolkit_adapter.formats.dataset import BopDataset
+from bop_toolkit_adapter.formats.detections import load_detections
+from bop_toolkit_adapter.references.provider import ReferenceProvider
+from bop_toolkit_adapter.sim.mini import make_mini
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
 MODES = ("lightweight", "standard")

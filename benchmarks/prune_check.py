@@ -33,10 +33,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bop_oneviewall.io import atomic_write_text  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.eval.api import evaluate  # noqa: E402
 from bop_toolkit_adapter.eval.selection import build_groups  # noqa: E402
-from bop_toolkit_adapter.evaluate import evaluate  # noqa: E402
-from bop_toolkit_adapter.submission import read_csv  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.formats.submission import read_csv  # noqa: E402
 
 SHARED = Path(os.environ.get("BOP_ONEVIEWALL_SHARED", REPO.parent / "shared")).resolve()
 BOP = SHARED / "data" / "bop"
@@ -58,7 +58,7 @@ def base_worktree(commit: str) -> Path:
 def hard_detections(python: str) -> Path:
     path = REPO / "work_dirs" / "hard-cnos_lmo-test.json"
     if not path.is_file():
-        cmd = [python, "-m", "bop_toolkit_adapter.detection_sim", "--dataset", "lmo", "--bop-path", str(BOP)]
+        cmd = [python, "-m", "bop_toolkit_adapter.sim.detection_sim", "--dataset", "lmo", "--bop-path", str(BOP)]
         subprocess.run(cmd + ["--out", str(path), "--seed", "0"], check=True, cwd=REPO, env=_env(REPO))
     return path
 

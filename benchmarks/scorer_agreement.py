@@ -18,8 +18,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bop_oneviewall.io import atomic_write_text  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
-from bop_toolkit_adapter.evaluate import ALL_ERRORS, evaluate  # noqa: E402
+from bop_toolkit_adapter.eval.api import ALL_ERRORS, evaluate  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
 
 AR_KEYS = {
     "bop19_average_recall_vsd": "AR_VSD",

@@ -11,10 +11,10 @@ from .errors import BopInputError
 
 # sub-command name -> module implementing add_parser(subparsers) and main(args) -> int
 SUBCOMMANDS = {
-    "check": "bop_toolkit_adapter.submission",
-    "eval": "bop_toolkit_adapter.evaluate",
-    "eval-all": "bop_toolkit_adapter.eval_all",
-    "make-mini": "bop_toolkit_adapter.mini",
+    "check": "bop_toolkit_adapter.formats.submission",
+    "eval": "bop_toolkit_adapter.eval.api",
+    "eval-all": "bop_toolkit_adapter.eval.all_datasets",
+    "make-mini": "bop_toolkit_adapter.sim.mini",
     "run": "bop_toolkit_adapter.run",
     "train": "bop_oneviewall.train.cli",
 }

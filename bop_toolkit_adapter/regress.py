@@ -61,7 +61,7 @@ def available_suites(work_dir: Path, names=None, log=print) -> list[Suite]:
         raise BopInputError(f"--suites: unknown {sorted(unknown)} (known: mini, lmo-dev5)")
     suites = []
     if "mini" in want:
-        from .mini import make_mini
+        from .sim.mini import make_mini
 
         m = make_mini(work_dir / "mini-data", seed=0)
         suites.append(Suite("mini", "mini", m.bop_path, str(m.detections), "auto"))
@@ -81,8 +81,8 @@ def available_suites(work_dir: Path, names=None, log=print) -> list[Suite]:
 def measure(suite: Suite, work_dir: Path, log=print) -> dict:
     """Run + evaluate one suite; returns {"AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "add_s_0.1d",
     "per_object": {obj: AR}, "seconds"}."""
-    from .dataset import BopDataset
-    from .evaluate import evaluate
+    from .eval.api import evaluate
+    from .formats.dataset import BopDataset
 
     t0 = time.perf_counter()
     out = work_dir / suite.name / f"oneviewall_{suite.dataset}-test.csv"

@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bop_oneviewall.config import PipelineConfig  # noqa: E402
 from bop_oneviewall.geometry import so3_exp  # noqa: E402
 from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
 from experiments.lmo_accuracy import SHARED, load_reference  # noqa: E402
 
 

@@ -23,11 +23,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bop_oneviewall.config import PipelineConfig  # noqa: E402
 from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
 from bop_oneviewall.reference import Reference  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
-from bop_toolkit_adapter.detections import detections_by_image, load_detections  # noqa: E402
 from bop_toolkit_adapter.errors import BopInputError  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.formats.detections import detections_by_image, load_detections  # noqa: E402
 from bop_toolkit_adapter.metrics.errors import add, adi, re  # noqa: E402
-from bop_toolkit_adapter.references import load_single_frame  # noqa: E402
+from bop_toolkit_adapter.references.provider import load_single_frame  # noqa: E402
 
 #: ../shared/data next to the repository (override with $BOP_ONEVIEWALL_SHARED, the folder holding data/)
 SHARED = Path(os.environ.get("BOP_ONEVIEWALL_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data"

@@ -31,7 +31,7 @@ def lmo_bop_path(shared_dir) -> Path:
 
 @pytest.fixture(scope="session")
 def lmo_dataset(lmo_bop_path):
-    from bop_toolkit_adapter.dataset import BopDataset
+    from bop_toolkit_adapter.formats.dataset import BopDataset
 
     return BopDataset("lmo", lmo_bop_path)
 
@@ -50,6 +50,6 @@ def symmetric_reference():
 @pytest.fixture(scope="session")
 def mini_split(tmp_path_factory):
     """The generated mini-split (seed 0), made once per test session: the test data on a fresh machine."""
-    from bop_toolkit_adapter.mini import make_mini
+    from bop_toolkit_adapter.sim.mini import make_mini
 
     return make_mini(tmp_path_factory.mktemp("mini"), seed=0)

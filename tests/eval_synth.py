@@ -15,7 +15,7 @@ import torch
 import trimesh
 
 from bop_oneviewall.render import render_mesh
-from bop_toolkit_adapter.dataset import BopDataset
+from bop_toolkit_adapter.formats.dataset import BopDataset
 from bop_toolkit_adapter.metrics.symmetries import axis_angle_matrix
 
 K = np.array([[100.0, 0.0, 32.0], [0.0, 100.0, 24.0], [0.0, 0.0, 1.0]])

@@ -15,8 +15,8 @@ import math
 
 import numpy as np
 
-from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.submission import Estimate
+from bop_toolkit_adapter.formats.dataset import BopDataset
+from bop_toolkit_adapter.formats.submission import Estimate
 
 
 def _rot(axis, deg: float) -> np.ndarray:

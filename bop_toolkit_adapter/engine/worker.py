@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..errors import BopInputError
-from ..skips import Skip, SkipReason
+from ..integrity.skips import Skip, SkipReason
 
 #: how the message of an image that failed on every try starts (its class is SkipReason.WORKER_FAILURE)
 FAILED_PREFIX = "worker failure (failed on every try): "

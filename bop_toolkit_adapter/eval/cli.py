@@ -13,12 +13,12 @@ from pathlib import Path
 
 import torch
 
-from ..dataset import BopDataset
 from ..errors import BopInputError
-from ..eval_bop24 import main_bop24
-from ..interrupt import sigterm_as_interrupt
-from ..submission import parse_result_filename, validate_csv
+from ..formats.dataset import BopDataset
+from ..formats.submission import parse_result_filename, validate_csv
+from ..integrity.interrupt import sigterm_as_interrupt
 from .args import add_scoring_inputs
+from .bop24 import main_bop24
 from .constants import ALL_ERRORS, DEFAULT_ERRORS, HEADLINE_KEYS
 from .core import evaluate
 from .parallel import default_workers

@@ -16,9 +16,9 @@ from typing import Sequence
 
 import numpy as np
 
-from ..dataset import BopDataset
 from ..errors import BopInputError
-from ..submission import average_time_per_image
+from ..formats.dataset import BopDataset
+from ..formats.submission import average_time_per_image
 from .constants import ALL_ERRORS, DEFAULT_ERRORS
 from .parallel import parallel_errors
 from .report import warm_plotting, write_outputs

@@ -24,7 +24,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..dataset import BopDataset
+from ..formats.dataset import BopDataset
 from ..metrics.matching import valid_gt_ids
 from .constants import MSPD_THRESHOLDS, MSSD_THRESHOLDS, VSD_THRESHOLDS
 from .core import evaluate

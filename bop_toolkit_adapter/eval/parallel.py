@@ -25,8 +25,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..dataset import BopDataset
-from ..interrupt import worker_signals
+from ..formats.dataset import BopDataset
+from ..integrity.interrupt import worker_signals
 from .pose_errors import compute_errors
 from .selection import Pairs, split_by_image, subset
 

@@ -15,8 +15,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..dataset import BopDataset
 from ..errors import BopInputError
+from ..formats.dataset import BopDataset
 from ..metrics import errors as perr
 from ..metrics.symmetries import symmetry_transformations
 from ..metrics.vsd import aabb_corners, renders_empty

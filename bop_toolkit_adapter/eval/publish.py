@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from ..errors import BopInputError
-from ..interrupt import deferred_signals
-from ..runlock import RunLock, stale_message
+from ..integrity.interrupt import deferred_signals
+from ..integrity.runlock import RunLock, stale_message
 
 STAGING_PREFIX = ".staging-"
 LOCK_NAME = "eval.lock"

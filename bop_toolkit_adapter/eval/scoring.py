@@ -12,7 +12,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..dataset import BopDataset
+from ..formats.dataset import BopDataset
 from ..metrics.matching import greedy_match
 from ..metrics.recall import auc_recall_curve, recalls
 from .constants import (

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..dataset import BopDataset
 from ..errors import BopInputError
+from ..formats.dataset import BopDataset
+from ..formats.submission import Estimate, read_csv
 from ..metrics.matching import top_estimates, valid_gt_ids
-from ..submission import Estimate, read_csv
 
 
 @dataclass

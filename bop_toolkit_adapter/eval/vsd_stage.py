@@ -24,8 +24,8 @@ from tqdm import tqdm
 from bop_oneviewall.render import DEFAULT_NEAR_MM, render_mesh
 from bop_oneviewall.render.raster import face_planes
 
-from ..dataset import BopDataset
 from ..errors import BopInputError
+from ..formats.dataset import BopDataset
 from ..metrics.vsd import (
     aabb_corners,
     back_face_signs,

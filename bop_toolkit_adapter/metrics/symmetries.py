@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from ..dataset import ModelInfo
+from ..formats.dataset import ModelInfo
 
 
 def axis_angle_matrix(angle_rad: float, axis) -> np.ndarray:

@@ -16,15 +16,15 @@ Package rooms: ``selection`` (images, detections), ``process`` (one image -> its
 Resume: each finished image is appended (and fsync'ed) to ``<out>.jsonl`` next to the output; a
 second run with the same fingerprint skips those images. The CSV is written atomically from that
 cache at the end and on interruption (Ctrl-C, SIGTERM), so an interrupted run leaves a valid CSV of
-its finished images. The fingerprint (bop_toolkit_adapter.fingerprint) holds the settings, the code
+its finished images. The fingerprint (bop_toolkit_adapter.integrity.fingerprint) holds the settings, the code
 version (commit, dirty flag), the full PipelineConfig, and sha256 hashes of the detections file, the
 references and the dataset files read; any difference refuses the resume, field by field, with how
 to start fresh (``--no-resume``) or write elsewhere (``--out``). Each image record holds the hashes
 of its image files: a changed image is recomputed. A cut last cache line is redone, a corrupt line
-is skipped with a warning and its image redone (bop_toolkit_adapter.runcache).
+is skipped with a warning and its image redone (bop_toolkit_adapter.integrity.runcache).
 
-Integrity: ``--out`` is checked before any work (bop_toolkit_adapter.outpath) and locked for the
-run (``<out stem>.lock``, bop_toolkit_adapter.runlock): a second run on the same outputs is refused
+Integrity: ``--out`` is checked before any work (bop_toolkit_adapter.integrity.outpath) and locked for the
+run (``<out stem>.lock``, bop_toolkit_adapter.integrity.runlock): a second run on the same outputs is refused
 naming the first; the lock of a killed run is taken over. The CSV is checked with the validator of
 ``bop-oneviewall check`` at the end. Exit status: 0 = a valid CSV with estimates, 1 = nothing was
 estimated or the CSV fails the check, 2 = bad input or an unusable or locked ``--out``, 130 =
@@ -53,7 +53,7 @@ rank), so a resumed run gives the same CSV as an uninterrupted one.
 
 from __future__ import annotations
 
-from ..runcache import CACHE_VERSION, CacheWriter, cache_path, read_cache
+from ..integrity.runcache import CACHE_VERSION, CacheWriter, cache_path, read_cache
 from .cli import add_arguments, add_parser, check_numeric_args, main, run_from_args, run_provenance, summary_line
 from .config import make_config, make_estimator
 from .driver import DEFAULT_SCORE_FLOOR, MAX_PER_IMAGE, run

@@ -13,13 +13,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..dataset import BopDataset
 from ..engine import EngineOptions, EstimatorFactory, make_engine
 from ..engine import add_arguments as add_engine_arguments
 from ..errors import BopInputError
-from ..fingerprint import code_version, config_record, dataset_files, folder_hashes, references_record, sha256_file
-from ..references import ReferenceProvider
-from ..skips import SkipReason
+from ..formats.dataset import BopDataset
+from ..integrity.fingerprint import (
+    code_version,
+    config_record,
+    dataset_files,
+    folder_hashes,
+    references_record,
+    sha256_file,
+)
+from ..integrity.skips import SkipReason
+from ..references.provider import ReferenceProvider
 from . import scoring
 from .config import (
     DEFAULT_SELECTION,
@@ -39,7 +46,7 @@ from .selection import TASKS, bbox_sizes_by_object, image_keys, load_detections_
 
 
 def run_provenance(args, dataset: BopDataset, detections, references, config, keys) -> dict:
-    """The fingerprint fields beyond the CLI settings (bop_toolkit_adapter.fingerprint): code version,
+    """The fingerprint fields beyond the CLI settings (bop_toolkit_adapter.integrity.fingerprint): code version,
     the full effective configuration, and content hashes of the detections, references and dataset
     files read (for the scenes of ``keys``: all target images, so that a run over a subset resumes
     into the full run)."""

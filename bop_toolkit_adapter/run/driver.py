@@ -14,12 +14,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ..dataset import BopDataset
 from ..engine import Engine, InProcessEngine, WorkerSpec
 from ..errors import BopInputError
-from ..outpath import check_output_path
-from ..runcache import CacheWriter, cache_path
-from ..runlock import RunLock, stale_message
+from ..formats.dataset import BopDataset
+from ..integrity.outpath import check_output_path
+from ..integrity.runcache import CacheWriter, cache_path
+from ..integrity.runlock import RunLock, stale_message
 from .process import process_image
 from .records import RunResult, _rejected_in, _resumable_records, _write_outputs, check_run_csv
 from .scoring import DEFAULT_DETECTIONS_PER_OBJECT

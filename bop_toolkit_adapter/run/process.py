@@ -10,11 +10,11 @@ from collections import Counter
 import numpy as np
 import torch
 
-from ..checks import intrinsics_problem
-from ..dataset import BopDataset
 from ..errors import BopInputError
-from ..fingerprint import image_hashes
-from ..skips import Skip, SkipReason
+from ..formats.checks import intrinsics_problem
+from ..formats.dataset import BopDataset
+from ..integrity.fingerprint import image_hashes
+from ..integrity.skips import Skip, SkipReason
 from .scoring import combined_score, score_upper_bound
 
 

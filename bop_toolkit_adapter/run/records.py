@@ -13,12 +13,12 @@ import numpy as np
 
 from bop_oneviewall.io import atomic_write_text
 
-from ..dataset import BopDataset
 from ..errors import BopInputError
-from ..fingerprint import image_hashes
-from ..runcache import cache_path, read_cache
-from ..skips import Skip, SkipReason, one_line, reason_of
-from ..submission import Estimate, validate_csv, write_csv
+from ..formats.dataset import BopDataset
+from ..formats.submission import Estimate, validate_csv, write_csv
+from ..integrity.fingerprint import image_hashes
+from ..integrity.runcache import cache_path, read_cache
+from ..integrity.skips import Skip, SkipReason, one_line, reason_of
 
 
 @dataclass

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..dataset import BopDataset, read_image_targets
-from ..detections import read_detections_file
 from ..errors import BopInputError
+from ..formats.dataset import BopDataset, read_image_targets
+from ..formats.detections import read_detections_file
 
 #: the image list of the 6D detection task (BOP 2024)
 BOP24_TARGETS = "test_targets_bop24.json"

@@ -25,11 +25,11 @@ sys.path.insert(0, str(REPO))
 from bop_oneviewall.config import PipelineConfig  # noqa: E402
 from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
 from bop_oneviewall.score.evidence import EVIDENCE_TERMS, evidence_terms  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
 from bop_toolkit_adapter.eval.oracle import estimate_quality  # noqa: E402
-from bop_toolkit_adapter.references import ReferenceProvider  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.formats.submission import Estimate  # noqa: E402
+from bop_toolkit_adapter.references.provider import ReferenceProvider  # noqa: E402
 from bop_toolkit_adapter.run.selection import image_keys, load_detections_arg, select_detections  # noqa: E402
-from bop_toolkit_adapter.submission import Estimate  # noqa: E402
 
 BOP = REPO.parent / "shared" / "data" / "bop"
 

@@ -26,11 +26,11 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from bop_oneviewall.io import atomic_write_text  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
-from bop_toolkit_adapter.evaluate import evaluate  # noqa: E402
+from bop_toolkit_adapter.eval.api import evaluate  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.formats.submission import write_csv  # noqa: E402
 from bop_toolkit_adapter.run.records import records_to_estimates  # noqa: E402
 from bop_toolkit_adapter.run.scoring import DET_EXPONENT, calibrated_pose_score  # noqa: E402
-from bop_toolkit_adapter.submission import write_csv  # noqa: E402
 
 LMO = REPO / "results" / "lmo-dev"
 BOP = REPO.parent / "shared" / "data" / "bop"

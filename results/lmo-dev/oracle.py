@@ -18,8 +18,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
 from bop_toolkit_adapter.eval.oracle import oracle_scores  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
 
 BOP = REPO.parent / "shared" / "data" / "bop"
 KEYS = {

@@ -22,10 +22,10 @@ sys.path.insert(0, str(REPO))
 
 from bop_oneviewall.config import PipelineConfig  # noqa: E402
 from bop_oneviewall.score.evidence import EVIDENCE_TERMS, evidence_gate  # noqa: E402
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
-from bop_toolkit_adapter.evaluate import evaluate  # noqa: E402
+from bop_toolkit_adapter.eval.api import evaluate  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.formats.submission import Estimate  # noqa: E402
 from bop_toolkit_adapter.run.scoring import combined_score  # noqa: E402
-from bop_toolkit_adapter.submission import Estimate  # noqa: E402
 
 BOP = REPO.parent / "shared" / "data" / "bop"
 
@@ -40,7 +40,9 @@ def rescored(run_dir: Path, config: PipelineConfig) -> tuple[list, list]:
     before, after = [], []
     for r, gi in zip(rows, g):
         e = next(
-            x for x in recs[(r["scene_id"], r["im_id"])]["estimates"] if (x["obj_id"], x["rank"]) == (r["obj_id"], r["rank"])
+            x
+            for x in recs[(r["scene_id"], r["im_id"])]["estimates"]
+            if (x["obj_id"], x["rank"]) == (r["obj_id"], r["rank"])
         )
         R, t = np.reshape(e["R"], (3, 3)), e["t"]
         before.append(Estimate(r["scene_id"], r["im_id"], r["obj_id"], e["score"], R, t))

@@ -33,21 +33,21 @@ run() {  # name, then eval_driver arguments
   [ "$name" = real-standard ] && overlays=2
   echo "== $name $(date -u +%H:%M:%S)"
   rm -rf "${D:?}/$name"
-  $PY -m bop_toolkit_adapter.eval_driver --dataset lmo --split test --bop-path $BOP \
+  $PY -m bop_toolkit_adapter.eval.driver --dataset lmo --split test --bop-path $BOP \
     --method oneviewall --out $D/$name --errors-table --overlays $overlays --quiet --no-resume \
     --workers "$WORKERS" "$@"
 }
 
 hard() {  # the hard-cnos detections of the LM-O split (made once; a few seconds)
-  [ -f $HARD ] || $PY -m bop_toolkit_adapter.detection_sim --dataset lmo --bop-path $BOP --out $HARD --seed 0
+  [ -f $HARD ] || $PY -m bop_toolkit_adapter.sim.detection_sim --dataset lmo --bop-path $BOP --out $HARD --seed 0
 }
 
 hard1() {
-  [ -f $HARD1 ] || $PY -m bop_toolkit_adapter.detection_sim --dataset lmo --bop-path $BOP --out $HARD1 --seed 1
+  [ -f $HARD1 ] || $PY -m bop_toolkit_adapter.sim.detection_sim --dataset lmo --bop-path $BOP --out $HARD1 --seed 1
 }
 
 seg() {  # the seg-grabcut detections of the images the selection study runs (GrabCut: minutes)
-  [ -f $SEG ] || $PY -m bop_toolkit_adapter.detection_seg --dataset lmo --bop-path $BOP --out $SEG --seed 0 --images $IMAGES20,$HELDOUT20
+  [ -f $SEG ] || $PY -m bop_toolkit_adapter.sim.detection_seg --dataset lmo --bop-path $BOP --out $SEG --seed 0 --images $IMAGES20,$HELDOUT20
 }
 
 config() {

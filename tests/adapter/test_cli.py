@@ -60,8 +60,8 @@ def test_a_subcommand_imports_only_its_own_module():
     code = (
         "import sys; from bop_toolkit_adapter import cli; p = cli.build_parser('run'); "
         "print(sorted(next(a for a in p._actions if a.dest == 'command').choices)); "
-        "print(sorted(m for m in ('bop_toolkit_adapter.evaluate', 'bop_toolkit_adapter.eval_bop24', "
-        "'bop_toolkit_adapter.mini.cli', 'bop_oneviewall.train.cli') if m in sys.modules))"
+        "print(sorted(m for m in ('bop_toolkit_adapter.eval.api', 'bop_toolkit_adapter.eval.bop24', "
+        "'bop_toolkit_adapter.sim.mini.cli', 'bop_oneviewall.train.cli') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
     assert out[0] == "['run']" and out[1] == "[]"

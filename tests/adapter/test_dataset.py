@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from bop_toolkit_adapter.dataset import DATASET_PARAMS, BopDataset, dataset_params
+from bop_toolkit_adapter.formats.dataset import DATASET_PARAMS, BopDataset, dataset_params
 from bop_toolkit_adapter.errors import BopInputError
 
 
@@ -158,7 +158,7 @@ def test_binary_ply_reader_gives_what_trimesh_gives(mini_split, lmo_bop_path, tm
     equals the trimesh path field by field; ASCII and polygon files go to trimesh."""
     import trimesh
 
-    from bop_toolkit_adapter.models import _load_ply_trimesh, _read_binary_ply, load_ply
+    from bop_toolkit_adapter.formats.models import _load_ply_trimesh, _read_binary_ply, load_ply
 
     files = sorted(mini_split.root.glob("models*/*.ply")) + sorted((lmo_bop_path / "lmo").glob("models*/*.ply"))
     assert len(files) >= 8 + 16

@@ -1,4 +1,4 @@
-"""Our dataset parameters (bop_toolkit_adapter/dataset_catalog.py) against the official toolkit's, as
+"""Our dataset parameters (bop_toolkit_adapter/formats/dataset_catalog.py) against the official toolkit's, as
 recorded from its dataset_params.py / eval_bop19_pose.py at the pinned commit into
 tests/data/toolkit_dataset_params.json (tests/data/make_toolkit_dataset_params.py; runs without the
 toolkit), and the behaviour for datasets this RGB-D method cannot run on."""
@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from bop_toolkit_adapter.cli import main as cli_main
-from bop_toolkit_adapter.dataset import DATASET_PARAMS, BopDataset, dataset_params
-from bop_toolkit_adapter.dataset_catalog import BOP19_CORE, BOP_H3, unsupported_reason
+from bop_toolkit_adapter.formats.dataset import DATASET_PARAMS, BopDataset, dataset_params
+from bop_toolkit_adapter.formats.dataset_catalog import BOP19_CORE, BOP_H3, unsupported_reason
 from bop_toolkit_adapter.errors import BopInputError
 
 RECORD = json.loads((Path(__file__).parents[1] / "data" / "toolkit_dataset_params.json").read_text())

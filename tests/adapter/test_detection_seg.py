@@ -8,11 +8,11 @@ import json
 
 import numpy as np
 
-from bop_toolkit_adapter import detection_seg
-from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.detection_seg import KINDS, SegParams, grabcut_mask, main, noisy_box, segment_dataset
-from bop_toolkit_adapter.detection_sim import dataset_gt_masks, mask_iou, measure
-from bop_toolkit_adapter.detections import load_detections
+from bop_toolkit_adapter.sim import detection_seg
+from bop_toolkit_adapter.formats.dataset import BopDataset
+from bop_toolkit_adapter.sim.detection_seg import KINDS, SegParams, grabcut_mask, main, noisy_box, segment_dataset
+from bop_toolkit_adapter.sim.detection_sim import dataset_gt_masks, mask_iou, measure
+from bop_toolkit_adapter.formats.detections import load_detections
 
 
 def test_doctests():

@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-from bop_toolkit_adapter import detection_sim
-from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.detection_sim import (
+from bop_toolkit_adapter.sim import detection_sim
+from bop_toolkit_adapter.formats.dataset import BopDataset
+from bop_toolkit_adapter.sim.detection_sim import (
     KINDS,
     GtMask,
     HardCnosParams,
@@ -29,7 +29,7 @@ from bop_toolkit_adapter.detection_sim import (
     simulate_image,
     write_sim,
 )
-from bop_toolkit_adapter.detections import load_detections
+from bop_toolkit_adapter.formats.detections import load_detections
 from bop_toolkit_adapter.errors import BopInputError
 
 OBJ_IDS = (1, 2, 3, 4, 5)

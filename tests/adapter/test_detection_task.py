@@ -15,15 +15,15 @@ import numpy as np
 import pytest
 
 from bop_toolkit_adapter import engine as engine_mod
-from bop_toolkit_adapter import eval_driver
+from bop_toolkit_adapter.eval import driver as eval_driver
 from bop_toolkit_adapter import run as runmod
 from bop_toolkit_adapter.run import cli as runcli
 from bop_toolkit_adapter.cli import main
-from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.detections import load_detections
-from bop_toolkit_adapter.references import ReferenceProvider
+from bop_toolkit_adapter.formats.dataset import BopDataset
+from bop_toolkit_adapter.formats.detections import load_detections
+from bop_toolkit_adapter.references.provider import ReferenceProvider
 from bop_toolkit_adapter.run.scoring import combined_score
-from bop_toolkit_adapter.submission import read_csv
+from bop_toolkit_adapter.formats.submission import read_csv
 
 
 class OracleEstimator:

@@ -1,4 +1,4 @@
-"""bop_toolkit_adapter.detections: reading, writing and grouping BOP detection files; errors name
+"""bop_toolkit_adapter.formats.detections: reading, writing and grouping BOP detection files; errors name
 the file, line and field."""
 
 import json
@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from bop_toolkit_adapter.detections import (
+from bop_toolkit_adapter.formats.detections import (
     Detection,
     detections_by_image,
     load_detections,
@@ -14,7 +14,7 @@ from bop_toolkit_adapter.detections import (
     top_k_per_object,
     write_detections,
 )
-from bop_toolkit_adapter.rle import mask_bbox, rle_decode, rle_encode
+from bop_toolkit_adapter.formats.rle import mask_bbox, rle_decode, rle_encode
 from bop_toolkit_adapter.errors import BopInputError
 
 
@@ -190,7 +190,7 @@ def test_simulated_cnos_file(shared_dir, lmo_dataset):
 
 def test_read_detections_file_drops_bad_entries_only(tmp_path):
     """Each refused entry is listed with its index, line, ids and the reason; the others are kept."""
-    from bop_toolkit_adapter.detections import read_detections_file
+    from bop_toolkit_adapter.formats.detections import read_detections_file
 
     entries = [
         _entry(),

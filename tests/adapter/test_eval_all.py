@@ -19,13 +19,13 @@ import numpy as np
 import pytest
 
 from bop_toolkit_adapter import engine as engine_mod
-from bop_toolkit_adapter import eval_all
-from bop_toolkit_adapter import eval_driver
+from bop_toolkit_adapter.eval import all_datasets as eval_all
+from bop_toolkit_adapter.eval import driver as eval_driver
 from bop_toolkit_adapter.run import cli as runcli
 from bop_toolkit_adapter.cli import main as cli_main
-from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.runlock import RunLock
-from bop_toolkit_adapter.submission import read_csv
+from bop_toolkit_adapter.formats.dataset import BopDataset
+from bop_toolkit_adapter.integrity.runlock import RunLock
+from bop_toolkit_adapter.formats.submission import read_csv
 
 pytestmark = pytest.mark.slow  # runs make eval-all end to end on generated mini datasets
 
@@ -80,8 +80,8 @@ def env(mini_split, tmp_path_factory):
     """BOP_PATH with mini1 (seed 0), mini2 (broken targets file), mini3 (seed 1), mini4 (mini3 with
     its test GT removed), mini5 (no detections); the fake estimator in this process; the scores of
     ``make eval`` on mini1 and mini3 alone."""
-    from bop_toolkit_adapter.mini import make_mini
-    from bop_toolkit_adapter.references import ReferenceProvider
+    from bop_toolkit_adapter.sim.mini import make_mini
+    from bop_toolkit_adapter.references.provider import ReferenceProvider
 
     tmp = tmp_path_factory.mktemp("evalall")
     seed1 = make_mini(tmp / "gen1", seed=1, n_test=3, n_train=4)
@@ -407,7 +407,7 @@ def test_gt_missing_catalog_and_files(env, tmp_path):
     assert "test GT not public" in eval_all.gt_missing(BopDataset("hid", tmp_path))
     assert "scene_gt.json" in eval_all.gt_missing(BopDataset("mini4", env.bop))
     assert eval_all.gt_missing(BopDataset("mini3", env.bop)) is None
-    from bop_toolkit_adapter.dataset_catalog import DATASET_PARAMS
+    from bop_toolkit_adapter.formats.dataset_catalog import DATASET_PARAMS
 
     assert not DATASET_PARAMS["itodd"].test_gt_public and not DATASET_PARAMS["hb"].test_gt_public
     assert all(DATASET_PARAMS[n].test_gt_public for n in eval_all.CORE_DATASETS if n not in ("itodd", "hb"))

@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.eval_bop24 import SCORE_KEYS, add_arguments, evaluate_bop24, main_bop24
+from bop_toolkit_adapter.formats.dataset import BopDataset
+from bop_toolkit_adapter.eval.bop24 import SCORE_KEYS, add_arguments, evaluate_bop24, main_bop24
 from bop_toolkit_adapter.errors import BopInputError
 from bop_toolkit_adapter.metrics import detection as detection_metrics
 from bop_toolkit_adapter.metrics.detection import average_precision, cap_per_image, detection_ap
-from bop_toolkit_adapter.submission import Estimate, write_csv
+from bop_toolkit_adapter.formats.submission import Estimate, write_csv
 
 MAP_KEYS = ("bop24_mAP", "bop24_mAP_mssd", "bop24_mAP_mssd_mm", "bop24_mAP_mspd", "bop25_mAP", "bop25_mAP_mm")
 
@@ -321,7 +321,7 @@ def test_pointwise_mssd_is_mssd(mini):
     """The toolkit-order MSSD equals the fast one up to rounding (symmetric objects included)."""
     import torch
 
-    from bop_toolkit_adapter.eval_bop24 import mssd_pointwise
+    from bop_toolkit_adapter.eval.bop24 import mssd_pointwise
     from bop_toolkit_adapter.metrics import errors as perr
     from bop_toolkit_adapter.metrics.symmetries import symmetry_transformations
 

@@ -14,8 +14,8 @@ from scipy.spatial.transform import Rotation
 
 from bop_toolkit_adapter.eval.pose_errors import compute_errors
 from bop_toolkit_adapter.eval.selection import build_groups
-from bop_toolkit_adapter.evaluate import GT_RENDER_CACHE, evaluate
-from bop_toolkit_adapter.submission import Estimate
+from bop_toolkit_adapter.eval.api import GT_RENDER_CACHE, evaluate
+from bop_toolkit_adapter.formats.submission import Estimate
 from eval_synth import make_dataset, reference_vsd, rot
 
 GT = {  # im_id -> [(obj_id, R, t mm, visib_fract)]

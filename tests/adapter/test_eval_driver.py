@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from bop_toolkit_adapter import eval_driver
+from bop_toolkit_adapter.eval import driver as eval_driver
 
 
 def _args(tmp_path, **kw):

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bop_toolkit_adapter import eval_driver
+from bop_toolkit_adapter.eval import driver as eval_driver
 from bop_toolkit_adapter.cli import main as cli_main
-from bop_toolkit_adapter.dataset import BopDataset
+from bop_toolkit_adapter.formats.dataset import BopDataset
 from bop_toolkit_adapter.eval.publish import STAGING_PREFIX, Staging
-from bop_toolkit_adapter.submission import Estimate, write_csv
+from bop_toolkit_adapter.formats.submission import Estimate, write_csv
 
 REPO = Path(__file__).resolve().parents[2]
 FINAL_NAMES = ("scores_bop19.json", "summary.md", "per_object_recall.png")

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from bop_toolkit_adapter.cli import main as cli_main
-from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.evaluate import evaluate
-from bop_toolkit_adapter.submission import Estimate, write_csv
+from bop_toolkit_adapter.formats.dataset import BopDataset
+from bop_toolkit_adapter.eval.api import evaluate
+from bop_toolkit_adapter.formats.submission import Estimate, write_csv
 
 RZ180 = np.diag([-1.0, -1.0, 1.0])
 K = [100.0, 0.0, 32.0, 0.0, 100.0, 24.0, 0.0, 0.0, 1.0]

@@ -1,4 +1,4 @@
-"""The mini-splits of the other BOP layout families (bop_toolkit_adapter.mini.layouts), generated at test
+"""The mini-splits of the other BOP layout families (bop_toolkit_adapter.sim.mini.layouts), generated at test
 time (deterministic, no ../shared): each is read as its layout says (gray / tif images, a sensor split
 type, depth in 0.1 mm units per image, several scenes) and runs end to end (``run`` then ``eval``, the
 CSV passing ``check``); and the differential tests against the official toolkit on the sets under its
@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 from bop_toolkit_adapter.cli import main as cli_main
-from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.evaluate import evaluate
-from bop_toolkit_adapter.mini.layouts import LAYOUT_VERSION, LAYOUTS, layout_fingerprint, make_layout
+from bop_toolkit_adapter.formats.dataset import BopDataset
+from bop_toolkit_adapter.eval.api import evaluate
+from bop_toolkit_adapter.sim.mini.layouts import LAYOUT_VERSION, LAYOUTS, layout_fingerprint, make_layout
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 RECORD = DATA / "layout_toolkit_scores.json"

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from bop_toolkit_adapter.dataset import ModelInfo
+from bop_toolkit_adapter.formats.dataset import ModelInfo
 from bop_toolkit_adapter.metrics import errors as E
 from bop_toolkit_adapter.metrics.symmetries import axis_angle_matrix, symmetry_transformations
 

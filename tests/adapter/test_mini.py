@@ -7,11 +7,11 @@ import pytest
 
 import mini_fingerprint
 
-from bop_toolkit_adapter import mini
-from bop_toolkit_adapter.detection_sim import dataset_gt_masks, measure
-from bop_toolkit_adapter.mini import generate as mini_generate
-from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.detections import detections_by_image, load_detections, top_k_per_object
+from bop_toolkit_adapter.sim import mini
+from bop_toolkit_adapter.sim.detection_sim import dataset_gt_masks, measure
+from bop_toolkit_adapter.sim.mini import generate as mini_generate
+from bop_toolkit_adapter.formats.dataset import BopDataset
+from bop_toolkit_adapter.formats.detections import detections_by_image, load_detections, top_k_per_object
 from bop_toolkit_adapter.errors import BopInputError
 
 pytestmark = pytest.mark.slow  # the whole module: it generates its own mini-splits (through the CLI, other seeds)

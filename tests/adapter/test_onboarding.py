@@ -8,11 +8,11 @@ import json
 import numpy as np
 import pytest
 
-from bop_toolkit_adapter import onboarding as ob
-from bop_toolkit_adapter.dataset import BopDataset
+from bop_toolkit_adapter.references import onboarding as ob
+from bop_toolkit_adapter.formats.dataset import BopDataset
 from bop_toolkit_adapter.errors import BopInputError
-from bop_toolkit_adapter.mini.h3 import H3_DATASET_NAME, make_mini_h3
-from bop_toolkit_adapter.references import load_single_frame
+from bop_toolkit_adapter.sim.mini.h3 import H3_DATASET_NAME, make_mini_h3
+from bop_toolkit_adapter.references.provider import load_single_frame
 
 pytestmark = pytest.mark.slow  # the whole module: it generates a BOP-H3 mini-split and runs on it
 
@@ -97,8 +97,8 @@ def test_end_to_end_from_onboarding_to_scores(h3, ds, tmp_path):
     import torch
 
     from bop_toolkit_adapter.cli import main
-    from bop_toolkit_adapter.eval_bop24 import evaluate_bop24
-    from bop_toolkit_adapter.evaluate import evaluate
+    from bop_toolkit_adapter.eval.bop24 import evaluate_bop24
+    from bop_toolkit_adapter.eval.api import evaluate
 
     refs = tmp_path / "refs"
     assert ob.main(["--dataset", H3_DATASET_NAME, "--bop-path", str(h3.bop_path), "--out", str(refs)]) == 0
@@ -143,7 +143,7 @@ def test_cli_end_to_end_onboarding_references_both_tasks(h3, ds, tmp_path):
     6D detection task, each scored."""
     import torch
 
-    from bop_toolkit_adapter import eval_driver
+    from bop_toolkit_adapter.eval import driver as eval_driver
 
     torch.set_num_threads(1)
     base = [
@@ -197,8 +197,8 @@ def test_run_fingerprint_sees_a_changed_onboarding_frame(h3, tmp_path):
 
     import imageio.v3 as iio
 
-    from bop_toolkit_adapter.fingerprint import references_record
-    from bop_toolkit_adapter.references import ReferenceProvider
+    from bop_toolkit_adapter.integrity.fingerprint import references_record
+    from bop_toolkit_adapter.references.provider import ReferenceProvider
 
     root = tmp_path / "bop"
     shutil.copytree(h3.bop_path / H3_DATASET_NAME, root / H3_DATASET_NAME)

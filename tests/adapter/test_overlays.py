@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bop_toolkit_adapter import overlays
+from bop_toolkit_adapter.eval import overlays
 
 
 def test_project_and_draw_box():

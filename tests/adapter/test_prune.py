@@ -133,10 +133,10 @@ def test_run_prunes_only_in_the_target_task_and_keeps_the_kept_rows(mini_split, 
     from bop_toolkit_adapter import engine as engine_mod
     from bop_toolkit_adapter.run import cli as runcli
     from bop_toolkit_adapter.cli import main
-    from bop_toolkit_adapter.dataset import BopDataset
+    from bop_toolkit_adapter.formats.dataset import BopDataset
     from bop_toolkit_adapter.eval.selection import build_groups
-    from bop_toolkit_adapter.references import ReferenceProvider
-    from bop_toolkit_adapter.submission import read_csv
+    from bop_toolkit_adapter.references.provider import ReferenceProvider
+    from bop_toolkit_adapter.formats.submission import read_csv
 
     ds = BopDataset("mini", mini_split.bop_path)
 

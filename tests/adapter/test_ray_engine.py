@@ -205,11 +205,11 @@ def test_killed_actor_loses_nothing(ray_cluster, mini_split, clean_csv, tmp_path
 
 def test_path_missing_on_a_node_is_a_clear_error(ray_cluster, mini_split, monkeypatch):
     """A worker that cannot see the dataset stops the run with the path and its node named."""
-    from bop_toolkit_adapter.dataset import BopDataset
+    from bop_toolkit_adapter.formats.dataset import BopDataset
     from bop_toolkit_adapter.engine import EstimatorFactory, WorkerSpec
     from bop_toolkit_adapter.engine.ray_engine import RayEngine
     from bop_toolkit_adapter.errors import BopInputError
-    from bop_toolkit_adapter.references import ReferenceProvider
+    from bop_toolkit_adapter.references.provider import ReferenceProvider
 
     address, env = ray_cluster
     monkeypatch.setenv("RAY_AUTH_TOKEN", env["RAY_AUTH_TOKEN"])

@@ -9,9 +9,9 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from bop_toolkit_adapter.dataset import BopDataset
+from bop_toolkit_adapter.formats.dataset import BopDataset
 from bop_toolkit_adapter.errors import BopInputError
-from bop_toolkit_adapter.references import (
+from bop_toolkit_adapter.references.provider import (
     ReferenceProvider,
     bop_frame,
     load_single_frame,
@@ -248,8 +248,8 @@ def test_rendered_reference_lies_on_model(tmp_path):
     """A rendered reference of a box: its points are on the box surface, in the model frame."""
     import trimesh
 
-    from bop_toolkit_adapter.dataset import ObjectModel
-    from bop_toolkit_adapter.references import rendered_frame
+    from bop_toolkit_adapter.formats.dataset import ObjectModel
+    from bop_toolkit_adapter.references.provider import rendered_frame
 
     box = trimesh.creation.box(extents=(60.0, 40.0, 80.0))
     model = ObjectModel(
@@ -303,7 +303,7 @@ def test_lmo_auto_never_uses_evaluated_image(lmo_dataset):
 def test_reference_rotation_held_to_the_checker_tolerance(tmp_path):
     """A sheared cam_R_m2c (det 1) is refused with the measured deviation and the CSV checker's
     tolerance; a GT-like rotation inside the tolerance is accepted; a reflection is refused."""
-    from bop_toolkit_adapter.submission import ORTHONORMAL_TOL
+    from bop_toolkit_adapter.formats.submission import ORTHONORMAL_TOL
 
     shear = np.array([[1, 0.44, 0], [0, 1, 0], [0, 0, 1.0]])
     folder = write_single_frame(tmp_path / "a" / "obj_000003", cam_R_m2c=shear.ravel().tolist())
@@ -328,7 +328,7 @@ def test_single_frame_needs_depth_scale(tmp_path):
 
 
 def test_provider_reads_a_bad_reference_once(syn_bop, tmp_path, monkeypatch):
-    from bop_toolkit_adapter import references as refmod
+    from bop_toolkit_adapter.references import provider as refmod
 
     write_single_frame(tmp_path / "refs" / "obj_000003", cam_R_m2c=[1, 0.5, 0, 0, 1, 0, 0, 0, 1])
     prov = ReferenceProvider(str(tmp_path / "refs"), BopDataset("syn", syn_bop))
@@ -342,7 +342,7 @@ def test_provider_reads_a_bad_reference_once(syn_bop, tmp_path, monkeypatch):
 
 
 def test_onboarding_spec_parsing():
-    from bop_toolkit_adapter.references import parse_onboarding_spec
+    from bop_toolkit_adapter.references.provider import parse_onboarding_spec
 
     assert parse_onboarding_spec("onboarding") == {}
     assert parse_onboarding_spec("onboarding:3=obj_000003_up:2, 5=7") == {3: "obj_000003_up:2", 5: "7"}

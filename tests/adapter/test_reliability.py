@@ -26,8 +26,8 @@ from bop_toolkit_adapter import engine as engine_mod
 from bop_toolkit_adapter.run import cli as runcli
 from bop_toolkit_adapter.cli import main
 from bop_toolkit_adapter.errors import BopInputError
-from bop_toolkit_adapter.runcache import cache_path
-from bop_toolkit_adapter.runlock import lock_path
+from bop_toolkit_adapter.integrity.runcache import cache_path
+from bop_toolkit_adapter.integrity.runlock import lock_path
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -77,7 +77,7 @@ def mini(mini_split, tmp_path, monkeypatch):
     monkeypatch.setattr(engine_mod, "available_cores", lambda: 1)
     # the fake needs no method Reference: hand it the frame (loaded and checked as usual), which
     # saves building four References per run
-    from bop_toolkit_adapter.references import ReferenceProvider
+    from bop_toolkit_adapter.references.provider import ReferenceProvider
 
     monkeypatch.setattr(ReferenceProvider, "get", lambda self, obj_id, **kw: self.get_frame(obj_id))
     return ns
@@ -165,7 +165,7 @@ def test_second_run_at_once_is_refused_and_first_run_is_intact(mini, capsys):
 def test_stale_lock_of_a_killed_run_is_taken_over(mini, capsys):
     mini.out.parent.mkdir(parents=True)
     code = (
-        "import sys, time; from bop_toolkit_adapter.runlock import RunLock; "
+        "import sys, time; from bop_toolkit_adapter.integrity.runlock import RunLock; "
         f"RunLock({str(mini.out)!r}, command='the killed run').acquire(); print('locked', flush=True); "
         "time.sleep(120)"
     )
@@ -335,8 +335,8 @@ def _export_references(m) -> Path:
     """The automatic reference frames of the mini-split as a folder of obj_XXXXXX/ single frames."""
     import imageio.v3 as iio
 
-    from bop_toolkit_adapter.dataset import BopDataset
-    from bop_toolkit_adapter.references import ReferenceProvider
+    from bop_toolkit_adapter.formats.dataset import BopDataset
+    from bop_toolkit_adapter.references.provider import ReferenceProvider
 
     ds = BopDataset("mini", m.bop)
     prov = ReferenceProvider("auto", ds)
@@ -407,7 +407,7 @@ def test_missing_depth_scale_uses_camera_json_else_names_file_and_image(mini, ca
 
 
 def test_depth_scale_default_from_camera_json_scales_depth(mini):
-    from bop_toolkit_adapter.dataset import BopDataset
+    from bop_toolkit_adapter.formats.dataset import BopDataset
 
     path = scene_dir(mini) / "scene_camera.json"
     cam = json.loads(path.read_text())
@@ -475,7 +475,7 @@ def test_unusable_out_is_refused_before_any_work(mini, capsys, case, monkeypatch
         if os.geteuid() == 0:  # root writes through permissions: make the file system refuse, as a ro mount
             import errno
 
-            from bop_toolkit_adapter import outpath
+            from bop_toolkit_adapter.integrity import outpath
 
             def refuse(*a, **k):
                 raise OSError(errno.EROFS, "Read-only file system")
@@ -539,8 +539,8 @@ def test_unreadable_cache_header_is_refused_and_kept(mini, capsys):
 
 
 def test_fingerprint_diff_names_nested_fields_and_lock_is_not_reentrant(tmp_path):
-    from bop_toolkit_adapter.fingerprint import diff_fingerprints
-    from bop_toolkit_adapter.runlock import RunLock
+    from bop_toolkit_adapter.integrity.fingerprint import diff_fingerprints
+    from bop_toolkit_adapter.integrity.runlock import RunLock
 
     old = {"mode": "a", "config": {"coarse_steps": 5, "keep_min": 6}, "inputs": {"detections": {"sha256": "x"}}}
     new = {

@@ -16,8 +16,8 @@ import pytest
 
 from bop_toolkit_adapter import run as runmod
 from bop_toolkit_adapter.cli import main
-from bop_toolkit_adapter.runcache import cache_path
-from bop_toolkit_adapter.runlock import lock_path
+from bop_toolkit_adapter.integrity.runcache import cache_path
+from bop_toolkit_adapter.integrity.runlock import lock_path
 
 pytestmark = pytest.mark.slow  # the whole module: signals and the 200-image soak run
 
@@ -110,9 +110,9 @@ def test_long_run_200_images_memory_does_not_grow(tmp_path):
     cache's line count) must not grow beyond noise (16 MiB); the CSV is complete and valid."""
     import torch
 
-    from bop_toolkit_adapter.dataset import BopDataset
-    from bop_toolkit_adapter.mini import make_mini
-    from bop_toolkit_adapter.references import ReferenceProvider
+    from bop_toolkit_adapter.formats.dataset import BopDataset
+    from bop_toolkit_adapter.sim.mini import make_mini
+    from bop_toolkit_adapter.references.provider import ReferenceProvider
 
     torch.set_num_threads(1)
     m = make_mini(tmp_path / "m", seed=0, n_test=200)

@@ -1,9 +1,9 @@
-"""bop_toolkit_adapter.rle: COCO run-length encoding round trips, known strings, malformed input."""
+"""bop_toolkit_adapter.formats.rle: COCO run-length encoding round trips, known strings, malformed input."""
 
 import numpy as np
 import pytest
 
-from bop_toolkit_adapter.rle import rle_counts, rle_decode, rle_encode, rle_from_string, rle_to_string
+from bop_toolkit_adapter.formats.rle import rle_counts, rle_decode, rle_encode, rle_from_string, rle_to_string
 
 
 def _random_masks(seed=0, n=60):

@@ -12,11 +12,11 @@ import pytest
 import torch
 
 from bop_toolkit_adapter import run as runmod
-from bop_toolkit_adapter.dataset import BopDataset
-from bop_toolkit_adapter.detections import Detection, rle_encode, write_detections
+from bop_toolkit_adapter.formats.dataset import BopDataset
+from bop_toolkit_adapter.formats.detections import Detection, rle_encode, write_detections
 from bop_toolkit_adapter.errors import BopInputError
-from bop_toolkit_adapter.references import ReferenceProvider
-from bop_toolkit_adapter.submission import read_csv
+from bop_toolkit_adapter.references.provider import ReferenceProvider
+from bop_toolkit_adapter.formats.submission import read_csv
 
 H, W = 48, 64
 K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
@@ -361,7 +361,7 @@ def test_unreadable_depth_is_one_line_naming_the_file(syn):
 
 def test_skip_class_comes_from_the_class_not_the_words():
     from bop_toolkit_adapter.run.records import skip_counts
-    from bop_toolkit_adapter.skips import Skip, SkipReason
+    from bop_toolkit_adapter.integrity.skips import Skip, SkipReason
 
     worker = Skip(SkipReason.WORKER_FAILURE, "worker failure: 3 tries; last: ValueError: no mask here").record()
     old_cache = {"obj_id": 1, "reason": "estimation failed: RuntimeError: empty mask"}  # no class: by its start

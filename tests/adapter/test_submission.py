@@ -9,7 +9,7 @@ import pytest
 
 from bop_toolkit_adapter.cli import main as cli_main
 from bop_toolkit_adapter.errors import BopInputError
-from bop_toolkit_adapter.submission import (
+from bop_toolkit_adapter.formats.submission import (
     HEADER,
     Estimate,
     average_time_per_image,

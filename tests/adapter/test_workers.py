@@ -24,7 +24,7 @@ import pytest
 
 from bop_toolkit_adapter import run as runmod
 from bop_toolkit_adapter.cli import main
-from bop_toolkit_adapter.dataset import BopDataset
+from bop_toolkit_adapter.formats.dataset import BopDataset
 from bop_toolkit_adapter import engine as engine_mod
 from bop_toolkit_adapter.engine import (
     Engine,
@@ -36,7 +36,7 @@ from bop_toolkit_adapter.engine import (
 from bop_toolkit_adapter.engine.book import EngineSummary, SceneQueue
 from bop_toolkit_adapter.engine.worker import FAILED_PREFIX, check_paths
 from bop_toolkit_adapter.errors import BopInputError
-from bop_toolkit_adapter.references import ReferenceProvider
+from bop_toolkit_adapter.references.provider import ReferenceProvider
 from mini_runs import csv_rows, run_args
 
 REPO = Path(__file__).resolve().parents[2]
@@ -418,7 +418,7 @@ def test_engine_summary_json_is_a_plain_record():
 
 
 def test_make_eval_passes_the_engine_flags_on():
-    from bop_toolkit_adapter import eval_driver
+    from bop_toolkit_adapter.eval import driver as eval_driver
 
     if shutil.which("make") is None:
         pytest.skip("make is not installed")
@@ -446,7 +446,7 @@ def test_make_eval_passes_the_engine_flags_on():
     assert r.returncode == 0, r.stderr
     cmd = r.stdout.replace("\\\n", " ")
     assert "--threads 1" in cmd and "--workers 2 --engine ray --address 10.0.0.1:6379" in cmd
-    flags = cmd.split("-m bop_toolkit_adapter.eval_driver", 1)[1]  # the module as the Makefile names it
+    flags = cmd.split("-m bop_toolkit_adapter.eval.driver", 1)[1]  # the module as the Makefile names it
     args = eval_driver.build_parser().parse_args(shlex.split(flags.replace('"', "")))
     assert (args.workers, args.engine, args.address, args.threads) == (2, "ray", "10.0.0.1:6379", 1)
 

@@ -1,5 +1,5 @@
 """Expected scores of the official BOP toolkit on the synthetic ``tless`` and ``itodd`` sets
-(bop_toolkit_adapter.mini.layouts), for tests/adapter/test_layouts.py.
+(bop_toolkit_adapter.sim.mini.layouts), for tests/adapter/test_layouts.py.
 
     PYTHONPATH=$PWD .venv/bin/python tests/data/make_layout_toolkit_scores.py /work/toolkit/score.sh [NAME ...]
 
@@ -24,9 +24,9 @@ sys.path[:0] = [str(REPO), str(REPO / "tests")]
 
 from layout_estimates import perturbed_estimates  # noqa: E402
 
-from bop_toolkit_adapter.dataset import BopDataset  # noqa: E402
-from bop_toolkit_adapter.mini.layouts import LAYOUT_VERSION, layout_fingerprint, make_layout  # noqa: E402
-from bop_toolkit_adapter.submission import write_csv  # noqa: E402
+from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
+from bop_toolkit_adapter.sim.mini.layouts import LAYOUT_VERSION, layout_fingerprint, make_layout  # noqa: E402
+from bop_toolkit_adapter.formats.submission import write_csv  # noqa: E402
 
 SEED = 0
 NAMES = ("tless", "itodd", "ycbv", "hb")
@@ -43,7 +43,7 @@ def main(score_sh: str, names: list[str]) -> None:
     rec = {
         "seed": SEED,
         "layout_version": LAYOUT_VERSION,
-        "generator": "bop_toolkit_adapter.mini.layouts.make_layout(DIR, NAME, seed=SEED)",
+        "generator": "bop_toolkit_adapter.sim.mini.layouts.make_layout(DIR, NAME, seed=SEED)",
         "command": "PYTHONPATH=$PWD .venv/bin/python tests/data/make_layout_toolkit_scores.py /work/toolkit/score.sh",
         "toolkit": "thodan/bop_toolkit cea62d65, vispy renderer (score.sh: bop19, then --task add)",
         "sets": old.get("sets", {}) if old.get("layout_version") == LAYOUT_VERSION else {},

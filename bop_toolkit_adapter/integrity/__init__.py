@@ -1,0 +1,4 @@
+"""What makes a run (and an eval) one you can stand behind: ``runlock`` (one run per
+``--out``), ``runcache`` (the tolerant ``.jsonl`` cache), ``fingerprint`` (what decides a run's
+results), ``outpath`` (the ``--out`` checks), ``interrupt`` (SIGTERM as Ctrl-C), ``skips`` (typed
+skip reasons)."""
