@@ -75,28 +75,9 @@ class ICPRefiner:
         cfg = self.config
         stage = stage or "full"
         if stage in ("coarse", "full"):
-            R, t = self.run(
-                ctx,
-                R,
-                t,
-                cfg.coarse_steps,
-                *cfg.coarse_radius,
-                size=cfg.coarse_size,
-                n_points=cfg.coarse_points,
-                search_px=self.search_px[0],
-                search_last=cfg.icp_coarse_search_last_steps,
-            )
+            R, t = self.run(ctx, R, t, **self._stage_args("coarse"))
         if stage in ("fine", "full", "track"):  # track: the fine stage, then polish steps
-            R, t = self.run(
-                ctx,
-                R,
-                t,
-                cfg.fine_steps,
-                *cfg.fine_radius,
-                size=None,
-                n_points=cfg.fine_points,
-                search_px=self.search_px[1],
-            )
+            R, t = self.run(ctx, R, t, **self._stage_args("fine"))
         if stage in ("polish", "track"):
             steps = cfg.polish_steps if stage == "polish" else cfg.track_polish_steps
             R, t = self.run(ctx, R, t, steps, *cfg.polish_radius, size=None, n_points=None, search_px=self.search_px[1])
@@ -108,32 +89,32 @@ class ICPRefiner:
         """The "coarse" or "fine" stage with early stopping (see :meth:`_run`): (R, t, kept), kept
         the indices of the returned poses in the input (None: all of them, the same as :meth:`refine`)."""
         check_poses(R, t, "ICPRefiner.refine_early")
+        if stage not in ("coarse", "fine"):
+            raise ValueError(f"refine_early: stage must be 'coarse' or 'fine', got {stage!r}")
+        return self._run(ctx, R, t, **self._stage_args(stage), early=early)
+
+    def _stage_args(self, stage: str) -> dict:
+        """The :meth:`run` arguments of the "coarse" or "fine" stage (steps, trimming radii, crop
+        size, reference points, local-search stride) from the config."""
         cfg = self.config
         if stage == "coarse":
-            return self._run(
-                ctx,
-                R,
-                t,
-                cfg.coarse_steps,
-                *cfg.coarse_radius,
+            return dict(
+                steps=cfg.coarse_steps,
+                radius_start=cfg.coarse_radius[0],
+                radius_end=cfg.coarse_radius[1],
                 size=cfg.coarse_size,
                 n_points=cfg.coarse_points,
                 search_px=self.search_px[0],
                 search_last=cfg.icp_coarse_search_last_steps,
-                early=early,
             )
-        if stage == "fine":
-            return self._run(
-                ctx,
-                R,
-                t,
-                cfg.fine_steps,
-                *cfg.fine_radius,
-                n_points=cfg.fine_points,
-                search_px=self.search_px[1],
-                early=early,
-            )
-        raise ValueError(f"refine_early: stage must be 'coarse' or 'fine', got {stage!r}")
+        return dict(
+            steps=cfg.fine_steps,
+            radius_start=cfg.fine_radius[0],
+            radius_end=cfg.fine_radius[1],
+            size=None,
+            n_points=cfg.fine_points,
+            search_px=self.search_px[1],
+        )
 
     def run(
         self,

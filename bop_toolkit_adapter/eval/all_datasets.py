@@ -60,6 +60,7 @@ from bop_oneviewall.io import atomic_path, atomic_write_bytes, atomic_write_json
 
 from ..errors import BopInputError
 from ..formats.dataset_catalog import BOP19_CORE
+from .report import command_block
 
 #: the seven core datasets of the BOP19 ranking, in the leaderboard's order
 CORE_DATASETS = BOP19_CORE
@@ -356,12 +357,7 @@ def write_checked_md(out_dir: Path, csv_path: Path, row: Row, command: str) -> N
     lines = [
         f"# {csv_path.name}",
         "",
-        "Command:",
-        "",
-        "```",
-        command,
-        "```",
-        "",
+        *command_block(command),
         f"{row.note}. The CSV passes `bop-oneviewall check`.",
         "",
         f"Run: {row.n_images} images, {row.n_targets} targets, {row.n_estimates} estimates, "
@@ -481,12 +477,7 @@ def summary_markdown(rows: list[Row], bop19: dict, method: str, command: str, su
     lines = [
         f"# eval-all: {method}, BOP19 target task",
         "",
-        "Command:",
-        "",
-        "```",
-        command,
-        "```",
-        "",
+        *command_block(command),
         "| " + " | ".join(h for _, h in COLUMNS) + " |",
         "|---" * len(COLUMNS) + "|",
     ]

@@ -36,6 +36,7 @@ from ..run.selection import BOP24_TARGETS, image_keys
 from .bop24 import SCORE_KEYS, evaluate_bop24
 from .cli import add_name_override, check_result_name, csv_problems
 from .publish import eval_outputs
+from .report import command_block
 
 BOP_DATASETS_URL = "https://bop.felk.cvut.cz/datasets/"
 BOP23_DETECTIONS_URL = "https://bop.felk.cvut.cz/challenges/bop-challenge-2023/#task-4"
@@ -179,12 +180,7 @@ def _score_detection_task(
     lines = [
         f"# {csv_path.name} (6D detection task, BOP 2024)",
         "",
-        "Command:",
-        "",
-        "```",
-        command,
-        "```",
-        "",
+        *command_block(command),
         "| " + " | ".join(SCORE_KEYS) + " |",
         "|---" * len(SCORE_KEYS) + "|",
         "| " + " | ".join(_fmt(scores.get(k)) for k in SCORE_KEYS) + " |",
@@ -302,12 +298,7 @@ def write_eval_md(
     lines = [
         f"# {csv_path.name}",
         "",
-        "Command:",
-        "",
-        "```",
-        command,
-        "```",
-        "",
+        *command_block(command),
         "| AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S)-0.1d | time/image (s) |",
         "|---|---|---|---|---|---|",
         "| "

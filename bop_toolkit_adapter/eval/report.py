@@ -15,6 +15,11 @@ from bop_oneviewall.io import atomic_path, atomic_write_text
 from .constants import HEADLINE_KEYS
 
 
+def command_block(command: str) -> list[str]:
+    """The lines of a Markdown report's "Command:" section (the command in a code block)."""
+    return ["Command:", "", "```", command, "```", ""]
+
+
 def _f(x, digits=4):
     return "-" if x is None else f"{x:.{digits}f}"
 

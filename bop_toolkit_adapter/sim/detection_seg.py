@@ -44,7 +44,7 @@ import numpy as np
 from ..errors import BopInputError
 from ..formats.dataset import BopDataset
 from ..formats.detections import Detection
-from .detection_sim import GtMask, SimDetection, mask_iou, write_sim
+from .detection_sim import GtMask, SimDetection, gt_images, image_gt_masks, mask_iou, write_sim
 
 SEG_NAME = "seg-grabcut"
 KINDS = ("true", "duplicate", "confuser_other", "confuser_bg", "fp_other", "fp_bg")
@@ -233,14 +233,11 @@ def segment_dataset(
 ) -> list[SimDetection]:
     """seg-grabcut detections of every image with GT of ``dataset`` (or of ``images``)."""
     if images is None:
-        images = [(s, i) for s in dataset.scene_ids for i in sorted(dataset.scene(s).gt)]
+        images = gt_images(dataset)
     out: list[SimDetection] = []
     for n, (scene_id, im_id) in enumerate(images):
         sc = dataset.scene(scene_id)
-        gts = [
-            GtMask(g.obj_id, g.gt_id, float(g.visib_fract or 0.0), sc.mask_visib(im_id, g.gt_id))
-            for g in sc.gt.get(int(im_id), [])
-        ]
+        gts = image_gt_masks(sc, im_id)
         out += segment_image(scene_id, im_id, sc.rgb(im_id), gts, dataset.params.obj_ids, seed, params)
         if progress and (n + 1) % 10 == 0:
             print(f"  {n + 1}/{len(images)} images", file=sys.stderr)

@@ -299,7 +299,7 @@ def simulate_dataset(
     """hard-cnos detections of every image with GT of ``dataset`` (or of ``images``: (scene_id, im_id)),
     from its ``mask_visib`` PNGs and ``scene_gt_info`` visib_fract. Labels: the dataset's obj_ids."""
     if images is None:
-        images = [(s, i) for s in dataset.scene_ids for i in sorted(dataset.scene(s).gt)]
+        images = gt_images(dataset)
     out: list[SimDetection] = []
     for n, (scene_id, im_id) in enumerate(images):
         sc = dataset.scene(scene_id)
@@ -368,22 +368,29 @@ def measure(
     }
 
 
+def gt_images(dataset: BopDataset) -> list[tuple[int, int]]:
+    """(scene_id, im_id) of every image of ``dataset`` with GT, in order."""
+    return [(s, i) for s in dataset.scene_ids for i in sorted(dataset.scene(s).gt)]
+
+
+def image_gt_masks(scene, im_id: int) -> list[GtMask]:
+    """The GT instances of one image as GtMask (visible mask; a missing visib_fract counts as 0)."""
+    return [
+        GtMask(
+            g.obj_id,
+            g.gt_id,
+            float(g.visib_fract if g.visib_fract is not None else 0.0),
+            scene.mask_visib(im_id, g.gt_id),
+        )
+        for g in scene.gt.get(int(im_id), [])
+    ]
+
+
 def dataset_gt_masks(
     dataset: BopDataset, images: Sequence[tuple[int, int]] | None = None
 ) -> dict[tuple[int, int], list[GtMask]]:
     """{(scene_id, im_id): [GtMask]} of every image with GT (or of ``images``)."""
-    if images is None:
-        images = [(s, i) for s in dataset.scene_ids for i in sorted(dataset.scene(s).gt)]
-    out = {}
-    for s, i in images:
-        sc = dataset.scene(s)
-        out[(s, i)] = [
-            GtMask(
-                g.obj_id, g.gt_id, float(g.visib_fract if g.visib_fract is not None else 0.0), sc.mask_visib(i, g.gt_id)
-            )
-            for g in sc.gt.get(int(i), [])
-        ]
-    return out
+    return {(s, i): image_gt_masks(dataset.scene(s), i) for s, i in (gt_images(dataset) if images is None else images)}
 
 
 # ---------------------------------------------------------------------------------------------
