@@ -258,7 +258,10 @@ def main(argv: list[str] | None = None) -> int:
         ds = BopDataset(args.dataset, args.bop_path, split=args.split)
         images = None
         if args.images:
-            want = {int(i) for i in args.images.split(",") if i.strip()}
+            try:
+                want = {int(i) for i in args.images.split(",") if i.strip()}
+            except ValueError:
+                raise BopInputError(f"--images: {args.images!r} is not a comma-separated list of image ids") from None
             images = [(s, i) for s in ds.scene_ids for i in sorted(ds.scene(s).gt) if i in want]
             if not images:
                 raise BopInputError(f"--images: none of {sorted(want)} has GT")

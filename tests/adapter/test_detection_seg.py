@@ -43,7 +43,7 @@ def test_noisy_box_stays_in_the_image():
         assert 0 <= x and 0 <= y and w >= 4 and h >= 4 and x <= 156 and y <= 116
 
 
-def test_mini_split_source_and_cli(mini_split, tmp_path):
+def test_mini_split_source_and_cli(mini_split, tmp_path, capsys):
     ds = BopDataset("mini", mini_split.bop_path)
     a = segment_dataset(ds, seed=0)
     b = segment_dataset(ds, seed=0)
@@ -91,6 +91,10 @@ def test_mini_split_source_and_cli(mini_split, tmp_path):
     assert (
         main(["--dataset", "mini", "--bop-path", str(mini_split.bop_path), "--out", str(out), "--images", "99999"]) == 2
     )
+    bad = ["--dataset", "mini", "--bop-path", str(mini_split.bop_path), "--out", str(tmp_path / "bad.json")]
+    assert main(bad + ["--images", "3,abc"]) == 2
+    assert "--images: '3,abc' is not a comma-separated list of image ids" in capsys.readouterr().err
+    assert not (tmp_path / "bad.json").exists()
 
 
 def test_params_are_documented_rates():
