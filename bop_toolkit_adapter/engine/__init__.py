@@ -1,6 +1,7 @@
 """Where the images of a run are estimated: in the driver process, on local worker processes, or on
 a Ray cluster. Every engine takes a picklable :class:`WorkerSpec` and a list of (key, detections)
-tasks and yields (key, record) as images finish; the driver writes the cache and the CSV.
+tasks and yields a :class:`WorkerResult` (key, ImageRecord) as each image finishes, or a
+:class:`WorkerFailure` for one that failed on every try; the driver writes the cache and the CSV.
 
 ``--workers N`` (default: the cores this process may use; 1 = in the driver process),
 ``--engine local|ray``, ``--address``, ``--num-workers``, ``--cpus-per-worker``, ``--gpus-per-worker``,
@@ -18,7 +19,7 @@ from ..errors import BopInputError
 from .base import Engine
 from .book import MAX_TRIES, EngineSummary
 from .local import InProcessEngine, LocalEngine, available_cores
-from .worker import EstimatorFactory, ImageWorker, WorkerSpec
+from .worker import EstimatorFactory, ImageWorker, Outcome, WorkerError, WorkerFailure, WorkerResult, WorkerSpec
 
 __all__ = [
     "ENGINES",
@@ -30,6 +31,10 @@ __all__ = [
     "InProcessEngine",
     "LocalEngine",
     "MAX_TRIES",
+    "Outcome",
+    "WorkerError",
+    "WorkerFailure",
+    "WorkerResult",
     "WorkerSpec",
     "add_arguments",
     "available_cores",

@@ -17,7 +17,7 @@ from __future__ import annotations
 from typing import Iterator, Protocol, runtime_checkable
 
 from .book import EngineSummary
-from .worker import WorkerSpec
+from .worker import Outcome, WorkerSpec
 
 
 @runtime_checkable
@@ -35,12 +35,12 @@ class Engine(Protocol):
         """Start the workers for ``n_images`` images ahead of ``imap`` (optional work: may do nothing)."""
         ...
 
-    def imap(self, spec: WorkerSpec, tasks: list) -> Iterator[tuple]:
+    def imap(self, spec: WorkerSpec, tasks: list) -> Iterator[Outcome]:
         """Estimate ``tasks`` [(key (scene_id, im_id), detections)] with ``engine.worker.ImageWorker``
-        built from ``spec`` and yield ``(key, record)`` as images finish, each key exactly once, in
-        any order. An image whose worker died or raised is retried (at most ``max_tries`` tries);
-        one that failed every try yields ``worker.failed_record``. Nothing to do (no tasks): no
-        method is built."""
+        built from ``spec`` and yield a ``worker.WorkerResult`` (key, ImageRecord, memory) as images
+        finish, each key exactly once, in any order. An image whose worker died or raised is retried
+        (at most ``max_tries`` tries); one that failed every try yields a ``worker.WorkerFailure``.
+        Nothing to do (no tasks): no method is built."""
         ...
 
     def close(self) -> None:

@@ -7,7 +7,7 @@ import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field, fields
 
-from .worker import failed_record
+from .worker import Outcome, WorkerFailure
 
 MAX_TRIES = 3
 
@@ -96,8 +96,9 @@ class SceneQueue:
 
 
 class Book:
-    """Tasks of a run and their state. ``finished``/``failed_try`` return the (key, record) pairs to
-    yield: a key is yielded once; an image whose tries are all used up yields its failed record."""
+    """Tasks of a run and their state. ``finished``/``failed_try`` return the outcomes to yield
+    (``worker.WorkerResult`` / ``worker.WorkerFailure``): a key is yielded once; an image whose tries
+    are all used up yields its WorkerFailure."""
 
     def __init__(self, tasks, summary: EngineSummary, max_tries: int = MAX_TRIES, log=print):
         self.n = len(tasks)
@@ -110,13 +111,16 @@ class Book:
     def complete(self) -> bool:
         return len(self.done) >= self.n
 
-    def finished(self, key, rec: dict) -> list:
-        if key in self.done:
+    def finished(self, result: Outcome) -> list[Outcome]:
+        """``[result]``, or [] when its image was yielded already."""
+        if result.key in self.done:
             return []
-        self.done.add(key)
-        return [(key, rec)]
+        self.done.add(result.key)
+        return [result]
 
-    def failed_try(self, key, dets, why: str) -> list:
+    def failed_try(self, key, dets, why: str) -> list[Outcome]:
+        """One try of ``key`` failed (``why``, one line): queued again, or after ``max_tries`` tries
+        its WorkerFailure."""
         self.tries[key] = self.tries.get(key, 0) + 1
         if self.tries[key] >= self.max_tries:
             self.summary.failed += 1
@@ -124,7 +128,7 @@ class Book:
                 f"image {key[0]}/{key[1]} failed on every try ({self.tries[key]}); reported in _skips.md: {why}",
                 self.log,
             )
-            return self.finished(key, failed_record(key, self.tries[key], why))
+            return self.finished(WorkerFailure(key, self.tries[key], why))
         self.summary.retried += 1
         self.summary.event(
             f"image {key[0]}/{key[1]}: {why}; retried (try {self.tries[key] + 1} of {self.max_tries})", self.log

@@ -1,6 +1,7 @@
 """Engines on this machine: in the driver process (``--workers 1``) and a pool of worker processes.
 
-Both yield ``(key, record)`` as images finish; the driver (``run.run``) is the only writer of the
+Both yield a ``worker.WorkerResult`` (or, for an image that failed on every try, a
+``worker.WorkerFailure``) as images finish; the driver (``run.run``) is the only writer of the
 cache and the CSV. The pool is our own process management (one ``multiprocessing`` Pipe per worker,
 ``spawn`` start), not ``multiprocessing.Pool`` (which hangs when a worker is killed) nor
 ``ProcessPoolExecutor`` (a killed worker breaks the whole pool and does not say which image it
@@ -22,6 +23,7 @@ import multiprocessing as mp
 import os
 import pickle
 import signal
+from dataclasses import dataclass
 from multiprocessing.connection import wait
 from typing import Iterator
 
@@ -29,8 +31,11 @@ from ..errors import BopInputError
 from .book import MAX_TRIES, Book, EngineSummary
 from .worker import (
     ImageWorker,
+    Outcome,
+    WorkerError,
+    WorkerFailure,
+    WorkerResult,
     WorkerSpec,
-    failed_record,
     memory_mb,
     prefetch_references,
     set_threads,
@@ -63,7 +68,7 @@ class InProcessEngine:
     def close(self) -> None:
         pass
 
-    def imap(self, spec: WorkerSpec, tasks) -> Iterator[tuple]:
+    def imap(self, spec: WorkerSpec, tasks) -> Iterator[Outcome]:
         if not tasks:  # a fully resumed run: no method to build
             return
         before = set_threads(self.threads)
@@ -74,19 +79,19 @@ class InProcessEngine:
             for key, dets in tasks:
                 for attempt in range(1, self.max_tries + 1):
                     out = worker.safe_call(key, dets)
-                    if out[0] == "done":
+                    if isinstance(out, WorkerResult):
                         break
                     self.summary.event(
-                        f"image {key[0]}/{key[1]} failed (try {attempt} of {self.max_tries}): {out[1]}", self.log
+                        f"image {key[0]}/{key[1]} failed (try {attempt} of {self.max_tries}): {out.message}", self.log
                     )
                     self.summary.retried += attempt < self.max_tries
-                if out[0] == "done":
+                if isinstance(out, WorkerResult):
                     n_done = self.summary.memory_mb.get("driver", {}).get("images", 0) + 1
-                    self.summary.memory("driver", out[2], n_done)
-                    yield key, out[1]
+                    self.summary.memory("driver", out.memory_mb, n_done)
+                    yield out
                 else:
                     self.summary.failed += 1
-                    yield key, failed_record(key, self.max_tries, out[1])
+                    yield WorkerFailure(key, self.max_tries, out.message)
         finally:
             self.summary.stop()
             set_threads(before)
@@ -105,9 +110,26 @@ def worker_gpus() -> list[str]:
     return ids if len(ids) > 1 else []
 
 
+@dataclass(frozen=True)
+class WorkerReady:
+    """A pool worker's first message: the method is built (its ``pid``, ``memory_mb`` then)."""
+
+    pid: int
+    memory_mb: dict
+
+
+@dataclass(frozen=True)
+class WorkerInitError:
+    """A pool worker's only message when it could not build the method ("Type: message")."""
+
+    message: str
+
+
 def _worker_main(conn, spec_bytes: bytes | None) -> None:
     """A pool worker: build the method once, then answer (key, dets) until None/EOF. Pre-started
-    (``spec_bytes`` None): import the method first, then wait for the spec on the pipe."""
+    (``spec_bytes`` None): import the method first, then wait for the spec on the pipe. It sends
+    WorkerReady (or WorkerInitError), then one ``ImageWorker.safe_call`` answer (WorkerResult or
+    WorkerError) per image."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's to handle
     if spec_bytes is None:
         try:
@@ -123,9 +145,9 @@ def _worker_main(conn, spec_bytes: bytes | None) -> None:
     try:
         worker = ImageWorker(pickle.loads(spec_bytes))
     except BaseException as exc:  # report, do not hang the driver
-        conn.send(("init_error", f"{type(exc).__name__}: {exc}"))
+        conn.send(WorkerInitError(f"{type(exc).__name__}: {exc}"))
         return
-    conn.send(("ready", os.getpid(), memory_mb()))
+    conn.send(WorkerReady(os.getpid(), memory_mb()))
     while True:
         try:
             msg = conn.recv()
@@ -231,7 +253,7 @@ class LocalEngine:
         self.pids.append(proc.pid)
         return _Slot(self._next_wid - 1, proc, parent)
 
-    def imap(self, spec: WorkerSpec, tasks) -> Iterator[tuple]:
+    def imap(self, spec: WorkerSpec, tasks) -> Iterator[Outcome]:
         tasks = [strip_task(k, d) for k, d in tasks]
         if not tasks:
             return
@@ -285,8 +307,8 @@ class LocalEngine:
                 except (BrokenPipeError, OSError):
                     pass  # it died: its sentinel says so next
 
-    def _drain(self, slot: _Slot, book: Book) -> list:
-        """Read everything the worker sent; returns the finished (key, record) pairs."""
+    def _drain(self, slot: _Slot, book: Book) -> list[Outcome]:
+        """Read everything the worker sent; returns the outcomes to yield."""
         out = []
         while not slot.conn.closed:
             try:
@@ -296,24 +318,25 @@ class LocalEngine:
             except (EOFError, OSError):
                 slot.conn.close()
                 break
-            if msg[0] == "ready":
+            if isinstance(msg, WorkerReady):
                 slot.ready = True
                 self.summary.ready()
-            elif msg[0] == "init_error":
-                raise BopInputError(f"{slot.name} could not start: {msg[1]}")
+            elif isinstance(msg, WorkerInitError):
+                raise BopInputError(f"{slot.name} could not start: {msg.message}")
             else:
-                kind, payload, extra = msg
                 key, dets = slot.task
                 slot.task = None
-                if kind == "done":
+                if isinstance(msg, WorkerResult):
                     slot.n_images += 1
-                    self.summary.memory(slot.name, extra, slot.n_images)
-                    out += book.finished(key, payload)
+                    self.summary.memory(slot.name, msg.memory_mb, slot.n_images)
+                    out += book.finished(msg)
+                elif isinstance(msg, WorkerError):
+                    out += book.failed_try(key, dets, f"{slot.name}: {msg.message}")
                 else:
-                    out += book.failed_try(key, dets, f"{slot.name}: {payload}")
+                    raise TypeError(f"{slot.name} sent an unknown message: {type(msg).__name__}")
         return out
 
-    def _died(self, slot: _Slot, book: Book) -> list:
+    def _died(self, slot: _Slot, book: Book) -> list[Outcome]:
         slot.proc.join(5)
         if slot.proc.is_alive():  # its pipe broke but it runs on: it cannot be fed any more
             slot.proc.kill()

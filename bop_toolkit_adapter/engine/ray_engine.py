@@ -27,7 +27,16 @@ from typing import Iterator
 from ..errors import BopInputError
 from .book import MAX_TRIES, Book, EngineSummary
 from .local import available_cores
-from .worker import ImageWorker, WorkerSpec, prefetch_references, strip_task, warm_imports
+from .worker import (
+    ImageWorker,
+    Outcome,
+    WorkerError,
+    WorkerResult,
+    WorkerSpec,
+    prefetch_references,
+    strip_task,
+    warm_imports,
+)
 
 INSTALL_HINT = "--engine ray needs Ray: pip install -e '.[ray]' (or: pip install ray)"
 
@@ -68,7 +77,7 @@ class RayImageWorker:
     def info(self) -> dict:
         return {"node": self.node, "node_id": self.node_id, "pid": self.pid, "error": self.error}
 
-    def run(self, key, dets) -> tuple:
+    def run(self, key, dets) -> WorkerResult | WorkerError:
         return self.worker.safe_call(key, dets)
 
 
@@ -163,7 +172,7 @@ class RayEngine:
             )
             self._owns = True
 
-    def imap(self, spec: WorkerSpec, tasks) -> Iterator[tuple]:
+    def imap(self, spec: WorkerSpec, tasks) -> Iterator[Outcome]:
         tasks = [strip_task(k, d) for k, d in tasks]
         if not tasks:
             return
@@ -183,7 +192,7 @@ class RayEngine:
             self.summary.stop()
             self.close()
 
-    def _loop(self, ray, spec_ref, n: int, book: Book) -> Iterator[tuple]:
+    def _loop(self, ray, spec_ref, n: int, book: Book) -> Iterator[Outcome]:
         from ray.exceptions import RayActorError
 
         actor_cls = self._actor_cls(ray)
@@ -252,12 +261,12 @@ class RayEngine:
                     continue
                 key, dets = a["task"]
                 a["task"] = None
-                if out[0] == "done":
+                if isinstance(out, WorkerResult):
                     a["n"] += 1
-                    self.summary.memory(a["name"], out[2], a["n"])
-                    yield from book.finished(key, out[1])
+                    self.summary.memory(a["name"], out.memory_mb, a["n"])
+                    yield from book.finished(out)
                 else:
-                    yield from book.failed_try(key, dets, f"{a['name']}: {out[1]}")
+                    yield from book.failed_try(key, dets, f"{a['name']}: {out.message}")
         finally:
             for a in actors.values():
                 ray.kill(a["handle"])

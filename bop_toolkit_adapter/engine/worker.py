@@ -5,7 +5,10 @@ reference provider with its frames already loaded by the driver (small: one RGB-
 the estimator or an :class:`EstimatorFactory` that builds it (and loads its weights) where the worker
 runs, the per-image function (``run.process_image``), the run's seed and the torch thread count.
 It is sent to each worker once; :class:`ImageWorker` builds the method once from it and then estimates
-one image per call, returning the cache record the driver writes.
+one image per call, returning its :class:`ImageRecord` (the driver caches and writes it). What a
+worker sends back is typed: :class:`WorkerResult` (done) or :class:`WorkerError` (the call raised);
+what an engine yields per image is a WorkerResult or, once every try is used up, a
+:class:`WorkerFailure` (its skip class a ``SkipReason``).
 
 Same result at any width: every detection's torch RNG is reseeded from (seed, scene, image, object,
 rank) by ``process_image``, and every worker, whatever the engine, runs with the same number of torch
@@ -23,6 +26,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..errors import BopInputError
+from ..integrity.image_record import ImageRecord
 from ..integrity.skips import Skip, SkipReason
 
 #: how the message of an image that failed on every try starts (its class is SkipReason.WORKER_FAILURE)
@@ -45,14 +49,15 @@ class EstimatorFactory:
 class WorkerSpec:
     """Recipe of a worker (picklable). ``estimator``: a built estimator (pickled with the spec) or an
     EstimatorFactory. ``process``: ``process_image(dataset, scene_id, im_id, dets, references,
-    estimator, seed) -> record``. ``threads``: torch intra-op threads in the worker (None: leave).
-    ``inst_counts``: {(scene_id, im_id): {obj_id: inst_count}} of the target task when the run prunes
-    the detections that cannot be kept (passed on as ``process(..., inst_counts=)``), else None."""
+    estimator, seed) -> ImageRecord`` (a JSON-layout dict is read as one). ``threads``: torch
+    intra-op threads in the worker (None: leave). ``inst_counts``: {(scene_id, im_id): {obj_id:
+    inst_count}} of the target task when the run prunes the detections that cannot be kept (passed
+    on as ``process(..., inst_counts=)``), else None."""
 
     dataset: Any
     references: Any
     estimator: Any
-    process: Callable[..., dict]
+    process: Callable[..., ImageRecord]
     seed: int = 0
     threads: int | None = 1
     paths: list[str] = field(default_factory=list)
@@ -125,17 +130,45 @@ def memory_mb() -> dict[str, float]:
     return {"rss_mb": rss, "peak_rss_mb": peak}
 
 
-def failed_record(key, tries: int, why: str) -> dict:
-    """The record of an image that failed on every try: no estimate, one image-level skip. The
-    driver reports it but does not cache it (a resumed run tries it again)."""
-    return {
-        "scene_id": int(key[0]),
-        "im_id": int(key[1]),
-        "time": 0.0,
-        "estimates": [],
-        "failed": True,
-        "skips": [Skip(SkipReason.WORKER_FAILURE, f"{FAILED_PREFIX}{tries} tries; last: {why}").record()],
-    }
+@dataclass(frozen=True)
+class WorkerResult:
+    """A worker's answer for an image it estimated: its ``record`` and the worker's resident memory
+    after it (``memory_mb``: ``rss_mb``, ``peak_rss_mb``, MiB, from :func:`memory_mb`)."""
+
+    key: tuple[int, int]
+    record: ImageRecord
+    memory_mb: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class WorkerError:
+    """A worker's answer for an image whose call raised (one try): ``message`` = "Type: message"
+    (one line), ``traceback`` = the text of the traceback. The engine retries the image."""
+
+    key: tuple[int, int]
+    message: str
+    traceback: str = ""
+
+
+@dataclass(frozen=True)
+class WorkerFailure:
+    """An image that failed on every try (``tries``: how many), what the engine yields for it:
+    ``reason`` the skip's class (SkipReason.WORKER_FAILURE: its worker died or raised every time),
+    ``message`` what happened on the last try. :meth:`record` is its record: no estimate, one
+    image-level skip; the driver reports it but does not cache it (a resumed run tries it again)."""
+
+    key: tuple[int, int]
+    tries: int
+    message: str
+    reason: SkipReason = SkipReason.WORKER_FAILURE
+
+    def record(self) -> ImageRecord:
+        skip = Skip(self.reason, f"{FAILED_PREFIX}{self.tries} tries; last: {self.message}")
+        return ImageRecord(int(self.key[0]), int(self.key[1]), 0.0, (), (skip.record(),), (), None, failed=True)
+
+
+#: what an engine yields per image: the image done, or failed on every try
+Outcome = WorkerResult | WorkerFailure
 
 
 def warm_imports() -> None:
@@ -171,7 +204,7 @@ class ImageWorker:
         self.node = socket.gethostname()
         self.pid = os.getpid()
 
-    def __call__(self, key, dets) -> dict:
+    def __call__(self, key, dets) -> ImageRecord:
         ds = self.spec.dataset
         for d in dets:
             if hasattr(d, "_scene") and d._scene is None:
@@ -179,15 +212,16 @@ class ImageWorker:
         extra = {}
         if self.spec.inst_counts is not None:
             extra["inst_counts"] = self.spec.inst_counts.get((int(key[0]), int(key[1])), {})
-        return self.spec.process(
+        rec = self.spec.process(
             ds, int(key[0]), int(key[1]), dets, self.spec.references, self.estimator, self.spec.seed, **extra
         )
+        return ImageRecord.coerce(rec)  # a process function of older code returns the JSON dict
 
-    def safe_call(self, key, dets) -> tuple:
-        """("done", record, memory) or ("error", "Type: message", traceback text); never raises an
+    def safe_call(self, key, dets) -> WorkerResult | WorkerError:
+        """The image's WorkerResult, or a WorkerError when the call raised; never raises an
         Exception (KeyboardInterrupt and SystemExit pass)."""
         try:
             rec = self(key, dets)
         except Exception as exc:  # a failing image must not take the run down: retried, then reported
-            return "error", f"{type(exc).__name__}: {exc}", traceback.format_exc()
-        return "done", rec, memory_mb()
+            return WorkerError(key, f"{type(exc).__name__}: {exc}", traceback.format_exc())
+        return WorkerResult(key, rec, memory_mb())

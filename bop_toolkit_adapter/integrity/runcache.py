@@ -1,5 +1,6 @@
 """The run cache ``<out stem>.jsonl``: a header line ``{"run": fingerprint, "version": N}``, then one
-JSON line per finished image, appended and fsync'ed by the run (the only writer).
+JSON line per finished image (:class:`image_record.ImageRecord`, its ``to_json`` layout), appended
+and fsync'ed by the run (the only writer).
 
 Reading is tolerant where the truth is known and strict where it is not:
 
@@ -16,7 +17,6 @@ Reading is tolerant where the truth is known and strict where it is not:
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 from dataclasses import dataclass, field
@@ -26,6 +26,9 @@ from bop_oneviewall.io import atomic_write_text
 
 from ..errors import BopInputError
 from .fingerprint import diff_fingerprints
+from .image_record import ImageRecord, record_problem
+
+__all__ = ["CACHE_VERSION", "CacheScan", "CacheWriter", "cache_path", "check_header", "read_cache", "record_problem"]
 
 CACHE_VERSION = 2
 
@@ -38,47 +41,14 @@ def cache_path(out_csv: str | os.PathLike) -> Path:
     return out_csv.with_name(out_csv.stem + ".jsonl")
 
 
-def _finite(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-def record_problem(rec) -> str | None:
-    """Why ``rec`` is not a valid image record (None when it is)."""
-    if not isinstance(rec, dict):
-        return "not a JSON object"
-    for k in ("scene_id", "im_id"):
-        if not isinstance(rec.get(k), int) or isinstance(rec.get(k), bool) or rec[k] < 0:
-            return f"'{k}' is not an image id"
-    if not _finite(rec.get("time")):
-        return "'time' is not a number"
-    if not isinstance(rec.get("estimates"), list) or not isinstance(rec.get("skips"), list):
-        return "'estimates' / 'skips' missing"
-    for e in rec["estimates"]:
-        if not isinstance(e, dict) or not all(k in e for k in ("obj_id", "rank", "score", "R", "t", "wall_s")):
-            return "an estimate lacks fields"
-        R, t = e["R"], e["t"]
-        if (
-            not isinstance(R, list)
-            or len(R) != 9
-            or not isinstance(t, list)
-            or len(t) != 3
-            or not all(_finite(v) for v in R + t)
-            or not _finite(e["score"])
-        ):
-            return "an estimate has a bad pose or score"
-    for s in rec["skips"]:
-        if not isinstance(s, dict) or not isinstance(s.get("reason"), str):
-            return "a skip lacks its reason"
-    return None
-
-
 @dataclass
 class CacheScan:
-    """What is in a cache file. ``lines``: the raw text of the valid records, in file order."""
+    """What is in a cache file. ``records``: {(scene_id, im_id): ImageRecord}; ``lines``: the raw
+    text of the valid records, in file order."""
 
     header: dict | None = None
     header_error: str | None = None
-    records: dict = field(default_factory=dict)
+    records: dict[tuple[int, int], ImageRecord] = field(default_factory=dict)
     lines: list[str] = field(default_factory=list)
     corrupt: list[tuple[int, str, str]] = field(default_factory=list)  # (line, image or '?', why)
     needs_repair: bool = False
@@ -118,7 +88,7 @@ def scan_cache(path: str | os.PathLike) -> CacheScan:
         except ValueError:
             rec, why = None, "not valid JSON"
         if why is None:
-            scan.records[(rec["scene_id"], rec["im_id"])] = rec
+            scan.records[(rec["scene_id"], rec["im_id"])] = ImageRecord.from_json(rec)
             scan.lines.append(line)
             if last and not complete_tail:
                 scan.needs_repair = True  # complete record, newline missing: kept, newline added
@@ -153,7 +123,7 @@ def check_header(scan: CacheScan, path: Path, fingerprint: dict) -> None:
         raise BopInputError(f"run cache was made with other settings or inputs ({shown}); {how}", path)
 
 
-def read_cache(path: str | os.PathLike, fingerprint: dict, log=print) -> dict[tuple[int, int], dict]:
+def read_cache(path: str | os.PathLike, fingerprint: dict, log=print) -> dict[tuple[int, int], ImageRecord]:
     """Finished images of an earlier run with the same ``fingerprint`` (see the module docstring)."""
     path = Path(path)
     scan = scan_cache(path)
@@ -166,9 +136,9 @@ def read_cache(path: str | os.PathLike, fingerprint: dict, log=print) -> dict[tu
 
 
 class CacheWriter:
-    """Appends image records (one line each, flushed and fsync'ed). ``fresh``: start a new file with
-    the header; otherwise the existing file is first repaired (atomically) when :func:`scan_cache`
-    says so."""
+    """Appends image records (one ``ImageRecord.to_json`` line each, flushed and fsync'ed).
+    ``fresh``: start a new file with the header; otherwise the existing file is first repaired
+    (atomically) when :func:`scan_cache` says so."""
 
     def __init__(self, path: str | os.PathLike, fingerprint: dict, fresh: bool):
         self.path = Path(path)
@@ -182,13 +152,13 @@ class CacheWriter:
         self.f = open(self.path, "a")
         self.start = self.path.stat().st_size  # this writer's lines begin here
 
-    def append(self, rec: dict) -> None:
-        self.f.write(json.dumps(rec) + "\n")
+    def append(self, rec: ImageRecord) -> None:
+        self.f.write(json.dumps(rec.to_json()) + "\n")
         self.f.flush()
         os.fsync(self.f.fileno())
 
     @property
-    def appended(self) -> dict:
+    def appended(self) -> dict[tuple[int, int], ImageRecord]:
         """The complete records this writer put in the file, read back from it: on an interrupt
         that lands between an append and the caller's bookkeeping, what is on disk still counts."""
         with open(self.path, "rb") as f:
@@ -201,7 +171,7 @@ class CacheWriter:
             except ValueError:
                 continue
             if record_problem(rec) is None:
-                out[(rec["scene_id"], rec["im_id"])] = rec
+                out[(rec["scene_id"], rec["im_id"])] = ImageRecord.from_json(rec)
         return out
 
     def close(self) -> None:

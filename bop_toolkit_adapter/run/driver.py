@@ -14,7 +14,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ..engine import Engine, InProcessEngine, WorkerSpec
+from ..engine import Engine, InProcessEngine, WorkerFailure, WorkerResult, WorkerSpec
 from ..errors import BopInputError
 from ..formats.dataset import BopDataset
 from ..integrity.outpath import check_output_path
@@ -61,20 +61,26 @@ def _known_objects(dataset) -> set[int] | None:
 
 
 def _estimate_images(engine: Engine, spec, tasks: list, writer, records: dict, progress: bool, out_csv: Path) -> None:
-    """The images of ``tasks`` [(key, detections)] through ``engine``: each record, as it comes back,
-    appended to the cache (``writer``; an image that failed on every try is reported, not cached)
-    and to ``records``; one progress bar (images, estimates, skips, the engine's counters)."""
+    """The images of ``tasks`` [(key, detections)] through ``engine``: each WorkerResult's record, as
+    it comes back, appended to the cache (``writer``) and to ``records``; a WorkerFailure (an image
+    that failed on every try) is reported (its record in ``records``), not cached; one progress bar
+    (images, estimates, skips, the engine's counters)."""
     bar = None
     if progress and tasks:
         bar = tqdm(total=len(tasks), desc=f"run {out_csv.name}", unit="img", file=sys.stderr, dynamic_ncols=True)
     n_est = n_skip = 0
     with closing(engine.imap(spec, tasks)) as results:
-        for key, rec in results:
-            if not rec.get("failed"):
+        for outcome in results:
+            if isinstance(outcome, WorkerFailure):
+                rec = outcome.record()
+            elif isinstance(outcome, WorkerResult):
+                rec = outcome.record
                 writer.append(rec)
-            records[key] = rec
-            n_est += len(rec["estimates"])
-            n_skip += len(rec["skips"])
+            else:
+                raise TypeError(f"engine {engine.name} yielded {type(outcome).__name__}, not an engine.Outcome")
+            records[outcome.key] = rec
+            n_est += len(rec.estimates)
+            n_skip += len(rec.skips)
             if bar is not None:
                 bar.set_postfix(est=n_est, skipped=n_skip, **engine.summary.postfix(), refresh=False)
                 bar.update(1)
@@ -187,8 +193,7 @@ def run(
     }
     extra["engine"] = engine.summary.to_dict()
     summary_path = _write_outputs(out_csv, done, no_detection, fingerprint, extra, rejected, cap)
-    skips = [{"scene_id": r["scene_id"], "im_id": r["im_id"], **s} for r in done.values() for s in r["skips"]]
-    skips += rejected
+    skips = [s for r in done.values() for s in r.image_skips()] + rejected
     return RunResult(
-        out_csv, len(done), sum(len(r["estimates"]) for r in done.values()), skips, no_detection, done, summary_path
+        out_csv, len(done), sum(len(r.estimates) for r in done.values()), skips, no_detection, done, summary_path
     )

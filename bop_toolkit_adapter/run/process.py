@@ -14,6 +14,7 @@ from ..errors import BopInputError
 from ..formats.checks import intrinsics_problem
 from ..formats.dataset import BopDataset
 from ..integrity.fingerprint import image_hashes
+from ..integrity.image_record import ImageRecord
 from ..integrity.skips import Skip, SkipReason
 from .scoring import combined_score, score_upper_bound
 
@@ -28,27 +29,27 @@ def _seed_for(seed: int, scene_id: int, im_id: int, obj_id: int, rank: int) -> i
     return (int(seed) * 1_000_003 + scene_id * 7_919_777 + im_id * 10_007 + obj_id * 101 + rank) % (2**31)
 
 
-def _load_image(dataset: BopDataset, scene_id: int, im_id: int, rec: dict):
-    """(rgb, depth_mm, K) of one image, or None with the image's skip added to ``rec``."""
+def _load_image(dataset: BopDataset, scene_id: int, im_id: int) -> tuple:
+    """(image, inputs, skip): ``image`` = (rgb, depth_mm, K) of one image, or None with ``skip`` the
+    image-level Skip saying why; ``inputs`` = the sha256 of its files (None when they could not be
+    read)."""
+    inputs = None
     try:
         scene = dataset.scene(scene_id)
-        rec["inputs"] = image_hashes(scene, im_id)  # sha256 of the image files: a resume redoes changed images
+        inputs = image_hashes(scene, im_id)  # sha256 of the image files: a resume redoes changed images
         rgb = scene.rgb(im_id)
         depth = scene.depth_mm(im_id)
         K = scene.K(im_id)
     except BopInputError as exc:
-        rec["skips"].append(Skip(SkipReason.IMAGE_UNUSABLE, f"image unusable: {exc}").record())
-        return None
+        return None, inputs, Skip(SkipReason.IMAGE_UNUSABLE, f"image unusable: {exc}")
     if rgb.shape[:2] != depth.shape[:2]:
         why = f"rgb {rgb.shape[:2]} and depth {depth.shape[:2]} differ in size (scene {scene_id} image {im_id})"
-        rec["skips"].append(Skip(SkipReason.IMAGE_SIZE_MISMATCH, why).record())
-        return None
+        return None, inputs, Skip(SkipReason.IMAGE_SIZE_MISMATCH, why)
     problem = intrinsics_problem(K, depth.shape[1], depth.shape[0])
     if problem is not None:
         where = f"{scene.dir / 'scene_camera.json'}: scene {scene_id} image {im_id}: field '{im_id}.cam_K'"
-        rec["skips"].append(Skip(SkipReason.BAD_INTRINSICS, f"bad intrinsics: {where}: {problem}").record())
-        return None
-    return rgb, depth, K
+        return None, inputs, Skip(SkipReason.BAD_INTRINSICS, f"bad intrinsics: {where}: {problem}")
+    return (rgb, depth, K), inputs, None
 
 
 def _usable(det, references, depth: np.ndarray):
@@ -91,9 +92,9 @@ def process_image(
     estimator,
     seed: int = 0,
     inst_counts: dict | None = None,
-) -> dict:
-    """Estimate the selected detections ``dets`` of one image. Returns the cache record:
-    {scene_id, im_id, time, estimates: [...], skips: [{obj_id, reason}], pruned: [...]}. Each
+) -> ImageRecord:
+    """Estimate the selected detections ``dets`` of one image. Returns its record (ImageRecord:
+    time, estimates, skips with their class and reason, pruned, the image files' hashes). Each
     estimate holds the detector's score (``det_score``), the method's (``pose_score``) and the CSV
     score (``score``, scoring.combined_score); ``rank`` = the detection's rank among its object's.
 
@@ -102,10 +103,10 @@ def process_image(
     detection whose best possible score (scoring.score_upper_bound) is not above the smallest kept
     one is not estimated (``pruned``: obj_id, rank, score, bound, kept_min); the rows the toolkit
     keeps are the same as without it. None: every detection is estimated (the detection task)."""
-    rec = {"scene_id": scene_id, "im_id": im_id, "time": 0.0, "estimates": [], "skips": [], "pruned": []}
-    image = _load_image(dataset, scene_id, im_id, rec)
+    estimates, skips, pruned = [], [], []
+    image, inputs, skip = _load_image(dataset, scene_id, im_id)
     if image is None:
-        return rec
+        return ImageRecord(scene_id, im_id, 0.0, (), (skip.record(),), (), inputs)
     rgb, depth, K = image
     est_time = 0.0
     ranks = Counter()
@@ -126,25 +127,23 @@ def process_image(
     for det, obj_id, rank, usable in prepared:  # the record in the detector's order, as before
         where = {"obj_id": obj_id, "rank": rank, "score": float(det.score)}
         if isinstance(usable, Skip):
-            rec["skips"].append(Skip(usable.reason, usable.message, **where).record())
+            skips.append(Skip(usable.reason, usable.message, **where).record())
             continue
         if isinstance(results[(obj_id, rank)], dict):
-            rec["pruned"].append(results[(obj_id, rank)])
+            pruned.append(results[(obj_id, rank)])
             continue
         est, dt = results[(obj_id, rank)]
         if isinstance(est, Exception):
             reason, why = _estimation_skip_class(est)
-            rec["skips"].append(Skip(reason, why, **where).record())  # costs this detection only
+            skips.append(Skip(reason, why, **where).record())  # costs this detection only
             continue
         est_time += dt
         R, t = _np(est.R).reshape(3, 3), _np(est.t).reshape(3)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
-            rec["skips"].append(
-                Skip(SkipReason.NON_FINITE_POSE, "estimation returned a non-finite pose", **where).record()
-            )
+            skips.append(Skip(SkipReason.NON_FINITE_POSE, "estimation returned a non-finite pose", **where).record())
             continue
         gate = getattr(est, "gate", None)
-        rec["estimates"].append(
+        estimates.append(
             {
                 "obj_id": obj_id,
                 "rank": rank,
@@ -162,8 +161,7 @@ def process_image(
         )
     # the detector's time for the image (one value per image in CNOS files; -1 = unknown -> 0)
     det_time = max([float(getattr(d, "time", 0.0) or 0.0) for d in dets] + [0.0])
-    rec["time"] = est_time + det_time
-    return rec
+    return ImageRecord(scene_id, im_id, est_time + det_time, estimates, skips, pruned, inputs)
 
 
 #: what an estimator may raise on one detection: reported as that detection's skip, the run goes on

@@ -17,44 +17,49 @@ from ..errors import BopInputError
 from ..formats.dataset import BopDataset
 from ..formats.submission import Estimate, validate_csv, write_csv
 from ..integrity.fingerprint import image_hashes
+from ..integrity.image_record import ImageRecord
 from ..integrity.runcache import cache_path, read_cache
 from ..integrity.skips import Skip, SkipReason, one_line, reason_of
 
 
 @dataclass
 class RunResult:
+    """What :func:`run.driver.run` did: the CSV written, its images and estimates, the skips
+    (``_skips.json``'s dicts), the target objects without a detection, the records
+    ({(scene_id, im_id): ImageRecord}) the outputs were written from."""
+
     out_csv: Path
     n_images: int
     n_estimates: int
     skips: list[dict]
     no_detection: list[dict]
-    records: dict
+    records: dict[tuple[int, int], ImageRecord]
     summary_path: Path | None = None
     problems: list = field(default_factory=list)  # validator errors of the written CSV
     elapsed_s: float = 0.0
 
 
-def records_to_estimates(records: dict, max_per_image: int | None = None) -> list:
-    """Cache records -> submission.Estimate list, sorted by (scene, image, object, rank);
+def records_to_estimates(records: dict[tuple[int, int], ImageRecord], max_per_image: int | None = None) -> list:
+    """Image records -> submission.Estimate list, sorted by (scene, image, object, rank);
     ``max_per_image``: only the best-scored estimates of each image (the 6D detection task's 100;
     ties: the (object, rank) order)."""
     out = []
     for key in sorted(records):
         rec = records[key]
-        ests = sorted(rec["estimates"], key=lambda e: (e["obj_id"], e["rank"]))
+        ests = sorted(rec.estimates, key=lambda e: (e["obj_id"], e["rank"]))
         if max_per_image is not None and len(ests) > max_per_image:
             kept = sorted(range(len(ests)), key=lambda i: (-ests[i]["score"], i))[:max_per_image]
             ests = [ests[i] for i in sorted(kept)]
         for e in ests:
             out.append(
                 Estimate(
-                    rec["scene_id"],
-                    rec["im_id"],
+                    rec.scene_id,
+                    rec.im_id,
                     e["obj_id"],
                     e["score"],
                     np.asarray(e["R"], np.float64).reshape(3, 3),
                     np.asarray(e["t"], np.float64),
-                    float(rec["time"]),
+                    float(rec.time_s),
                 )
             )
     return out
@@ -96,12 +101,7 @@ def _write_outputs_unchecked(
     out_csv = Path(out_csv)
     out_csv.parent.mkdir(parents=True, exist_ok=True)
     write_csv(out_csv, records_to_estimates(records, max_per_image))
-    skips = [
-        {"scene_id": r["scene_id"], "im_id": r["im_id"], **s}
-        for k in sorted(records)
-        for r in [records[k]]
-        for s in r["skips"]
-    ] + rejected
+    skips = [s for k in sorted(records) for s in records[k].image_skips()] + rejected
     stem = out_csv.with_name(out_csv.stem)
     by_reason = skip_counts(skips)
     atomic_write_text(
@@ -111,17 +111,17 @@ def _write_outputs_unchecked(
     atomic_write_text(Path(f"{stem}_skips.md"), skips_markdown(out_csv.name, skips, no_detection, by_reason))
     timings = defaultdict(list)
     for r in records.values():
-        for e in r["estimates"]:
+        for e in r.estimates:
             timings["total"].append(e["wall_s"])
             for k, v in e["timings"].items():
                 timings[k].append(v)
     summary = {
         "run": fingerprint,
         "n_images": len(records),
-        "n_estimates": sum(len(r["estimates"]) for r in records.values()),
+        "n_estimates": sum(len(r.estimates) for r in records.values()),
         "n_skipped": len(skips),
         # detections not estimated because they could not be kept (run.process_image, target task)
-        "n_pruned": sum(len(r.get("pruned", ())) for r in records.values()),
+        "n_pruned": sum(len(r.pruned or ()) for r in records.values()),
         "n_targets_without_detection": len(no_detection),
         "median_s_per_detection": {k: float(np.median(v)) for k, v in timings.items()},
         **extra,
@@ -187,17 +187,17 @@ def skips_markdown(csv_name: str, skips: list[dict], no_detection: list[dict], b
     return "\n".join(lines).rstrip("\n") + "\n"
 
 
-def _resumable_records(cpath: Path, fingerprint: dict, dataset: BopDataset, keys, log) -> dict:
+def _resumable_records(cpath: Path, fingerprint: dict, dataset: BopDataset, keys, log) -> dict[tuple, ImageRecord]:
     """The cache's finished images (same fingerprint), less those whose image files changed since
     (their sha256 in the record differs from the file's now): those are recomputed, with a warning."""
     records = read_cache(cpath, fingerprint, log=log)
     wanted = set(keys)
-    for key in sorted(k for k in records if k in wanted and "inputs" in records[k]):
+    for key in sorted(k for k in records if k in wanted and records[k].inputs is not None):
         try:
             now = image_hashes(dataset.scene(key[0]), key[1])
         except BopInputError:
             now = None
-        if now != records[key]["inputs"]:
+        if now != records[key].inputs:
             log(
                 f"warning: the image files of scene {key[0]} image {key[1]} changed since they were estimated; "
                 f"recomputing that image"

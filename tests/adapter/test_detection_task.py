@@ -21,6 +21,7 @@ from bop_toolkit_adapter.run import cli as runcli
 from bop_toolkit_adapter.cli import main
 from bop_toolkit_adapter.formats.dataset import BopDataset
 from bop_toolkit_adapter.formats.detections import load_detections
+from bop_toolkit_adapter.integrity.image_record import ImageRecord
 from bop_toolkit_adapter.references.provider import ReferenceProvider
 from bop_toolkit_adapter.run.scoring import combined_score
 from bop_toolkit_adapter.formats.submission import read_csv
@@ -119,15 +120,15 @@ def test_score_floor_and_per_image_cap(mini, capsys):
 def test_records_cap_keeps_the_100_best_in_file_order():
     rng = np.random.default_rng(0)
     scores = rng.uniform(size=150)
-    rec = {
-        "scene_id": 1,
-        "im_id": 0,
-        "time": 1.0,
-        "estimates": [
+    rec = ImageRecord(
+        scene_id=1,
+        im_id=0,
+        time_s=1.0,
+        estimates=[
             {"obj_id": i % 5 + 1, "rank": i // 5, "score": float(s), "R": np.eye(3).ravel().tolist(), "t": [0, 0, 500]}
             for i, s in enumerate(scores)
         ],
-    }
+    )
     ests = runmod.records_to_estimates({(1, 0): rec}, max_per_image=100)
     assert len(ests) == 100 and sorted(e.score for e in ests) == sorted(scores.tolist())[50:]
     assert [(e.obj_id) for e in ests] == sorted(e.obj_id for e in ests)  # (object, rank) order kept
@@ -205,7 +206,7 @@ def _image_with_k_detections(mini, k=3):
 
 
 def _strip(rec):
-    return [{k: v for k, v in e.items() if k not in ("wall_s", "timings")} for e in rec["estimates"]], rec["skips"]
+    return [{k: v for k, v in e.items() if k not in ("wall_s", "timings")} for e in rec.estimates], rec.skips
 
 
 def test_process_image_batches_the_detections_of_an_object(mini):
@@ -221,7 +222,7 @@ def test_process_image_batches_the_detections_of_an_object(mini):
         counts[d.obj_id] = counts.get(d.obj_id, 0) + 1
     # one call per object with several detections, holding all of them; single ones go alone
     assert sorted(est.batches) == sorted(n for n in counts.values() if n > 1) and max(est.batches) > 1
-    assert _strip(batched) == _strip(plain) and len(plain["estimates"]) == len(dets)
+    assert _strip(batched) == _strip(plain) and len(plain.estimates) == len(dets)
 
 
 def test_failed_batch_is_redone_one_detection_at_a_time(mini):
@@ -235,6 +236,6 @@ def test_failed_batch_is_redone_one_detection_at_a_time(mini):
     bad = next(d for d in dets if counts[d.obj_id] > 1)
     est = BatchingOracle(mini.ds, fail_batch=True, bad_area=int(np.asarray(bad.mask).sum()))
     rec = runmod.process_image(mini.ds, *key, dets, refs, est)
-    assert est.batches and len(rec["estimates"]) == len(dets) - 1
-    (skip,) = rec["skips"]
+    assert est.batches and len(rec.estimates) == len(dets) - 1
+    (skip,) = rec.skips
     assert skip["obj_id"] == bad.obj_id and "this detection breaks the estimator" in skip["reason"]

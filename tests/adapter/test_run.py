@@ -160,7 +160,7 @@ def test_selection_and_reported_skips(syn):
     assert [(r[1], r[2]) for r in rows] == [(0, 1), (0, 2), (3, 2)]
     # the CSV score: det_score ** 3 * clip(pose_score, 0, 1) (run.scoring); both parts in the cache
     cached = sorted(
-        (r["im_id"], e["obj_id"], e["det_score"], e["pose_score"]) for r in res.records.values() for e in r["estimates"]
+        (r.im_id, e["obj_id"], e["det_score"], e["pose_score"]) for r in res.records.values() for e in r.estimates
     )
     assert [c[2] for c in cached] == pytest.approx([0.9, 0.8, 0.8])
     assert [r[3] for r in rows] == pytest.approx([d**3 * min(max(p, 0.0), 1.0) for *_, d, p in cached], abs=1e-6)
@@ -214,6 +214,45 @@ def test_interrupt_then_resume_gives_same_csv(syn):
     assert _rows(out) == _rows(full.out_csv)
 
 
+def test_resume_from_an_old_layout_cache_gives_the_same_outputs(syn):
+    """A cache of the same version and fingerprint written before ``pruned``, a skip's ``class`` and
+    the estimates' det_score / pose_score / n_hypotheses existed (a skip whose message older code
+    wrote loses its class; one that names its file keeps it): nothing is redone, the CSV and the
+    skip counts are those of a fresh run, and every record reads back as the line it was."""
+    from bop_toolkit_adapter.integrity.skips import legacy_reason
+
+    full = _run(syn, syn.tmp / "full" / "fake_syn-test.csv")
+    out = syn.tmp / "old" / "fake_syn-test.csv"
+    _run(syn, out)
+    cache = runmod.cache_path(out)
+    header, *lines = cache.read_text().splitlines()
+    old = []
+    for line in lines:
+        rec = json.loads(line)
+        rec.pop("pruned")
+        for s in rec["skips"]:
+            if legacy_reason(s["reason"]).value == s["class"]:
+                s.pop("class")
+        for e in rec["estimates"]:
+            for k in ("det_score", "pose_score", "n_hypotheses"):
+                e.pop(k)
+        old.append(json.dumps(rec))
+    cache.write_text("\n".join([header, *old]) + "\n")
+    first_csv = out.read_bytes()
+    out.unlink()
+    est = FakeEstimator()
+    res = _run(syn, out, estimator=est)
+    assert est.calls == 0 and _rows(out) == _rows(full.out_csv)
+    assert out.read_bytes() == first_csv  # the time column (wall times) too: the cached one
+    skips = {p: json.loads(p.with_name("fake_syn-test_skips.json").read_text()) for p in (out, full.out_csv)}
+    assert skips[out]["counts"] == skips[full.out_csv]["counts"] and skips[out]["counts"]
+    where = [[(s["im_id"], s["obj_id"], s["reason"]) for s in skips[p]["skips"]] for p in (out, full.out_csv)]
+    assert where[0] == where[1]
+    assert any("class" not in s for line in old for s in json.loads(line)["skips"])
+    assert [json.dumps(r.to_json()) for r in res.records.values()] == old
+    assert cache.read_text().splitlines()[1:] == old  # the resume wrote nothing into it
+
+
 def test_truncated_cache_line_is_ignored_and_other_settings_refused(syn):
     out = syn.tmp / "c" / "fake_syn-test.csv"
     _run(syn, out)
@@ -242,7 +281,7 @@ def test_gt_detections_oracle(syn):
     res = _run(syn, syn.tmp / "gt" / "fake_syn-test.csv", detections="gt")
     rows = _rows(res.out_csv)
     assert len(rows) == 7  # every target except object 3 (no reference)
-    first = min(res.records.items())[1]["estimates"][0]
+    first = min(res.records.items())[1].estimates[0]
     assert first["det_score"] == pytest.approx(0.9)  # detection score = visib_fract
     assert rows[0][3] == pytest.approx(0.9**3 * min(first["pose_score"], 1.0), abs=1e-6)
 
