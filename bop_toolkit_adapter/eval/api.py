@@ -2,8 +2,10 @@
 
 The work lives in :mod:`bop_toolkit_adapter.eval` (selection, pose errors, VSD rendering, parallel
 split by image, scoring, report, CLI); this module keeps the public names in one place:
-:func:`evaluate`, :func:`write_outputs`, :func:`summary_markdown`, :func:`plot_per_object`,
-:func:`add_parser`, :func:`main`, :data:`GT_RENDER_CACHE` and the protocol's constants.
+:func:`evaluate_run` (with :class:`EvalOptions`: the one path from a CSV to the scores and
+reports, which the ``eval`` command and the eval driver both take), :func:`evaluate`,
+:func:`write_outputs`, :func:`summary_markdown`, :func:`plot_per_object`, :func:`add_parser`,
+:func:`main`, :data:`GT_RENDER_CACHE` and the protocol's constants.
 """
 
 from __future__ import annotations
@@ -22,11 +24,16 @@ from .constants import (
     VSD_THRESHOLDS,
 )
 from .core import evaluate
+from .evaluation import EvalOptions, EvalReport, EvalResult, evaluate_run
 from .parallel import default_workers
 from .report import plot_per_object, summary_markdown, write_outputs
 from .vsd_stage import GT_RENDER_CACHE
 
 __all__ = [
+    "evaluate_run",
+    "EvalOptions",
+    "EvalReport",
+    "EvalResult",
     "evaluate",
     "write_outputs",
     "summary_markdown",

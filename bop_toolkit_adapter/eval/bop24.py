@@ -316,14 +316,15 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def main_bop24(args) -> int:
-    """Validate the CSV (as ``check``), score it, publish the outputs into ``--out`` as one set
-    (eval.publish: the folder locked, both files or neither), print the toolkit's keys. Exit
+    """Validate the CSV (as ``check``), score it (``evaluation.evaluate_run``), publish the outputs
+    into ``--out`` as one set (eval.publish: the folder locked, both files or neither), print the
+    toolkit's keys. Exit
     status: 0 scored; 1 the CSV fails the check or nothing of it is scored (nothing written);
     BopInputError (2) for bad input or a locked ``--out``.
 
     ``args``: the namespace of :func:`add_arguments`, or of ``bop-oneviewall eval`` (a ``--targets``
     left at the BOP19 default means ``test_targets_bop24.json``; a missing ``device`` means CPU)."""
-    from .cli import csv_problems
+    from .evaluation import EvalOptions, evaluate_run
 
     targets = getattr(args, "targets", None)
     if not targets or targets == "test_targets_bop19.json":
@@ -331,13 +332,13 @@ def main_bop24(args) -> int:
     ds = BopDataset(args.dataset, args.bop_path, split=getattr(args, "split", "test"))
     if not Path(args.results).is_file():
         raise BopInputError("results file not found", args.results)
+    options = EvalOptions(task="bop24", targets=targets, device=getattr(args, "device", None), check_csv=True)
     with eval_outputs(args.out) as staging:
-        if csv_problems(args.results, ds):
+        result = evaluate_run(ds, args.results, staging.dir, options)
+        if result.csv_problems:
             return 1
-        scores = evaluate_bop24(
-            ds, args.results, staging.dir, targets_filename=targets, device=getattr(args, "device", None)
-        )
-        if not scores.get("n_estimates_scored"):
+        scores = result.scores
+        if not result.scored:
             print(
                 f"error: nothing scored: none of the {scores.get('n_estimates')} estimates of {args.results} is in "
                 f"an image of {targets}; nothing written to {args.out}",

@@ -1,10 +1,13 @@
 """``bop-oneviewall eval``: refuse a CSV whose file name breaks the leaderboard's contract
 (``METHOD_DATASET-SPLIT[-SPLITTYPE][_ID].csv`` naming --dataset / --split) unless
-``--allow-name-mismatch``, validate it as ``check`` does, score it with N worker processes and
-publish the outputs into ``--out`` as one set (:mod:`.publish`: one eval per folder, all files or
-none). Exit status as ``run``: 0 scored; 1 the CSV fails the check, or no estimate of it is of a
+``--allow-name-mismatch``, validate it as ``check`` does, score it with N worker processes
+(``evaluation.evaluate_run``, the path the eval driver takes too) and publish the outputs into
+``--out`` as one set (:mod:`.publish`: one eval per folder, all files or none). Exit status as
+``run``: 0 scored; 1 the CSV fails the check, or no estimate of it is of a
 target (nothing scored); 2 bad input, or an unusable or locked ``--out``; 130 interrupted (Ctrl-C,
-SIGTERM: the workers are ended, nothing is published)."""
+SIGTERM: the workers are ended, nothing is published).
+
+``csv_problems`` lives in :mod:`.evaluation` (imported here by its old name)."""
 
 from __future__ import annotations
 
@@ -15,13 +18,12 @@ import torch
 
 from ..errors import BopInputError
 from ..formats.dataset import BopDataset
-from ..formats.submission import parse_result_filename, validate_csv
+from ..formats.submission import parse_result_filename
 from ..integrity.interrupt import sigterm_as_interrupt
 from .args import add_scoring_inputs
 from .bop24 import main_bop24
 from .constants import ALL_ERRORS, DEFAULT_ERRORS, HEADLINE_KEYS
-from .core import evaluate
-from .parallel import default_workers
+from .evaluation import EvalOptions, csv_problems, evaluate_run  # noqa: F401 (csv_problems: its old home)
 from .publish import eval_outputs
 from .report import OUTPUT_NAMES
 
@@ -107,22 +109,6 @@ def check_result_name(path, dataset: str, split: str, allow: bool) -> None:
         print(f"warning: {w}", file=sys.stderr)
 
 
-def csv_problems(results, dataset: BopDataset) -> int:
-    """The CSV checked as ``check`` does (the name aside), except for obj_ids: its errors printed (at
-    most 20, each with its line) and counted. Rows whose obj_id is not an object of ``dataset`` are
-    no error here: the scorers ignore them (one warning, counted in the scores), as the toolkit's
-    check accepts them and its eval ignores them; ``bop-oneviewall check`` keeps refusing them."""
-    problems = [p for p in validate_csv(results, obj_ids=None, check_name=False) if p.severity == "error"]
-    for p in problems[:20]:
-        print(p.format(results), file=sys.stderr)
-    if problems:
-        print(
-            f"error: {len(problems)} problem(s) in the results file {results}; see 'bop-oneviewall check'; not scored",
-            file=sys.stderr,
-        )
-    return len(problems)
-
-
 def main(args) -> int:
     """``bop-oneviewall eval``; the exit status of the module docstring (2 is raised to the CLI)."""
     with sigterm_as_interrupt():
@@ -142,22 +128,21 @@ def _main_bop19(args) -> int:
     ds = BopDataset(args.dataset, args.bop_path, split=args.split)
     if not Path(args.results).is_file():
         raise BopInputError("results file not found", args.results)
-    errors = tuple(e.strip() for e in args.errors.split(",") if e.strip())
-    workers = args.workers if getattr(args, "workers", None) else default_workers()
+    options = EvalOptions(
+        task="bop19",
+        targets=args.targets,
+        errors=tuple(e.strip() for e in args.errors.split(",") if e.strip()),
+        device=args.device,
+        workers=getattr(args, "workers", None) or None,
+        progress=not args.no_progress,
+        check_csv=True,
+    )
     with eval_outputs(args.out) as staging:
-        if csv_problems(args.results, ds):
+        result = evaluate_run(ds, args.results, staging.dir, options)
+        if result.csv_problems:
             return 1
-        scores = evaluate(
-            ds,
-            args.results,
-            staging.dir,
-            targets_filename=args.targets,
-            errors=errors,
-            device=args.device,
-            progress=not args.no_progress,
-            workers=workers,
-        )
-        if not scores.get("n_estimates_scored"):
+        scores = result.scores
+        if not result.scored:
             print(
                 f"error: nothing scored: none of the {scores.get('n_estimates')} estimates of {args.results} is of a "
                 f"target of {args.targets}; nothing written to {args.out}",

@@ -28,15 +28,32 @@ import sys
 from pathlib import Path
 
 from ..errors import BopInputError
-from ..integrity.fingerprint import code_version
 from ..integrity.interrupt import sigterm_as_interrupt
 from ..references.onboarding import KINDS as ONBOARDING_KINDS
 from ..run import parse_images, select_images
 from ..run.selection import BOP24_TARGETS, image_keys
-from .bop24 import SCORE_KEYS, evaluate_bop24
-from .cli import add_name_override, check_result_name, csv_problems
+from .bop24 import SCORE_KEYS
+from .cli import add_name_override, check_result_name
+from .evaluation import EvalOptions, EvalReport, csv_problems, evaluate_run, per_estimate_errors
 from .publish import eval_outputs
-from .report import command_block
+from .report import code_version_text as _code_version
+from .report import errors_markdown, is_num, write_eval_md
+
+__all__ = [  # errors_markdown, per_estimate_errors, write_eval_md: their old home (eval.report, eval.evaluation)
+    "EVAL_OUTPUTS",
+    "build_parser",
+    "check_inputs",
+    "errors_markdown",
+    "main",
+    "per_estimate_errors",
+    "resolve_references",
+    "run_method",
+    "score_line",
+    "score_targets",
+    "write_bop24_targets",
+    "write_eval_md",
+    "write_targets_subset",
+]
 
 BOP_DATASETS_URL = "https://bop.felk.cvut.cz/datasets/"
 BOP23_DETECTIONS_URL = "https://bop.felk.cvut.cz/challenges/bop-challenge-2023/#task-4"
@@ -101,16 +118,6 @@ def resolve_references(spec: str, dataset, log=print) -> str:
     return "rendered"
 
 
-def evaluate_csv(dataset, csv_path, out_dir, targets_file: Path | None = None) -> dict:
-    """The scorer engineer's evaluate(dataset, csv, out_dir) -> dict with bop19_* keys. With
-    ``targets_file`` (a subset of test_targets_bop19.json: the images that were run) only those
-    targets count."""
-    from .api import default_workers, evaluate
-
-    kw = {"targets_filename": str(Path(targets_file).resolve())} if targets_file else {}
-    return evaluate(dataset, csv_path, out_dir, progress=False, workers=default_workers(), **kw)
-
-
 def write_targets_subset(dataset, images=None, max_images=None, path: Path | None = None) -> Path | None:
     """When the run was restricted (--images / --max-images): write the BOP19 targets of those images
     to ``path`` (JSON, same format) and return it; else None."""
@@ -156,115 +163,32 @@ def _score_detection_task(
     args, dataset, csv_path: Path, out_dir: Path, command: str, run_summary: dict | None, code_version: str
 ) -> int:
     """``make eval TASK=detection``: the CSV scored on the BOP 2024 6D detection task
-    (eval_bop24.evaluate_bop24: scores_bop24.json, scores_bop24_details.json), and eval.md, all
-    written into ``out_dir`` (the staging folder); 1 when nothing is scored."""
+    (``evaluation.evaluate_run``, task bop24: scores_bop24.json, scores_bop24_details.json), and
+    eval.md, all written into ``out_dir`` (the staging folder); 1 when nothing is scored."""
     targets_file = write_bop24_targets(dataset, args.images, args.max_images, out_dir / "targets_evaluated_bop24.json")
     if targets_file:
         print(f"scoring the images that were run only ({targets_file})")
-    kw = {"targets_filename": str(Path(targets_file).resolve())} if targets_file else {}
-    scores = evaluate_bop24(
+    options = EvalOptions(
+        task="bop24",
+        targets=str(Path(targets_file).resolve()) if targets_file else None,
+        device=args.device,
+        max_estimates_per_image=args.max_per_image,
+        report=EvalReport(command, run_summary, code_version),
+    )
+    result = evaluate_run(
         dataset,
         csv_path,
         out_dir,
-        device=args.device,
-        max_estimates_per_image=args.max_per_image,
-        **kw,
+        options,
+        on_scored=lambda sc: print(f"scores ({csv_path.name}): {bop24_score_line(sc)}"),
     )
-    if not scores.get("n_estimates_scored"):
+    if not result.scored:
         print(
             f"error: nothing scored: no estimate of {csv_path} is in an image of the targets; not written",
             file=sys.stderr,
         )
         return 1
-    print(f"scores ({csv_path.name}): {bop24_score_line(scores)}")
-    lines = [
-        f"# {csv_path.name} (6D detection task, BOP 2024)",
-        "",
-        *command_block(command),
-        "| " + " | ".join(SCORE_KEYS) + " |",
-        "|---" * len(SCORE_KEYS) + "|",
-        "| " + " | ".join(_fmt(scores.get(k)) for k in SCORE_KEYS) + " |",
-        "",
-        f"Estimates: {scores['n_estimates']} ({scores['n_estimates_kept']} within the per-image cap, "
-        f"{scores['n_estimates_scored']} scored).",
-        "",
-        f"Code (at the start of this command): {code_version}.",
-        "",
-    ]
-    if run_summary:
-        lines += [
-            f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
-            f"{run_summary.get('n_skipped')} skipped; references: {run_summary.get('references')}.",
-            "",
-        ]
-    (out_dir / "eval.md").write_text("\n".join(lines))
     return 0
-
-
-def per_estimate_errors(dataset, csv_path) -> list[dict]:
-    """For each estimate of the CSV: the GT instance of its object in the image with the smallest ADD
-    (ADI for the dataset's symmetric objects) and the errors re (deg), te (mm), ADD, ADI (mm), and
-    ad / diameter; correct = ad < 0.1 diameter. Estimates of objects absent from the image: gt_id None."""
-    import numpy as np
-
-    from ..formats.submission import read_csv
-    from ..metrics import errors as E
-
-    sym = set(dataset.params.symmetric_obj_ids)
-    rows = []
-    for e in read_csv(csv_path):
-        gts = [g for g in dataset.scene(e.scene_id).gt.get(e.im_id, []) if g.obj_id == e.obj_id]
-        row = {"scene_id": e.scene_id, "im_id": e.im_id, "obj_id": e.obj_id, "score": e.score, "gt_id": None}
-        if gts:
-            pts = dataset.model(e.obj_id, eval_models=True).vertices
-            if len(pts) > 3000:
-                pts = pts[np.linspace(0, len(pts) - 1, 3000).astype(int)]
-            Rg = np.stack([g.R for g in gts])
-            tg = np.stack([g.t for g in gts])
-            Re, te_ = np.repeat(e.R[None], len(gts), 0), np.repeat(e.t[None], len(gts), 0)
-            add = E.add(Re, te_, Rg, tg, pts).numpy()
-            adi = E.adi(Re, te_, Rg, tg, pts).numpy()
-            ad = adi if e.obj_id in sym else add
-            i = int(np.argmin(ad))
-            diam = dataset.models_info[e.obj_id].diameter
-            row.update(
-                {
-                    "gt_id": gts[i].gt_id,
-                    "visib_fract": gts[i].visib_fract,
-                    "re_deg": float(E.re(e.R[None], Rg[i : i + 1])[0]),
-                    "te_mm": float(np.linalg.norm(e.t - tg[i])),
-                    "add_mm": float(add[i]),
-                    "adi_mm": float(adi[i]),
-                    "ad_over_diameter": float(ad[i] / diam),
-                    "correct_0.1d": bool(ad[i] < 0.1 * diam),
-                }
-            )
-        rows.append(row)
-    return rows
-
-
-def errors_markdown(rows: list[dict], title: str) -> str:
-    lines = [
-        f"# {title}",
-        "",
-        "ad = ADD (ADI for symmetric objects) to the nearest GT instance of the object.",
-        "",
-        "| scene | image | obj | score | gt | visib | re (deg) | te (mm) | ADD (mm) | ADI (mm) | ad/diam | <0.1d |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        if r["gt_id"] is None:
-            lines.append(
-                f"| {r['scene_id']} | {r['im_id']} | {r['obj_id']} | {r['score']:.3f} | - | - | - | - | - | - | - "
-                f"| no GT |"
-            )
-        else:
-            lines.append(
-                f"| {r['scene_id']} | {r['im_id']} | {r['obj_id']} | {r['score']:.3f} | {r['gt_id']} | "
-                f"{r['visib_fract']:.2f} | {r['re_deg']:.1f} | {r['te_mm']:.1f} | {r['add_mm']:.1f} | "
-                f"{r['adi_mm']:.1f} | {r['ad_over_diameter']:.3f} | {'yes' if r['correct_0.1d'] else 'no'} |"
-            )
-    return "\n".join(lines) + "\n"
 
 
 def score_line(scores: dict) -> str:
@@ -276,82 +200,7 @@ def score_line(scores: dict) -> str:
         ("ADD(-S)-0.1d", "add_s_0.1d"),
         ("time/image s", "bop19_average_time_per_image"),
     ]
-    return ", ".join(f"{n} {float(scores[k]):.4f}" for n, k in keys if k in scores and _is_num(scores[k]))
-
-
-def _is_num(x) -> bool:
-    try:
-        float(x)
-        return True
-    except (TypeError, ValueError):
-        return False
-
-
-def write_eval_md(
-    out_dir: Path,
-    scores: dict,
-    csv_path: Path,
-    command: str,
-    run_summary: dict | None = None,
-    code_version: str | None = None,
-):
-    lines = [
-        f"# {csv_path.name}",
-        "",
-        *command_block(command),
-        "| AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S)-0.1d | time/image (s) |",
-        "|---|---|---|---|---|---|",
-        "| "
-        + " | ".join(
-            _fmt(scores.get(k))
-            for k in (
-                "bop19_average_recall",
-                "bop19_average_recall_vsd",
-                "bop19_average_recall_mssd",
-                "bop19_average_recall_mspd",
-                "add_s_0.1d",
-                "bop19_average_time_per_image",
-            )
-        )
-        + " |",
-        "",
-    ]
-    per = scores.get("per_object") or {}
-    if per:
-        cols = ["AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "add_s_0.1d"]
-        lines += ["| obj | name | GT instances | " + " | ".join(cols) + " |", "|---" * (len(cols) + 3) + "|"]
-        for obj in sorted(per, key=lambda o: int(o)):
-            d = per[obj]
-            lines.append(
-                f"| {obj} | {d.get('name') or '-'} | {d.get('n_targets', '-')} | "
-                + " | ".join(_fmt(d.get(c)) for c in cols)
-                + " |"
-            )
-        lines.append("")
-    lines += [f"Code (at the start of this command): {code_version or _code_version()}.", ""]
-    if run_summary:
-        lines += [
-            f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
-            f"{run_summary.get('n_skipped')} skipped, {run_summary.get('n_targets_without_detection')} targets "
-            f"without detection; references: {run_summary.get('references')}.",
-            "",
-        ]
-    (out_dir / "eval.md").write_text("\n".join(lines))
-
-
-def _code_version() -> str:
-    """git commit of the package, plus the method files changed since (the run used the working tree)."""
-    info = code_version()
-    if not info["commit"]:
-        return "unknown"
-    head = info["commit"][:7]
-    if not info["dirty"]:
-        return f"commit {head}"
-    return f"commit {head} + uncommitted changes (diff sha256 {info['diff_sha256'][:12]})"
-
-
-def _fmt(v) -> str:
-    return f"{float(v):.4f}" if _is_num(v) else ("-" if v is None else str(v))
+    return ", ".join(f"{n} {float(scores[k]):.4f}" for n, k in keys if k in scores and is_num(scores[k]))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -461,29 +310,30 @@ def score_targets(
     run_summary: dict | None,
     code_version: str,
 ) -> dict | None:
-    """The BOP19 target task's scoring of ``csv_path`` (only the targets of the images that were run
-    when --images / --max-images restricted the run), the errors table (--errors-table), overlays
-    (--overlays N) and eval.md, all written into ``stage`` (published into ``out_dir`` by the
-    caller). Returns the scores (evaluate's dict), or None when nothing is scored (said on stderr)."""
+    """The BOP19 target task's scoring of ``csv_path`` (``evaluation.evaluate_run``; only the
+    targets of the images that were run when --images / --max-images restricted the run), the errors
+    table (--errors-table), overlays (--overlays N) and eval.md, all written into ``stage``
+    (published into ``out_dir`` by the caller). Returns the scores (evaluate's dict), or None when
+    nothing is scored (said on stderr)."""
     targets_file = write_targets_subset(dataset, args.images, args.max_images, stage / "targets_evaluated.json")
     if targets_file:
         print(f"scoring the targets of the images that were run only ({out_dir / targets_file.name})")
-    scores = evaluate_csv(dataset, csv_path, stage, targets_file)
-    if not scores.get("n_estimates_scored"):
+    options = EvalOptions(
+        task="bop19",
+        targets=str(Path(targets_file).resolve()) if targets_file else None,
+        errors_table=bool(args.errors_table),
+        overlays=int(args.overlays),
+        report=EvalReport(command, run_summary, code_version),
+    )
+    result = evaluate_run(
+        dataset, csv_path, stage, options, on_scored=lambda sc: print(f"scores ({csv_path.name}): {score_line(sc)}")
+    )
+    if not result.scored:
         print(f"error: nothing scored: no estimate of {csv_path} is of a target; not written", file=sys.stderr)
         return None
-    if args.errors_table:
-        rows = per_estimate_errors(dataset, csv_path)
-        (stage / "errors_per_estimate.json").write_text(json.dumps(rows, indent=1))
-        (stage / "errors_per_estimate.md").write_text(errors_markdown(rows, f"Per-estimate errors of {csv_path.name}"))
-    print(f"scores ({csv_path.name}): {score_line(scores)}")
     if args.overlays > 0:
-        from .overlays import write_overlays
-
-        paths = write_overlays(dataset, csv_path, stage / "overlays", n_images=args.overlays)
-        print(f"overlays: {len(paths)} images in {out_dir / 'overlays'}")
-    write_eval_md(stage, scores, csv_path, command, run_summary, code_version)
-    return scores
+        print(f"overlays: {len(result.overlays)} images in {out_dir / 'overlays'}")
+    return result.scores
 
 
 def _main(args, command: str) -> int:

@@ -1,7 +1,9 @@
 """Outputs of a scoring run: ``scores_bop19.json`` (the toolkit's keys plus ours), ``summary.md``
 (headline scores, per object, per scene) and ``per_object_recall.png``, written as one set: into a
 staging folder, then published together (:mod:`.publish`), so that no partial set is ever left
-under the final names."""
+under the final names. Also the eval driver's reports (written by ``evaluation.evaluate_run``):
+``eval.md`` (:func:`write_eval_md`, :func:`write_eval_md_bop24`) and the per-estimate errors table
+(:func:`errors_markdown`)."""
 
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ import numpy as np
 
 from bop_oneviewall.io import atomic_path, atomic_write_text
 
+from ..integrity.fingerprint import code_version
 from .constants import HEADLINE_KEYS
 
 
@@ -145,3 +148,139 @@ def write_outputs(scores: dict, out_dir) -> dict[str, Path]:
     finally:
         staging.discard()
     return {k: out / n for k, n in OUTPUT_NAMES.items()}
+
+
+def errors_markdown(rows: list[dict], title: str) -> str:
+    lines = [
+        f"# {title}",
+        "",
+        "ad = ADD (ADI for symmetric objects) to the nearest GT instance of the object.",
+        "",
+        "| scene | image | obj | score | gt | visib | re (deg) | te (mm) | ADD (mm) | ADI (mm) | ad/diam | <0.1d |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if r["gt_id"] is None:
+            lines.append(
+                f"| {r['scene_id']} | {r['im_id']} | {r['obj_id']} | {r['score']:.3f} | - | - | - | - | - | - | - "
+                f"| no GT |"
+            )
+        else:
+            lines.append(
+                f"| {r['scene_id']} | {r['im_id']} | {r['obj_id']} | {r['score']:.3f} | {r['gt_id']} | "
+                f"{r['visib_fract']:.2f} | {r['re_deg']:.1f} | {r['te_mm']:.1f} | {r['add_mm']:.1f} | "
+                f"{r['adi_mm']:.1f} | {r['ad_over_diameter']:.3f} | {'yes' if r['correct_0.1d'] else 'no'} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def is_num(x) -> bool:
+    try:
+        float(x)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
+def write_eval_md(
+    out_dir: Path,
+    scores: dict,
+    csv_path: Path,
+    command: str,
+    run_summary: dict | None = None,
+    code_version: str | None = None,
+):
+    """``eval.md`` of a BOP19 eval (the eval driver): the headline scores, per object, the code
+    version (None: now's) and the run's summary (``_run.json``, when there is one)."""
+    lines = [
+        f"# {csv_path.name}",
+        "",
+        *command_block(command),
+        "| AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S)-0.1d | time/image (s) |",
+        "|---|---|---|---|---|---|",
+        "| "
+        + " | ".join(
+            fmt(scores.get(k))
+            for k in (
+                "bop19_average_recall",
+                "bop19_average_recall_vsd",
+                "bop19_average_recall_mssd",
+                "bop19_average_recall_mspd",
+                "add_s_0.1d",
+                "bop19_average_time_per_image",
+            )
+        )
+        + " |",
+        "",
+    ]
+    per = scores.get("per_object") or {}
+    if per:
+        cols = ["AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "add_s_0.1d"]
+        lines += ["| obj | name | GT instances | " + " | ".join(cols) + " |", "|---" * (len(cols) + 3) + "|"]
+        for obj in sorted(per, key=lambda o: int(o)):
+            d = per[obj]
+            lines.append(
+                f"| {obj} | {d.get('name') or '-'} | {d.get('n_targets', '-')} | "
+                + " | ".join(fmt(d.get(c)) for c in cols)
+                + " |"
+            )
+        lines.append("")
+    lines += [f"Code (at the start of this command): {code_version or code_version_text()}.", ""]
+    if run_summary:
+        lines += [
+            f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
+            f"{run_summary.get('n_skipped')} skipped, {run_summary.get('n_targets_without_detection')} targets "
+            f"without detection; references: {run_summary.get('references')}.",
+            "",
+        ]
+    (out_dir / "eval.md").write_text("\n".join(lines))
+
+
+def code_version_text() -> str:
+    """git commit of the package, plus the method files changed since (the run used the working tree)."""
+    info = code_version()  # integrity.fingerprint
+    if not info["commit"]:
+        return "unknown"
+    head = info["commit"][:7]
+    if not info["dirty"]:
+        return f"commit {head}"
+    return f"commit {head} + uncommitted changes (diff sha256 {info['diff_sha256'][:12]})"
+
+
+def fmt(v) -> str:
+    return f"{float(v):.4f}" if is_num(v) else ("-" if v is None else str(v))
+
+
+def write_eval_md_bop24(
+    out_dir: Path,
+    scores: dict,
+    csv_path: Path,
+    command: str,
+    run_summary: dict | None = None,
+    code_version: str | None = None,
+):
+    """``eval.md`` of a 6D detection task eval (BOP 2024, the eval driver): the toolkit's keys, the
+    estimates kept and scored, the code version (None: now's) and the run's summary."""
+    from .bop24 import SCORE_KEYS
+
+    lines = [
+        f"# {csv_path.name} (6D detection task, BOP 2024)",
+        "",
+        *command_block(command),
+        "| " + " | ".join(SCORE_KEYS) + " |",
+        "|---" * len(SCORE_KEYS) + "|",
+        "| " + " | ".join(fmt(scores.get(k)) for k in SCORE_KEYS) + " |",
+        "",
+        f"Estimates: {scores['n_estimates']} ({scores['n_estimates_kept']} within the per-image cap, "
+        f"{scores['n_estimates_scored']} scored).",
+        "",
+        f"Code (at the start of this command): {code_version or code_version_text()}.",
+        "",
+    ]
+    if run_summary:
+        lines += [
+            f"Run: {run_summary.get('n_images')} images, {run_summary.get('n_estimates')} estimates, "
+            f"{run_summary.get('n_skipped')} skipped; references: {run_summary.get('references')}.",
+            "",
+        ]
+    (out_dir / "eval.md").write_text("\n".join(lines))
