@@ -207,6 +207,20 @@ class PipelineConfig:
     #: "outside" counts projected pixels outside the detection mask dilated by this many px.
     score_mask_dilation_px: int = 2
 
+    # --- the detection mask's repair (masks.py: gate_mask) ---
+    #: keep the mask's pixels with depth within mask_gate_frac * D of the robust centre of its densest
+    #: depth band (0 = the mask as given)
+    mask_gate_frac: float = 0.0
+    #: ... but only when that drops at least mask_gate_min_drop of them (a leak, not a good mask's edge)
+    mask_gate_min_drop: float = 0.0
+    #: re-estimate with the mask the pose predicts (pipeline.OneViewAll._refit): after the best pose
+    #: of a detection is chosen, the reference's silhouette at that pose, less the pixels whose depth
+    #: differs from the predicted one by more than mask_refit_frac * D (occluders in front, background
+    #: behind), becomes the mask of a second refinement from that pose (the refiner's "track" stage);
+    #: the refit pose is kept when it scores better against that mask
+    mask_refit: bool = False
+    mask_refit_frac: float = 0.1
+
     #: upright pruning keeps views whose camera height on the unit sphere (object z) is >= this.
     upright_tau: float = UPRIGHT_TAU
 
@@ -275,3 +289,41 @@ class PipelineConfig:
     def replace(self, **kw) -> "PipelineConfig":
         """A copy with the given fields changed (validated again)."""
         return replace(self, **kw)
+
+
+def parse_overrides(items) -> dict:
+    """PipelineConfig fields from ``FIELD=VALUE`` strings (the command line's ``--set``): the value
+    is read as a Python literal (``0.8``, ``True``, ``(0.4, 0.1)``, ``None``) and must have the
+    field's type (an int where a float is expected is accepted); a bare word is a string.
+    Raises BopInputError naming the item on an unknown field or a value of the wrong type.
+
+    Example:
+        >>> parse_overrides(["keep_frac=0.25", "coarse_radius=(0.5, 0.1)", "mode=lightweight"])
+        {'keep_frac': 0.25, 'coarse_radius': (0.5, 0.1), 'mode': 'lightweight'}
+    """
+    import ast
+    import dataclasses
+
+    defaults = {f.name: f.default for f in dataclasses.fields(PipelineConfig)}
+    out = {}
+    for item in items or ():
+        name, sep, text = str(item).partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise BopInputError(f"--set {item!r}: expected FIELD=VALUE")
+        if name not in defaults:
+            raise BopInputError(f"--set {item!r}: PipelineConfig has no field {name!r}")
+        try:
+            value = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            value = text.strip()
+        d = defaults[name]
+        if isinstance(d, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if isinstance(d, tuple) and isinstance(value, list):
+            value = tuple(value)
+        ok = d is None or value is None or type(value) is type(d)
+        if not ok:
+            raise BopInputError(f"--set {item!r}: {name} expects a {type(d).__name__}, got {value!r}")
+        out[name] = value
+    return out

@@ -16,6 +16,7 @@ import torch
 from .config import PipelineConfig
 from .errors import BopInputError
 from .geometry import ArrayLike, DeviceLike, as_tensor, backproject, crop_intrinsics, normals_from_xyz
+from .masks import gate_mask
 from .projection import SplatOutput, splat, transform_points
 from .shapes import check_shape
 from .windows import crop_window, mask_bbox_xywh, sample_crop
@@ -276,6 +277,8 @@ def build_context(
         sel = torch.randperm(P, generator=gen)[: config.max_reference_points].sort().values.to(pts.device)
         pts, col, mir = pts[sel], col[sel], mir[sel]
     xyz = backproject(depth, K_t)
+    if config.mask_gate_frac > 0:
+        m = gate_mask(m, depth, xyz, float(ref.size_mm), config.mask_gate_frac, min_drop_frac=config.mask_gate_min_drop)
     x0, y0, side = crop_window(bbox, (H, W), config.crop_scale)
     size = int(config.work_size)
     scale = size / side

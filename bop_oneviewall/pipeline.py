@@ -258,6 +258,14 @@ class OneViewAll:
         else:
             n = s.shape[0] // G
             best = (s.reshape(G, n).argmax(1) + torch.arange(G, device=s.device) * n).tolist()
+        if self.config.mask_refit and self.config.refine:
+            members = [ctx] if ctx.groups is None else ctx.extras["members"]
+            for j, b in enumerate(best):
+                Rj, tj = self._refit(members[j], R[b : b + 1], t[b : b + 1])
+                if Rj is not None:
+                    R, t, s = R.clone(), t.clone(), s.clone()
+                    R[b], t[b] = Rj[0], tj[0]
+                    s[b] = self.scorer.score(members[j], Rj, tj)[0]
         gates, terms = self._evidence(ctx, R[best], t[best], s[best])
         _sync(dev)
         t3 = time.perf_counter()
@@ -278,6 +286,39 @@ class OneViewAll:
         if keep_all and ctx.groups is None:
             out[0].R_all, out[0].t_all, out[0].scores_all = R.cpu().numpy(), t.cpu().numpy(), s.cpu().numpy()
         return out
+
+    def _refit(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor):
+        """Re-estimate one detection's pose (R (1,3,3), t (1,3) mm) with the mask that pose predicts
+        (config.mask_refit): the reference's silhouette at (R, t) in the full image, less the pixels
+        whose observed depth lies more than mask_refit_frac * D from the predicted depth (an occluder
+        in front, the background behind; pixels without depth stay). The refiner's "track" stage (or
+        its whole refinement) runs from (R, t) against that mask; (R', t') is returned when it
+        scores better than (R, t) against the same mask, else (None, None) (also when the predicted
+        mask keeps under a quarter of the detection's pixels with depth, or is empty)."""
+        cfg = self.config
+        H, W = ctx.depth_mm.shape
+        out = splat(
+            transform_points(ctx.points_obj, R, t),
+            None,
+            ctx.K,
+            H,
+            W,
+            kernel_lambda=cfg.splat_lambda,
+            near_mm=cfg.splat_near_mm,
+        )
+        zp, V, zq = out.xyz[0, ..., 2], out.valid[0], ctx.depth_mm
+        tol = cfg.mask_refit_frac * ctx.size_mm
+        m2 = V & ((zq <= 0) | ((zq - zp).abs() < tol))
+        n_depth = int((m2 & (zq > 0)).sum())
+        if n_depth < 0.25 * int((ctx.mask & (zq > 0)).sum()) or n_depth < cfg.icp_min_pairs:
+            return None, None
+        ctx2 = build_context(ctx.reference, ctx.rgb, zq, ctx.K, m2, config=cfg, device=zq.device)
+        if self._has_stage("track"):
+            R2, t2 = self.refiner.refine(ctx2, R, t, stage="track")
+        else:
+            R2, t2 = self.refiner.refine(ctx2, R, t)
+        s2 = self.scorer.score(ctx2, torch.cat([R, R2]), torch.cat([t, t2]))
+        return (R2, t2) if bool(s2[1] > s2[0]) else (None, None)
 
     def _evidence(self, ctx: QueryContext, R: torch.Tensor, t: torch.Tensor, s: torch.Tensor):
         """(gate (G,), terms {name: (G,)}) of the chosen pose of each detection when

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bop_oneviewall.config import parse_overrides
+
 from ..engine import EngineOptions, EstimatorFactory, make_engine
 from ..engine import add_arguments as add_engine_arguments
 from ..errors import BopInputError
@@ -77,6 +79,7 @@ def run_from_args(args: argparse.Namespace, log=print) -> RunResult:
     by :func:`add_arguments`; also used by eval_driver and regress). The driver (:func:`run`)
     checks and locks ``--out`` before any image is estimated."""
     check_numeric_args(args)
+    overrides = parse_overrides(args.set)  # --set FIELD=VALUE: refused before any work when wrong
     torch.set_num_threads(args.threads or 1)  # the workers' count too: same result any width
     dataset = BopDataset(args.dataset, args.bop_path, split=args.split)
     if not dataset.split_dir.is_dir():
@@ -87,7 +90,7 @@ def run_from_args(args: argparse.Namespace, log=print) -> RunResult:
     targets_by_image = image_keys(dataset, args.task)
     images = parse_images(args.images)
     keys = select_images(targets_by_image, images, args.max_images)
-    config = make_config(
+    values = dict(
         mode=args.mode,
         refiner=args.refiner,
         scorer=args.scorer,
@@ -99,6 +102,8 @@ def run_from_args(args: argparse.Namespace, log=print) -> RunResult:
         selection=args.selection,
         **({} if args.upright_pruning == "auto" else {"upright_pruning": args.upright_pruning == "on"}),
     )
+    values.update(overrides)  # any PipelineConfig field; --set has the last word
+    config = make_config(**values)
     # the workers start now and import the method while this process loads the detections and
     # references and hashes the inputs (engine.prestart); close() ends any the run did not use
     engine = make_engine(EngineOptions.from_args(args), log=log, n_images=len(keys))
@@ -274,6 +279,14 @@ def _method_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--device", default=None, help="torch device (default: the method's default)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="set any PipelineConfig field (bop_oneviewall/config.py), e.g. --set keep_frac=0.25; repeatable; "
+        "part of the run's fingerprint like every other option",
+    )
     p.add_argument(
         "--threads",
         type=int,

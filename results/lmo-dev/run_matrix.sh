@@ -94,6 +94,12 @@ config() {
     sel-evidence-lightweight-hard1-held20)   hard1; run $1 --detections $HARD1 --references $REAL --mode lightweight --images $HELDOUT20 --selection evidence ;;
     sel-evidence-lightweight-seg-held20)     seg; run $1 --detections $SEG --references $REAL --mode lightweight --images $HELDOUT20 --selection evidence ;;
     sel-evidence-lightweight-sim-held20)     run $1 --detections $DETS --references $REAL --mode lightweight --images $HELDOUT20 --selection evidence ;;
+    # the mask-repair study (masks.md): chosen on IMAGES20, reported on HELDOUT20 with default settings
+    masks-before-standard-*-held20|masks-before-lightweight-*-held20|masks-after-standard-*-held20|masks-after-lightweight-*-held20)
+      local tag=${1#masks-}; local when=${tag%%-*}; tag=${tag#*-}; local mode=${tag%%-*}; local src=${tag#*-}; src=${src%-held20}
+      local det=$DETS; [ "$src" = hard1 ] && { hard1; det=$HARD1; }; [ "$src" = seg ] && { seg; det=$SEG; }
+      local before=(); [ "$when" = before ] && before=(--set mask_refit=False --set mask_gate_frac=0)
+      run $1 --detections $det --references $REAL --mode $mode --images $HELDOUT20 "${before[@]}" ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac
 }
@@ -101,9 +107,13 @@ config() {
 ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight real-standard-on20 rendered-standard-on20 rendered-lightweight-on20 mirror-on-lightweight-on20 mirror-off-lightweight-on20 modes-on10-lightweight modes-on10-standard full-on10 bopframe-lightweight-on10 standard-on20 standard-on10 lightweight-on20 lightweight-on10 gt-masks-lightweight sim-k1-standard-on20 hard-standard-on20 hard-k1-standard-on20 task-detection-sim-on20 task-detection-hard-on20 heldout-hard1-k1 heldout-hard1"
 SEL="sel-choice-hard-on20 sel-choice-sim-on10"
 for m in standard lightweight; do for src in hard1 seg sim; do SEL="$SEL sel-geometric-$m-$src-held20 sel-evidence-$m-$src-held20"; done; done
-ALL="$ALL $SEL"
+MASKS=""
+for m in standard lightweight; do for src in hard1 seg sim; do MASKS="$MASKS masks-before-$m-$src-held20 masks-after-$m-$src-held20"; done; done
+ALL="$ALL $SEL $MASKS"
 for c in ${@:-$ALL}; do config $c; done
+[ -n "${NO_SUMMARY:-}" ] && { $PY $D/masks_table.py; exit 0; }  # only these configs' table (no re-scoring of others)
 $PY $D/summarize.py
+$PY $D/masks_table.py
 $PY $D/exponent_sweep.py   # the K = 3 runs re-scored with other exponents (from their caches)
 # best-of-K by the bundled scorer's own errors, of the K = 3 runs that are there
 ORC=$(for c in hard-standard-on20 heldout-hard1 sel-choice-hard-on20 sel-geometric-standard-hard1-held20 sel-geometric-standard-seg-held20 sel-geometric-standard-sim-held20 sel-geometric-lightweight-hard1-held20 sel-geometric-lightweight-seg-held20 sel-geometric-lightweight-sim-held20; do [ -f $D/$c/targets_evaluated.json ] && echo $D/$c; done)

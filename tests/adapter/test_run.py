@@ -405,3 +405,21 @@ def test_skip_class_comes_from_the_class_not_the_words():
     worker = Skip(SkipReason.WORKER_FAILURE, "worker failure: 3 tries; last: ValueError: no mask here").record()
     old_cache = {"obj_id": 1, "reason": "estimation failed: RuntimeError: empty mask"}  # no class: by its start
     assert skip_counts([worker, old_cache]) == {"worker failure": 1, "estimation failed": 1}
+
+
+def test_set_changes_a_config_field_and_a_wrong_one_is_one_line(syn, capsys):
+    """``--set FIELD=VALUE`` reaches the method's PipelineConfig (recorded in the run's config) and a
+    field the config does not have is refused before any work: exit 2, one line naming it."""
+    from bop_toolkit_adapter.cli import main
+
+    base = ["run", "--dataset", "syn", "--bop-path", str(syn.bop), "--detections", str(syn.dets)]
+    base += ["--references", "auto", "--mode", "lightweight", "--quiet", "--max-images", "1"]
+    out = syn.tmp / "bad" / "oneviewall_syn-test.csv"
+    assert main(base + ["--out", str(out), "--set", "mask_gate_radius=1"]) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines() == ["error: --set 'mask_gate_radius=1': PipelineConfig has no field 'mask_gate_radius'"]
+    assert not out.exists()
+    out = syn.tmp / "ok" / "oneviewall_syn-test.csv"
+    assert main(base + ["--out", str(out), "--set", "keep_min=4", "--set", "mask_refit=True"]) == 0
+    cfg = json.loads(out.with_name("oneviewall_syn-test_run.json").read_text())["run"]["config"]
+    assert cfg["keep_min"] == 4 and cfg["mask_refit"] is True

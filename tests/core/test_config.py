@@ -69,6 +69,10 @@ DEFAULTS = {
     "score_w_color": 0.3,
     "score_min_inlier_mm": 5.0,
     "score_mask_dilation_px": 2,
+    "mask_gate_frac": 0.0,
+    "mask_gate_min_drop": 0.0,
+    "mask_refit": False,
+    "mask_refit_frac": 0.1,
     "upright_tau": 0.35,
     "self_check_threshold": 0.3,
     "reference_edge_jump_mm": 15.0,
@@ -179,3 +183,20 @@ def test_refine_false_scores_the_lattice(scene):
     ctx = m.context(ref, rgb, depth, K_Q, mask)
     R0, t0 = m.initial_poses(ctx)
     assert torch.equal(torch.as_tensor(est.R_all), R0) and torch.equal(torch.as_tensor(est.t_all), t0)
+
+
+def test_overrides_from_the_command_line_are_typed_and_named_when_wrong():
+    from bop_oneviewall.config import parse_overrides
+
+    got = parse_overrides(["mask_gate_frac=1", "mask_refit=False", "coarse_radius=[0.5, 0.1]", "device=cpu"])
+    assert got == {"mask_gate_frac": 1.0, "mask_refit": False, "coarse_radius": (0.5, 0.1), "device": "cpu"}
+    assert type(got["mask_gate_frac"]) is float
+    assert PipelineConfig(**got).coarse_radius == (0.5, 0.1)
+    for item, msg in (
+        ("nope=1", "no field 'nope'"),
+        ("keep_frac", "expected FIELD=VALUE"),
+        ("keep_min=0.5", "keep_min expects a int"),
+        ("mask_refit=yes", "mask_refit expects a bool"),
+    ):
+        with pytest.raises(BopInputError, match=msg):
+            parse_overrides([item])

@@ -138,3 +138,23 @@ def test_estimate_many_edge_cases(data):
         PipelineConfig(max_batch_detections=0)
     with pytest.raises(BopInputError, match="2 masks but 1 boxes"):
         m.estimate_many(ref, rgb, depth, K_Q, [mask, mask], bboxes=[None])
+
+
+def test_refit_with_the_predicted_mask_recovers_from_a_partial_mask(data):
+    """A detection mask cut in half (as a real proposal can be): the pose found with it is refined
+    again against the mask that pose predicts (config.mask_refit), which holds the whole object."""
+    ref, (rgb, depth, mask), Rq, tq = data
+    depth = np.where(depth > 0, depth, 800.0).astype(np.float32)  # a wall behind the object
+    xs = np.nonzero(mask)[1]
+    half = mask & (np.arange(mask.shape[1])[None, :] < np.quantile(xs, 0.5))
+    errs = {}
+    for refit in (False, True):
+        cfg = PipelineConfig(mode="lightweight", device="cpu", mask_refit=refit)
+        est = OneViewAll(cfg).estimate(ref, rgb, depth, K_Q, half)
+        errs[refit] = (
+            float(rotation_angle_deg(torch.as_tensor(est.R), torch.as_tensor(Rq))),
+            np.linalg.norm(est.t - tq),
+        )
+    # measured: without 0.1 deg / 1.2 mm, with 0.02 deg / 0.06 mm
+    assert errs[True][1] < 0.5 and errs[True][0] < 0.5
+    assert errs[True][1] < 0.5 * errs[False][1]

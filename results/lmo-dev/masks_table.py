@@ -1,0 +1,86 @@
+"""The mask-repair study's table (results/lmo-dev/masks.md) from its run_matrix configs
+``masks-{before,after}-{standard,lightweight}-{hard1,seg,sim}-held20``: AR, its terms, ADD(-S)-0.1d,
+the CSV's time per image and per-object AR, before (``--set mask_refit=False --set mask_gate_frac=0``,
+the method as it was) and after (the defaults), on the 20 held-out images, default settings.
+
+    python results/lmo-dev/masks_table.py [--out results/lmo-dev/masks.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+D = Path(__file__).resolve().parent
+SOURCES = {"hard1": "hard-cnos (seed 1)", "seg": "seg-grabcut", "sim": "sim-cnos (mild, ../shared)"}
+KEYS = [
+    ("AR", "bop19_average_recall"),
+    ("VSD", "bop19_average_recall_vsd"),
+    ("MSSD", "bop19_average_recall_mssd"),
+    ("MSPD", "bop19_average_recall_mspd"),
+    ("ADD(-S)", "add_s_0.1d"),
+    ("s/image", "bop19_average_time_per_image"),
+]
+
+
+def _scores(name: str) -> dict | None:
+    p = D / name / "scores_bop19.json"
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def table() -> str:
+    out = [
+        "# Mask repair (issue 14, item 2): held out",
+        "",
+        "Settings chosen on IMAGES20 (hard-cnos seed 0, seg-grabcut, sim-cnos; standard, upright pruning on);",
+        "reported here on HELDOUT20 with default settings (standard: 240 hypotheses; lightweight: 14), K = 3,",
+        "real LINEMOD references, scored by the bundled scorer (equal to the official toolkit).",
+        "before = `--set mask_refit=False --set mask_gate_frac=0` (the method without the repair), after = the",
+        "defaults (`mask_refit=True`, `mask_gate_frac=0.7`, `mask_gate_min_drop=0.1`).",
+        "Made by `bash results/lmo-dev/run_matrix.sh $MASKS` then `python results/lmo-dev/masks_table.py`.",
+        "The time column is the CSV's time per image (s) on a shared 2-core machine: compare within a row pair only.",
+        "",
+        "| mode | detections | | " + " | ".join(k for k, _ in KEYS) + " |",
+        "|---|---|---|" + "---|" * len(KEYS),
+    ]
+    per_obj = []
+    for mode in ("standard", "lightweight"):
+        for src, label in SOURCES.items():
+            b, a = _scores(f"masks-before-{mode}-{src}-held20"), _scores(f"masks-after-{mode}-{src}-held20")
+            for tag, s in (("before", b), ("after", a)):
+                cells = ["-" if s is None else f"{float(s[v]):.4f}" if k != "s/image" else f"{float(s[v]):.2f}" for k, v in KEYS]
+                out.append(f"| {mode} | {label} | {tag} | " + " | ".join(cells) + " |")
+            if a is not None and b is not None:
+                d = float(a["bop19_average_recall"]) - float(b["bop19_average_recall"])
+                tr = float(a["bop19_average_time_per_image"]) / max(float(b["bop19_average_time_per_image"]), 1e-9)
+                out.append(f"| {mode} | {label} | **change** | **{d:+.4f}** | | | | | x{tr:.2f} |")
+                objs = sorted(set(a.get("per_object", {})) | set(b.get("per_object", {})), key=int)
+                row = [f"{_ar(b, o):.3f} -> {_ar(a, o):.3f}" for o in objs]
+                per_obj.append((mode, label, objs, row))
+    if per_obj:
+        out += ["", "Per object (AR before -> after):", ""]
+        for mode, label, objs, row in per_obj:
+            out += [f"{mode}, {label}:", "", "| " + " | ".join(f"obj {o}" for o in objs) + " |",
+                    "|" + "---|" * len(objs), "| " + " | ".join(row) + " |", ""]
+    return "\n".join(out) + "\n"
+
+
+def _ar(s: dict, obj: str) -> float:
+    e = s.get("per_object", {}).get(obj)
+    if not isinstance(e, dict):
+        return float("nan")
+    return float(e.get("AR", float("nan")))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default=str(D / "masks.md"))
+    a = ap.parse_args()
+    Path(a.out).write_text(table())
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
