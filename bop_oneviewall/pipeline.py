@@ -29,6 +29,7 @@ from .context import QueryContext, build_context, stack_contexts
 from .errors import BopInputError
 from .geometry import ArrayLike, DeviceLike, as_tensor
 from .hypotheses import guess_translation, mode_hypotheses
+from .observation import QueryDetection, QueryFrame, check_detections
 from .projection import splat, transform_points
 from .reference import Reference
 from .refine import Refiner, make_refiner
@@ -232,6 +233,22 @@ class OneViewAll:
             ctx = stack_contexts(ctxs)
             out += self._solve(ctx, torch.cat([p[0] for p in poses]), torch.cat([p[1] for p in poses]), t0)
         return out
+
+    def estimate_observation(
+        self, reference: Reference, frame: QueryFrame, detection: QueryDetection, keep_all: bool = False
+    ) -> PoseEstimate:
+        """:meth:`estimate` on typed inputs (bop_oneviewall.observation: the frame's rgb, depth_mm and
+        K, the detection's mask and bbox); the same PoseEstimate as that call on the same arrays.
+        BopInputError when the detection's mask is not of the frame's size."""
+        (det,) = check_detections(frame, [detection])
+        return self.estimate(reference, frame.rgb, frame.depth_mm, frame.K, det.mask, det.bbox, keep_all)
+
+    def estimate_detections(self, reference: Reference, frame: QueryFrame, detections) -> list[PoseEstimate]:
+        """:meth:`estimate_many` on typed inputs: several QueryDetection of the reference's object in
+        one QueryFrame, one PoseEstimate each, in order (the same as that call on the same arrays)."""
+        dets = check_detections(frame, detections)
+        masks, boxes = [d.mask for d in dets], [d.bbox for d in dets]
+        return self.estimate_many(reference, frame.rgb, frame.depth_mm, frame.K, masks, boxes)
 
     def _solve(self, ctx: QueryContext, R, t, t0: float, keep_all: bool = False) -> list[PoseEstimate]:
         """Refine, score, polish and pick the best of the initial hypotheses (R (N,3,3), t (N,3));

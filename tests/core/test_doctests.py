@@ -22,6 +22,7 @@ MUST_HAVE_EXAMPLES = [
     "bop_oneviewall.geometry",
     "bop_oneviewall.hypotheses",
     "bop_oneviewall.io",
+    "bop_oneviewall.observation",
     "bop_oneviewall.pipeline",
     "bop_oneviewall.projection",
     "bop_oneviewall.reference",
