@@ -10,6 +10,8 @@ from collections import Counter
 import numpy as np
 import torch
 
+from bop_oneviewall.observation import QueryFrame
+
 from ..errors import BopInputError
 from ..formats.checks import intrinsics_problem
 from ..formats.dataset import BopDataset
@@ -30,9 +32,9 @@ def _seed_for(seed: int, scene_id: int, im_id: int, obj_id: int, rank: int) -> i
 
 
 def _load_image(dataset: BopDataset, scene_id: int, im_id: int) -> tuple:
-    """(image, inputs, skip): ``image`` = (rgb, depth_mm, K) of one image, or None with ``skip`` the
-    image-level Skip saying why; ``inputs`` = the sha256 of its files (None when they could not be
-    read)."""
+    """(frame, inputs, skip): ``frame`` = the image as the core's QueryFrame (rgb (H, W, 3) uint8,
+    depth_mm (H, W) mm, K (3, 3) px; shapes checked), or None with ``skip`` the image-level Skip
+    saying why; ``inputs`` = the sha256 of its files (None when they could not be read)."""
     inputs = None
     try:
         scene = dataset.scene(scene_id)
@@ -49,7 +51,11 @@ def _load_image(dataset: BopDataset, scene_id: int, im_id: int) -> tuple:
     if problem is not None:
         where = f"{scene.dir / 'scene_camera.json'}: scene {scene_id} image {im_id}: field '{im_id}.cam_K'"
         return None, inputs, Skip(SkipReason.BAD_INTRINSICS, f"bad intrinsics: {where}: {problem}")
-    return (rgb, depth, K), inputs, None
+    try:
+        frame = QueryFrame(rgb, depth, K)
+    except BopInputError as exc:
+        return None, inputs, Skip(SkipReason.IMAGE_UNUSABLE, f"image unusable: scene {scene_id} image {im_id}: {exc}")
+    return frame, inputs, None
 
 
 def _usable(det, references, depth: np.ndarray):
@@ -104,10 +110,10 @@ def process_image(
     one is not estimated (``pruned``: obj_id, rank, score, bound, kept_min); the rows the toolkit
     keeps are the same as without it. None: every detection is estimated (the detection task)."""
     estimates, skips, pruned = [], [], []
-    image, inputs, skip = _load_image(dataset, scene_id, im_id)
-    if image is None:
+    frame, inputs, skip = _load_image(dataset, scene_id, im_id)
+    if frame is None:
         return ImageRecord(scene_id, im_id, 0.0, (), (skip.record(),), (), inputs)
-    rgb, depth, K = image
+    rgb, depth, K = frame.rgb, frame.depth_mm, frame.K
     est_time = 0.0
     ranks = Counter()
     prepared = []  # (det, obj_id, rank, (reference, mask) or the reason it cannot be estimated)

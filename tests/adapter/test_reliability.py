@@ -422,6 +422,21 @@ def test_depth_scale_default_from_camera_json_scales_depth(mini):
     np.testing.assert_allclose(ds.scene(1).depth_mm(1)[raw > 0].max() > 100, True)  # its own 1.0 kept
 
 
+def test_the_image_is_read_as_a_query_frame(mini):
+    """run.process reads each image as the core's typed QueryFrame: the scene's arrays themselves."""
+    from bop_oneviewall.observation import QueryFrame
+    from bop_toolkit_adapter.formats.dataset import BopDataset
+    from bop_toolkit_adapter.run import process
+
+    ds = BopDataset("mini", mini.bop)
+    frame, inputs, skip = process._load_image(ds, 1, 0)
+    scene = ds.scene(1)
+    assert isinstance(frame, QueryFrame) and skip is None and inputs
+    assert np.array_equal(frame.rgb, scene.rgb(0)) and frame.rgb.dtype == np.uint8
+    assert np.array_equal(frame.depth_mm, scene.depth_mm(0)) and np.array_equal(frame.K, scene.K(0))
+    assert frame.hw == scene.depth_mm(0).shape
+
+
 # --------------------------------------------------------------------------------------------
 # 4. exit codes and the summary
 # --------------------------------------------------------------------------------------------
