@@ -160,14 +160,22 @@ def bop24_score_line(scores: dict) -> str:
 
 
 def _score_detection_task(
-    args, dataset, csv_path: Path, out_dir: Path, command: str, run_summary: dict | None, code_version: str
+    args,
+    dataset,
+    csv_path: Path,
+    out_dir: Path,
+    stage: Path,
+    command: str,
+    run_summary: dict | None,
+    code_version: str,
 ) -> int:
     """``make eval TASK=detection``: the CSV scored on the BOP 2024 6D detection task
     (``evaluation.evaluate_run``, task bop24: scores_bop24.json, scores_bop24_details.json), and
-    eval.md, all written into ``out_dir`` (the staging folder); 1 when nothing is scored."""
-    targets_file = write_bop24_targets(dataset, args.images, args.max_images, out_dir / "targets_evaluated_bop24.json")
+    eval.md, all written into ``stage`` (the staging folder, published into ``out_dir`` by the
+    caller; messages name the published paths); 1 when nothing is scored."""
+    targets_file = write_bop24_targets(dataset, args.images, args.max_images, stage / "targets_evaluated_bop24.json")
     if targets_file:
-        print(f"scoring the images that were run only ({targets_file})")
+        print(f"scoring the images that were run only ({out_dir / targets_file.name})")
     options = EvalOptions(
         task="bop24",
         targets=str(Path(targets_file).resolve()) if targets_file else None,
@@ -178,7 +186,7 @@ def _score_detection_task(
     result = evaluate_run(
         dataset,
         csv_path,
-        out_dir,
+        stage,
         options,
         on_scored=lambda sc: print(f"scores ({csv_path.name}): {bop24_score_line(sc)}"),
     )
@@ -372,7 +380,7 @@ def _run_and_score(args, command: str, dataset, out_dir: Path, stage: Path, code
             print(f"error: {error}; not scored", file=sys.stderr)
             return 1
     if args.task == "detection":
-        return _score_detection_task(args, dataset, csv_path, stage, command, run_summary, code_version)
+        return _score_detection_task(args, dataset, csv_path, out_dir, stage, command, run_summary, code_version)
     scores = score_targets(args, dataset, csv_path, out_dir, stage, command, run_summary, code_version)
     return 0 if scores is not None else 1
 

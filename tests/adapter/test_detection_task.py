@@ -99,6 +99,20 @@ def test_gt_detections_give_map_one_and_three_quarters_with_one_object_wrong(min
     assert d["bop24_mAP"] == pytest.approx(0.75, abs=1e-9)
 
 
+def test_restricted_detection_task_names_the_published_targets_file(mini, capsys):
+    """--task detection on some images only: the "scoring the images that were run only" line names
+    the targets file where it is published (--out), not the hidden staging folder it was written in."""
+    out = mini.tmp / "ev_some"
+    argv = _args(mini, out, "--task", "detection", "--overlays", "0", "--max-images", "2", detections="gt")
+    assert eval_driver.main(argv) == 0
+    targets = out / "targets_evaluated_bop24.json"
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("scoring the images")]
+    assert lines == [f"scoring the images that were run only ({targets})"]
+    assert len(json.loads(targets.read_text())) == 2  # the published file is the one scored against
+    assert json.loads((out / "scores_bop24.json").read_text())["bop24_mAP"] == pytest.approx(1.0, abs=1e-9)
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # the staging folder is gone
+
+
 def test_score_floor_and_per_image_cap(mini, capsys):
     dets = load_detections(mini.dets)
     floor = 0.5
