@@ -46,11 +46,13 @@ def test_noisy_box_stays_in_the_image():
 def test_mini_split_source_and_cli(mini_split, tmp_path, capsys):
     ds = BopDataset("mini", mini_split.bop_path)
     a = segment_dataset(ds, seed=0)
-    b = segment_dataset(ds, seed=0)
-    assert [s.detection.to_json() for s in a] == [s.detection.to_json() for s in b]  # deterministic per seed
     first = sorted({(s.detection.scene_id, s.detection.im_id) for s in a})[:2]
-    c = segment_dataset(ds, seed=1, images=first)
-    assert [s.detection.to_json() for s in a if (s.detection.scene_id, s.detection.im_id) in first] != [
+    a_first = [s for s in a if (s.detection.scene_id, s.detection.im_id) in first]
+    # deterministic per seed, image by image (two images again give what the whole run gave for them)
+    b = segment_dataset(ds, seed=0, images=first)
+    assert [s.detection.to_json() for s in a_first] == [s.detection.to_json() for s in b] and b
+    c = segment_dataset(ds, seed=1, images=first[:1])  # another seed: other detections
+    assert [s.detection.to_json() for s in a_first if (s.detection.scene_id, s.detection.im_id) == first[0]] != [
         s.detection.to_json() for s in c
     ]
     kinds = {k: sum(s.kind == k for s in a) for k in KINDS}
@@ -71,11 +73,16 @@ def test_mini_split_source_and_cli(mini_split, tmp_path, capsys):
         ys, xs = np.nonzero(d.mask)
         assert tuple(d.bbox) == (xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
 
+    # the CLI on the same two images (the mini-split has one scene: image ids name them) writes what
+    # the library gives
+    assert ds.scene_ids == [first[0][0]] == [first[1][0]]
     out = tmp_path / "seg-grabcut_mini-test.json"
-    assert main(["--dataset", "mini", "--bop-path", str(mini_split.bop_path), "--out", str(out), "--seed", "0"]) == 0
+    ids = ",".join(str(i) for _, i in first)
+    argv = ["--dataset", "mini", "--bop-path", str(mini_split.bop_path), "--out", str(out), "--seed", "0"]
+    assert main([*argv, "--images", ids]) == 0
     dets = load_detections(out)
     assert [(d.im_id, d.obj_id, d.score) for d in dets] == [
-        (s.detection.im_id, s.detection.obj_id, s.detection.score) for s in a
+        (s.detection.im_id, s.detection.obj_id, s.detection.score) for s in a_first
     ]
     raw = json.loads(out.read_text())
     assert all(isinstance(e["segmentation"]["counts"], list) for e in raw)  # uncompressed RLE, CNOS layout

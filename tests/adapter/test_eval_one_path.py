@@ -62,6 +62,7 @@ def test_the_eval_command_and_evaluate_run_give_the_same_scores(gt):
     assert not (direct / "eval.md").exists() and not (direct / "overlays").exists()  # only when asked
 
 
+@pytest.mark.slow  # two commands end to end (BOP24 scoring; the driver with VSD, overlays, eval.md)
 def test_bop24_and_the_driver_take_the_same_path(gt):
     targets24 = gt.tmp / "targets_bop24.json"  # the mini-split has no test_targets_bop24.json
     targets24.write_text(

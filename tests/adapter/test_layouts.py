@@ -27,6 +27,15 @@ RECORD = DATA / "layout_toolkit_scores.json"
 AGREEMENT = 2e-4  # the brief's tolerance on every AR term
 RUN_LAYOUTS = ("gray", "tif", "primesense", "multiscene")
 TOOLKIT_SETS = ("tless", "itodd", "ycbv", "hb")  # named as the toolkit's datasets, scored by it
+#: the toolkit sets whose reading and scores are checked in make test only (slow: 720 x 540 to 1280 x 960
+#: renders to generate, seconds each); what they read is read in the fast lane too (gray, tif, a sensor
+#: split type, depth in 0.1 mm) and the fast lane keeps ycbv (camera_uw.json, two scenes) against the toolkit
+SLOW_SETS = ("tless", "itodd", "hb")
+
+
+def _lane(keys):
+    """pytest parameters of ``keys``, the SLOW_SETS marked slow."""
+    return [pytest.param(k, marks=pytest.mark.slow) if k in SLOW_SETS else k for k in keys]
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +58,7 @@ def _raw(path: Path) -> np.ndarray:
     return img
 
 
-@pytest.mark.parametrize("key", [*RUN_LAYOUTS, *TOOLKIT_SETS])
+@pytest.mark.parametrize("key", _lane([*RUN_LAYOUTS, *TOOLKIT_SETS]))
 def test_layout_files_are_read_as_the_layout_says(layouts, key):
     lay = LAYOUTS[key]
     split, ds = layouts(key)
@@ -84,11 +93,11 @@ def test_layout_files_are_read_as_the_layout_says(layouts, key):
     assert tuple(ds.params.im_size) == (W, H) and ds.params.vsd_delta_mm == lay.vsd_delta_mm
 
 
-def test_layout_is_deterministic_and_published_whole(tmp_path, capsys):
+def test_layout_is_deterministic_and_published_whole(layouts, tmp_path, capsys):
     assert cli_main(["make-mini", "--out", str(tmp_path / "a"), "--layout", "gray"]) == 0
     assert "--dataset minigray" in capsys.readouterr().err
     a = make_layout(tmp_path / "a", "gray", seed=0)  # over an existing one: replaced whole
-    b = make_layout(tmp_path / "b", "gray", seed=0)
+    b, _ = layouts("gray")  # made elsewhere, with the same seed (the module's, shared with the read test)
     c = make_layout(tmp_path / "c", "gray", seed=1)
     files = sorted(p.relative_to(a.root) for p in a.root.rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(b.root) for p in b.root.rglob("*") if p.is_file())
@@ -132,7 +141,7 @@ def _record() -> dict:
 
 
 @pytest.mark.float_sensitive  # the renders (depth, visib_fract) follow the CPU's float path
-@pytest.mark.parametrize("name", TOOLKIT_SETS)
+@pytest.mark.parametrize("name", _lane(TOOLKIT_SETS))
 def test_scores_equal_the_official_toolkit(layouts, name, capsys):
     rec = _record()
     want = rec["sets"][name]
