@@ -10,7 +10,7 @@ from collections import Counter
 import numpy as np
 import torch
 
-from bop_oneviewall.observation import QueryFrame
+from bop_oneviewall.observation import QueryDetection, QueryFrame
 
 from ..errors import BopInputError
 from ..formats.checks import intrinsics_problem
@@ -59,8 +59,9 @@ def _load_image(dataset: BopDataset, scene_id: int, im_id: int) -> tuple:
 
 
 def _usable(det, references, depth: np.ndarray):
-    """(reference, mask) of one detection, or the Skip (class and one-line reason) that says why it
-    cannot be estimated; a reason about the detection names its file, line and entry."""
+    """(reference, detection) of one detection: the core's QueryDetection (mask (H, W) bool, bbox
+    (x, y, w, h) px or None, the detector's score), or the Skip (class and one-line reason) that says
+    why it cannot be estimated; a reason about the detection names its file, line and entry."""
     obj_id = int(det.obj_id)
     src = getattr(det, "source", None)
     at = f"{src}: " if src else ""  # the detections file, line and entry index
@@ -86,7 +87,11 @@ def _usable(det, references, depth: np.ndarray):
         return Skip(SkipReason.EMPTY_MASK, f"{at}empty mask")
     if not (mask & (depth > 0)).any():
         return Skip(SkipReason.NO_VALID_DEPTH, f"{at}no valid depth in the mask")
-    return ref, mask
+    try:
+        detection = QueryDetection(mask, _bbox(det), det.score)
+    except BopInputError as exc:  # a box or score the detection readers let through (none do)
+        return Skip(SkipReason.ESTIMATION_REFUSED, f"{at}estimation refused the input: {exc}")
+    return ref, detection
 
 
 def process_image(
@@ -116,8 +121,8 @@ def process_image(
     rgb, depth, K = frame.rgb, frame.depth_mm, frame.K
     est_time = 0.0
     ranks = Counter()
-    prepared = []  # (det, obj_id, rank, (reference, mask) or the reason it cannot be estimated)
-    usable_by_obj: dict[int, list] = {}  # obj_id -> [(det, rank, reference, mask)], detector order
+    prepared = []  # (det, obj_id, rank, (reference, QueryDetection) or the reason it cannot be estimated)
+    usable_by_obj: dict[int, list] = {}  # obj_id -> [(det, rank, reference, QueryDetection)], detector order
     for det in dets:
         obj_id = int(det.obj_id)
         rank = ranks[obj_id]
@@ -193,7 +198,7 @@ def _kept_min(scores: list[float], keep: int) -> float | None:
 def _estimate_object(
     estimator, group: list, rgb, depth, K, seed: int, scene_id: int, im_id: int, obj_id: int, keep: int | None = None
 ):
-    """The detections of one object in one image, [(det, rank, reference, mask)] in rank order
+    """The detections of one object in one image, [(det, rank, reference, QueryDetection)] in rank order
     (descending detector score, ties in file order). Passes of ``estimator.detections_per_pass``
     detections (OneViewAll: 8 on CUDA, 1 on the CPU; an estimator without it: all at once): one batched
     ``estimator.estimate_many`` call for a pass of several (their hypotheses share the refiner and
@@ -235,7 +240,7 @@ def _estimate_object(
         n = step if keep is None or kept_min is not None else min(step, max(int(keep), 1) - len(scores))
         part, pending = pending[: max(n, 1)], pending[max(n, 1) :]
         res = _estimate_pass(estimator, part, rgb, depth, K, seed, scene_id, im_id, obj_id)
-        for det, rank, _ref, _mask in part:
+        for det, rank, _ref, _detection in part:
             out[(obj_id, rank)] = res[(obj_id, rank)]
             s = _row_score(det, res[(obj_id, rank)][0])
             if s is not None:
@@ -252,17 +257,17 @@ def _estimate_pass(estimator, group: list, rgb, depth, K, seed: int, scene_id: i
         torch.manual_seed(_seed_for(seed, scene_id, im_id, obj_id, group[0][1]))
         t0 = time.perf_counter()
         try:
-            ests = many(ref, rgb, depth, K, [g[3] for g in group], [_bbox(g[0]) for g in group])
+            ests = many(ref, rgb, depth, K, [g[3].mask for g in group], [g[3].bbox for g in group])
         except ESTIMATION_ERRORS:
             ests = None  # redone one by one below, each failure reported for its detection
         if ests is not None:
             dt = (time.perf_counter() - t0) / len(group)
             return {(obj_id, g[1]): (e, dt) for g, e in zip(group, ests)}
-    for det, rank, ref, mask in group:
+    for _det, rank, ref, detection in group:
         torch.manual_seed(_seed_for(seed, scene_id, im_id, obj_id, rank))
         t0 = time.perf_counter()
         try:
-            est = estimator.estimate(ref, rgb, depth, K, mask, bbox=_bbox(det))
+            est = estimator.estimate(ref, rgb, depth, K, detection.mask, bbox=detection.bbox)
         except ESTIMATION_ERRORS as exc:
             est = exc
         out[(obj_id, rank)] = (est, time.perf_counter() - t0)

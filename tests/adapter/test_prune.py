@@ -10,6 +10,7 @@ import types
 import numpy as np
 import pytest
 
+from bop_oneviewall.observation import QueryDetection
 from bop_toolkit_adapter.metrics.matching import top_estimates
 from bop_toolkit_adapter.run import process as proc
 from bop_toolkit_adapter.run.scoring import combined_score, score_upper_bound
@@ -30,7 +31,7 @@ def test_combined_score_never_exceeds_its_upper_bound():
 
 
 class FakeEstimator:
-    """Pose score per detection from a table (by the mask's first value); counts the calls.
+    """Pose score per detection from a table (by the mask's width, _group); counts the calls.
     ``bad``: masks whose estimate raises or is non-finite (no CSV row)."""
 
     def __init__(self, pose, bad=(), nonfinite=(), per_pass=None):
@@ -39,7 +40,7 @@ class FakeEstimator:
             self.detections_per_pass = per_pass
 
     def estimate(self, reference, rgb, depth_mm, K, mask, bbox=None):
-        i = int(mask[0])
+        i = int(mask.shape[1]) - 1  # the detection's index (_group)
         self.calls.append(i)
         if i in self.bad:
             raise RuntimeError("broken")
@@ -51,10 +52,16 @@ class FakeEstimator:
 
 
 def _group(det_scores):
-    """[(det, rank, reference, mask)] in rank order (descending score, ties in file order)."""
+    """[(det, rank, reference, QueryDetection)] in rank order (descending score, ties in file order);
+    detection i's mask is 1 x (i + 1) px (FakeEstimator reads i from it)."""
     order = sorted(range(len(det_scores)), key=lambda i: (-det_scores[i], i))
     return [
-        (types.SimpleNamespace(score=det_scores[i], bbox=None), rank, None, np.array([i]))
+        (
+            types.SimpleNamespace(score=det_scores[i], bbox=None),
+            rank,
+            None,
+            QueryDetection(np.ones((1, i + 1), bool), score=det_scores[i]),
+        )
         for rank, i in enumerate(order)
     ]
 
