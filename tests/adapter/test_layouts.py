@@ -27,9 +27,10 @@ RECORD = DATA / "layout_toolkit_scores.json"
 AGREEMENT = 2e-4  # the brief's tolerance on every AR term
 RUN_LAYOUTS = ("gray", "tif", "primesense", "multiscene")
 TOOLKIT_SETS = ("tless", "itodd", "ycbv", "hb")  # named as the toolkit's datasets, scored by it
-#: the toolkit sets whose reading and scores are checked in make test only (slow: 720 x 540 to 1280 x 960
-#: renders to generate, seconds each); what they read is read in the fast lane too (gray, tif, a sensor
-#: split type, depth in 0.1 mm) and the fast lane keeps ycbv (camera_uw.json, two scenes) against the toolkit
+#: the toolkit sets whose reading and scores are checked in make test only (slow: seconds each to generate,
+#: T-LESS 720 x 540, ITODD 1280 x 960, HB a second primesense set); what they read is read in the fast lane
+#: too (gray, tif, a sensor split type, depth in 0.1 mm) and the fast lane keeps ycbv (camera_uw.json, two
+#: scenes) against the toolkit
 SLOW_SETS = ("tless", "itodd", "hb")
 
 
