@@ -10,6 +10,8 @@ from collections import Counter
 import numpy as np
 import torch
 
+from bop_oneviewall.observation import QueryDetection, QueryFrame
+
 from ..errors import BopInputError
 from ..formats.checks import intrinsics_problem
 from ..formats.dataset import BopDataset
@@ -30,9 +32,9 @@ def _seed_for(seed: int, scene_id: int, im_id: int, obj_id: int, rank: int) -> i
 
 
 def _load_image(dataset: BopDataset, scene_id: int, im_id: int) -> tuple:
-    """(image, inputs, skip): ``image`` = (rgb, depth_mm, K) of one image, or None with ``skip`` the
-    image-level Skip saying why; ``inputs`` = the sha256 of its files (None when they could not be
-    read)."""
+    """(frame, inputs, skip): ``frame`` = the image as the core's QueryFrame (rgb (H, W, 3) uint8,
+    depth_mm (H, W) mm, K (3, 3) px; shapes checked), or None with ``skip`` the image-level Skip
+    saying why; ``inputs`` = the sha256 of its files (None when they could not be read)."""
     inputs = None
     try:
         scene = dataset.scene(scene_id)
@@ -49,12 +51,17 @@ def _load_image(dataset: BopDataset, scene_id: int, im_id: int) -> tuple:
     if problem is not None:
         where = f"{scene.dir / 'scene_camera.json'}: scene {scene_id} image {im_id}: field '{im_id}.cam_K'"
         return None, inputs, Skip(SkipReason.BAD_INTRINSICS, f"bad intrinsics: {where}: {problem}")
-    return (rgb, depth, K), inputs, None
+    try:
+        frame = QueryFrame(rgb, depth, K)
+    except BopInputError as exc:
+        return None, inputs, Skip(SkipReason.IMAGE_UNUSABLE, f"image unusable: scene {scene_id} image {im_id}: {exc}")
+    return frame, inputs, None
 
 
 def _usable(det, references, depth: np.ndarray):
-    """(reference, mask) of one detection, or the Skip (class and one-line reason) that says why it
-    cannot be estimated; a reason about the detection names its file, line and entry."""
+    """(reference, detection) of one detection: the core's QueryDetection (mask (H, W) bool, bbox
+    (x, y, w, h) px or None, the detector's score), or the Skip (class and one-line reason) that says
+    why it cannot be estimated; a reason about the detection names its file, line and entry."""
     obj_id = int(det.obj_id)
     src = getattr(det, "source", None)
     at = f"{src}: " if src else ""  # the detections file, line and entry index
@@ -80,7 +87,11 @@ def _usable(det, references, depth: np.ndarray):
         return Skip(SkipReason.EMPTY_MASK, f"{at}empty mask")
     if not (mask & (depth > 0)).any():
         return Skip(SkipReason.NO_VALID_DEPTH, f"{at}no valid depth in the mask")
-    return ref, mask
+    try:
+        detection = QueryDetection(mask, _bbox(det), det.score)
+    except BopInputError as exc:  # a box or score the detection readers let through (none do)
+        return Skip(SkipReason.ESTIMATION_REFUSED, f"{at}estimation refused the input: {exc}")
+    return ref, detection
 
 
 def process_image(
@@ -104,14 +115,14 @@ def process_image(
     one is not estimated (``pruned``: obj_id, rank, score, bound, kept_min); the rows the toolkit
     keeps are the same as without it. None: every detection is estimated (the detection task)."""
     estimates, skips, pruned = [], [], []
-    image, inputs, skip = _load_image(dataset, scene_id, im_id)
-    if image is None:
+    frame, inputs, skip = _load_image(dataset, scene_id, im_id)
+    if frame is None:
         return ImageRecord(scene_id, im_id, 0.0, (), (skip.record(),), (), inputs)
-    rgb, depth, K = image
+    rgb, depth, K = frame.rgb, frame.depth_mm, frame.K
     est_time = 0.0
     ranks = Counter()
-    prepared = []  # (det, obj_id, rank, (reference, mask) or the reason it cannot be estimated)
-    usable_by_obj: dict[int, list] = {}  # obj_id -> [(det, rank, reference, mask)], detector order
+    prepared = []  # (det, obj_id, rank, (reference, QueryDetection) or the reason it cannot be estimated)
+    usable_by_obj: dict[int, list] = {}  # obj_id -> [(det, rank, reference, QueryDetection)], detector order
     for det in dets:
         obj_id = int(det.obj_id)
         rank = ranks[obj_id]
@@ -187,7 +198,7 @@ def _kept_min(scores: list[float], keep: int) -> float | None:
 def _estimate_object(
     estimator, group: list, rgb, depth, K, seed: int, scene_id: int, im_id: int, obj_id: int, keep: int | None = None
 ):
-    """The detections of one object in one image, [(det, rank, reference, mask)] in rank order
+    """The detections of one object in one image, [(det, rank, reference, QueryDetection)] in rank order
     (descending detector score, ties in file order). Passes of ``estimator.detections_per_pass``
     detections (OneViewAll: 8 on CUDA, 1 on the CPU; an estimator without it: all at once): one batched
     ``estimator.estimate_many`` call for a pass of several (their hypotheses share the refiner and
@@ -229,7 +240,7 @@ def _estimate_object(
         n = step if keep is None or kept_min is not None else min(step, max(int(keep), 1) - len(scores))
         part, pending = pending[: max(n, 1)], pending[max(n, 1) :]
         res = _estimate_pass(estimator, part, rgb, depth, K, seed, scene_id, im_id, obj_id)
-        for det, rank, _ref, _mask in part:
+        for det, rank, _ref, _detection in part:
             out[(obj_id, rank)] = res[(obj_id, rank)]
             s = _row_score(det, res[(obj_id, rank)][0])
             if s is not None:
@@ -246,17 +257,17 @@ def _estimate_pass(estimator, group: list, rgb, depth, K, seed: int, scene_id: i
         torch.manual_seed(_seed_for(seed, scene_id, im_id, obj_id, group[0][1]))
         t0 = time.perf_counter()
         try:
-            ests = many(ref, rgb, depth, K, [g[3] for g in group], [_bbox(g[0]) for g in group])
+            ests = many(ref, rgb, depth, K, [g[3].mask for g in group], [g[3].bbox for g in group])
         except ESTIMATION_ERRORS:
             ests = None  # redone one by one below, each failure reported for its detection
         if ests is not None:
             dt = (time.perf_counter() - t0) / len(group)
             return {(obj_id, g[1]): (e, dt) for g, e in zip(group, ests)}
-    for det, rank, ref, mask in group:
+    for _det, rank, ref, detection in group:
         torch.manual_seed(_seed_for(seed, scene_id, im_id, obj_id, rank))
         t0 = time.perf_counter()
         try:
-            est = estimator.estimate(ref, rgb, depth, K, mask, bbox=_bbox(det))
+            est = estimator.estimate(ref, rgb, depth, K, detection.mask, bbox=detection.bbox)
         except ESTIMATION_ERRORS as exc:
             est = exc
         out[(obj_id, rank)] = (est, time.perf_counter() - t0)
