@@ -209,16 +209,18 @@ class PipelineConfig:
 
     # --- the detection mask's repair (masks.py: gate_mask) ---
     #: keep the mask's pixels with depth within mask_gate_frac * D of the robust centre of its densest
-    #: depth band (0 = the mask as given)
-    mask_gate_frac: float = 0.0
-    #: ... but only when that drops at least mask_gate_min_drop of them (a leak, not a good mask's edge)
-    mask_gate_min_drop: float = 0.0
+    #: depth band (0 = the mask as given), but only when that drops at least mask_gate_min_drop of them
+    #: (a leak, not a good mask's stray edge pixels). 0.7 keeps 99.4 % of the object's pixels of the
+    #: IMAGES20 detections and drops 38 % (seg-grabcut) / 51 % (hard-cnos) of the leaked ones; chosen
+    #: there with mask_refit (results/lmo-dev/masks.md)
+    mask_gate_frac: float = 0.7
+    mask_gate_min_drop: float = 0.1
     #: re-estimate with the mask the pose predicts (pipeline.OneViewAll._refit): after the best pose
     #: of a detection is chosen, the reference's silhouette at that pose, less the pixels whose depth
     #: differs from the predicted one by more than mask_refit_frac * D (occluders in front, background
     #: behind), becomes the mask of a second refinement from that pose (the refiner's "track" stage);
     #: the refit pose is kept when it scores better against that mask
-    mask_refit: bool = False
+    mask_refit: bool = True
     mask_refit_frac: float = 0.1
 
     #: upright pruning keeps views whose camera height on the unit sphere (object z) is >= this.
