@@ -222,6 +222,8 @@ class PipelineConfig:
     #: the refit pose is kept when it scores better against that mask
     mask_refit: bool = True
     mask_refit_frac: float = 0.1
+    #: the refiner stage the refit runs (a refiner without it: its whole refinement)
+    mask_refit_stage: str = "track"
 
     #: upright pruning keeps views whose camera height on the unit sphere (object z) is >= this.
     upright_tau: float = UPRIGHT_TAU

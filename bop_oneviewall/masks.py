@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import torch
 
+from .projection import splat_depth
+
 
 def densest_band(z_mm: torch.Tensor, width_mm: float) -> tuple[torch.Tensor, torch.Tensor]:
     """The depth interval [lo, lo + width_mm] holding the most of the values z_mm (M,) (the first
@@ -89,3 +91,49 @@ def support_centre(mask: torch.Tensor, depth_mm: torch.Tensor, xyz_mm: torch.Ten
     if not bool(valid.any()):
         return None
     return _centre(xyz_mm[valid], size_mm)
+
+
+def predicted_mask(
+    points_cam: torch.Tensor,
+    K: torch.Tensor,
+    depth_mm: torch.Tensor,
+    tol_mm: float,
+    kernel_lambda: float = 1.0,
+    near_mm: float = 1.0,
+) -> torch.Tensor:
+    """The mask (H, W) bool a pose predicts: the splatted silhouette of the posed reference points
+    points_cam (P, 3) mm (camera frame) with K (3, 3), less the pixels whose observed depth
+    depth_mm (H, W) (0 = invalid) differs from the splatted depth by more than tol_mm (an occluder
+    in front, the background behind); pixels without depth stay. Splatted in the points' own
+    bounding box only (the full image is not rasterised).
+
+    Example (a 5 x 5 grid of points at 500 mm, seen in front of a wall at 800 mm except one pixel):
+        >>> K = torch.tensor([[500.0, 0, 20], [0, 500.0, 20], [0, 0, 1]])
+        >>> g = torch.arange(-2.0, 3.0)
+        >>> pts = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+        >>> pts = torch.cat([pts, torch.full((25, 1), 500.0)], 1)  # 1 mm apart: 1 px at 500 mm
+        >>> depth = torch.full((40, 40), 800.0); depth[18:23, 18:23] = 500.0; depth[20, 20] = 300.0
+        >>> m = predicted_mask(pts, K, depth, 20.0)
+        >>> int(m.sum()), bool(m[20, 20]), bool(m[18, 18])
+        (24, False, True)
+    """
+    H, W = depth_mm.shape
+    z = points_cam[:, 2]
+    front = z > near_mm
+    if not bool(front.any()):
+        return torch.zeros(H, W, dtype=torch.bool, device=depth_mm.device)
+    p = points_cam[front]
+    u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
+    v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+    u0, v0 = max(int(torch.floor(u.min())) - 2, 0), max(int(torch.floor(v.min())) - 2, 0)
+    u1, v1 = min(int(torch.ceil(u.max())) + 3, W), min(int(torch.ceil(v.max())) + 3, H)
+    out = torch.zeros(H, W, dtype=torch.bool, device=depth_mm.device)
+    if u1 <= u0 or v1 <= v0:
+        return out
+    Kw = K.clone()
+    Kw[0, 2] -= u0
+    Kw[1, 2] -= v0
+    zp, V, _ = splat_depth(points_cam[None], Kw, v1 - v0, u1 - u0, kernel_lambda=kernel_lambda, near_mm=near_mm)
+    zq = depth_mm[v0:v1, u0:u1]
+    out[v0:v1, u0:u1] = V[0] & ((zq <= 0) | ((zq - zp[0]).abs() < tol_mm))
+    return out

@@ -29,6 +29,7 @@ from .context import QueryContext, build_context, stack_contexts
 from .errors import BopInputError
 from .geometry import ArrayLike, DeviceLike, as_tensor
 from .hypotheses import guess_translation, mode_hypotheses
+from .masks import predicted_mask
 from .observation import QueryDetection, QueryFrame, check_detections
 from .projection import splat, transform_points
 from .reference import Reference
@@ -308,30 +309,27 @@ class OneViewAll:
         """Re-estimate one detection's pose (R (1,3,3), t (1,3) mm) with the mask that pose predicts
         (config.mask_refit): the reference's silhouette at (R, t) in the full image, less the pixels
         whose observed depth lies more than mask_refit_frac * D from the predicted depth (an occluder
-        in front, the background behind; pixels without depth stay). The refiner's "track" stage (or
-        its whole refinement) runs from (R, t) against that mask; (R', t') is returned when it
-        scores better than (R, t) against the same mask, else (None, None) (also when the predicted
-        mask keeps under a quarter of the detection's pixels with depth, or is empty)."""
+        in front, the background behind; pixels without depth stay; masks.predicted_mask). The
+        refiner's ``mask_refit_stage`` (or its whole refinement) runs from (R, t) against that
+        mask; (R', t') is returned when it scores better than (R, t) against the same mask, else
+        (None, None) (also when the predicted mask keeps under a quarter of the detection's pixels
+        with depth, or is empty)."""
         cfg = self.config
-        H, W = ctx.depth_mm.shape
-        out = splat(
-            transform_points(ctx.points_obj, R, t),
-            None,
+        zq = ctx.depth_mm
+        m2 = predicted_mask(
+            transform_points(ctx.points_obj, R, t)[0],
             ctx.K,
-            H,
-            W,
+            zq,
+            cfg.mask_refit_frac * ctx.size_mm,
             kernel_lambda=cfg.splat_lambda,
             near_mm=cfg.splat_near_mm,
         )
-        zp, V, zq = out.xyz[0, ..., 2], out.valid[0], ctx.depth_mm
-        tol = cfg.mask_refit_frac * ctx.size_mm
-        m2 = V & ((zq <= 0) | ((zq - zp).abs() < tol))
         n_depth = int((m2 & (zq > 0)).sum())
         if n_depth < 0.25 * int((ctx.mask & (zq > 0)).sum()) or n_depth < cfg.icp_min_pairs:
             return None, None
         ctx2 = build_context(ctx.reference, ctx.rgb, zq, ctx.K, m2, config=cfg, device=zq.device)
-        if self._has_stage("track"):
-            R2, t2 = self.refiner.refine(ctx2, R, t, stage="track")
+        if self._has_stage(cfg.mask_refit_stage):
+            R2, t2 = self.refiner.refine(ctx2, R, t, stage=cfg.mask_refit_stage)
         else:
             R2, t2 = self.refiner.refine(ctx2, R, t)
         s2 = self.scorer.score(ctx2, torch.cat([R, R2]), torch.cat([t, t2]))

@@ -73,6 +73,7 @@ DEFAULTS = {
     "mask_gate_min_drop": 0.1,
     "mask_refit": True,
     "mask_refit_frac": 0.1,
+    "mask_refit_stage": "track",
     "upright_tau": 0.35,
     "self_check_threshold": 0.3,
     "reference_edge_jump_mm": 15.0,
