@@ -53,3 +53,23 @@ def test_gate_follows_the_majority_and_leaves_a_mask_it_cannot_repair():
     assert (
         torch.equal(gate_mask(empty, depth, xyz, 40.0, 0.7), empty) and support_centre(empty, depth, xyz, 40.0) is None
     )
+
+
+def test_predicted_mask_in_the_points_box_equals_the_full_image_splat():
+    """The silhouette splatted in the posed points' own box is the full-image one (the refit's mask)."""
+    from bop_oneviewall.masks import predicted_mask
+    from bop_oneviewall.projection import splat_depth
+
+    g = torch.Generator().manual_seed(0)
+    pts = torch.randn(400, 3, generator=g) * torch.tensor([8.0, 6.0, 5.0]) + torch.tensor([5.0, -3.0, 600.0])
+    depth = torch.full((80, 80), 900.0)
+    depth[20:60, 20:60] = 600.0 + torch.randn(40, 40, generator=g) * 6.0
+    depth[30:35, 30:60] = 0.0  # no depth: stays
+    depth[40:45, 30:60] = 400.0  # an occluder in front: goes
+    zp, V, _ = splat_depth(pts[None], K, 80, 80)
+    full = V[0] & ((depth <= 0) | ((depth - zp[0]).abs() < 20.0))
+    got = predicted_mask(pts, K, depth, 20.0)
+    assert torch.equal(got, full) and 100 < int(got.sum()) < int(V.sum())
+    assert not bool(got[40:45, 30:60].any()) and bool(got[30:35, 30:60].any())
+    behind = pts * torch.tensor([1.0, 1.0, -1.0])  # every point behind the camera: empty
+    assert not bool(predicted_mask(behind, K, depth, 20.0).any())
