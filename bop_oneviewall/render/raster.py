@@ -32,6 +32,7 @@ from .primitives import (
     nonzero_1d,
     rot_index,
     sample_texture,
+    take,
 )
 
 _INT64_MAX = torch.iinfo(torch.int64).max
@@ -175,7 +176,7 @@ def face_planes(vertices_t: torch.Tensor, faces_t: torch.Tensor, sign):
     of n . c - d. ``sign`` (scalar or (F,)) is +1 for the faces that wind counter-clockwise seen from
     outside."""
     v = vertices_t.to(torch.float64)
-    p0, p1, p2 = (v.index_select(1, faces_t[i]).t() for i in range(3))  # (F,3)
+    p0, p1, p2 = (take(v, 1, faces_t[i]).t() for i in range(3))  # (F,3)
     sign = torch.as_tensor(sign, dtype=torch.float64, device=v.device).reshape(-1, 1)
     e1, e2 = p1 - p0, p2 - p0
     n = torch.linalg.cross(e1, e2) * sign
@@ -234,7 +235,7 @@ def _sample_window(win, Bc, nF, ox, oy, H, W, like, sel=None):
         return (float(wt[0, 0]), float(wt[1, 0])), (float(wt[2, 0]), float(wt[3, 0])), None
 
     def wsel(b):  # window of pose index tensor b
-        w = wt.index_select(1, b)
+        w = take(wt, 1, b)
         return (w[0], w[1]), (w[2], w[3])
 
     if sel is None:
@@ -250,30 +251,30 @@ def _front_triangles(cam, u, v, fidx, nF, Bc, wlo, whi, near, sel=None):
     every vertex is in front); only among the flat (pose, face) indices ``sel`` when given."""
     xv, yv, zv, izv = cam
     if sel is not None:
-        fidx = fidx.index_select(1, sel)
+        fidx = take(fidx, 1, sel)
     N = fidx.shape[1]
     all_front = bool(zv.min() > near)
     fflat = fidx.reshape(-1)
-    X3 = u.index_select(0, fflat).view(3, N)
-    Y3 = v.index_select(0, fflat).view(3, N)
+    X3 = take(u, 0, fflat).view(3, N)
+    Y3 = take(v, 0, fflat).view(3, N)
     xlo, xhi, ylo, yhi, area2, keep = cull(X3, Y3, wlo, whi)
     crossing = None
     if not all_front:
-        Z3 = zv.index_select(0, fflat).view(3, N)
+        Z3 = take(zv, 0, fflat).view(3, N)
         zmin, zmax = Z3.amin(0), Z3.amax(0)
         full = zmin > near
         keep = keep & full
         crossing = nonzero_1d((~full) & (zmax > near))
         if sel is not None:
-            crossing = sel.index_select(0, crossing)
+            crossing = take(sel, 0, crossing)
     kidx = nonzero_1d(keep)  # flat b * F + f (positions in sel when given)
-    vk = fidx.index_select(1, kidx)  # (3,T) vertex rows of the kept triangles
-    X3 = X3.index_select(1, kidx)
-    Y3 = Y3.index_select(1, kidx)
-    IZ3 = izv.index_select(0, vk.reshape(-1)).view(vk.shape)
-    xlo, xhi, ylo, yhi, area2 = (a.index_select(0, kidx) for a in (xlo, xhi, ylo, yhi, area2))
+    vk = take(fidx, 1, kidx)  # (3,T) vertex rows of the kept triangles
+    X3 = take(X3, 1, kidx)
+    Y3 = take(Y3, 1, kidx)
+    IZ3 = take(izv, 0, vk.reshape(-1)).view(vk.shape)
+    xlo, xhi, ylo, yhi, area2 = (take(a, 0, kidx) for a in (xlo, xhi, ylo, yhi, area2))
     if sel is not None:
-        kidx = sel.index_select(0, kidx)
+        kidx = take(sel, 0, kidx)
     if Bc == 1:
         tb, tf = None, kidx
     else:
@@ -289,14 +290,14 @@ def _clip_crossing(tris: _Tris, cidx, cam, fidx, nF, kc, wlo, whi, wsel, near) -
         return tris
     xv, yv, zv, _ = cam
     dev, dt = xv.device, xv.dtype
-    cv = fidx.index_select(1, cidx)  # (3,M)
-    n_in = (zv.index_select(0, cv.reshape(-1)).view(cv.shape) > near).sum(0)
-    Pk = [torch.stack([xv.index_select(0, r), yv.index_select(0, r), zv.index_select(0, r)], 1) for r in cv]
+    cv = take(fidx, 1, cidx)  # (3,M)
+    n_in = (take(zv, 0, cv.reshape(-1)).view(cv.shape) > near).sum(0)
+    Pk = [torch.stack([take(xv, 0, r), take(yv, 0, r), take(zv, 0, r)], 1) for r in cv]
     A, Bv, C, src = clip_near(*Pk, n_in, near)
-    cidx = cidx.index_select(0, src)
+    cidx = take(cidx, 0, src)
     cb = torch.div(cidx, nF, rounding_mode="floor")
     cf = cidx - cb * nF
-    kq = torch.as_tensor(kc, dtype=dt, device=dev).index_select(0, cb)
+    kq = take(torch.as_tensor(kc, dtype=dt, device=dev), 0, cb)
     cX, cY, cIZ = [], [], []
     for Q in (A, Bv, C):
         iz = torch.reciprocal(Q[:, 2])
@@ -308,20 +309,20 @@ def _clip_crossing(tris: _Tris, cidx, cam, fidx, nF, kc, wlo, whi, wsel, near) -
     c_xlo, c_xhi, c_ylo, c_yhi, c_area2, ckeep = cull(cX, cY, clo, chi)
     ck = nonzero_1d(ckeep & torch.isfinite(c_area2))
     xlo, xhi, ylo, yhi, area2 = (
-        torch.cat([a, b.index_select(0, ck)])
+        torch.cat([a, take(b, 0, ck)])
         for a, b in zip((tris.xlo, tris.xhi, tris.ylo, tris.yhi, tris.area2), (c_xlo, c_xhi, c_ylo, c_yhi, c_area2))
     )
     return _Tris(
-        X3=torch.cat([tris.X3, cX.index_select(1, ck)], 1),
-        Y3=torch.cat([tris.Y3, cY.index_select(1, ck)], 1),
-        IZ3=torch.cat([tris.IZ3, cIZ.index_select(1, ck)], 1),
+        X3=torch.cat([tris.X3, take(cX, 1, ck)], 1),
+        Y3=torch.cat([tris.Y3, take(cY, 1, ck)], 1),
+        IZ3=torch.cat([tris.IZ3, take(cIZ, 1, ck)], 1),
         xlo=xlo,
         xhi=xhi,
         ylo=ylo,
         yhi=yhi,
         area2=area2,
-        tb=torch.cat([tris.tb if tris.tb is not None else torch.zeros_like(tris.tf), cb.index_select(0, ck)]),
-        tf=torch.cat([tris.tf, cf.index_select(0, ck)]),
+        tb=torch.cat([tris.tb if tris.tb is not None else torch.zeros_like(tris.tf), take(cb, 0, ck)]),
+        tf=torch.cat([tris.tf, take(cf, 0, ck)]),
     )
 
 
@@ -344,8 +345,8 @@ def _zbuffer_layout(tris: _Tris, pxlo, pylo, nx, ny, ox, oy, Bc) -> _Layout:
     bstart = bend - bsize
     return _Layout(
         zsize=int(bend[-1]),
-        stride=bww.index_select(0, tb),
-        pix_base=(bstart - by0 * bww - bx0).index_select(0, tb),
+        stride=take(bww, 0, tb),
+        pix_base=take(bstart - by0 * bww - bx0, 0, tb),
         bx0=bx0,
         by0=by0,
         bww=bww,
@@ -363,8 +364,8 @@ def _triangle_table(tris: _Tris) -> torch.Tensor:
     X3, Y3, IZ3, area2 = tris.X3, tris.Y3, tris.IZ3, tris.area2
     dev, dt = X3.device, X3.dtype
     i1, i2 = rot_index(dev)
-    Xa, Xb = X3.index_select(0, i1), X3.index_select(0, i2)
-    Ya, Yb = Y3.index_select(0, i1), Y3.index_select(0, i2)
+    Xa, Xb = take(X3, 0, i1), take(X3, 0, i2)
+    Ya, Yb = take(Y3, 0, i1), take(Y3, 0, i2)
     Tf = torch.empty(17, X3.shape[1], dtype=dt, device=dev)
     ea, eb, ec = Tf[0:3], Tf[3:6], Tf[6:9]
     torch.sub(Ya, Yb, out=ea)
@@ -403,7 +404,7 @@ def _flat_index(lay: _Layout, single: bool, g, px, py, tile: bool = False):
     """z-buffer indices of pixels (px, py) of triangles ``g`` (per-triangle stride/base with several poses)."""
     if single:
         return py * lay.stride + px + lay.pix_base
-    stride, base = lay.stride.index_select(0, g), lay.pix_base.index_select(0, g)
+    stride, base = take(lay.stride, 0, g), take(lay.pix_base, 0, g)
     if tile:
         stride, base = stride[:, None], base[:, None]
     return py * stride + px + base
@@ -423,18 +424,18 @@ def _rasterise(Tf, tris: _Tris, lay: _Layout, pxlo, pylo, nx, ny, ox, oy, max_pa
     # pass 2: the other candidates of small triangles (2 .. TILE_MIN - 1 samples), one by one
     small = nonzero_1d((count > 1) & (count < TILE_MIN))
     if small.numel():
-        rest = count.index_select(0, small) - 1
+        rest = take(count, 0, small) - 1
         for ti, k in enumerate_candidates(rest, max_pairs):
-            g = small.index_select(0, ti)
+            g = take(small, 0, ti)
             k = k + 1  # candidates 1 .. count-1 (0 was pass 1)
-            nxi = nx.index_select(0, g)
+            nxi = take(nx, 0, g)
             dy = torch.div(k, nxi, rounding_mode="floor")
-            py = pylo.index_select(0, g) + dy
-            px = pxlo.index_select(0, g) + (k - dy * nxi)
+            py = take(pylo, 0, g) + dy
+            px = take(pxlo, 0, g) + (k - dy * nxi)
             _ztest(
                 zbuf,
-                Tf.index_select(1, g),
-                tf.index_select(0, g),
+                take(Tf, 1, g),
+                take(tf, 0, g),
                 (px - ox).to(dt),
                 (py - oy).to(dt),
                 _flat_index(lay, single, g, px, py),
@@ -444,26 +445,26 @@ def _rasterise(Tf, tris: _Tris, lay: _Layout, pxlo, pylo, nx, ny, ox, oy, max_pa
     # last row/column: duplicates of real candidates, harmless for the min)
     big = nonzero_1d(count >= TILE_MIN)
     if big.numel():
-        bnx, bny = nx.index_select(0, big), ny.index_select(0, big)
+        bnx, bny = take(nx, 0, big), take(ny, 0, big)
         tx = torch.div(bnx + (TILE - 1), TILE, rounding_mode="floor")
         ty = torch.div(bny + (TILE - 1), TILE, rounding_mode="floor")
-        Tbig = Tf.index_select(1, big).t().contiguous()  # (nb,17): one row gather per tile
+        Tbig = take(Tf, 1, big).t().contiguous()  # (nb,17): one row gather per tile
         dxy = torch.arange(TILE, device=dev)
         ddx = dxy.repeat(TILE)[None]  # (1, TILE*TILE)
         ddy = dxy.repeat_interleave(TILE)[None]
         for ti, k in enumerate_candidates(tx * ty, max(1, max_pairs // (TILE * TILE))):
-            g = big.index_select(0, ti)
-            txi = tx.index_select(0, ti)
+            g = take(big, 0, ti)
+            txi = take(tx, 0, ti)
             ky = torch.div(k, txi, rounding_mode="floor")
-            x0 = pxlo.index_select(0, g)
-            y0 = pylo.index_select(0, g)
-            x_last = (x0 + bnx.index_select(0, ti) - 1)[:, None]
+            x0 = take(pxlo, 0, g)
+            y0 = take(pylo, 0, g)
+            x_last = (x0 + take(bnx, 0, ti) - 1)[:, None]
             px = torch.minimum((x0 + (k - ky * txi) * TILE)[:, None] + ddx, x_last)
-            py = torch.minimum((y0 + ky * TILE)[:, None] + ddy, (y0 + bny.index_select(0, ti) - 1)[:, None])
+            py = torch.minimum((y0 + ky * TILE)[:, None] + ddy, (y0 + take(bny, 0, ti) - 1)[:, None])
             _ztest(
                 zbuf,
-                Tbig.index_select(0, ti).t()[:, :, None],
-                tf.index_select(0, g)[:, None],
+                take(Tbig, 0, ti).t()[:, :, None],
+                take(tf, 0, g)[:, None],
                 (px - ox).to(dt),
                 (py - oy).to(dt),
                 _flat_index(lay, single, g, px, py, tile=True),
@@ -496,7 +497,7 @@ def _resolve(
     xv, yv, zv, _ = cam
     dev, dt = xv.device, xv.dtype
     fcsT, nV = mesh.faces_t, mesh.vertices_t.shape[1]
-    key = zbuf.index_select(0, won)
+    key = take(zbuf, 0, won)
     f = key & _LOW32
     zk = (key >> 32).to(torch.int32).view(torch.float32).to(dt)
     if single:
@@ -506,14 +507,14 @@ def _resolve(
         py = ry + lay.wy0
     else:
         bl = torch.searchsorted(lay.bend, won, right=True)
-        sw = lay.bww.index_select(0, bl)
-        rem = won - lay.bstart.index_select(0, bl)
+        sw = take(lay.bww, 0, bl)
+        rem = won - take(lay.bstart, 0, bl)
         ry = torch.div(rem, sw, rounding_mode="floor")
-        px = rem - ry * sw + lay.bx0.index_select(0, bl)
-        py = ry + lay.by0.index_select(0, bl)
-    vid = [fcsT[i].index_select(0, f) for i in range(3)]  # (N,) vertex ids
+        px = rem - ry * sw + take(lay.bx0, 0, bl)
+        py = ry + take(lay.by0, 0, bl)
+    vid = [take(fcsT[i], 0, f) for i in range(3)]  # (N,) vertex ids
     rows = vid if bl is None else [r + bl * nV for r in vid]
-    ax, ay, az = ([a.index_select(0, r) for r in rows] for a in (xv, yv, zv))  # camera, mm
+    ax, ay, az = ([take(a, 0, r) for r in rows] for a in (xv, yv, zv))  # camera, mm
     qx = px.to(dt) + offset
     qy = py.to(dt) + offset
     if bl is None:
@@ -521,7 +522,7 @@ def _resolve(
         rx = i0 * qx + i1 * qy + i2
         rY = i4 * qy + i5
     else:
-        ki = torch.as_tensor(Kinvl, dtype=dt, device=dev).index_select(0, bl)
+        ki = take(torch.as_tensor(Kinvl, dtype=dt, device=dev), 0, bl)
         rx = ki[:, 0] * qx + ki[:, 1] * qy + ki[:, 2]
         rY = ki[:, 4] * qy + ki[:, 5]
     e1 = [ax[1] - ax[0], ay[1] - ay[0], az[1] - az[0]]
@@ -543,7 +544,7 @@ def _resolve(
     else:
         Wc, HWc, x0, y0 = crop
         bg = bl + b_base
-        out_idx = (py - y0.index_select(0, bg)) * Wc + (px - x0.index_select(0, bg)) + bg * HWc
+        out_idx = (py - take(y0, 0, bg)) * Wc + (px - take(x0, 0, bg)) + bg * HWc
     depth_out.index_copy_(0, out_idx, z)
     if face_out is not None:
         face_out.index_copy_(0, out_idx, f)
@@ -568,8 +569,8 @@ def _colour(mesh, vid, a, e1, e2, rx, rY, z) -> torch.Tensor:
     w = torch.stack([1 - w1 - w2, w1, w2], 1).clamp(0, 1)
     w = w / w.sum(1, keepdim=True).clamp_min(1e-12)
     if mesh.colors is not None:
-        col = sum(mesh.colors.index_select(0, vid[i]) * w[:, i : i + 1] for i in range(3))
+        col = sum(take(mesh.colors, 0, vid[i]) * w[:, i : i + 1] for i in range(3))
     else:
-        tc = sum(mesh.uv.index_select(0, vid[i]) * w[:, i : i + 1] for i in range(3))  # (N,2)
+        tc = sum(take(mesh.uv, 0, vid[i]) * w[:, i : i + 1] for i in range(3))  # (N,2)
         col = sample_texture(mesh.texture, tc)
     return col.clamp(0, 1)
