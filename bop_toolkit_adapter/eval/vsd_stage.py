@@ -13,6 +13,7 @@ bit-identical whatever the batch), which is what makes a split by image exact.
 
 from __future__ import annotations
 
+import os
 import time
 from collections import OrderedDict, defaultdict
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ import torch
 from tqdm import tqdm
 
 from bop_oneviewall.render import DEFAULT_NEAR_MM, render_mesh
+from bop_oneviewall.render.mesh import PreparedMesh, prepare_mesh
 from bop_oneviewall.render.raster import face_planes
 
 from ..errors import BopInputError
@@ -119,11 +121,30 @@ class _Object:
     corners: np.ndarray
     diameter: float
     planes: tuple | None = None  # face planes for back-face culling (closed models), or None
+    mesh: PreparedMesh | None = None  # verts and faces prepared for render_mesh once
+
+
+# the _Object of each model file (as it is on disk: path, mtime, size), device and render setting, kept
+# for the life of the process: an eval worker scores several parts of the images, each needs every object
+_OBJECTS: dict[tuple, _Object] = {}
 
 
 def _object(dataset: BopDataset, obj_id: int, device) -> _Object:
-    model = dataset.model(obj_id, eval_models=True)
     path = str(dataset.models_dir(True) / f"obj_{obj_id:06d}.ply")
+    try:
+        st = os.stat(path)
+    except OSError:  # no such file (the dataset's reader says so): nothing cached
+        return _build_object(dataset, obj_id, path, device)
+    dev = str(torch.device(device) if device is not None else torch.device("cpu"))
+    key = (path, st.st_mtime_ns, st.st_size, dev, CULL_BACK_FACES, RENDER_DTYPE)
+    obj = _OBJECTS.get(key)
+    if obj is None or obj.diameter != float(dataset.models_info[obj_id].diameter):
+        obj = _OBJECTS[key] = _build_object(dataset, obj_id, path, device)
+    return obj
+
+
+def _build_object(dataset: BopDataset, obj_id: int, path: str, device) -> _Object:
+    model = dataset.model(obj_id, eval_models=True)
     if path not in _HULLS:
         _HULLS[path] = hull_points(model.vertices)
         _CULL_SIGNS[path] = back_face_signs(model.vertices, model.faces)
@@ -138,6 +159,7 @@ def _object(dataset: BopDataset, obj_id: int, device) -> _Object:
         aabb_corners(model.vertices),
         float(dataset.models_info[obj_id].diameter),
         None if sign is None else face_planes(verts.t(), faces.t().contiguous(), torch.as_tensor(sign)),
+        prepare_mesh(verts, faces, device=verts.device, dtype=RENDER_DTYPE),
     )
 
 
@@ -191,8 +213,8 @@ def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
         sl = slice(s, s + RENDER_CHUNK)
         near = float(min(DEFAULT_NEAR_MM, 0.5 * zmin[sl].min())) if zmin[sl].min() > 0 else DEFAULT_NEAR_MM
         rend = render_mesh(
-            obj.verts,
-            obj.faces,
+            obj.mesh,
+            None,
             K[sl],
             R_t[sl].to(RENDER_DTYPE),
             t_t[sl].to(RENDER_DTYPE),
