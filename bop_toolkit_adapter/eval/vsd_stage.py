@@ -404,10 +404,11 @@ def vsd_errors(
     device,
     timings,
     progress: bool = False,
-    images_per_block: int = 8,
+    images_per_block: int = 32,
 ) -> np.ndarray:
     """VSD errors (len(sel), n_tau) of the pairs ``sel`` (bounding-sphere projections overlap and the
-    estimate is drawable), in blocks of ``images_per_block`` images, per object."""
+    estimate is drawable), in blocks of at most ``images_per_block`` images (as many as needed, of equal
+    sizes), per object. Bigger blocks give bigger render batches (32: ~6% faster than 8 on LM-O)."""
     out = np.ones((len(sel), len(VSD_TAUS)))
     if len(sel) == 0:
         return out
@@ -417,7 +418,9 @@ def vsd_errors(
     for j, p in enumerate(sel):
         pos_of[(int(pairs.scene[p]), int(pairs.im[p]))].append(j)
     images = sorted(pos_of)
-    blocks = [images[i : i + images_per_block] for i in range(0, len(images), images_per_block)]
+    n_blocks = -(-len(images) // max(1, int(images_per_block)))
+    bounds = np.linspace(0, len(images), n_blocks + 1).round().astype(int)
+    blocks = [images[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
     objects: dict[int, _Object] = {}
     for block in tqdm(blocks, desc="VSD", unit="block", disable=not progress, leave=False):
         t0 = time.perf_counter()
