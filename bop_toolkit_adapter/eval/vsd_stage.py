@@ -213,8 +213,8 @@ def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
         sl = slice(s, s + RENDER_CHUNK)
         near = float(min(DEFAULT_NEAR_MM, 0.5 * zmin[sl].min())) if zmin[sl].min() > 0 else DEFAULT_NEAR_MM
         rend = render_mesh(
-            obj.mesh,
-            None,
+            obj.mesh if obj.mesh is not None else obj.verts,
+            obj.faces,
             K[sl],
             R_t[sl].to(RENDER_DTYPE),
             t_t[sl].to(RENDER_DTYPE),

@@ -336,3 +336,38 @@ def test_culled_renders_are_the_renders():
         kc = np.tile([K[0, 0], 0.0, 0.0, K[1, 1], 0.0], (10, 1))
         kept = len(_facing(planes, cam, kc, Rs[2:], ts[2:], 10.0, 8)) / (10 * len(f))
         assert 0.45 < kept < 0.7, kept
+
+
+def test_scorer_object_is_built_once_per_model_file(tmp_path):
+    from bop_toolkit_adapter.eval import vsd_stage
+
+    class _Info:
+        diameter = 100.0
+
+    class _Model:
+        vertices = FOLD_VERTS.astype(np.float32)
+        faces = FOLD_FACES
+
+    class _Dataset:  # what vsd_stage._object reads of a BopDataset
+        models_info = {1: _Info()}
+
+        def models_dir(self, eval_models):
+            return tmp_path
+
+        def model(self, obj_id, eval_models=True):
+            self.reads += 1
+            return _Model()
+
+    ply = tmp_path / "obj_000001.ply"
+    ply.write_bytes(b"ply")
+    ds = _Dataset()
+    ds.reads = 0
+    a = vsd_stage._object(ds, 1, None)
+    assert vsd_stage._object(ds, 1, None) is a and ds.reads == 1
+    assert a.mesh is not None and torch.equal(a.mesh.vertices, a.verts) and a.diameter == 100.0
+    ply.write_bytes(b"ply, changed")  # another file (size): built again
+    b = vsd_stage._object(ds, 1, None)
+    assert b is not a and ds.reads == 2
+    _Info.diameter = 120.0  # another diameter: built again
+    c = vsd_stage._object(ds, 1, None)
+    assert c is not b and c.diameter == 120.0 and vsd_stage._object(ds, 1, None) is c

@@ -554,3 +554,17 @@ def test_crop_to_bbox_equals_the_cropped_full_render():
             assert (full.depth[b, y0:y1, x0:x1] > 0).any()
     with pytest.raises(BopInputError, match="crop_to_bbox needs a bbox"):
         render_mesh(v, f, K, R, t, 120, 160, crop_to_bbox=True)
+
+
+def test_take_equals_index_select():
+    from bop_oneviewall.render.primitives import take
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 50, dtype=torch.float64, generator=g)
+    i = torch.randint(0, 50, (80,), generator=g)
+    j = torch.randint(0, 3, (5,), generator=g)
+    for src, dim, idx in ((x, 1, i), (x, 0, j), (x[:, ::2], 1, i % 25), (x.to(torch.int64), 1, i), (x > 0, 1, i)):
+        got, want = take(src, dim, idx), src.index_select(dim, idx)
+        assert got.dtype == want.dtype and got.shape == want.shape and torch.equal(got, want)
+    y = x.clone().requires_grad_(True)  # tracked by autograd: torch's own gather
+    assert take(y, 1, i).grad_fn is not None
