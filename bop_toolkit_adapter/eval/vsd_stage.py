@@ -53,6 +53,7 @@ RENDER_CHUNK = 16  # poses per render call (bounds the (B, h, w) render buffer)
 # renderer's default 65536 here; the renders are the same for any value)
 RENDER_FACES_PER_PASS = 1 << 17
 PAIR_BATCH_PIXELS = 1_000_000  # pixels of one batch of pair windows
+PAIR_BATCH_PADDING = 1.5  # a batch's padded pixels at most this many times its windows' own pixels
 # Renders are computed in float64. In float32 the z-test's 1/z plane of the near-edge-on faces next
 # to a silhouette is off by enough that a farther face wins there (depth too large by up to several
 # mm at ~1 m, on about 1 % of the object's pixels), while the toolkit's OpenGL render gives the
@@ -327,18 +328,28 @@ def dist(depth: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor) -> torch.Tenso
 
 def _pair_errors(src, src_box, ie, ig, im, blk: _Block, delta: float, diameter: float) -> np.ndarray:
     """VSD (len(ie), n_tau) of pairs (estimate source ie, GT source ig, image im) on the union of
-    their boxes, in batches bounded in pixels (sorted by window area)."""
+    their boxes, in batches (sorted by window area) bounded in padded pixels: at most
+    PAIR_BATCH_PIXELS, and at most PAIR_BATCH_PADDING times the batch's own pixels (windows are padded
+    to the batch's largest height and width; the padding is empty and changes no value)."""
     out = np.ones((len(ie), len(VSD_TAUS)))
     dev = src.device
     ie, ig, im_t = (torch.as_tensor(a, device=dev) for a in (ie, ig, im))
     win = union_boxes(src_box[ie], src_box[ig])
     origin = src_box[:, :2]
-    area = ((win[:, 2] - win[:, 0]) * (win[:, 3] - win[:, 1])).cpu().numpy()
-    order = np.argsort(area, kind="stable")
+    hw = torch.stack([win[:, 3] - win[:, 1], win[:, 2] - win[:, 0]], 1).clamp_min(1).cpu().numpy()
+    area = (hw[:, 0] * hw[:, 1]).tolist()
+    order = np.argsort(hw[:, 0] * hw[:, 1], kind="stable")
     start = 0
     while start < len(order):
         stop = start + 1
-        while stop < len(order) and (stop - start + 1) * max(int(area[order[stop]]), 1) <= PAIR_BATCH_PIXELS:
+        h, w = (int(x) for x in hw[order[start]])
+        own = area[order[start]]
+        while stop < len(order):
+            nh, nw = max(h, int(hw[order[stop], 0])), max(w, int(hw[order[stop], 1]))
+            padded = (stop - start + 1) * nh * nw
+            if padded > PAIR_BATCH_PIXELS or padded > PAIR_BATCH_PADDING * (own + area[order[stop]]):
+                break
+            h, w, own = nh, nw, own + area[order[stop]]
             stop += 1
         b = torch.as_tensor(order[start:stop], device=dev)
         wb = win[b]
