@@ -326,16 +326,10 @@ def dist(depth: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor) -> torch.Tenso
     return torch.sqrt((fx * d) ** 2 + (fy * d) ** 2 + d**2)
 
 
-def _pair_errors(src, src_box, ie, ig, im, blk: _Block, delta: float, diameter: float) -> np.ndarray:
-    """VSD (len(ie), n_tau) of pairs (estimate source ie, GT source ig, image im) on the union of
-    their boxes, in batches (sorted by window area) bounded in padded pixels: at most
-    PAIR_BATCH_PIXELS, and at most PAIR_BATCH_PADDING times the batch's own pixels (windows are padded
-    to the batch's largest height and width; the padding is empty and changes no value)."""
-    out = np.ones((len(ie), len(VSD_TAUS)))
-    dev = src.device
-    ie, ig, im_t = (torch.as_tensor(a, device=dev) for a in (ie, ig, im))
-    win = union_boxes(src_box[ie], src_box[ig])
-    origin = src_box[:, :2]
+def padded_batches(win: torch.Tensor):
+    """Batches of the (B, 4) windows ``win``, in order of area: yields (rows (n,) int64 numpy, h, w), h and
+    w the batch's largest window height and width (>= 1), with n h w <= PAIR_BATCH_PIXELS (or n = 1)
+    and n h w <= PAIR_BATCH_PADDING times the batch's own pixels (windows padded to h x w)."""
     hw = torch.stack([win[:, 3] - win[:, 1], win[:, 2] - win[:, 0]], 1).clamp_min(1).cpu().numpy()
     area = (hw[:, 0] * hw[:, 1]).tolist()
     order = np.argsort(hw[:, 0] * hw[:, 1], kind="stable")
@@ -351,7 +345,22 @@ def _pair_errors(src, src_box, ie, ig, im, blk: _Block, delta: float, diameter: 
                 break
             h, w, own = nh, nw, own + area[order[stop]]
             stop += 1
-        b = torch.as_tensor(order[start:stop], device=dev)
+        yield order[start:stop], h, w
+        start = stop
+
+
+def _pair_errors(src, src_box, ie, ig, im, blk: _Block, delta: float, diameter: float) -> np.ndarray:
+    """VSD (len(ie), n_tau) of pairs (estimate source ie, GT source ig, image im) on the union of
+    their boxes, in batches (sorted by window area) bounded in padded pixels: at most
+    PAIR_BATCH_PIXELS, and at most PAIR_BATCH_PADDING times the batch's own pixels (windows are padded
+    to the batch's largest height and width; the padding is empty and changes no value)."""
+    out = np.ones((len(ie), len(VSD_TAUS)))
+    dev = src.device
+    ie, ig, im_t = (torch.as_tensor(a, device=dev) for a in (ie, ig, im))
+    win = union_boxes(src_box[ie], src_box[ig])
+    origin = src_box[:, :2]
+    for rows, _, _ in padded_batches(win):
+        b = torch.as_tensor(rows, device=dev)
         wb = win[b]
         d_est = crop_windows(src, ie[b], wb, origin)
         d_gt = crop_windows(src, ig[b], wb, origin)
@@ -360,8 +369,7 @@ def _pair_errors(src, src_box, ie, ig, im, blk: _Block, delta: float, diameter: 
         e = vsd_from_distances(
             dist(d_test, fx, fy), dist(d_est, fx, fy), dist(d_gt, fx, fy), delta, VSD_TAUS, np.full(len(b), diameter)
         )
-        out[order[start:stop]] = e.cpu().numpy()
-        start = stop
+        out[rows] = e.cpu().numpy()
     return out
 
 

@@ -371,3 +371,25 @@ def test_scorer_object_is_built_once_per_model_file(tmp_path):
     _Info.diameter = 120.0  # another diameter: built again
     c = vsd_stage._object(ds, 1, None)
     assert c is not b and c.diameter == 120.0 and vsd_stage._object(ds, 1, None) is c
+
+
+def test_pair_windows_are_batched_by_padded_pixels():
+    from bop_toolkit_adapter.eval import vsd_stage
+
+    g = torch.Generator().manual_seed(1)
+    x0 = torch.randint(0, 500, (60,), generator=g)
+    y0 = torch.randint(0, 400, (60,), generator=g)
+    size = torch.randint(0, 200, (60, 2), generator=g)
+    win = torch.stack([x0, y0, x0 + size[:, 0], y0 + size[:, 1]], 1)
+    win[:3, 2] = win[:3, 0]  # empty windows count as 1 x 1
+    hw = torch.stack([win[:, 3] - win[:, 1], win[:, 2] - win[:, 0]], 1).clamp_min(1)
+    seen = []
+    for rows, h, w in vsd_stage.padded_batches(win):
+        b = hw[torch.as_tensor(rows)]
+        assert (h, w) == (int(b[:, 0].max()), int(b[:, 1].max()))
+        padded = len(rows) * h * w
+        if len(rows) > 1:
+            assert padded <= vsd_stage.PAIR_BATCH_PIXELS
+            assert padded <= vsd_stage.PAIR_BATCH_PADDING * int((b[:, 0] * b[:, 1]).sum())
+        seen += list(rows)
+    assert sorted(seen) == list(range(60))
