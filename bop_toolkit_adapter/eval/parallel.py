@@ -29,6 +29,7 @@ from ..formats.dataset import BopDataset
 from ..integrity.interrupt import worker_signals
 from .pose_errors import compute_errors
 from .selection import Pairs, split_by_image, subset
+from .vsd_stage import warm_objects
 
 _STATE: dict = {}  # what the forked workers read: dataset, pairs, errors, device
 
@@ -93,6 +94,8 @@ def parallel_errors(
     if len(parts) <= 1 or cuda or "fork" not in mp.get_all_start_methods():
         err, _ = compute_errors(dataset, pairs, errors, device, progress, timings)
         return err, timings, {"largest_worker": 0, "workers_growth": 0}
+    if "vsd" in errors:  # built once here, shared by the forked workers
+        warm_objects(dataset, np.unique(pairs.obj), device)
     _STATE.update(dataset=dataset, pairs=pairs, errors=tuple(errors), device=device)
     P = len(pairs)
     err: dict[str, np.ndarray] = {}

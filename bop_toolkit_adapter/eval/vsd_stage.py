@@ -144,6 +144,18 @@ def _object(dataset: BopDataset, obj_id: int, device) -> _Object:
     return obj
 
 
+def warm_objects(dataset: BopDataset, obj_ids, device) -> None:
+    """Build the render data of the objects ``obj_ids`` now, e.g. in the eval's parent process before it
+    forks its workers, which then share it instead of each building it (hulls, back-face signs, face
+    planes: ~0.1 s per LM-O model). An object that cannot be built is skipped: the scorer meets the
+    same problem in its own order and reports it as it always did."""
+    for obj_id in obj_ids:
+        try:
+            _object(dataset, int(obj_id), device)
+        except Exception:  # noqa: BLE001 - reported by the scorer itself, in its order
+            continue
+
+
 def _build_object(dataset: BopDataset, obj_id: int, path: str, device) -> _Object:
     model = dataset.model(obj_id, eval_models=True)
     if path not in _HULLS:

@@ -371,6 +371,13 @@ def test_scorer_object_is_built_once_per_model_file(tmp_path):
     _Info.diameter = 120.0  # another diameter: built again
     c = vsd_stage._object(ds, 1, None)
     assert c is not b and c.diameter == 120.0 and vsd_stage._object(ds, 1, None) is c
+    # the eval's parent builds them before forking its workers; an object it cannot build (2: no
+    # models_info entry) is left to the scorer, which reports it in its own order
+    ply.write_bytes(b"ply, changed again")
+    (tmp_path / "obj_000002.ply").write_bytes(b"ply")
+    vsd_stage.warm_objects(ds, [1, 2], None)
+    assert ds.reads == 5  # 1 again (changed), 2 read then given up
+    assert vsd_stage._object(ds, 1, None) is not c and ds.reads == 5
 
 
 def test_pair_windows_are_batched_by_padded_pixels():
