@@ -13,6 +13,7 @@ bit-identical whatever the batch), which is what makes a split by image exact.
 
 from __future__ import annotations
 
+import os
 import time
 from collections import OrderedDict, defaultdict
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ import torch
 from tqdm import tqdm
 
 from bop_oneviewall.render import DEFAULT_NEAR_MM, render_mesh
+from bop_oneviewall.render.mesh import PreparedMesh, prepare_mesh
 from bop_oneviewall.render.raster import face_planes
 
 from ..errors import BopInputError
@@ -51,6 +53,7 @@ RENDER_CHUNK = 16  # poses per render call (bounds the (B, h, w) render buffer)
 # renderer's default 65536 here; the renders are the same for any value)
 RENDER_FACES_PER_PASS = 1 << 17
 PAIR_BATCH_PIXELS = 1_000_000  # pixels of one batch of pair windows
+PAIR_BATCH_PADDING = 1.5  # a batch's padded pixels at most this many times its windows' own pixels
 # Renders are computed in float64. In float32 the z-test's 1/z plane of the near-edge-on faces next
 # to a silhouette is off by enough that a farther face wins there (depth too large by up to several
 # mm at ~1 m, on about 1 % of the object's pixels), while the toolkit's OpenGL render gives the
@@ -119,11 +122,42 @@ class _Object:
     corners: np.ndarray
     diameter: float
     planes: tuple | None = None  # face planes for back-face culling (closed models), or None
+    mesh: PreparedMesh | None = None  # verts and faces prepared for render_mesh once
+
+
+# the _Object of each model file (as it is on disk: path, mtime, size), device and render setting, kept
+# for the life of the process: an eval worker scores several parts of the images, each needs every object
+_OBJECTS: dict[tuple, _Object] = {}
 
 
 def _object(dataset: BopDataset, obj_id: int, device) -> _Object:
-    model = dataset.model(obj_id, eval_models=True)
     path = str(dataset.models_dir(True) / f"obj_{obj_id:06d}.ply")
+    try:
+        st = os.stat(path)
+    except OSError:  # no such file (the dataset's reader says so): nothing cached
+        return _build_object(dataset, obj_id, path, device)
+    dev = str(torch.device(device) if device is not None else torch.device("cpu"))
+    key = (path, st.st_mtime_ns, st.st_size, dev, CULL_BACK_FACES, RENDER_DTYPE)
+    obj = _OBJECTS.get(key)
+    if obj is None or obj.diameter != float(dataset.models_info[obj_id].diameter):
+        obj = _OBJECTS[key] = _build_object(dataset, obj_id, path, device)
+    return obj
+
+
+def warm_objects(dataset: BopDataset, obj_ids, device) -> None:
+    """Build the render data of the objects ``obj_ids`` now, e.g. in the eval's parent process before it
+    forks its workers, which then share it instead of each building it (hulls, back-face signs, face
+    planes: ~0.1 s per LM-O model). An object that cannot be built is skipped: the scorer meets the
+    same problem in its own order and reports it as it always did."""
+    for obj_id in obj_ids:
+        try:
+            _object(dataset, int(obj_id), device)
+        except Exception:  # noqa: BLE001 - reported by the scorer itself, in its order
+            continue
+
+
+def _build_object(dataset: BopDataset, obj_id: int, path: str, device) -> _Object:
+    model = dataset.model(obj_id, eval_models=True)
     if path not in _HULLS:
         _HULLS[path] = hull_points(model.vertices)
         _CULL_SIGNS[path] = back_face_signs(model.vertices, model.faces)
@@ -138,6 +172,7 @@ def _object(dataset: BopDataset, obj_id: int, device) -> _Object:
         aabb_corners(model.vertices),
         float(dataset.models_info[obj_id].diameter),
         None if sign is None else face_planes(verts.t(), faces.t().contiguous(), torch.as_tensor(sign)),
+        prepare_mesh(verts, faces, device=verts.device, dtype=RENDER_DTYPE),
     )
 
 
@@ -191,7 +226,7 @@ def render_crops(obj: _Object, Rs, ts, K: torch.Tensor, H: int, W: int):
         sl = slice(s, s + RENDER_CHUNK)
         near = float(min(DEFAULT_NEAR_MM, 0.5 * zmin[sl].min())) if zmin[sl].min() > 0 else DEFAULT_NEAR_MM
         rend = render_mesh(
-            obj.verts,
+            obj.mesh if obj.mesh is not None else obj.verts,
             obj.faces,
             K[sl],
             R_t[sl].to(RENDER_DTYPE),
@@ -303,22 +338,41 @@ def dist(depth: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor) -> torch.Tenso
     return torch.sqrt((fx * d) ** 2 + (fy * d) ** 2 + d**2)
 
 
+def padded_batches(win: torch.Tensor):
+    """Batches of the (B, 4) windows ``win``, in order of area: yields (rows (n,) int64 numpy, h, w), h and
+    w the batch's largest window height and width (>= 1), with n h w <= PAIR_BATCH_PIXELS (or n = 1)
+    and n h w <= PAIR_BATCH_PADDING times the batch's own pixels (windows padded to h x w)."""
+    hw = torch.stack([win[:, 3] - win[:, 1], win[:, 2] - win[:, 0]], 1).clamp_min(1).cpu().numpy()
+    area = (hw[:, 0] * hw[:, 1]).tolist()
+    order = np.argsort(hw[:, 0] * hw[:, 1], kind="stable")
+    start = 0
+    while start < len(order):
+        stop = start + 1
+        h, w = (int(x) for x in hw[order[start]])
+        own = area[order[start]]
+        while stop < len(order):
+            nh, nw = max(h, int(hw[order[stop], 0])), max(w, int(hw[order[stop], 1]))
+            padded = (stop - start + 1) * nh * nw
+            if padded > PAIR_BATCH_PIXELS or padded > PAIR_BATCH_PADDING * (own + area[order[stop]]):
+                break
+            h, w, own = nh, nw, own + area[order[stop]]
+            stop += 1
+        yield order[start:stop], h, w
+        start = stop
+
+
 def _pair_errors(src, src_box, ie, ig, im, blk: _Block, delta: float, diameter: float) -> np.ndarray:
     """VSD (len(ie), n_tau) of pairs (estimate source ie, GT source ig, image im) on the union of
-    their boxes, in batches bounded in pixels (sorted by window area)."""
+    their boxes, in batches (sorted by window area) bounded in padded pixels: at most
+    PAIR_BATCH_PIXELS, and at most PAIR_BATCH_PADDING times the batch's own pixels (windows are padded
+    to the batch's largest height and width; the padding is empty and changes no value)."""
     out = np.ones((len(ie), len(VSD_TAUS)))
     dev = src.device
     ie, ig, im_t = (torch.as_tensor(a, device=dev) for a in (ie, ig, im))
     win = union_boxes(src_box[ie], src_box[ig])
     origin = src_box[:, :2]
-    area = ((win[:, 2] - win[:, 0]) * (win[:, 3] - win[:, 1])).cpu().numpy()
-    order = np.argsort(area, kind="stable")
-    start = 0
-    while start < len(order):
-        stop = start + 1
-        while stop < len(order) and (stop - start + 1) * max(int(area[order[stop]]), 1) <= PAIR_BATCH_PIXELS:
-            stop += 1
-        b = torch.as_tensor(order[start:stop], device=dev)
+    for rows, _, _ in padded_batches(win):
+        b = torch.as_tensor(rows, device=dev)
         wb = win[b]
         d_est = crop_windows(src, ie[b], wb, origin)
         d_gt = crop_windows(src, ig[b], wb, origin)
@@ -327,8 +381,7 @@ def _pair_errors(src, src_box, ie, ig, im, blk: _Block, delta: float, diameter: 
         e = vsd_from_distances(
             dist(d_test, fx, fy), dist(d_est, fx, fy), dist(d_gt, fx, fy), delta, VSD_TAUS, np.full(len(b), diameter)
         )
-        out[order[start:stop]] = e.cpu().numpy()
-        start = stop
+        out[rows] = e.cpu().numpy()
     return out
 
 
@@ -382,10 +435,11 @@ def vsd_errors(
     device,
     timings,
     progress: bool = False,
-    images_per_block: int = 8,
+    images_per_block: int = 32,
 ) -> np.ndarray:
     """VSD errors (len(sel), n_tau) of the pairs ``sel`` (bounding-sphere projections overlap and the
-    estimate is drawable), in blocks of ``images_per_block`` images, per object."""
+    estimate is drawable), in blocks of at most ``images_per_block`` images (as many as needed, of equal
+    sizes), per object. Bigger blocks give bigger render batches (32: ~6% faster than 8 on LM-O)."""
     out = np.ones((len(sel), len(VSD_TAUS)))
     if len(sel) == 0:
         return out
@@ -395,7 +449,9 @@ def vsd_errors(
     for j, p in enumerate(sel):
         pos_of[(int(pairs.scene[p]), int(pairs.im[p]))].append(j)
     images = sorted(pos_of)
-    blocks = [images[i : i + images_per_block] for i in range(0, len(images), images_per_block)]
+    n_blocks = -(-len(images) // max(1, int(images_per_block)))
+    bounds = np.linspace(0, len(images), n_blocks + 1).round().astype(int)
+    blocks = [images[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
     objects: dict[int, _Object] = {}
     for block in tqdm(blocks, desc="VSD", unit="block", disable=not progress, leave=False):
         t0 = time.perf_counter()

@@ -336,3 +336,67 @@ def test_culled_renders_are_the_renders():
         kc = np.tile([K[0, 0], 0.0, 0.0, K[1, 1], 0.0], (10, 1))
         kept = len(_facing(planes, cam, kc, Rs[2:], ts[2:], 10.0, 8)) / (10 * len(f))
         assert 0.45 < kept < 0.7, kept
+
+
+def test_scorer_object_is_built_once_per_model_file(tmp_path):
+    from bop_toolkit_adapter.eval import vsd_stage
+
+    class _Info:
+        diameter = 100.0
+
+    class _Model:
+        vertices = FOLD_VERTS.astype(np.float32)
+        faces = FOLD_FACES
+
+    class _Dataset:  # what vsd_stage._object reads of a BopDataset
+        models_info = {1: _Info()}
+
+        def models_dir(self, eval_models):
+            return tmp_path
+
+        def model(self, obj_id, eval_models=True):
+            self.reads += 1
+            return _Model()
+
+    ply = tmp_path / "obj_000001.ply"
+    ply.write_bytes(b"ply")
+    ds = _Dataset()
+    ds.reads = 0
+    a = vsd_stage._object(ds, 1, None)
+    assert vsd_stage._object(ds, 1, None) is a and ds.reads == 1
+    assert a.mesh is not None and torch.equal(a.mesh.vertices, a.verts) and a.diameter == 100.0
+    ply.write_bytes(b"ply, changed")  # another file (size): built again
+    b = vsd_stage._object(ds, 1, None)
+    assert b is not a and ds.reads == 2
+    _Info.diameter = 120.0  # another diameter: built again
+    c = vsd_stage._object(ds, 1, None)
+    assert c is not b and c.diameter == 120.0 and vsd_stage._object(ds, 1, None) is c
+    # the eval's parent builds them before forking its workers; an object it cannot build (2: no
+    # models_info entry) is left to the scorer, which reports it in its own order
+    ply.write_bytes(b"ply, changed again")
+    (tmp_path / "obj_000002.ply").write_bytes(b"ply")
+    vsd_stage.warm_objects(ds, [1, 2], None)
+    assert ds.reads == 5  # 1 again (changed), 2 read then given up
+    assert vsd_stage._object(ds, 1, None) is not c and ds.reads == 5
+
+
+def test_pair_windows_are_batched_by_padded_pixels():
+    from bop_toolkit_adapter.eval import vsd_stage
+
+    g = torch.Generator().manual_seed(1)
+    x0 = torch.randint(0, 500, (60,), generator=g)
+    y0 = torch.randint(0, 400, (60,), generator=g)
+    size = torch.randint(0, 200, (60, 2), generator=g)
+    win = torch.stack([x0, y0, x0 + size[:, 0], y0 + size[:, 1]], 1)
+    win[:3, 2] = win[:3, 0]  # empty windows count as 1 x 1
+    hw = torch.stack([win[:, 3] - win[:, 1], win[:, 2] - win[:, 0]], 1).clamp_min(1)
+    seen = []
+    for rows, h, w in vsd_stage.padded_batches(win):
+        b = hw[torch.as_tensor(rows)]
+        assert (h, w) == (int(b[:, 0].max()), int(b[:, 1].max()))
+        padded = len(rows) * h * w
+        if len(rows) > 1:
+            assert padded <= vsd_stage.PAIR_BATCH_PIXELS
+            assert padded <= vsd_stage.PAIR_BATCH_PADDING * int((b[:, 0] * b[:, 1]).sum())
+        seen += list(rows)
+    assert sorted(seen) == list(range(60))
