@@ -37,7 +37,7 @@ def table() -> str:
         "reported here on HELDOUT20 with default settings (standard: 240 hypotheses; lightweight: 14), K = 3,",
         "real LINEMOD references, scored by the bundled scorer (equal to the official toolkit).",
         "before = `--set mask_refit=False --set mask_gate_frac=0` (the method without the repair), after = the",
-        "defaults (`mask_refit=True`, `mask_gate_frac=0.7`, `mask_gate_min_drop=0.1`).",
+        "defaults (`mask_refit=True`, `mask_gate_frac=0.6`, `mask_gate_min_drop=0.1`).",
         "Made by `bash results/lmo-dev/run_matrix.sh $MASKS` then `python results/lmo-dev/masks_table.py`.",
         "The time column is the CSV's time per image (s) on a shared 2-core machine: compare within a row pair only.",
         "",
