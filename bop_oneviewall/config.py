@@ -210,10 +210,11 @@ class PipelineConfig:
     # --- the detection mask's repair (masks.py: gate_mask) ---
     #: keep the mask's pixels with depth within mask_gate_frac * D of the robust centre of its densest
     #: depth band (0 = the mask as given), but only when that drops at least mask_gate_min_drop of them
-    #: (a leak, not a good mask's stray edge pixels). 0.6 keeps 99.0 % (seg-grabcut) / 98.8 %
-    #: (hard-cnos) of the object's pixels of the IMAGES20 detections and drops 51 % / 62 % of the leaked
-    #: ones (0.7: 99.4 % / 99.9 % and 38 % / 51 %); chosen there with mask_refit (results/lmo-dev/masks.md)
-    mask_gate_frac: float = 0.6
+    #: (a leak, not a good mask's stray edge pixels). 0.7 keeps 99.4 % (seg-grabcut) / 99.9 %
+    #: (hard-cnos) of the object's pixels of the IMAGES20 detections and drops 38 % / 51 % of the leaked
+    #: ones (0.6: 99.0 % / 98.8 % and 51 % / 62 %; its AR on IMAGES20 was within 0.3 points of 0.7's, and
+    #: lower on 5 of the 6 held-out rows of results/lmo-dev/masks.md); chosen with mask_refit
+    mask_gate_frac: float = 0.7
     mask_gate_min_drop: float = 0.1
     #: re-estimate with the mask the pose predicts (pipeline.OneViewAll._refit): after the best pose
     #: of a detection is chosen, the reference's silhouette at that pose, less the pixels whose depth

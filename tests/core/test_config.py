@@ -69,7 +69,7 @@ DEFAULTS = {
     "score_w_color": 0.3,
     "score_min_inlier_mm": 5.0,
     "score_mask_dilation_px": 2,
-    "mask_gate_frac": 0.6,
+    "mask_gate_frac": 0.7,
     "mask_gate_min_drop": 0.1,
     "mask_refit": True,
     "mask_refit_frac": 0.1,
