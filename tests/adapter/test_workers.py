@@ -309,7 +309,13 @@ def test_ctrl_c_stops_workers_and_keeps_finished_images(mini_split, clean_run, t
         "2",
     ]
     proc = subprocess.Popen(
-        cmd, cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        cmd,
+        cwd=REPO,
+        start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=_as_a_shell_starts_it,
     )
     cache = runmod.cache_path(out)
     t0 = time.monotonic()
@@ -328,6 +334,14 @@ def test_ctrl_c_stops_workers_and_keeps_finished_images(mini_split, clean_run, t
     assert left == []
     assert subprocess.run(cmd, cwd=REPO, capture_output=True, timeout=300).returncode == 0
     assert csv_rows(out) == csv_rows(clean_run)
+
+
+def _as_a_shell_starts_it() -> None:
+    """In the child before exec: SIGINT and SIGTERM at their default dispositions, as a terminal's
+    shell starts a command, whatever the test runner's process inherited or set (an ignored signal
+    stays ignored across exec, and Python then installs no KeyboardInterrupt handler)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _group(pgid: int) -> list[str]:
