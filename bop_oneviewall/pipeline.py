@@ -278,10 +278,10 @@ class OneViewAll:
             best = (s.reshape(G, n).argmax(1) + torch.arange(G, device=s.device) * n).tolist()
         if self.config.mask_refit and self.config.refine:
             members = [ctx] if ctx.groups is None else ctx.extras["members"]
+            R, t, s = R.clone(), t.clone(), s.clone()  # once for all detections (not per accepted refit)
             for j, b in enumerate(best):
                 Rj, tj = self._refit(members[j], R[b : b + 1], t[b : b + 1])
                 if Rj is not None:
-                    R, t, s = R.clone(), t.clone(), s.clone()
                     R[b], t[b] = Rj[0], tj[0]
                     s[b] = self.scorer.score(members[j], Rj, tj)[0]
         gates, terms = self._evidence(ctx, R[best], t[best], s[best])
