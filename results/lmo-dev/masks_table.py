@@ -1,7 +1,8 @@
 """The mask-repair study's table (results/lmo-dev/masks.md) from its run_matrix configs
-``masks-{before,after}-{standard,lightweight}-{hard1,seg,sim}-held20``: AR, its terms, ADD(-S)-0.1d,
+``masks-{before,after,k1}-{standard,lightweight}-{hard1,seg,sim}-held20``: AR, its terms, ADD(-S)-0.1d,
 the CSV's time per image and per-object AR, before (``--set mask_refit=False --set mask_gate_frac=0``,
-the method as it was) and after (the defaults), on the 20 held-out images, default settings.
+the method as it was), after (the defaults), after with K = 1, and the best-of-K oracle of the after runs
+(masks_oracle.json), on the 20 held-out images, default settings.
 
     python results/lmo-dev/masks_table.py [--out results/lmo-dev/masks.md]
 """
@@ -29,6 +30,13 @@ def _scores(name: str) -> dict | None:
     return json.loads(p.read_text()) if p.is_file() else None
 
 
+def _oracle() -> dict:
+    """{run name: {"run": {...}, "oracle": {...}}} of masks_oracle.json (run_matrix.sh's masks_oracle:
+    results/lmo-dev/oracle.py on the masks-after runs), {} when absent."""
+    p = D / "masks_oracle.json"
+    return json.loads(p.read_text()) if p.is_file() else {}
+
+
 def table() -> str:
     out = [
         "# Mask repair (issue 14, item 2): held out",
@@ -48,21 +56,31 @@ def table() -> str:
         "0.7 D, the setting chosen first (it keeps more of the object's own pixels), stays the default; these",
         "held-out images have now been seen for that one choice between two settings.",
         "The time column is the CSV's time per image (s) on a shared 2-core machine: compare within a row pair only.",
+        "after, K = 1 = the defaults with one detection per object (`--detections-per-object 1`); after, best of K =",
+        "the K = 3 run's CSV with each target's estimates ranked by the bundled scorer's own errors (an oracle over",
+        "the CSV's own estimates, `results/lmo-dev/oracle.py`; detections pruned by the run are not in the CSV).",
         "",
         "| mode | detections | | " + " | ".join(k for k, _ in KEYS) + " |",
         "|---|---|---|" + "---|" * len(KEYS),
     ]
     per_obj = []
+    oracle = _oracle()
     for mode in ("standard", "lightweight"):
         for src, label in SOURCES.items():
             b, a = _scores(f"masks-before-{mode}-{src}-held20"), _scores(f"masks-after-{mode}-{src}-held20")
             i = _scores(f"masks-issue-{mode}-{src}-held20")
             g6 = _scores(f"masks-gate06-{mode}-{src}-held20")
-            for tag, s in (("issue", i), ("before", b), ("after", a), ("after, gate 0.6", g6)):
-                if s is None and tag in ("issue", "after, gate 0.6"):
+            k1 = _scores(f"masks-k1-{mode}-{src}-held20")
+            optional = ("issue", "after, gate 0.6", "after, K = 1")
+            for tag, s in (("issue", i), ("before", b), ("after", a), ("after, gate 0.6", g6), ("after, K = 1", k1)):
+                if s is None and tag in optional:
                     continue
                 cells = ["-" if s is None else f"{float(s[v]):.{2 if k == 's/image' else 4}f}" for k, v in KEYS]
                 out.append(f"| {mode} | {label} | {tag} | " + " | ".join(cells) + " |")
+            orc = oracle.get(f"masks-after-{mode}-{src}-held20", {}).get("oracle")
+            if orc is not None:
+                cells = [f"{float(orc[k]):.4f}" if k in orc else "" for k, _ in KEYS]
+                out.append(f"| {mode} | {label} | after, best of K (oracle) | " + " | ".join(cells) + " |")
             if a is not None and b is not None:
                 d = float(a["bop19_average_recall"]) - float(b["bop19_average_recall"])
                 tr = float(a["bop19_average_time_per_image"]) / max(float(b["bop19_average_time_per_image"]), 1e-9)

@@ -100,6 +100,10 @@ config() {
       local det=$DETS; [ "$src" = hard1 ] && { hard1; det=$HARD1; }; [ "$src" = seg ] && { seg; det=$SEG; }
       local before=(); [ "$when" = before ] && before=(--set mask_refit=False --set mask_gate_frac=0)
       run $1 --detections $det --references $REAL --mode $mode --images $HELDOUT20 "${before[@]}" ;;
+    masks-k1-standard-*-held20|masks-k1-lightweight-*-held20)  # the defaults with one detection per object (K = 1)
+      local tag=${1#masks-k1-}; local mode=${tag%%-*}; local src=${tag#*-}; src=${src%-held20}
+      local det=$DETS; [ "$src" = hard1 ] && { hard1; det=$HARD1; }; [ "$src" = seg ] && { seg; det=$SEG; }
+      run $1 --detections $det --references $REAL --mode $mode --images $HELDOUT20 --detections-per-object 1 ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac
 }
@@ -108,11 +112,16 @@ ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight real
 SEL="sel-choice-hard-on20 sel-choice-sim-on10"
 for m in standard lightweight; do for src in hard1 seg sim; do SEL="$SEL sel-geometric-$m-$src-held20 sel-evidence-$m-$src-held20"; done; done
 MASKS=""
-for m in standard lightweight; do for src in hard1 seg sim; do MASKS="$MASKS masks-before-$m-$src-held20 masks-after-$m-$src-held20"; done; done
+for m in standard lightweight; do for src in hard1 seg sim; do MASKS="$MASKS masks-before-$m-$src-held20 masks-after-$m-$src-held20 masks-k1-$m-$src-held20"; done; done
 ALL="$ALL $SEL $MASKS"
 for c in ${@:-$ALL}; do config $c; done
-[ -n "${NO_SUMMARY:-}" ] && { $PY $D/masks_table.py; exit 0; }  # only these configs' table (no re-scoring of others)
+masks_oracle() {  # best-of-K of the mask study's K = 3 runs (their CSVs' own estimates), for masks_table.py
+  local dirs; dirs=$(for m in standard lightweight; do for src in hard1 seg sim; do c=$D/masks-after-$m-$src-held20; [ -f $c/targets_evaluated.json ] && echo $c; done; done)
+  [ -z "$dirs" ] || $PY $D/oracle.py $dirs --json $D/masks_oracle.json --workers "$WORKERS"
+}
+[ -n "${NO_SUMMARY:-}" ] && { masks_oracle; $PY $D/masks_table.py; exit 0; }  # only these configs' table (no re-scoring of others)
 $PY $D/summarize.py
+masks_oracle
 $PY $D/masks_table.py
 $PY $D/exponent_sweep.py   # the K = 3 runs re-scored with other exponents (from their caches)
 # best-of-K by the bundled scorer's own errors, of the K = 3 runs that are there
