@@ -43,7 +43,7 @@ from ..metrics import errors as perr
 from ..metrics.detection import cap_per_image, detection_ap, greedy_match_estimates
 from ..metrics.symmetries import symmetry_transformations
 from .args import add_scoring_inputs
-from .publish import Staging, eval_outputs
+from .publish import Staging
 from .selection import foreign_obj_rows, image_gts
 
 # thresholds exactly as the toolkit builds them (np.arange floats, e.g. 0.15000000000000002)
@@ -324,28 +324,16 @@ def main_bop24(args) -> int:
 
     ``args``: the namespace of :func:`add_arguments`, or of ``bop-oneviewall eval`` (a ``--targets``
     left at the BOP19 default means ``test_targets_bop24.json``; a missing ``device`` means CPU)."""
-    from .evaluation import EvalOptions, evaluate_run
+    from .evaluation import EvalOptions, score_into
 
     targets = getattr(args, "targets", None)
     if not targets or targets == "test_targets_bop19.json":
         targets = "test_targets_bop24.json"
     ds = BopDataset(args.dataset, args.bop_path, split=getattr(args, "split", "test"))
-    if not Path(args.results).is_file():
-        raise BopInputError("results file not found", args.results)
     options = EvalOptions(task="bop24", targets=targets, device=getattr(args, "device", None), check_csv=True)
-    with eval_outputs(args.out) as staging:
-        result = evaluate_run(ds, args.results, staging.dir, options)
-        if result.csv_problems:
-            return 1
-        scores = result.scores
-        if not result.scored:
-            print(
-                f"error: nothing scored: none of the {scores.get('n_estimates')} estimates of {args.results} is in "
-                f"an image of {targets}; nothing written to {args.out}",
-                file=sys.stderr,
-            )
-            return 1
-        staging.publish()
+    scores = score_into(ds, args.results, args.out, options, f"in an image of {targets}")
+    if scores is None:
+        return 1
     for k in SCORE_KEYS:
         print(f"{k}: {scores[k]:.6f}")
     print(f"wrote {Path(args.out) / 'scores_bop24.json'}")

@@ -23,8 +23,7 @@ from ..integrity.interrupt import sigterm_as_interrupt
 from .args import add_scoring_inputs
 from .bop24 import main_bop24
 from .constants import ALL_ERRORS, DEFAULT_ERRORS, HEADLINE_KEYS
-from .evaluation import EvalOptions, csv_problems, evaluate_run  # noqa: F401 (csv_problems: its old home)
-from .publish import eval_outputs
+from .evaluation import EvalOptions, csv_problems, evaluate_run, score_into  # noqa: F401 (csv_problems: its old home)
 from .report import OUTPUT_NAMES
 
 
@@ -126,8 +125,6 @@ def _main_bop19(args) -> int:
     if getattr(args, "threads", None):
         torch.set_num_threads(int(args.threads))
     ds = BopDataset(args.dataset, args.bop_path, split=args.split)
-    if not Path(args.results).is_file():
-        raise BopInputError("results file not found", args.results)
     options = EvalOptions(
         task="bop19",
         targets=args.targets,
@@ -137,19 +134,9 @@ def _main_bop19(args) -> int:
         progress=not args.no_progress,
         check_csv=True,
     )
-    with eval_outputs(args.out) as staging:
-        result = evaluate_run(ds, args.results, staging.dir, options)
-        if result.csv_problems:
-            return 1
-        scores = result.scores
-        if not result.scored:
-            print(
-                f"error: nothing scored: none of the {scores.get('n_estimates')} estimates of {args.results} is of a "
-                f"target of {args.targets}; nothing written to {args.out}",
-                file=sys.stderr,
-            )
-            return 1
-        staging.publish()
+    scores = score_into(ds, args.results, args.out, options, f"of a target of {args.targets}")
+    if scores is None:
+        return 1
     for k in (*HEADLINE_KEYS, "bop19_average_time_per_image"):
         if k in scores:
             print(f"{k}: {scores[k]:.4f}")

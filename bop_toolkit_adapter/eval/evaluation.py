@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from ..errors import BopInputError
 from ..formats.dataset import BopDataset
 from ..formats.submission import validate_csv
 from .bop24 import evaluate_bop24
@@ -130,6 +131,32 @@ def evaluate_run(
         write = write_eval_md if options.task == "bop19" else write_eval_md_bop24
         write(out_dir, scores, Path(csv_path), r.command, r.run_summary, r.code_version)
     return result
+
+
+def score_into(dataset: BopDataset, results, out, options: EvalOptions, scope: str) -> dict | None:
+    """The shared body of the eval commands (``bop-oneviewall eval``, ``eval_bop24``): score the CSV
+    ``results`` as ``options`` say into a staging folder and publish it as ``out`` (all the outputs or
+    none: :func:`.publish.eval_outputs`). Returns the scores, or None when the CSV fails its checks
+    (reported by :func:`csv_problems`) or nothing was scored: then stderr says that none of the CSV's
+    estimates is ``scope`` (e.g. "of a target of test_targets_bop19.json") and nothing is written to
+    ``out``. BopInputError when ``results`` is not a file."""
+    from .publish import eval_outputs
+
+    if not Path(results).is_file():
+        raise BopInputError("results file not found", results)
+    with eval_outputs(out) as staging:
+        result = evaluate_run(dataset, results, staging.dir, options)
+        if result.csv_problems:
+            return None
+        if not result.scored:
+            print(
+                f"error: nothing scored: none of the {result.scores.get('n_estimates')} estimates of {results} is "
+                f"{scope}; nothing written to {out}",
+                file=sys.stderr,
+            )
+            return None
+        staging.publish()
+    return result.scores
 
 
 def _score(dataset: BopDataset, csv_path, out_dir: Path, options: EvalOptions) -> dict:

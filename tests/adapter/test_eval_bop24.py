@@ -283,6 +283,25 @@ def test_cli_and_bad_input(mini, tmp_path, capsys):
         evaluate_bop24(mini, _gt_estimates(mini), targets_filename="nope.json")
 
 
+def test_nothing_scored_exits_1_and_writes_nothing(mini, tmp_path, capsys):
+    """A valid CSV none of whose estimates is in an image of the targets (another image id): exit 1,
+    the reason on stderr, nothing written (the BOP19 command's rule, test_eval_integrity)."""
+    import argparse
+
+    s = mini.scene_ids[0]
+    csv = write_csv(
+        tmp_path / "x" / "none_mini-test.csv", [Estimate(s, 99999, 1, 1.0, np.eye(3), np.array([0, 0, 500.0]), 0.5)]
+    )
+    out = tmp_path / "o"
+    args = add_arguments(argparse.ArgumentParser()).parse_args(
+        ["--dataset", "mini", "--bop-path", str(mini.bop_path), "--results", str(csv), "--out", str(out)]
+    )
+    assert main_bop24(args) == 1
+    err = capsys.readouterr().err
+    assert "nothing scored: none of the 1 estimates" in err and "in an image of test_targets_bop24.json" in err
+    assert not out.exists() or not any(out.iterdir())
+
+
 def test_eval_cli_task_bop24(mini, tmp_path, capsys):
     """``bop-oneviewall eval --task bop24`` scores the detection task and writes scores_bop24.json."""
     from bop_toolkit_adapter.cli import main as cli_main
