@@ -3,8 +3,10 @@ the runs of the LM-O matrix (K = 3) re-scored from their caches with other expon
 
     python results/lmo-dev/exponent_sweep.py [--exponents 0,1,2,3,4,6] [--out results/lmo-dev/exponent_sweep.md]
 
-Each estimate of the run's ``.jsonl`` cache keeps ``det_score`` and ``pose_score``; the score
-``det_score ** e * clip(pose_score, 0, 1)`` (e = 3 is bop_toolkit_adapter.run.scoring's) is written
+Each estimate of the run's ``.jsonl`` cache keeps ``det_score``, ``pose_score`` and (``--selection
+evidence``, the default) its evidence gate ``gate``; the score ``det_score ** e * gate`` (or
+``det_score ** e * clip(pose_score, 0, 1)`` for a ``--selection geometric`` run; e = 3 is
+bop_toolkit_adapter.run.scoring's, so that column is the run's own CSV) is written
 into a CSV, which the bundled scorer scores on the run's own targets (``targets_evaluated.json``).
 The toolkit keeps the ``inst_count`` best-scored estimates per target, so the exponent is what
 picks among the K detections. The exponent 3 was chosen on the 20 images of ``*-on20``; the
@@ -29,6 +31,7 @@ from bop_oneviewall.io import atomic_write_text  # noqa: E402
 from bop_toolkit_adapter.eval.api import evaluate  # noqa: E402
 from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
 from bop_toolkit_adapter.formats.submission import write_csv  # noqa: E402
+from bop_toolkit_adapter.integrity.image_record import ImageRecord  # noqa: E402
 from bop_toolkit_adapter.run.records import records_to_estimates  # noqa: E402
 from bop_toolkit_adapter.run.scoring import DET_EXPONENT, calibrated_pose_score  # noqa: E402
 
@@ -55,14 +58,22 @@ def cache_records(config: str) -> dict:
     return {(r["scene_id"], r["im_id"]): r for r in recs}
 
 
+def pose_term(e: dict) -> float:
+    """The run's own pose factor of an estimate: its evidence gate ``g`` (``--selection evidence``,
+    the default) where the cache has one, else ``clip(pose_score, 0, 1)`` (``--selection geometric``)."""
+    g = e.get("gate")
+    return float(g) if g is not None else calibrated_pose_score(e["pose_score"])
+
+
 def rescored(records: dict, exponent: float) -> dict:
+    """{(scene_id, im_id): ImageRecord} with every estimate's score ``det_score ** exponent * pose term``."""
     out = {}
     for key, rec in records.items():
         ests = []
         for e in rec["estimates"]:
             d = float(np.clip(e["det_score"], 0.0, 1.0))
-            ests.append({**e, "score": d**exponent * calibrated_pose_score(e["pose_score"])})
-        out[key] = {**rec, "estimates": ests}
+            ests.append({**e, "score": d**exponent * pose_term(e)})
+        out[key] = ImageRecord.from_json({**rec, "estimates": ests})
     return out
 
 
@@ -102,8 +113,9 @@ def main(argv=None) -> int:
             "# The detector-score exponent of the CSV score (LM-O dev, K = 3, standard mode)",
             "",
             "`python results/lmo-dev/exponent_sweep.py`: AR (%) of each K = 3 run re-scored from its cache with",
-            "`score = det_score ** e * clip(pose_score, 0, 1)`; K = 1: the run with one detection per target",
-            "object. e = 0: the pose score alone; bold: the default (e = 3).",
+            "`score = det_score ** e * g` (g: the run's evidence gate, its default `--selection evidence`);",
+            "K = 1: the run with one detection per target object. e = 0: the gate alone; bold: the default",
+            "(e = 3: the run's own CSV).",
             "",
             f"| detections, images | K = 1 | {head} |",
             "|---|---|" + "---|" * len(exps),
