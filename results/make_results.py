@@ -45,8 +45,11 @@ def git(*args: str) -> str:
 def code_state() -> tuple[str, list[str]]:
     """(commit, dirty files): tracked files changed outside results/ (results are the outputs)."""
     commit = git("rev-parse", "HEAD")
-    dirty = [ln[3:] for ln in git("status", "--porcelain", "--untracked-files=no").splitlines()
-             if not ln[3:].startswith("results/")]
+    # porcelain lines are "XY path": not stripped (git() strips the output, which would eat the first line's
+    # leading space of " M path" and shift its path by one character)
+    status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, check=True,
+                            capture_output=True, text=True).stdout
+    dirty = [ln[3:] for ln in status.splitlines() if ln.strip() and not ln[3:].startswith("results/")]
     return commit, dirty
 
 
