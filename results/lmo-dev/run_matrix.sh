@@ -79,15 +79,15 @@ config() {
     heldout-hard1-k1)       hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --detections-per-object 1 ;;
     heldout-hard1)          hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off ;;
     # the selection study (selection.md): K = 3 caches of every detection (prune off) to fit / re-score the
-    # evidence weights, and the held-out runs with --selection geometric (today) and evidence
+    # evidence weights, and the held-out runs with --selection geometric (the score before) and evidence (the default)
     sel-choice-hard-on20)   hard; run $1 --detections $HARD --references $REAL --mode standard --upright-pruning on --images $IMAGES20 --prune-detections off ;;
     sel-choice-sim-on10)    run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $IMAGES10 --prune-detections off ;;
-    sel-geometric-standard-hard1-held20)     hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off ;;
-    sel-geometric-standard-seg-held20)       seg; run $1 --detections $SEG --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off ;;
-    sel-geometric-standard-sim-held20)       run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off ;;
-    sel-geometric-lightweight-hard1-held20)  hard1; run $1 --detections $HARD1 --references $REAL --mode lightweight --images $HELDOUT20 --prune-detections off ;;
-    sel-geometric-lightweight-seg-held20)    seg; run $1 --detections $SEG --references $REAL --mode lightweight --images $HELDOUT20 --prune-detections off ;;
-    sel-geometric-lightweight-sim-held20)    run $1 --detections $DETS --references $REAL --mode lightweight --images $HELDOUT20 --prune-detections off ;;
+    sel-geometric-standard-hard1-held20)     hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off --selection geometric ;;
+    sel-geometric-standard-seg-held20)       seg; run $1 --detections $SEG --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off --selection geometric ;;
+    sel-geometric-standard-sim-held20)       run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --prune-detections off --selection geometric ;;
+    sel-geometric-lightweight-hard1-held20)  hard1; run $1 --detections $HARD1 --references $REAL --mode lightweight --images $HELDOUT20 --prune-detections off --selection geometric ;;
+    sel-geometric-lightweight-seg-held20)    seg; run $1 --detections $SEG --references $REAL --mode lightweight --images $HELDOUT20 --prune-detections off --selection geometric ;;
+    sel-geometric-lightweight-sim-held20)    run $1 --detections $DETS --references $REAL --mode lightweight --images $HELDOUT20 --prune-detections off --selection geometric ;;
     sel-evidence-standard-hard1-held20)      hard1; run $1 --detections $HARD1 --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --selection evidence ;;
     sel-evidence-standard-seg-held20)        seg; run $1 --detections $SEG --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --selection evidence ;;
     sel-evidence-standard-sim-held20)        run $1 --detections $DETS --references $REAL --mode standard --upright-pruning on --images $HELDOUT20 --selection evidence ;;
