@@ -38,16 +38,16 @@ STEPS = ("lmo-dev", "agreement", "bench")
 BLOCK = re.compile(r"(<!-- generated:(?P<name>[\w.-]+) -->\n)(?P<body>.*?)(<!-- /generated:(?P=name) -->)", re.S)
 
 
-def git(*args: str) -> str:
-    return subprocess.run(["git", *args], cwd=REPO, check=True, capture_output=True, text=True).stdout.strip()
+def git(*args: str, repo: Path = REPO) -> str:
+    return subprocess.run(["git", *args], cwd=repo, check=True, capture_output=True, text=True).stdout.strip()
 
 
-def code_state() -> tuple[str, list[str]]:
+def code_state(repo: Path = REPO) -> tuple[str, list[str]]:
     """(commit, dirty files): tracked files changed outside results/ (results are the outputs)."""
-    commit = git("rev-parse", "HEAD")
+    commit = git("rev-parse", "HEAD", repo=repo)
     # porcelain lines are "XY path": not stripped (git() strips the output, which would eat the first line's
     # leading space of " M path" and shift its path by one character)
-    status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, check=True,
+    status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo, check=True,
                             capture_output=True, text=True).stdout
     dirty = [ln[3:] for ln in status.splitlines() if ln.strip() and not ln[3:].startswith("results/")]
     return commit, dirty
