@@ -216,6 +216,18 @@ class PipelineConfig:
     #: lower on 5 of the 6 held-out rows of results/lmo-dev/masks.md); chosen with mask_refit
     mask_gate_frac: float = 0.7
     mask_gate_min_drop: float = 0.1
+    #: drop the mask's pixels on the surface the object stands on (masks.support_plane_cut: the
+    #: dominant plane around the detection, in a window of mask_plane_window x the box's side, with
+    #: the rest of the mask in front of it), within max(mask_plane_min_mm, mask_plane_tol_frac * D),
+    #: when that is at least mask_plane_min_cut of the mask's pixels with depth (a leak onto the table,
+    #: not a good mask's base band)
+    #: (chosen on IMAGES20, results/lmo-dev/masks.md: tolerance 0.02 D / 4 mm over 0.03 / 5 and 0.04 / 6;
+    #: min_cut 0.1 over 0.02: on the mild masks half of a smaller cut is the object's own base band)
+    mask_plane_cut: bool = True
+    mask_plane_tol_frac: float = 0.02
+    mask_plane_min_mm: float = 4.0
+    mask_plane_window: float = 2.0
+    mask_plane_min_cut: float = 0.1
     #: re-estimate with the mask the pose predicts (pipeline.OneViewAll._refit): after the best pose
     #: of a detection is chosen, the reference's silhouette at that pose, less the pixels whose depth
     #: differs from the predicted one by more than mask_refit_frac * D (occluders in front, background
@@ -281,6 +293,15 @@ class PipelineConfig:
             raise BopInputError(f"refine: expected True or False, got {self.refine!r}")
         if self.iterations < 0:
             raise BopInputError(f"iterations: must be >= 0, got {self.iterations}")
+        if not isinstance(self.mask_plane_cut, bool):
+            raise BopInputError(f"mask_plane_cut: expected True or False, got {self.mask_plane_cut!r}")
+        if self.mask_plane_tol_frac < 0 or self.mask_plane_min_mm < 0 or self.mask_plane_window <= 0:
+            raise BopInputError(
+                "mask_plane_tol_frac, mask_plane_min_mm: must be >= 0 and mask_plane_window > 0, got "
+                f"{self.mask_plane_tol_frac}, {self.mask_plane_min_mm}, {self.mask_plane_window}"
+            )
+        if not 0.0 <= self.mask_plane_min_cut <= 1.0:
+            raise BopInputError(f"mask_plane_min_cut: must be in [0, 1], got {self.mask_plane_min_cut}")
 
     @property
     def mode_spec(self) -> ModeSpec:

@@ -16,7 +16,7 @@ import torch
 from .config import PipelineConfig
 from .errors import BopInputError
 from .geometry import ArrayLike, DeviceLike, as_tensor, backproject, crop_intrinsics, normals_from_xyz
-from .masks import gate_mask
+from .masks import gate_mask, support_plane_cut
 from .projection import SplatOutput, splat, transform_points
 from .shapes import check_shape
 from .windows import crop_window, mask_bbox_xywh, sample_crop
@@ -279,6 +279,11 @@ def build_context(
     xyz = backproject(depth, K_t)
     if config.mask_gate_frac > 0:
         m = gate_mask(m, depth, xyz, float(ref.size_mm), config.mask_gate_frac, min_drop_frac=config.mask_gate_min_drop)
+    if config.mask_plane_cut:
+        tol = max(config.mask_plane_min_mm, config.mask_plane_tol_frac * float(ref.size_mm))
+        window = crop_window(bbox, (H, W), config.mask_plane_window)
+        plane_gen = torch.Generator().manual_seed(int(config.seed) + 1)
+        m = support_plane_cut(m, depth, xyz, window, tol, plane_gen, min_cut_frac=config.mask_plane_min_cut)
     x0, y0, side = crop_window(bbox, (H, W), config.crop_scale)
     size = int(config.work_size)
     scale = size / side

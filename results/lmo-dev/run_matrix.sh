@@ -95,10 +95,12 @@ config() {
     sel-evidence-lightweight-seg-held20)     seg; run $1 --detections $SEG --references $REAL --mode lightweight --images $HELDOUT20 --selection evidence ;;
     sel-evidence-lightweight-sim-held20)     run $1 --detections $DETS --references $REAL --mode lightweight --images $HELDOUT20 --selection evidence ;;
     # the mask-repair study (masks.md): chosen on IMAGES20, reported on HELDOUT20 with default settings
-    masks-before-standard-*-held20|masks-before-lightweight-*-held20|masks-after-standard-*-held20|masks-after-lightweight-*-held20)
+    masks-before-standard-*-held20|masks-before-lightweight-*-held20|masks-after-standard-*-held20|masks-after-lightweight-*-held20|masks-noplane-standard-*-held20|masks-noplane-lightweight-*-held20)
       local tag=${1#masks-}; local when=${tag%%-*}; tag=${tag#*-}; local mode=${tag%%-*}; local src=${tag#*-}; src=${src%-held20}
       local det=$DETS; [ "$src" = hard1 ] && { hard1; det=$HARD1; }; [ "$src" = seg ] && { seg; det=$SEG; }
-      local before=(); [ "$when" = before ] && before=(--set mask_refit=False --set mask_gate_frac=0)
+      local before=()
+      [ "$when" = before ] && before=(--set mask_refit=False --set mask_gate_frac=0 --set mask_plane_cut=False)
+      [ "$when" = noplane ] && before=(--set mask_plane_cut=False)  # the defaults without the support-plane cut
       run $1 --detections $det --references $REAL --mode $mode --images $HELDOUT20 "${before[@]}" ;;
     masks-k1-standard-*-held20|masks-k1-lightweight-*-held20)  # the defaults with one detection per object (K = 1)
       local tag=${1#masks-k1-}; local mode=${tag%%-*}; local src=${tag#*-}; src=${src%-held20}
@@ -112,7 +114,7 @@ ALL="im3-sam6d im3-simcnos real-standard rendered-standard real-lightweight real
 SEL="sel-choice-hard-on20 sel-choice-sim-on10"
 for m in standard lightweight; do for src in hard1 seg sim; do SEL="$SEL sel-geometric-$m-$src-held20 sel-evidence-$m-$src-held20"; done; done
 MASKS=""
-for m in standard lightweight; do for src in hard1 seg sim; do MASKS="$MASKS masks-before-$m-$src-held20 masks-after-$m-$src-held20 masks-k1-$m-$src-held20"; done; done
+for m in standard lightweight; do for src in hard1 seg sim; do MASKS="$MASKS masks-before-$m-$src-held20 masks-noplane-$m-$src-held20 masks-after-$m-$src-held20 masks-k1-$m-$src-held20"; done; done
 ALL="$ALL $SEL $MASKS"
 for c in ${@:-$ALL}; do config $c; done
 masks_oracle() {  # best-of-K of the mask study's K = 3 runs (their CSVs' own estimates), for masks_table.py

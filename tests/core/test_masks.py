@@ -73,3 +73,115 @@ def test_predicted_mask_in_the_points_box_equals_the_full_image_splat():
     assert not bool(got[40:45, 30:60].any()) and bool(got[30:35, 30:60].any())
     behind = pts * torch.tensor([1.0, 1.0, -1.0])  # every point behind the camera: empty
     assert not bool(predicted_mask(behind, K, depth, 20.0).any())
+
+
+def _table_scene(noise_mm: float = 0.0):
+    """An 80 x 80 image of a tilted table (depth 600 mm at the image centre, 2 mm farther per row
+    down) with a box standing on it, 40 mm in front of the table at each of its 20 x 20 px, and a
+    mask that leaks 4 px all round onto the table; with Gaussian depth noise of ``noise_mm``."""
+    v = torch.arange(80.0)[:, None].expand(80, 80)
+    depth = 600.0 + 2.0 * (v - 40)
+    depth = depth.clone()
+    depth[30:50, 30:50] -= 40.0
+    if noise_mm:
+        depth = depth + noise_mm * torch.randn(80, 80, generator=torch.Generator().manual_seed(3))
+    mask = torch.zeros(80, 80, dtype=torch.bool)
+    mask[26:54, 26:54] = True
+    return depth, mask
+
+
+def test_plane_cut_drops_the_leak_onto_the_table_and_keeps_the_object():
+    from bop_oneviewall.masks import support_plane_cut
+
+    for noise in (0.0, 1.5):  # exact depth, then Kinect-like noise well inside the 5 mm tolerance
+        depth, mask = _table_scene(noise)
+        depth[40, 40] = 0.0  # a hole in the object's depth: kept
+        out = support_plane_cut(
+            mask, depth, backproject(depth, K), (0.0, 0.0, 80.0), 5.0, torch.Generator().manual_seed(0)
+        )
+        assert torch.equal(out[30:50, 30:50], mask[30:50, 30:50]), noise  # every object pixel stays
+        assert int(out.sum()) == 400, noise  # and the 384 table pixels of the leak go
+        # the same draw gives the same cut (seeded RANSAC)
+        again = support_plane_cut(
+            mask, depth, backproject(depth, K), (0.0, 0.0, 80.0), 5.0, torch.Generator().manual_seed(0)
+        )
+        assert torch.equal(out, again)
+
+
+def test_plane_cut_leaves_masks_it_must_not_cut():
+    from bop_oneviewall.masks import support_plane_cut
+
+    depth, mask = _table_scene()
+    xyz = backproject(depth, K)
+    win = (0.0, 0.0, 80.0)
+    # a good mask: nothing of it on the table, unchanged
+    good = torch.zeros_like(mask)
+    good[30:50, 30:50] = True
+    assert torch.equal(support_plane_cut(good, depth, xyz, win, 5.0), good)
+    # a mask mostly on the table (over max_cut_frac of it would go): unchanged
+    wide = torch.zeros_like(mask)
+    wide[10:70, 10:70] = True
+    assert torch.equal(support_plane_cut(wide, depth, xyz, win, 5.0), wide)
+    # a wall behind the object (the object hides part of it) is a support too: the object's centre
+    # is in front of it; but a plane through the object's centre is not (a face of the object)
+    flat = torch.full((80, 80), 600.0)
+    leak = torch.zeros_like(mask)
+    leak[20:60, 20:60] = True
+    assert torch.equal(support_plane_cut(leak, flat, backproject(flat, K), win, 5.0), leak)
+    # surroundings without one dominant surface (random depth): unchanged
+    rnd = 500.0 + 400.0 * torch.rand(80, 80, generator=torch.Generator().manual_seed(1))
+    rnd[30:50, 30:50] = 560.0
+    assert torch.equal(support_plane_cut(mask, rnd, backproject(rnd, K), win, 5.0), mask)
+
+
+def test_context_cuts_a_leak_onto_the_supporting_table(symmetric_reference):
+    """build_context with mask_plane_cut: the synthetic object standing on a table (the plane of its
+    base, z = -20 mm in its frame), seen from above at an angle, its mask grown by 6 px onto the
+    table: the context's mask loses the table pixels and keeps the object's (off: the mask as given,
+    but for the depth gate, which cannot see a leak at the object's own depth)."""
+    import numpy as np
+
+    from bop_oneviewall.config import PipelineConfig
+    from bop_oneviewall.context import build_context
+    from bop_oneviewall.windows import dilate
+    from synthetic_objects import K_QUERY, QUERY_SIZE, SYMMETRIC_X, render_view, view_pose
+
+    R, t = view_pose([0.3, -0.6, 1.0], distance=500.0)
+    rgb, depth, mask = render_view(SYMMETRIC_X, R, t, K=K_QUERY, size=QUERY_SIZE)
+    # the table: the object-frame plane z = -20, i.e. n . X = c in the camera frame
+    n_cam = R @ np.array([0.0, 0.0, 1.0])
+    c = float(n_cam @ (R @ np.array([0.0, 0.0, -20.0]) + t))
+    u, v = np.meshgrid(np.arange(QUERY_SIZE), np.arange(QUERY_SIZE))
+    rays = np.stack(
+        [(u - K_QUERY[0, 2]) / K_QUERY[0, 0], (v - K_QUERY[1, 2]) / K_QUERY[1, 1], np.ones_like(u, float)], -1
+    )
+    z_table = c / (rays @ n_cam)
+    table = np.where(z_table > 0, z_table, 0.0).astype(np.float32)
+    depth = np.where(mask, depth, table).astype(np.float32)
+    leak = dilate(torch.as_tensor(mask), 6).numpy()
+    on = PipelineConfig(device="cpu", mask_plane_cut=True)
+    off = PipelineConfig(device="cpu", mask_plane_cut=False)
+    m_on = build_context(symmetric_reference, rgb, depth, K_QUERY, leak, config=on).mask.numpy()
+    m_off = build_context(symmetric_reference, rgb, depth, K_QUERY, leak, config=off).mask.numpy()
+    table_px = leak & ~mask
+    assert table_px.sum() > 0.3 * mask.sum()  # a real leak
+    assert m_off[table_px].mean() > 0.9  # the depth gate keeps it: the table is at the object's depth
+    assert m_on[table_px].mean() < 0.05  # the cut drops it
+    assert m_on[mask].mean() > 0.9  # and keeps the object (less the band of its base within 5 mm of the table)
+
+
+def test_plane_cut_settings_are_checked():
+    import pytest
+
+    from bop_oneviewall.config import PipelineConfig
+    from bop_oneviewall.errors import BopInputError
+
+    assert PipelineConfig().mask_plane_cut is True  # on by default
+    for bad in (
+        {"mask_plane_cut": 1},
+        {"mask_plane_min_cut": 1.5},
+        {"mask_plane_window": 0.0},
+        {"mask_plane_min_mm": -1.0},
+    ):
+        with pytest.raises(BopInputError, match="mask_plane"):
+            PipelineConfig(**bad)
