@@ -195,7 +195,11 @@ def support_plane_cut(
     m_w, z_w, X_w = mask[v0:v1, u0:u1], depth_mm[v0:v1, u0:u1], xyz_mm[v0:v1, u0:u1]
     valid = m_w & (z_w > 0)
     n_mask = int(valid.sum())
-    if n_mask == 0 or n_mask < int((mask & (depth_mm > 0)).sum()):  # a mask reaching out of the window: left alone
+    if n_mask == 0:
+        return mask
+    # a mask reaching out of the window with depth: left alone (the full image is read only when the
+    # mask has pixels outside the window at all)
+    if int(mask.sum()) != int(m_w.sum()) and n_mask < int((mask & (depth_mm > 0)).sum()):
         return mask
     ring = (z_w > 0) & ~dilate(m_w, 2)
     pts = X_w[ring].double()  # (M, 3) mm

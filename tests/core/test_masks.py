@@ -128,6 +128,10 @@ def test_plane_cut_leaves_masks_it_must_not_cut():
     leak = torch.zeros_like(mask)
     leak[20:60, 20:60] = True
     assert torch.equal(support_plane_cut(leak, flat, backproject(flat, K), win, 5.0), leak)
+    # a mask reaching out of the window (with depth there): unchanged; the same mask in a window
+    # holding it is cut
+    assert torch.equal(support_plane_cut(mask, depth, xyz, (30.0, 30.0, 20.0), 5.0), mask)
+    assert not torch.equal(support_plane_cut(mask, depth, xyz, win, 5.0), mask)
     # surroundings without one dominant surface (random depth): unchanged
     rnd = 500.0 + 400.0 * torch.rand(80, 80, generator=torch.Generator().manual_seed(1))
     rnd[30:50, 30:50] = 560.0
