@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 
 from .projection import splat_depth
+from .windows import dilate
 
 
 def densest_band(z_mm: torch.Tensor, width_mm: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -162,8 +163,8 @@ def support_plane_cut(
     (the depth gate, :func:`gate_mask`, cannot see it). The dominant plane of the points with depth
     in the square ``window`` (x0, y0, side) px around the detection but outside its mask (dilated by
     2 px) is found by RANSAC (``n_trials`` planes through 3 random points, ranked on ``n_rank`` random
-    ones, seeded by ``generator``; the best refitted to its inliers by least squares); when it holds at least
-    ``min_support_frac`` of those points (the surroundings are mostly that surface), the mask's
+    ones, seeded by ``generator``; the best refitted to its inliers by least squares); when it holds
+    at least ``min_support_frac`` of those points (the surroundings are mostly that surface), the mask's
     pixels whose point lies within ``tol_mm`` of the plane are dropped, if they are at least
     ``min_cut_frac`` and at most ``max_cut_frac`` of the mask's points with depth and if at least
     ``min_front_frac`` of the remaining ones lie in front of the plane (between it and the camera:
@@ -189,8 +190,6 @@ def support_plane_cut(
     u1, v1 = min(int(x0 + side) + 1, W), min(int(y0 + side) + 1, H)
     if u1 <= u0 or v1 <= v0:
         return mask
-    from .windows import dilate
-
     # everything in the window only (the mask lies inside it: it is the box's window)
     m_w, z_w, X_w = mask[v0:v1, u0:u1], depth_mm[v0:v1, u0:u1], xyz_mm[v0:v1, u0:u1]
     valid = m_w & (z_w > 0)
