@@ -257,10 +257,13 @@ def build_context(
     bbox: Optional[tuple] = None,
     config: Optional[PipelineConfig] = None,
     device: DeviceLike = None,
+    xyz: Optional[torch.Tensor] = None,
 ) -> QueryContext:
     """Validate a query and build its QueryContext (fused, seeded-subsampled reference points,
     back-projected query, working crop). Raises BopInputError on an empty mask, a mask without
-    valid depth, or mismatched shapes."""
+    valid depth, or mismatched shapes. ``xyz``: the query's back-projection (H, W, 3) mm when the
+    caller has it (``backproject(depth_mm, K)`` of the same image, e.g. another context's ``xyz``;
+    the mask refit), else computed here."""
     config = config or PipelineConfig()
     if device is None:
         device = config.device or reference.points_obj.device
@@ -276,7 +279,11 @@ def build_context(
     if P > config.max_reference_points:
         sel = torch.randperm(P, generator=gen)[: config.max_reference_points].sort().values.to(pts.device)
         pts, col, mir = pts[sel], col[sel], mir[sel]
-    xyz = backproject(depth, K_t)
+    if xyz is None:
+        xyz = backproject(depth, K_t)
+    else:
+        check_shape(xyz, "H W 3", "xyz (the query's back-projection)", {"H": H, "W": W})
+        xyz = xyz.to(depth.device)
     if config.mask_gate_frac > 0:
         m = gate_mask(m, depth, xyz, float(ref.size_mm), config.mask_gate_frac, min_drop_frac=config.mask_gate_min_drop)
     if config.mask_plane_cut:

@@ -177,13 +177,11 @@ def backproject(depth_mm: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     check_shape(depth, "* H W", "depth_mm")
     check_shape(K, "3 3", "K")
     H, W = depth.shape[-2:]
-    v, u = torch.meshgrid(
-        torch.arange(H, dtype=depth.dtype, device=depth.device),
-        torch.arange(W, dtype=depth.dtype, device=depth.device),
-        indexing="ij",
-    )
-    x = (u - K[0, 2]) * depth / K[0, 0]
-    y = (v - K[1, 2]) * depth / K[1, 1]
+    # the pixel offsets per column and per row, broadcast (the same values as a full meshgrid's)
+    du = torch.arange(W, dtype=depth.dtype, device=depth.device) - K[0, 2]
+    dv = (torch.arange(H, dtype=depth.dtype, device=depth.device) - K[1, 2])[:, None]
+    x = du * depth / K[0, 0]
+    y = dv * depth / K[1, 1]
     return torch.stack([x, y, depth], -1)
 
 

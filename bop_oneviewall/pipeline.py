@@ -327,7 +327,7 @@ class OneViewAll:
         n_depth = int((m2 & (zq > 0)).sum())
         if n_depth < 0.25 * int((ctx.mask & (zq > 0)).sum()) or n_depth < cfg.icp_min_pairs:
             return None, None
-        ctx2 = build_context(ctx.reference, ctx.rgb, zq, ctx.K, m2, config=cfg, device=zq.device)
+        ctx2 = build_context(ctx.reference, ctx.rgb, zq, ctx.K, m2, config=cfg, device=zq.device, xyz=ctx.xyz)
         if self._has_stage(cfg.mask_refit_stage):
             R2, t2 = self.refiner.refine(ctx2, R, t, stage=cfg.mask_refit_stage)
         else:

@@ -189,3 +189,25 @@ def test_plane_cut_settings_are_checked():
     ):
         with pytest.raises(BopInputError, match="mask_plane"):
             PipelineConfig(**bad)
+
+
+def test_context_takes_the_callers_back_projection(symmetric_reference):
+    """build_context(xyz=...) (the refit passes its detection's): the same context as computing it; a
+    back-projection of another size is refused naming it."""
+    import pytest
+
+    from bop_oneviewall.config import PipelineConfig
+    from bop_oneviewall.context import build_context
+    from bop_oneviewall.errors import BopInputError
+    from synthetic_objects import K_QUERY, QUERY_SIZE, SYMMETRIC_X, render_view, view_pose
+
+    R, t = view_pose([0.3, -0.6, 1.0], distance=500.0)
+    rgb, depth, mask = render_view(SYMMETRIC_X, R, t, K=K_QUERY, size=QUERY_SIZE)
+    cfg = PipelineConfig(device="cpu")
+    a = build_context(symmetric_reference, rgb, depth, K_QUERY, mask, config=cfg)
+    b = build_context(symmetric_reference, rgb, depth, K_QUERY, mask, config=cfg, xyz=a.xyz)
+    assert b.xyz is a.xyz
+    for name in ("mask", "crop_depth_mm", "crop_xyz", "crop_mask", "crop_normals", "points_obj"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    with pytest.raises(BopInputError, match="back-projection"):
+        build_context(symmetric_reference, rgb, depth, K_QUERY, mask, config=cfg, xyz=a.xyz[:-1])
