@@ -182,7 +182,9 @@ def adi(R_e, t_e, R_g, t_g, pts, device=None, max_error_mm: float | None = None)
 
 def _adi_tree(R_e, t_e, R_g, t_g, pts, cap) -> np.ndarray:
     """ADI of n pairs on the CPU with one k-d tree of ``pts`` (model frame); see :func:`adi`."""
-    tree = cKDTree(pts, leafsize=ADI_LEAFSIZE)
+    # median splits and no node shrinking: a faster tree to query here (the same nearest distances)
+    tree = cKDTree(pts, leafsize=ADI_LEAFSIZE, balanced_tree=False, compact_nodes=False)
+    order = tree.indices  # the vertices in the tree's leaf order: neighbouring queries walk the same nodes
     center = pts.mean(0)
     radius = float(np.linalg.norm(pts - center, axis=1).max())
     vals = np.empty(len(R_e))
@@ -196,11 +198,12 @@ def _adi_tree(R_e, t_e, R_g, t_g, pts, cap) -> np.ndarray:
         # each query's own vertex bounds its nearest distance: a bounded search, exact and much faster
         # for estimates near the GT
         ub = float(np.sqrt(((q - pts) ** 2).sum(1)).max()) * (1.0 + 1e-9) + 1e-9
-        d = tree.query(q, k=1, distance_upper_bound=ub)[0]
+        d = np.empty(len(q))
+        d[order] = tree.query(q[order], k=1, distance_upper_bound=ub)[0]  # queried in leaf order, kept in q's
         far = ~np.isfinite(d)
         if far.any():  # only through rounding at the bound
             d[far] = tree.query(q[far], k=1)[0]
-        vals[i] = d.mean()
+        vals[i] = d.mean()  # summed in vertex order, as before
     return vals
 
 

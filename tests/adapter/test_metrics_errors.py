@@ -159,3 +159,20 @@ def test_cuda_matches_cpu():
     cpu = E.adi(Re, te, np.stack([np.eye(3)] * 3), T0.repeat(3, 0), pts)
     gpu = E.adi(*(torch.as_tensor(x).cuda() for x in (Re, te, np.stack([np.eye(3)] * 3), T0.repeat(3, 0), pts)))
     assert gpu.device.type == "cuda" and torch.allclose(gpu.cpu(), cpu, rtol=1e-9)
+
+
+def test_adi_tree_equals_brute_force_near_and_far():
+    """The CPU path (one k-d tree, leaf-ordered bounded queries) gives the brute-force nearest
+    distances: poses near the GT (a small bound), flipped ones and far ones (a loose bound)."""
+    rng = np.random.default_rng(7)
+    pts = rng.normal(size=(1500, 3)) * [40.0, 25.0, 10.0]
+    n = 12
+    angles = np.r_[rng.uniform(0, 0.05, 4), rng.uniform(0.5, np.pi, 8)]
+    Re = np.stack([axis_angle_matrix(a, ax) for a, ax in zip(angles, rng.normal(size=(n, 3)))])
+    te = np.r_[rng.normal(size=(4, 3)), rng.normal(size=(8, 3)) * 60.0] + [0, 0, 800.0]
+    Rg, tg = np.stack([np.eye(3)] * n), np.tile([0.0, 0.0, 800.0], (n, 1))
+    got = E.adi(Re, te, Rg, tg, pts).numpy()
+    est = np.einsum("nij,vj->nvi", Re, pts) + te[:, None]
+    gt = pts[None] + tg[:, None]
+    want = np.sqrt(((gt[:, :, None] - est[:, None]) ** 2).sum(-1)).min(-1).mean(-1)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
