@@ -54,5 +54,14 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def console_main() -> None:
+    """The ``bop-oneviewall`` console script: :func:`main`, then the process ends at once
+    (integrity/fast_exit.py: the atexit handlers run and the streams are flushed, but the
+    interpreter's teardown of its modules, about half a second with torch loaded, is skipped)."""
+    from .integrity.fast_exit import exit_now
+
+    exit_now(main())
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    console_main()

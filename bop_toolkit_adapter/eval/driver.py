@@ -386,4 +386,6 @@ def _run_and_score(args, command: str, dataset, out_dir: Path, stage: Path, code
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from ..integrity.fast_exit import exit_now
+
+    exit_now(main())

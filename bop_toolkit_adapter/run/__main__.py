@@ -3,5 +3,6 @@
 import sys
 
 from ..cli import main as cli_main
+from ..integrity.fast_exit import exit_now
 
-raise SystemExit(cli_main(["run"] + sys.argv[1:]))
+exit_now(cli_main(["run"] + sys.argv[1:]))
