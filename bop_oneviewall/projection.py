@@ -149,6 +149,27 @@ def _separable(adds: dict):
     return None
 
 
+def _min3(centre: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, add: dict):
+    """min(centre + add[0], lo + add[-1], hi + add[1]) elementwise, in as few passes as the taps allow:
+    a 0 tap adds nothing, and equal outer taps are added once to min(lo, hi) (exact: adding the same
+    constant is monotone, in integers and in floats, so min(a + c, b + c) == min(a, b) + c)."""
+    if add[-1] == add[1]:
+        outer = torch.minimum(lo, hi)
+        if add[1]:
+            outer = outer + add[1]
+    else:
+        outer = torch.minimum(lo + add[-1] if add[-1] else lo, hi + add[1] if add[1] else hi)
+    return torch.minimum(centre + add[0] if add[0] else centre, outer)
+
+
+def _separable_min(buf: torch.Tensor, a: dict, b: dict, height: int, width: int) -> torch.Tensor:
+    """The 9-tap minimum of a 1-px padded buffer buf (N, height + 2, width + 2) with the separable
+    taps a(dv) + b(du): best[:, y, x] = min over dv, du of buf[:, y + 1 - dv, x + 1 - du] + a[dv] + b[du],
+    (N, height, width): a 3-tap minimum over rows, then one over columns (min and + commute exactly)."""
+    rows = _min3(buf[:, 1 : 1 + height], buf[:, 2 : 2 + height], buf[:, 0:height], a)  # dv = 0, -1, +1
+    return _min3(rows[:, :, 1 : 1 + width], rows[:, :, 2 : 2 + width], rows[:, :, 0:width], b)
+
+
 def _packed_zbuffer(
     points_cam: torch.Tensor,
     K: torch.Tensor,
@@ -176,15 +197,7 @@ def _packed_zbuffer(
     adds = _tap_adds(kernel_lambda)
     sep = _separable(adds)
     if sep is not None:
-        a, b = sep
-        # rows: tmp[:, y, x'] = min_dv buf[:, y + 1 - dv, x'] + a(dv)   (N, H, W + 2)
-        tmp = buf[:, 1 : 1 + height] + a[0] if a[0] else buf[:, 1 : 1 + height].clone()
-        for dv in (-1, 1):
-            tmp = torch.minimum(tmp, buf[:, 1 - dv : 1 - dv + height] + a[dv])
-        best = tmp[:, :, 1 : 1 + width] + b[0] if b[0] else tmp[:, :, 1 : 1 + width].clone()
-        for du in (-1, 1):
-            best = torch.minimum(best, tmp[:, :, 1 - du : 1 - du + width] + b[du])
-        return best
+        return _separable_min(buf, *sep, height, width)
     best = torch.full((N, height, width), _EMPTY, dtype=torch.long, device=points_cam.device)
     for (du, dv), add in adds.items():  # 9 fixed taps (not a loop over points or hypotheses)
         src = buf[:, 1 - dv : 1 - dv + height, 1 - du : 1 - du + width]
@@ -208,7 +221,7 @@ def _float_zbuffer(
     Hp, Wp = height + 2, width + 2
     total = N * Hp * Wp
     pix = (torch.arange(N, device=points_cam.device)[:, None] * Hp + (v0 + 1)) * Wp + (u0 + 1)
-    pix = torch.where(ok, pix, torch.full_like(pix, total))
+    pix = torch.where(ok, pix, total)
     # quantise in the input dtype (float64 points round exactly like the packed keys), then float32
     zq = (torch.round(points_cam[..., 2].clamp(0, _FLOAT_Z_MAX_MM) * _Q) / _Q).float()
     buf = torch.full((total + 1,), float("inf"), dtype=torch.float32, device=points_cam.device)
@@ -223,13 +236,7 @@ def _float_zbuffer(
             best = torch.minimum(best, src + (add >> _IDX_BITS) / _Q)
         return best
     a, b = ({k: (v >> _IDX_BITS) / _Q for k, v in d.items()} for d in sep)
-    tmp = buf[:, 1 : 1 + height] + a[0]
-    for dv in (-1, 1):
-        tmp = torch.minimum(tmp, buf[:, 1 - dv : 1 - dv + height] + a[dv])
-    best = tmp[:, :, 1 : 1 + width] + b[0]
-    for du in (-1, 1):
-        best = torch.minimum(best, tmp[:, :, 1 - du : 1 - du + width] + b[du])
-    return best
+    return _separable_min(buf, a, b, height, width)
 
 
 def zbuffer_at_points(
@@ -249,9 +256,9 @@ def zbuffer_at_points(
     zb = _float_zbuffer(points_cam, u0, v0, ok, height, width, kernel_lambda)
     inside = ok & (u0 >= 0) & (u0 < width) & (v0 >= 0) & (v0 < height)
     pix = torch.arange(N, device=points_cam.device)[:, None] * (height * width) + v0 * width + u0
-    pix = torch.where(inside, pix, torch.zeros_like(pix))
-    e = zb.reshape(-1)[pix].to(points_cam.dtype)
-    e = torch.where(inside, e, torch.full_like(e, float("inf")))
+    pix = torch.where(inside, pix, 0)
+    e = zb.reshape(-1).index_select(0, pix.reshape(-1)).reshape(pix.shape).to(points_cam.dtype)
+    e = torch.where(inside, e, float("inf"))
     return e, u0, v0, inside
 
 
