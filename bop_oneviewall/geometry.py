@@ -29,11 +29,19 @@ def as_tensor(x: ArrayLike, dtype: torch.dtype = torch.float32, device: DeviceLi
     return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
 
 
-def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """a x b over the last axis (..., 3) (componentwise; faster than torch.cross on CPU)."""
+def cross(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """a x b over the last axis (..., 3) (componentwise; faster than torch.cross on CPU). ``out``: a
+    (..., 3) tensor (or a view, e.g. columns of a larger one) to write the components into; the
+    same values either way."""
     a0, a1, a2 = a.unbind(-1)
     b0, b1, b2 = b.unbind(-1)
-    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+    if out is None:
+        return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+    o0, o1, o2 = out.unbind(-1)
+    torch.sub(a1 * b2, a2 * b1, out=o0)
+    torch.sub(a2 * b0, a0 * b2, out=o1)
+    torch.sub(a0 * b1, a1 * b0, out=o2)
+    return out
 
 
 def norm3(x: torch.Tensor) -> torch.Tensor:

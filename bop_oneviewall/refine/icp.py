@@ -257,7 +257,7 @@ class ICPRefiner:
             base = base + ctx.per_hypothesis(grid, N)[:, None]
         if sp <= 0:
             bpix = base
-            q = X[bpix]
+            q = X.index_select(0, bpix.reshape(-1)).reshape(*bpix.shape, 3)
             dist = norm3(cam - q)
         else:
             table, centre, offs = self._neighbourhoods(ctx, view, region, sp)
@@ -271,12 +271,15 @@ class ICPRefiner:
             d2 = torch.addcmul(d2, rows[..., 18:27], camc[..., 2:3])
             d2min, best = d2.min(-1)  # (N,P)
             bpix = base + offs[best]
-            q = X[bpix]  # the chosen query point itself (mm)
+            q = X.index_select(0, bpix.reshape(-1)).reshape(*bpix.shape, 3)  # the chosen query point (mm)
             dist = (d2min + (camc * camc).sum(-1)).clamp_min(0).sqrt()
-        nq = Nn[bpix]
+        nq = Nn.index_select(0, bpix.reshape(-1)).reshape(*bpix.shape, 3)
         ok = vis & (dist < radius_mm)
-        dist = torch.where(ok, dist, torch.zeros_like(dist))
-        wt = torch.where(ok, (1 - (dist / radius_mm) ** 2) ** 2, torch.zeros_like(dist))
+        # masked by a product (dist >= 0 and the Tukey weight are finite: x * 0 = 0, x * 1 = x exactly;
+        # about 3x cheaper than torch.where on the CPU)
+        okf = ok.to(dist.dtype)
+        dist = dist * okf
+        wt = (1 - (dist / radius_mm) ** 2) ** 2 * okf
         return cam, q, nq, wt, vis
 
     def step(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
@@ -300,12 +303,20 @@ class ICPRefiner:
         cam, q, nq, wt, vis = self._associate(ctx, view, region, pts, R, t, radius_mm, search_px)
         basis = skew_basis(R.dtype, R.device)
         c = (R @ ctx.reference.center_obj.to(R.dtype)) + t  # (N,3) current object centre
-        d = cam - c[:, None]  # (N,P,3)
-        diff = cam - q
+        N, P = cam.shape[:2]
+        # G = [d, r, 1] (N,P,7) for the point-to-point sums below, written in place: d = p - c and
+        # r = p - q are its column views (no separate tensors, no concatenation)
+        G = torch.empty((N, P, 7), dtype=cam.dtype, device=cam.device)
+        d = torch.sub(cam, c[:, None], out=G[..., 0:3])  # (N,P,3)
+        diff = torch.sub(cam, q, out=G[..., 3:6])
+        G[..., 6] = 1.0
         # point-to-plane: r = n.(p - q); J = [d x n, n]. One product gives A = J^T W J and
-        # b = J^T W r: F = [J, r] (N,P,7), F^T W F = [[A, b], [b^T, .]]
+        # b = J^T W r: F = [J, r] (N,P,7), F^T W F = [[A, b], [b^T, .]] (F's columns written in place)
         w_pl = wt * ((nq * nq).sum(-1) > 0).to(wt.dtype)
-        F = torch.cat([cross(d, nq), nq, (nq * diff).sum(-1, keepdim=True)], -1)  # (N,P,7)
+        F = torch.empty((N, P, 7), dtype=cam.dtype, device=cam.device)
+        cross(d, nq, out=F[..., 0:3])
+        F[..., 3:6] = nq
+        torch.sum(nq * diff, -1, keepdim=True, out=F[..., 6:7])
         M = (F * w_pl[..., None]).transpose(1, 2) @ F  # (N,7,7)
         A = M[:, :6, :6]
         b = M[:, :6, 6]
@@ -315,7 +326,6 @@ class ICPRefiner:
             # from one product: G = [d, r, 1] (N,P,7), G^T W G holds sum w d d^T, sum w d r^T,
             # sum w d, sum w r, sum w
             wp = self.pt2pt * wt
-            G = torch.cat([d, diff, torch.ones_like(wt)[..., None]], -1)
             S = (G * wp[..., None]).transpose(1, 2) @ G  # (N,7,7)
             dd, de = S[:, :3, :3], S[:, :3, 3:6]
             swd, swr, sw = S[:, :3, 6], S[:, 3:6, 6], S[:, 6, 6]
@@ -336,7 +346,7 @@ class ICPRefiner:
         A = A + torch.diag_embed(cfg.icp_damping_rel * diag + cfg.icp_damping_abs * (1 + diag.mean(-1, keepdim=True)))
         x = -torch.linalg.solve(A, b[..., None])[..., 0]
         good = (n_pairs >= cfg.icp_min_pairs) & torch.isfinite(x).all(-1)
-        x = torch.where(good[:, None], x, torch.zeros_like(x))
+        x = torch.where(good[:, None], x, 0.0)
         wv, tv = x[:, :3], x[:, 3:]
         ang = wv.norm(dim=-1, keepdim=True)
         wv = wv * torch.clamp(math.radians(self.max_step_deg) / ang.clamp_min(1e-12), max=1.0)
