@@ -7,6 +7,8 @@ import argparse
 import importlib
 import sys
 
+from bop_oneviewall.runtime import tune_malloc
+
 from .errors import BopInputError
 
 # sub-command name -> module implementing add_parser(subparsers) and main(args) -> int
@@ -44,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv[0] if argv and argv[0] in SUBCOMMANDS else None)
     args = parser.parse_args(argv)
     args._argv = argv  # the command line, for the records a sub-command writes
+    tune_malloc()  # freed memory kept for reuse: the same results, less time in the kernel (runtime.py)
     try:
         return int(args._handler(args) or 0)
     except BopInputError as exc:

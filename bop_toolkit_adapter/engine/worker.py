@@ -25,6 +25,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
+from bop_oneviewall.runtime import tune_malloc
+
 from ..errors import BopInputError
 from ..integrity.image_record import ImageRecord
 from ..integrity.skips import Skip, SkipReason
@@ -197,6 +199,7 @@ class ImageWorker:
     def __init__(self, spec: WorkerSpec, check: bool = True):
         if check:
             check_paths(spec.paths)
+        tune_malloc(children=False)  # a worker started without the driver's environment (runtime.py)
         set_threads(spec.threads)
         self.spec = spec
         est = spec.estimator

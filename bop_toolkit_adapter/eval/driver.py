@@ -27,6 +27,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from bop_oneviewall.runtime import tune_malloc
+
 from ..errors import BopInputError
 from ..integrity.interrupt import sigterm_as_interrupt
 from ..references.onboarding import KINDS as ONBOARDING_KINDS
@@ -237,6 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    tune_malloc()  # freed memory kept for reuse: the same results, less time in the kernel (runtime.py)
     command = "python -m bop_toolkit_adapter.eval.driver " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
     problems = check_inputs(args)
     if problems:
