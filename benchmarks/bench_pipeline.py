@@ -34,6 +34,7 @@ sys.path.insert(0, str(REPO))
 from bop_oneviewall.config import PipelineConfig  # noqa: E402
 from bop_oneviewall.io import atomic_write_json, atomic_write_text  # noqa: E402
 from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
+from bop_oneviewall.runtime import tune_malloc  # noqa: E402
 from bop_toolkit_adapter.formats.dataset import BopDataset  # noqa: E402
 from bop_toolkit_adapter.formats.detections import load_detections  # noqa: E402
 from bop_toolkit_adapter.references.provider import ReferenceProvider  # noqa: E402
@@ -147,6 +148,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=REPO / "results" / "bench_pipeline.md")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    tune_malloc()  # as the commands do (bop_oneviewall/runtime.py): the allocator keeps freed memory
     data = args.data or ("lmo" if (SHARED / "data" / "bop" / "lmo").is_dir() else "mini")
     items, desc = load_inputs(data, args.n_detections)
     if not items:
