@@ -46,8 +46,9 @@ def _libc():
 
 
 def tune_malloc(children: bool = True) -> bool:
-    """Keep freed memory for reuse in this process (module docstring); True when glibc took both
-    settings. A setting the environment already gives (``MALLOC_MMAP_THRESHOLD_``,
+    """Keep freed memory for reuse in this process (module docstring); True when both settings are in
+    force (taken by mallopt now, or read by glibc from the environment at start). A setting the
+    environment already gives (``MALLOC_MMAP_THRESHOLD_``,
     ``MALLOC_TRIM_THRESHOLD_``, read by glibc at start) is left as the user chose it. ``children``: also
     put the settings into ``os.environ`` for the processes started from here on."""
     if os.environ.get(ENV_SWITCH, "").strip().lower() == "default":
