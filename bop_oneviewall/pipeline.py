@@ -72,6 +72,12 @@ class OneViewAll:
     """The method. ``refiner`` / ``scorer`` override the ones named in the config (anything
     following the Refiner / Scorer protocols, refine/base.py and score/base.py).
 
+    :meth:`estimate`, :meth:`estimate_many` and :meth:`track` run under ``torch.inference_mode``
+    (no autograd bookkeeping: the same numbers as ``torch.no_grad``, and on the CPU, where the
+    refinement is bound by the cost of each small torch call, 4 % less time per detection in
+    standard mode and 15 % in lightweight; benchmarks/bench_speed.py). They return numpy arrays;
+    the tensors made on the way (the query context and its caches) are inference tensors.
+
     Example (a reference and a query of the same plate; lightweight: 14 hypotheses):
         >>> import numpy as np
         >>> from bop_oneviewall.reference import Reference
@@ -105,11 +111,13 @@ class OneViewAll:
         return int(self.config.max_batch_detections or (8 if self.device.type == "cuda" else 1))
 
     def hypotheses(self, device: DeviceLike = None) -> torch.Tensor:
-        """The mode's rotation hypotheses (N, 3, 3), cached per device."""
+        """The mode's rotation hypotheses (N, 3, 3), cached per device (a normal tensor, also when
+        first asked for inside :meth:`estimate`'s inference mode)."""
         cfg = self.config
         key = (cfg.mode, cfg.prune, cfg.upright_tau, str(device))
         if key not in self._rot_cache:
-            self._rot_cache[key] = mode_hypotheses(cfg.mode, cfg.prune, tau=cfg.upright_tau).to(device)
+            with torch.inference_mode(False):
+                self._rot_cache[key] = mode_hypotheses(cfg.mode, cfg.prune, tau=cfg.upright_tau).to(device)
         return self._rot_cache[key]
 
     def context(
@@ -171,7 +179,7 @@ class OneViewAll:
         R, t, _ = early(ctx, R, t, "fine", (cfg.fine_early_steps, n_fine) if cfg.fine_early_steps else None)
         return R, t
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def estimate(
         self,
         reference: Reference,
@@ -193,7 +201,7 @@ class OneViewAll:
         R, t = self.initial_poses(ctx)
         return self._solve(ctx, R, t, t0, keep_all)[0]
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def estimate_many(
         self,
         reference: Reference,
@@ -346,7 +354,7 @@ class OneViewAll:
         gate = evidence_gate(terms, s, self.config).cpu()
         return gate, {k: terms[k].cpu() for k in EVIDENCE_TERMS}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def track(
         self,
         reference: Reference,

@@ -34,6 +34,23 @@ def test_estimate_finds_the_pose(data):
     assert np.array_equal(est.R, est2.R) and np.array_equal(est.t, est2.t) and est.score == est2.score
 
 
+def test_estimate_runs_in_inference_mode_and_caches_normal_tensors(data, monkeypatch):
+    """estimate runs under torch.inference_mode (no autograd bookkeeping), but the rotation lattice it
+    caches on the estimator stays a normal tensor: usable in autograd afterwards."""
+    ref, (rgb, depth, mask), _Rq, _tq = data
+    m = OneViewAll(PipelineConfig(mode="lightweight", device="cpu"))
+    seen = []
+    solve = m._solve
+    monkeypatch.setattr(m, "_solve", lambda *a, **k: seen.append(torch.is_inference_mode_enabled()) or solve(*a, **k))
+    m.estimate(ref, rgb, depth, K_Q, mask)
+    assert seen == [True] and not torch.is_inference_mode_enabled()
+    R = m.hypotheses(torch.device("cpu"))
+    assert not R.is_inference()
+    w = torch.zeros(3, dtype=R.dtype, requires_grad=True)
+    (R @ w).sum().backward()  # an inference tensor here would raise (it cannot be saved for backward)
+    assert torch.allclose(w.grad, R.sum((0, 1)), atol=1e-4)
+
+
 def test_track_refines_from_previous_pose(data):
     ref, (rgb, depth, mask), Rq, tq = data
     m = OneViewAll(PipelineConfig(device="cpu"))
