@@ -175,9 +175,10 @@ class ICPRefiner:
         return R, t, kept
 
     def _padded(self, ctx: QueryContext, view: CropView, region, pad: int):
-        """The view's query points and normals, padded by ``pad`` px and flattened ((h+2p)(w+2p), 3);
-        pixels outside the association region (no depth, outside the dilated detection) are put
-        1e6 mm away so they never pair. Cached per view and pad."""
+        """The view's query points and normals, padded by ``pad`` px and flattened ((h+2p)(w+2p), 3),
+        and whether each pixel has a normal ((h+2p)(w+2p),) float 0 / 1 (the point-to-plane rows'
+        mask, read with one gather per point); pixels outside the association region (no depth,
+        outside the dilated detection) are put 1e6 mm away so they never pair. Cached per view and pad."""
         key = ("icp_padded", view.size, pad, self.mask_dilation_px)
         if key not in ctx.extras:
             far = torch.full_like(view.xyz, 1e6)
@@ -186,7 +187,9 @@ class ICPRefiner:
             # per detection, flattened one after the other (detection g at offset g (h+2p)(w+2p))
             X = torch.nn.functional.pad(X.movedim(-1, -3), (pad, pad, pad, pad), value=1e6).movedim(-3, -1)
             Nn = torch.nn.functional.pad(view.normals.movedim(-1, -3), (pad, pad, pad, pad)).movedim(-3, -1)
-            ctx.extras[key] = (X.reshape(-1, 3).contiguous(), Nn.reshape(-1, 3).contiguous())
+            Nn = Nn.reshape(-1, 3).contiguous()
+            has_normal = ((Nn * Nn).sum(-1) > 0).to(Nn.dtype)
+            ctx.extras[key] = (X.reshape(-1, 3).contiguous(), Nn, has_normal)
         return ctx.extras[key]
 
     def _neighbourhoods(self, ctx: QueryContext, view: CropView, region, sp: int):
@@ -200,7 +203,7 @@ class ICPRefiner:
         key = ("icp_nbhd", view.size, sp, self.mask_dilation_px)
         if key not in ctx.extras:
             pad = sp + 1
-            X, _ = self._padded(ctx, view, region, pad)
+            X = self._padded(ctx, view, region, pad)[0]
             h, w = view.hw
             Hp, Wp = h + 2 * pad, w + 2 * pad
             o = (-sp, 0, sp)
@@ -234,7 +237,8 @@ class ICPRefiner:
         return self._associate(ctx, view, region, pts, R, t, radius_mm, search_px)[:4]
 
     def _associate(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
-        """:meth:`associate`, and the visible points (N,P) bool."""
+        """:meth:`associate`, the visible points (N,P) bool and whether each pair's query pixel has a
+        normal (N,P) float 0 / 1."""
         h, w = view.hw
         N = R.shape[0]
         cam = transform_points(pts, R, t)  # (N,P,3)
@@ -249,7 +253,7 @@ class ICPRefiner:
         # 3x3 pixels at stride sp around the point's pixel (sp = 0: plain projective)
         sp = int(search_px)
         pad = sp + 1
-        X, Nn = self._padded(ctx, view, region, pad)
+        X, Nn, has_normal = self._padded(ctx, view, region, pad)
         Wp = w + 2 * pad
         base = (v + pad) * Wp + (u + pad)  # (N,P), valid for u, v in [-1, w] x [-1, h]
         if ctx.groups is not None:  # each hypothesis reads its own detection's padded grid
@@ -273,14 +277,16 @@ class ICPRefiner:
             bpix = base + offs[best]
             q = X.index_select(0, bpix.reshape(-1)).reshape(*bpix.shape, 3)  # the chosen query point (mm)
             dist = (d2min + (camc * camc).sum(-1)).clamp_min(0).sqrt()
-        nq = Nn.index_select(0, bpix.reshape(-1)).reshape(*bpix.shape, 3)
+        flat = bpix.reshape(-1)
+        nq = Nn.index_select(0, flat).reshape(*bpix.shape, 3)
+        hasn = has_normal.index_select(0, flat).reshape(bpix.shape)  # (N,P) 1 where nq is a normal
         ok = vis & (dist < radius_mm)
         # masked by a product (dist >= 0 and the Tukey weight are finite: x * 0 = 0, x * 1 = x exactly;
         # about 3x cheaper than torch.where on the CPU)
         okf = ok.to(dist.dtype)
         dist = dist * okf
         wt = (1 - (dist / radius_mm) ** 2) ** 2 * okf
-        return cam, q, nq, wt, vis
+        return cam, q, nq, wt, vis, hasn
 
     def step(self, ctx: QueryContext, view: CropView, region, pts, R, t, radius_mm: float, search_px: int = 0):
         """One Gauss-Newton step of all N poses: (R (N,3,3), t (N,3) mm)."""
@@ -300,7 +306,7 @@ class ICPRefiner:
     ):
         """:meth:`step`, and each pose's fit (N,) at the pose it started from: the mean Tukey
         weight of its visible points (see :meth:`_run`); None unless ``with_fit``."""
-        cam, q, nq, wt, vis = self._associate(ctx, view, region, pts, R, t, radius_mm, search_px)
+        cam, q, nq, wt, vis, hasn = self._associate(ctx, view, region, pts, R, t, radius_mm, search_px)
         basis = skew_basis(R.dtype, R.device)
         c = (R @ ctx.reference.center_obj.to(R.dtype)) + t  # (N,3) current object centre
         N, P = cam.shape[:2]
@@ -312,7 +318,7 @@ class ICPRefiner:
         G[..., 6] = 1.0
         # point-to-plane: r = n.(p - q); J = [d x n, n]. One product gives A = J^T W J and
         # b = J^T W r: F = [J, r] (N,P,7), F^T W F = [[A, b], [b^T, .]] (F's columns written in place)
-        w_pl = wt * ((nq * nq).sum(-1) > 0).to(wt.dtype)
+        w_pl = wt * hasn  # point-to-plane rows only where the query pixel has a normal
         F = torch.empty((N, P, 7), dtype=cam.dtype, device=cam.device)
         cross(d, nq, out=F[..., 0:3])
         F[..., 3:6] = nq
