@@ -54,15 +54,17 @@ _SKEW_BASIS: dict = {}
 
 def skew_basis(dtype: torch.dtype = torch.float32, device: DeviceLike = None) -> torch.Tensor:
     """(3, 9) matrix B with ``w @ B`` = [w]_x flattened row-major (entries 0 / +-1, so every
-    product is exact); cached per dtype and device. ``x.reshape(-1, 9) @ B.T`` gives the
-    vector of an antisymmetric part, e.g. the cross-product terms of a 3x3 sum."""
+    product is exact); cached per dtype and device (a normal tensor, also when first made in
+    inference mode: autograd may use it later). ``x.reshape(-1, 9) @ B.T`` gives the vector of an
+    antisymmetric part, e.g. the cross-product terms of a 3x3 sum."""
     key = (dtype, str(device))
     if key not in _SKEW_BASIS:
-        B = torch.zeros(3, 3, 3, dtype=dtype, device=device)
-        B[0, 2, 1], B[0, 1, 2] = 1, -1
-        B[1, 0, 2], B[1, 2, 0] = 1, -1
-        B[2, 1, 0], B[2, 0, 1] = 1, -1
-        _SKEW_BASIS[key] = B.reshape(3, 9)
+        with torch.inference_mode(False):
+            B = torch.zeros(3, 3, 3, dtype=dtype, device=device)
+            B[0, 2, 1], B[0, 1, 2] = 1, -1
+            B[1, 0, 2], B[1, 2, 0] = 1, -1
+            B[2, 1, 0], B[2, 0, 1] = 1, -1
+            _SKEW_BASIS[key] = B.reshape(3, 9)
     return _SKEW_BASIS[key]
 
 

@@ -118,9 +118,11 @@ def enumerate_candidates(counts: torch.Tensor, max_items: int):
 
 
 def rot_index(dev):
-    """Index tensors [1, 2, 0] and [2, 0, 1] on ``dev`` (the edge opposite vertex i runs i+1 -> i+2)."""
+    """Index tensors [1, 2, 0] and [2, 0, 1] on ``dev`` (the edge opposite vertex i runs i+1 -> i+2),
+    cached (normal tensors, also when first made in inference mode)."""
     if dev not in _ROT_CACHE:
-        _ROT_CACHE[dev] = (torch.tensor([1, 2, 0], device=dev), torch.tensor([2, 0, 1], device=dev))
+        with torch.inference_mode(False):
+            _ROT_CACHE[dev] = (torch.tensor([1, 2, 0], device=dev), torch.tensor([2, 0, 1], device=dev))
     return _ROT_CACHE[dev]
 
 

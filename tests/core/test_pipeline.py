@@ -35,8 +35,13 @@ def test_estimate_finds_the_pose(data):
 
 
 def test_estimate_runs_in_inference_mode_and_caches_normal_tensors(data, monkeypatch):
-    """estimate runs under torch.inference_mode (no autograd bookkeeping), but the rotation lattice it
-    caches on the estimator stays a normal tensor: usable in autograd afterwards."""
+    """estimate runs under torch.inference_mode (no autograd bookkeeping), but what it caches (the
+    rotation lattice on the estimator, the module-level skew basis) stays a normal tensor: usable in
+    autograd afterwards (training in the same process)."""
+    import bop_oneviewall.geometry as geometry
+    from bop_oneviewall.geometry import skew
+
+    monkeypatch.setattr(geometry, "_SKEW_BASIS", {})  # made afresh inside the estimate below
     ref, (rgb, depth, mask), _Rq, _tq = data
     m = OneViewAll(PipelineConfig(mode="lightweight", device="cpu"))
     seen = []
@@ -49,6 +54,10 @@ def test_estimate_runs_in_inference_mode_and_caches_normal_tensors(data, monkeyp
     w = torch.zeros(3, dtype=R.dtype, requires_grad=True)
     (R @ w).sum().backward()  # an inference tensor here would raise (it cannot be saved for backward)
     assert torch.allclose(w.grad, R.sum((0, 1)), atol=1e-4)
+    assert geometry._SKEW_BASIS and not any(B.is_inference() for B in geometry._SKEW_BASIS.values())
+    v = torch.tensor([1.0, 2.0, 3.0], requires_grad=True)
+    skew(v)[0, 1].backward()  # [v]_x[0, 1] = -v_z
+    assert v.grad.tolist() == [0.0, 0.0, -1.0]
 
 
 def test_track_refines_from_previous_pose(data):
