@@ -9,7 +9,11 @@ Data: LM-O dev (../shared) with its simulated CNOS detections (``--detections``:
 instance the hard-cnos simulation that results/lmo-dev/run_matrix.sh writes) and the real LINEMOD
 references; else the generated mini-split. For every target object of the first ``--images`` images with at least two
 of its ``--k`` best detections usable, both ways are timed (one warm-up first, median of 3 rounds
-in alternation) and their poses compared (they must be identical on the CPU).
+in alternation) and their poses compared: the CPU default (one pass per detection) must give what
+``estimate`` gives bit for bit; one stacked pass must give it to float32 rounding (the contract of
+``estimate_many``, tests/core/test_pipeline.py: R within 1e-5, t within 1e-3 mm, the score within
+1e-5 relative: a stacked pass reduces tensors of another shape, so the last bits may differ). The
+command fails when either does not hold.
 """
 
 from __future__ import annotations
@@ -75,8 +79,22 @@ def groups(args):
     return out, desc
 
 
+#: estimate_many's contract for a stacked pass (tests/core/test_pipeline.py): equal to float32 rounding
+R_TOL, T_TOL_MM, SCORE_RTOL = 1e-5, 1e-3, 1e-5
+
+
 def _same(a, b) -> bool:
+    """Bit for bit the same pose and score."""
     return np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and a.score == b.score
+
+
+def _diffs(a, b) -> tuple[float, float, float]:
+    """(max |dR|, max |dt| mm, |d score| relative) between two estimates."""
+    return (
+        float(np.abs(a.R - b.R).max()),
+        float(np.abs(a.t - b.t).max()),
+        abs(a.score - b.score) / max(1.0, abs(a.score)),
+    )
 
 
 def main(argv=None) -> int:
@@ -98,7 +116,8 @@ def main(argv=None) -> int:
     mb = OneViewAll(PipelineConfig(mode=args.mode, device=args.device, max_batch_detections=8))
     _label, ref, rgb, depth, K, masks, boxes = items[0]
     mb.estimate_many(ref, rgb, depth, K, masks, boxes)  # warm-up
-    t_one, t_auto, t_many, same = [], [], [], True
+    t_one, t_auto, t_many, same = [], [], [], True  # same: the CPU default's pass, bit for bit
+    worst = [0.0, 0.0, 0.0]  # the stacked pass: max |dR|, |dt| mm, relative |d score|
     for _ in range(args.rounds):
         a = c = b = 0.0
         for _label, ref, rgb, depth, K, masks, boxes in items:
@@ -110,10 +129,13 @@ def main(argv=None) -> int:
             many = mb.estimate_many(ref, rgb, depth, K, masks, boxes)
             t3 = time.perf_counter()
             a, c, b = a + (t1 - t0), c + (t2 - t1), b + (t3 - t2)
-            same &= all(_same(x, y) and _same(x, z) for x, y, z in zip(one, many, auto))
+            same &= all(_same(x, z) for x, z in zip(one, auto))
+            for x, y in zip(one, many):
+                worst = [max(w, d) for w, d in zip(worst, _diffs(x, y))]
         t_one.append(a)
         t_auto.append(c)
         t_many.append(b)
+    close = worst[0] <= R_TOL and worst[1] <= T_TOL_MM and worst[2] <= SCORE_RTOL
     n_det = sum(len(it[5]) for it in items)
     one_s, auto_s, many_s = statistics.median(t_one), statistics.median(t_auto), statistics.median(t_many)
     sizes = sorted(len(it[5]) for it in items)
@@ -129,10 +151,11 @@ def main(argv=None) -> int:
             "",
             "| objects | detections | detections per object | one `estimate` each (s) | `estimate_many`, "
             f"default on {args.device} (s) | `estimate_many`, one stacked pass (s) | stacked vs one each "
-            "| identical poses and scores |",
-            "|---|---|---|---|---|---|---|---|",
+            "| default: identical poses and scores | stacked: max diff R / t (mm) / score (rel.) |",
+            "|---|---|---|---|---|---|---|---|---|",
             f"| {len(items)} | {n_det} | {min(sizes)}-{max(sizes)} | {one_s:.2f} | {auto_s:.2f} | {many_s:.2f} | "
-            f"{one_s / many_s:.2f}x | {'yes' if same else 'NO'} |",
+            f"{one_s / many_s:.2f}x | {'yes' if same else 'NO'} | {worst[0]:.1e} / {worst[1]:.1e} / {worst[2]:.1e}"
+            f" ({'within' if close else 'OUTSIDE'} float32 rounding: {R_TOL:g} / {T_TOL_MM:g} / {SCORE_RTOL:g}) |",
             "",
             "One stacked pass: `max_batch_detections=8` (the CUDA default); the CPU default is one pass per",
             "detection (`max_batch_detections` None -> 1 on the CPU), chosen by this measurement.",
@@ -142,7 +165,7 @@ def main(argv=None) -> int:
     atomic_write_text(args.out, text)
     print(text)
     print(f"wrote {args.out}")
-    return 0 if same else 1
+    return 0 if same and close else 1
 
 
 if __name__ == "__main__":
