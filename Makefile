@@ -35,7 +35,7 @@ help:
 	@echo "                      eval_all.md (AR, VSD, MSSD, MSPD, ADD(-S), time/image, BOP19 average) + submission/ CSVs"
 	@echo "make demo             generate the mini-split, run + eval on it (no downloads)"
 	@echo "make regress          regression check of AR against results/regression_baseline.json"
-	@echo "make bench            per-detection latency of the three modes"
+	@echo "make bench            per-detection latency of the three modes, top-K batching, inference mode vs no_grad"
 	@echo "make bench-speed      time per image / detection and CPU time per detection: main against this tree, side by side"
 	@echo "make bench-eval       BOP19 scoring speed on the LM-O dev split (beside the official toolkit in"
 	@echo "                      \$$BOP_TOOLKIT_DIR when set: interleaved runs, the ratio)"
@@ -109,6 +109,7 @@ regress:
 bench:
 	$(PYTHON) benchmarks/bench_pipeline.py
 	$(PYTHON) benchmarks/bench_topk.py
+	$(PYTHON) benchmarks/bench_grad_mode.py
 
 bench-speed:
 	nice -n 10 $(PYTHON) benchmarks/bench_speed.py --base $(or $(BASE),main) --workers 2

@@ -74,9 +74,10 @@ class OneViewAll:
 
     :meth:`estimate`, :meth:`estimate_many` and :meth:`track` run under ``torch.inference_mode``
     (no autograd bookkeeping: the same numbers as ``torch.no_grad``, and on the CPU, where the
-    refinement is bound by the cost of each small torch call, 4 % less time per detection in
-    standard mode and 15 % in lightweight; benchmarks/bench_speed.py). They return numpy arrays;
-    the tensors made on the way (the query context and its caches) are inference tensors.
+    refinement is bound by the cost of each small torch call, 4-8 % less time per detection in
+    standard mode and 7-10 % in lightweight: benchmarks/bench_grad_mode.py, results/bench_grad_mode.md).
+    They return numpy arrays; the tensors made on the way (the query context and its caches) are
+    inference tensors, except the caches kept beyond the call, which stay normal tensors.
 
     Example (a reference and a query of the same plate; lightweight: 14 hypotheses):
         >>> import numpy as np
