@@ -33,9 +33,16 @@ def images_in(path):
     return sorted({int(r.split(",")[1]) for r in Path(path).read_text().splitlines()[1:]})
 
 
-def _start_and_stop(args, cache, sig, after_records=2):
-    """Start ``bop-oneviewall run`` in a subprocess; send ``sig`` once ``after_records`` images are in
-    its cache. Returns the exit status."""
+def _lines(path) -> int:
+    return path.read_bytes().count(b"\n") if path.is_file() else 0
+
+
+def _start_and_stop(args, cache, sig, after_records=2, lock=None):
+    """Start ``bop-oneviewall run`` in a subprocess; send ``sig`` once it has added ``after_records``
+    images to its cache (a header line, then one line per image; a resumed cache counts from what it
+    held at the start) while it holds its ``lock`` (a path, or None: not checked), so that the signal
+    lands mid-run and not after the run released its lock. Returns (exit status, stderr)."""
+    start = _lines(cache) or 1
     p = subprocess.Popen(
         [sys.executable, "-m", "bop_toolkit_adapter.cli", *args],
         cwd=REPO,
@@ -45,7 +52,7 @@ def _start_and_stop(args, cache, sig, after_records=2):
     )
     deadline = time.time() + 240
     while p.poll() is None and time.time() < deadline:
-        if cache.is_file() and cache.read_bytes().count(b"\n") >= 1 + after_records:
+        if _lines(cache) >= start + after_records and (lock is None or lock.exists()):
             os.kill(p.pid, sig)
             break
         time.sleep(0.02)
@@ -72,7 +79,7 @@ def test_sigterm_and_kill9_mid_run_then_resume_equals_uninterrupted(mini_split, 
             "--threads",
             "1",
             "--max-images",
-            "4",
+            "8",
             "--out",
             str(out),
             "--quiet",
@@ -81,10 +88,12 @@ def test_sigterm_and_kill9_mid_run_then_resume_equals_uninterrupted(mini_split, 
     full = tmp_path / "a" / "oneviewall_mini-test.csv"
     assert main(args(full)) == 0
     out = tmp_path / "b" / "oneviewall_mini-test.csv"
-    rc, err = _start_and_stop(args(out), cache_path(out), signal.SIGTERM, after_records=1)
+    rc, err = _start_and_stop(args(out), cache_path(out), signal.SIGTERM, after_records=1, lock=lock_path(out))
+    kept = images_in(out)
     assert rc == 130 and "finished work is kept" in err
-    assert 1 <= len(images_in(out)) < 4 and not lock_path(out).exists()
-    rc, err = _start_and_stop(args(out), cache_path(out), signal.SIGKILL, after_records=2)
+    assert 1 <= len(kept) <= 4 and not lock_path(out).exists()  # 8 images; at most the two in flight finish
+    # one more image, at least 3 left: the run holds its lock when it is killed
+    rc, err = _start_and_stop(args(out), cache_path(out), signal.SIGKILL, after_records=1, lock=lock_path(out))
     assert rc == -signal.SIGKILL and lock_path(out).exists()
     capsys.readouterr()
     assert main(args(out)) == 0
