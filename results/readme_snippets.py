@@ -179,6 +179,7 @@ SNIPPET_SOURCES = {
     "detections-k": detections_k,
     "speed-pipeline": lambda: excerpt("bench_pipeline.md", what=" (`make bench`)"),
     "speed-eval": lambda: excerpt("bench_eval.md", what=" (`make bench-eval`)"),
+    "speed-vs-base": lambda: excerpt("bench_speed_head.md", n_tables=2, what=" (`bench_speed.py --base cc2d3d7`)"),
     "speed-eval-scaling": lambda: excerpt("bench_eval_scaling.md"),
     "speed-scale": lambda: excerpt("bench_scale.md", n_tables=2, what=" (`make bench-scale`)"),
 }
