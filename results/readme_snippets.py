@@ -163,6 +163,8 @@ def excerpt(name: str, n_tables: int = 1, what: str = "") -> str:
     for ln in p.read_text().splitlines():
         if ln.startswith("# "):
             continue
+        if ln.startswith("## "):  # a section of the file: a sub-sub-heading inside the README's section
+            ln = "#### " + ln[3:]
         if ln.startswith("|"):
             in_table = True
         elif in_table:
