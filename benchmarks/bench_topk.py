@@ -35,7 +35,7 @@ from bench_pipeline import dataset_inputs  # noqa: E402  (the same inputs as the
 
 from bop_oneviewall.config import PipelineConfig  # noqa: E402
 from bop_oneviewall.io import atomic_write_text  # noqa: E402
-from bop_oneviewall.pipeline import OneViewAll  # noqa: E402
+from bop_oneviewall.pipeline import STACKED_TOLERANCE, OneViewAll  # noqa: E402
 from bop_toolkit_adapter.run import select_detections  # noqa: E402
 
 SHARED = REPO.parent / "shared"
@@ -79,8 +79,7 @@ def groups(args):
     return out, desc
 
 
-#: estimate_many's contract for a stacked pass (tests/core/test_pipeline.py): equal to float32 rounding
-R_TOL, T_TOL_MM, SCORE_RTOL = 1e-5, 1e-3, 1e-5
+R_TOL, T_TOL_MM, SCORE_RTOL = STACKED_TOLERANCE  # estimate_many's contract for a stacked pass
 
 
 def _same(a, b) -> bool:

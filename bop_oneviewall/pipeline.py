@@ -68,6 +68,14 @@ def _sync(device):
         torch.cuda.synchronize(device)
 
 
+#: how far a stacked pass of several detections (:meth:`OneViewAll.estimate_many`) may differ from one
+#: :meth:`OneViewAll.estimate` call per detection: (R abs, t abs in mm, score relative to max(1, |score|)).
+#: The stacked tensors take other float32 reduction paths (vector width, loop tails), so the last bits
+#: may differ (measured on an AMD EPYC, AVX2: 2e-6 in R, 9e-5 mm in t); a different hypothesis chosen
+#: would differ by degrees and millimetres.
+STACKED_TOLERANCE = (1e-5, 1e-3, 1e-5)
+
+
 class OneViewAll:
     """The method. ``refiner`` / ``scorer`` override the ones named in the config (anything
     following the Refiner / Scorer protocols, refine/base.py and score/base.py).
@@ -217,8 +225,9 @@ class OneViewAll:
         hypotheses of all of them go through the same batched refiner and scorer calls (a stacked
         QueryContext; ``config.max_batch_detections`` detections per pass, by default 8 on CUDA and
         1 on the CPU, where one pass per detection is faster). One PoseEstimate per
-        mask, in order; each is what :meth:`estimate` gives for that detection alone (to float
-        rounding of the batched kernels). ``timings``: the pass's, split evenly over its detections.
+        mask, in order; each is what :meth:`estimate` gives for that detection alone, to float
+        rounding of the batched kernels (:data:`STACKED_TOLERANCE`; bit for bit with one detection
+        per pass). ``timings``: the pass's, split evenly over its detections.
 
         masks: sequence of (H, W) bool; bboxes: sequence of (x, y, w, h) or None (each: the mask's
         box). Raises BopInputError as :meth:`estimate` does for any of them.
